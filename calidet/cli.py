@@ -1,0 +1,127 @@
+"""The ``calidet`` command. Subcommands import their stack lazily, so ``serve`` never loads torch."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from detector.sim.generate import generate_dataset
+
+    counts = generate_dataset(args.profile, args.frames, args.seed, args.out, workers=args.workers)
+    print(
+        json.dumps(
+            {"out": str(args.out), "frames": len(counts), "mean_points": sum(counts) / max(len(counts), 1)}
+        )
+    )
+    return 0
+
+
+def _load_frame(args: argparse.Namespace):
+    """A frame from a KITTI root, or straight from the simulator."""
+    if args.kitti_root:
+        from detector.kitti import KittiDataset
+
+        f = KittiDataset(args.kitti_root).read(args.frame)
+        return f.points, f.boxes, [o.type for o in f.objects], f.objects
+    from detector.sim.generate import simulate_frame
+
+    sf = simulate_frame(args.profile, args.seed, int(args.frame))
+    return sf.scan.points, sf.boxes, [o.type for o in sf.labels], sf.labels
+
+
+def _show(args: argparse.Namespace) -> int:
+    from detector.render import save_bev
+
+    points, boxes, classes, objects = _load_frame(args)
+    keep = [i for i, o in enumerate(objects) if not o.is_dontcare]
+    out = save_bev(args.out, points, boxes[keep], [classes[i] for i in keep], pixels_per_metre=args.scale)
+    print(out)
+    return 0
+
+
+def _inspect(args: argparse.Namespace) -> int:
+    from detector.boxes import count_points_in_boxes
+    from detector.kitti import DIFFICULTY_NAMES
+
+    points, boxes, classes, objects = _load_frame(args)
+    counts = count_points_in_boxes(points, boxes) if len(boxes) else []
+    rows = []
+    for obj, box, n in zip(objects, boxes, counts, strict=True):
+        d = obj.difficulty()
+        rows.append(
+            {
+                "class": obj.type,
+                "box": [round(float(v), 4) for v in box],
+                "points_inside": int(n),
+                "difficulty": DIFFICULTY_NAMES[d] if d >= 0 else None,
+                "truncated": obj.truncated,
+                "occluded": obj.occluded,
+            }
+        )
+    report = {"frame": str(args.frame), "points": int(len(points)), "objects": rows}
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        print(f"frame {report['frame']}: {report['points']} points, {len(rows)} objects")
+        for r in rows:
+            print(f"  {r['class']:<11} {r['box']} points={r['points_inside']} difficulty={r['difficulty']}")
+    return 0
+
+
+def _frame_source(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--kitti-root", type=Path, help="a KITTI object dataset root (else: simulate)")
+    p.add_argument("--frame", required=True, help="frame id (KITTI) or index (simulator)")
+    p.add_argument("--profile", default="kitti64")
+    p.add_argument("--seed", type=int, default=0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="calidet", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("simulate", help="write a synthetic KITTI-format dataset")
+    p.add_argument("--profile", required=True, choices=["kitti64", "nuscenes32"])
+    p.add_argument("--frames", type=int, required=True)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--workers", type=int, default=None)
+    p.set_defaults(func=_simulate)
+
+    p = sub.add_parser("show", help="render a frame in bird's-eye view to a PNG")
+    _frame_source(p)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--scale", type=float, default=8.0, help="pixels per metre")
+    p.set_defaults(func=_show)
+
+    p = sub.add_parser("inspect", help="print a frame's objects, boxes, point counts and difficulty")
+    _frame_source(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_inspect)
+
+    for register in _EXTENSIONS:
+        register(sub)
+    return parser
+
+
+# Later stages (calibration, training, serving) add their subcommands here.
+_EXTENSIONS: list[Callable[[argparse._SubParsersAction], None]] = []
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"calidet {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

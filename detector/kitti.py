@@ -1,0 +1,273 @@
+"""The KITTI object format: label_2 lines, calib files, the camera <-> LiDAR box transform, difficulty.
+
+The simulator writes this format and every reader of real and synthetic data goes through it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DataFormatError
+
+CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")
+
+# KITTI difficulty: min 2D box height (px), max occlusion level, max truncation.
+DIFFICULTY_NAMES = ("easy", "moderate", "hard")
+MIN_HEIGHT = (40.0, 25.0, 25.0)
+MAX_OCCLUSION = (0, 1, 2)
+MAX_TRUNCATION = (0.15, 0.30, 0.50)
+
+
+@dataclass
+class KittiObject:
+    """One label_2 line: all fifteen fields, plus the optional score of a result file."""
+
+    type: str
+    truncated: float
+    occluded: int
+    alpha: float
+    bbox: tuple[float, float, float, float]  # left, top, right, bottom (px)
+    dimensions: tuple[float, float, float]  # h, w, l (m)
+    location: tuple[float, float, float]  # bottom centre in the rectified camera frame (m)
+    rotation_y: float
+    score: float | None = None
+
+    @property
+    def is_dontcare(self) -> bool:
+        return self.type == "DontCare"
+
+    @property
+    def bbox_height(self) -> float:
+        return self.bbox[3] - self.bbox[1]
+
+    def difficulty(self) -> int:
+        """0 easy, 1 moderate, 2 hard, -1 when it meets none of KITTI's levels."""
+        for level in range(3):
+            if (
+                self.bbox_height >= MIN_HEIGHT[level]
+                and self.occluded <= MAX_OCCLUSION[level]
+                and self.truncated <= MAX_TRUNCATION[level]
+            ):
+                return level
+        return -1
+
+    def to_line(self) -> str:
+        vals = [
+            self.type,
+            f"{self.truncated:.2f}",
+            str(int(self.occluded)),
+            f"{self.alpha:.6f}",
+            *(f"{v:.2f}" for v in self.bbox),
+            *(f"{v:.6f}" for v in self.dimensions),
+            *(f"{v:.6f}" for v in self.location),
+            f"{self.rotation_y:.6f}",
+        ]
+        if self.score is not None:
+            vals.append(f"{self.score:.6f}")
+        return " ".join(vals)
+
+
+def parse_label_line(line: str, where: str = "label") -> KittiObject:
+    parts = line.split()
+    if len(parts) not in (15, 16):
+        raise DataFormatError(f"{where}: expected 15 or 16 fields, got {len(parts)}")
+    try:
+        nums = [float(v) for v in parts[1:]]
+    except ValueError as exc:
+        raise DataFormatError(f"{where}: non-numeric field ({exc})") from None
+    if not all(math.isfinite(v) for v in nums):
+        raise DataFormatError(f"{where}: non-finite number")
+    if parts[0] not in CLASSES:
+        raise DataFormatError(f"{where}: unknown object type {parts[0]!r}")
+    occ = nums[1]
+    if occ != int(occ) or not (-1 <= occ <= 3):
+        raise DataFormatError(f"{where}: occlusion must be an integer in 0..3, got {parts[2]}")
+    return KittiObject(
+        type=parts[0],
+        truncated=nums[0],
+        occluded=int(occ),
+        alpha=nums[2],
+        bbox=(nums[3], nums[4], nums[5], nums[6]),
+        dimensions=(nums[7], nums[8], nums[9]),
+        location=(nums[10], nums[11], nums[12]),
+        rotation_y=nums[13],
+        score=nums[14] if len(nums) == 15 else None,
+    )
+
+
+def parse_labels(text: str, where: str = "label") -> list[KittiObject]:
+    return [
+        parse_label_line(line, f"{where} line {i + 1}")
+        for i, line in enumerate(text.splitlines())
+        if line.strip()
+    ]
+
+
+def read_labels(path: str | Path) -> list[KittiObject]:
+    path = Path(path)
+    return parse_labels(path.read_text(), str(path))
+
+
+def write_labels(path: str | Path, objects: list[KittiObject]) -> None:
+    Path(path).write_text("".join(o.to_line() + "\n" for o in objects))
+
+
+@dataclass
+class KittiCalib:
+    """The calib file: P0-P3 (3x4), R0_rect (3x3), Tr_velo_to_cam (3x4)."""
+
+    P: list[np.ndarray] = field(default_factory=list)
+    R0_rect: np.ndarray = field(default_factory=lambda: np.eye(3))
+    Tr_velo_to_cam: np.ndarray = field(default_factory=lambda: np.zeros((3, 4)))
+
+    @property
+    def velo_to_rect(self) -> np.ndarray:
+        """4x4 transform from the LiDAR frame to the rectified camera frame."""
+        r0 = np.eye(4)
+        r0[:3, :3] = self.R0_rect
+        tr = np.eye(4)
+        tr[:3, :4] = self.Tr_velo_to_cam
+        return r0 @ tr
+
+    def rect_to_velo(self, pts: np.ndarray) -> np.ndarray:
+        homo = np.concatenate([pts, np.ones((len(pts), 1))], axis=1)
+        return (np.linalg.inv(self.velo_to_rect) @ homo.T).T[:, :3]
+
+    def velo_to_rect_points(self, pts: np.ndarray) -> np.ndarray:
+        homo = np.concatenate([pts[:, :3], np.ones((len(pts), 1))], axis=1)
+        return (self.velo_to_rect @ homo.T).T[:, :3]
+
+    def project_rect_to_image(self, pts_rect: np.ndarray, cam: int = 2) -> np.ndarray:
+        homo = np.concatenate([pts_rect, np.ones((len(pts_rect), 1))], axis=1)
+        uvw = (self.P[cam] @ homo.T).T
+        return uvw[:, :2] / uvw[:, 2:3]
+
+    def to_text(self) -> str:
+        def row(name: str, m: np.ndarray) -> str:
+            return name + ": " + " ".join(f"{v:.12e}" for v in m.ravel()) + "\n"
+
+        text = "".join(row(f"P{i}", p) for i, p in enumerate(self.P))
+        text += row("R0_rect", self.R0_rect)
+        text += row("Tr_velo_to_cam", self.Tr_velo_to_cam)
+        text += row("Tr_imu_to_velo", np.hstack([np.eye(3), np.zeros((3, 1))]))
+        return text
+
+
+_CALIB_SHAPES = {
+    "P0": (3, 4),
+    "P1": (3, 4),
+    "P2": (3, 4),
+    "P3": (3, 4),
+    "R0_rect": (3, 3),
+    "Tr_velo_to_cam": (3, 4),
+}
+
+
+def parse_calib(text: str, where: str = "calib") -> KittiCalib:
+    values: dict[str, np.ndarray] = {}
+    for i, line in enumerate(text.splitlines()):
+        if not line.strip():
+            continue
+        if ":" not in line:
+            raise DataFormatError(f"{where} line {i + 1}: expected 'KEY: values'")
+        key, rest = line.split(":", 1)
+        key = key.strip()
+        if key not in _CALIB_SHAPES:
+            continue
+        try:
+            arr = np.array([float(v) for v in rest.split()], dtype=np.float64)
+        except ValueError:
+            raise DataFormatError(f"{where}: {key} holds a non-numeric value") from None
+        shape = _CALIB_SHAPES[key]
+        if arr.size != shape[0] * shape[1]:
+            raise DataFormatError(f"{where}: {key} needs {shape[0] * shape[1]} values, got {arr.size}")
+        if not np.all(np.isfinite(arr)):
+            raise DataFormatError(f"{where}: {key} holds a non-finite value")
+        values[key] = arr.reshape(shape)
+    missing = [k for k in _CALIB_SHAPES if k not in values]
+    if missing:
+        raise DataFormatError(f"{where}: missing {', '.join(missing)}")
+    return KittiCalib(
+        P=[values[f"P{i}"] for i in range(4)],
+        R0_rect=values["R0_rect"],
+        Tr_velo_to_cam=values["Tr_velo_to_cam"],
+    )
+
+
+def read_calib(path: str | Path) -> KittiCalib:
+    path = Path(path)
+    return parse_calib(path.read_text(), str(path))
+
+
+def camera_to_lidar_boxes(objects: list[KittiObject], calib: KittiCalib) -> np.ndarray:
+    """LiDAR-frame boxes ``[x, y, z, l, w, h, yaw]`` (gravity centre) of label objects, shape (N, 7)."""
+    if not objects:
+        return np.zeros((0, 7))
+    loc = np.array([o.location for o in objects], dtype=np.float64)
+    hwl = np.array([o.dimensions for o in objects], dtype=np.float64)
+    ry = np.array([o.rotation_y for o in objects], dtype=np.float64)
+    xyz = calib.rect_to_velo(loc)
+    xyz[:, 2] += hwl[:, 0] / 2
+    yaw = -(ry + np.pi / 2)
+    yaw = (yaw + np.pi) % (2 * np.pi) - np.pi
+    return np.column_stack([xyz, hwl[:, 2], hwl[:, 1], hwl[:, 0], yaw])
+
+
+def lidar_to_camera_box(box: np.ndarray, calib: KittiCalib) -> tuple[tuple[float, float, float], float]:
+    """Bottom-centre location in the rectified camera frame and rotation_y of one LiDAR-frame box."""
+    bottom = np.array([[box[0], box[1], box[2] - box[5] / 2]])
+    loc = calib.velo_to_rect_points(bottom)[0]
+    ry = -box[6] - np.pi / 2
+    ry = (ry + np.pi) % (2 * np.pi) - np.pi
+    return (float(loc[0]), float(loc[1]), float(loc[2])), float(ry)
+
+
+@dataclass
+class KittiFrame:
+    """One frame of a KITTI object dataset: points, labels and their LiDAR-frame boxes."""
+
+    frame_id: str
+    points: np.ndarray
+    objects: list[KittiObject]
+    calib: KittiCalib
+    boxes: np.ndarray  # (N, 7), one per object (DontCare included, as ignore regions)
+
+    def boxes_of(self, *types: str) -> np.ndarray:
+        idx = [i for i, o in enumerate(self.objects) if o.type in types]
+        return self.boxes[idx] if idx else np.zeros((0, 7))
+
+
+class KittiDataset:
+    """A KITTI object dataset root (``training/`` layout or the root itself)."""
+
+    def __init__(self, root: str | Path) -> None:
+        root = Path(root)
+        if (root / "training" / "velodyne").is_dir():
+            root = root / "training"
+        if not (root / "velodyne").is_dir():
+            raise FileNotFoundError(f"{root}: no velodyne/ folder (not a KITTI object dataset)")
+        self.root = root
+
+    def frame_ids(self, split: str | None = None) -> list[str]:
+        if split is not None:
+            for base in (self.root / "ImageSets", self.root.parent / "ImageSets"):
+                f = base / f"{split}.txt"
+                if f.is_file():
+                    return [ln.strip() for ln in f.read_text().splitlines() if ln.strip()]
+            raise FileNotFoundError(f"{self.root}: no ImageSets/{split}.txt")
+        return sorted(p.stem for p in (self.root / "velodyne").glob("*.bin"))
+
+    def read(self, frame_id: str, with_labels: bool = True) -> KittiFrame:
+        from .pointio import read_kitti_bin
+
+        points = read_kitti_bin(self.root / "velodyne" / f"{frame_id}.bin")
+        calib = read_calib(self.root / "calib" / f"{frame_id}.txt")
+        objects: list[KittiObject] = []
+        label = self.root / "label_2" / f"{frame_id}.txt"
+        if with_labels and label.is_file():
+            objects = read_labels(label)
+        return KittiFrame(frame_id, points, objects, calib, camera_to_lidar_boxes(objects, calib))

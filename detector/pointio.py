@@ -1,0 +1,218 @@
+"""Point-cloud readers. Every reader returns float32 ``(N, 4)``: x, y, z, reflectance (0-1),
+in the KITTI LiDAR frame, and raises :class:`DataFormatError` naming what is wrong with the input.
+"""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DataFormatError
+
+FORMATS = ("kitti", "nuscenes", "xyz", "pcd", "npy")
+_FLOATS_PER_POINT = {"kitti": 4, "nuscenes": 5, "xyz": 3}
+
+
+def _finish(points: np.ndarray, where: str) -> np.ndarray:
+    if points.shape[0] == 0:
+        raise DataFormatError(f"{where}: the point cloud is empty")
+    bad = ~np.isfinite(points).all(axis=1)
+    if bad.any():
+        raise DataFormatError(
+            f"{where}: {int(bad.sum())} point(s) hold NaN or infinite values (first at row {int(np.argmax(bad))})"
+        )
+    return np.ascontiguousarray(points, dtype=np.float32)
+
+
+def parse_raw(data: bytes, fmt: str, where: str = "body") -> np.ndarray:
+    """Raw little-endian float32 rows: ``kitti`` (x y z r), ``nuscenes`` (x y z i ring), ``xyz``."""
+    if fmt not in _FLOATS_PER_POINT:
+        raise DataFormatError(f"{where}: unknown raw format {fmt!r} (expected one of kitti, nuscenes, xyz)")
+    k = _FLOATS_PER_POINT[fmt]
+    if len(data) == 0:
+        raise DataFormatError(f"{where}: the point cloud is empty")
+    if len(data) % (4 * k):
+        raise DataFormatError(
+            f"{where}: {len(data)} bytes is not a multiple of {4 * k} ({k} float32 per point for {fmt!r})"
+        )
+    arr = np.frombuffer(data, dtype="<f4").reshape(-1, k)
+    if fmt == "kitti":
+        pts = arr
+    elif fmt == "nuscenes":
+        pts = nuscenes_to_kitti(arr)
+    else:
+        pts = np.concatenate([arr, np.zeros((len(arr), 1), np.float32)], axis=1)
+    return _finish(pts, where)
+
+
+def nuscenes_to_kitti(arr: np.ndarray) -> np.ndarray:
+    """nuScenes LIDAR_TOP (x right, y forward, intensity 0-255) into the KITTI frame (x forward, y left)."""
+    out = np.empty((len(arr), 4), np.float32)
+    out[:, 0] = arr[:, 1]
+    out[:, 1] = -arr[:, 0]
+    out[:, 2] = arr[:, 2]
+    out[:, 3] = arr[:, 3] / 255.0
+    return out
+
+
+def read_kitti_bin(path: str | Path) -> np.ndarray:
+    path = Path(path)
+    return parse_raw(path.read_bytes(), "kitti", str(path))
+
+
+def read_nuscenes_bin(path: str | Path) -> np.ndarray:
+    path = Path(path)
+    return parse_raw(path.read_bytes(), "nuscenes", str(path))
+
+
+def parse_npy(data: bytes, where: str = "npy") -> np.ndarray:
+    """A ``.npy`` array of shape (N, 3) or (N, 4); object arrays are refused (no pickle)."""
+    if len(data) == 0:
+        raise DataFormatError(f"{where}: the file is empty")
+    try:
+        arr = np.load(io.BytesIO(data), allow_pickle=False)
+    except ValueError as exc:
+        raise DataFormatError(f"{where}: not a plain numeric .npy array ({exc})") from None
+    except Exception as exc:  # noqa: BLE001 - numpy raises several types on garbage
+        raise DataFormatError(f"{where}: not a valid .npy file ({type(exc).__name__})") from None
+    if not isinstance(arr, np.ndarray) or arr.dtype.kind not in "fiu":
+        raise DataFormatError(f"{where}: .npy must hold a numeric array")
+    if arr.ndim != 2 or arr.shape[1] not in (3, 4):
+        raise DataFormatError(f"{where}: .npy must have shape (N, 3) or (N, 4), got {arr.shape}")
+    arr = arr.astype(np.float32)
+    if arr.shape[1] == 3:
+        arr = np.concatenate([arr, np.zeros((len(arr), 1), np.float32)], axis=1)
+    return _finish(arr, where)
+
+
+_PCD_TYPES = {
+    ("F", 4): "<f4",
+    ("F", 8): "<f8",
+    ("U", 1): "u1",
+    ("U", 2): "<u2",
+    ("U", 4): "<u4",
+    ("I", 1): "i1",
+    ("I", 2): "<i2",
+    ("I", 4): "<i4",
+}
+
+
+def parse_pcd(data: bytes, where: str = "pcd") -> np.ndarray:
+    """PCD v0.7, ``ascii`` or ``binary`` data; fields x y z and intensity when present."""
+    if len(data) == 0:
+        raise DataFormatError(f"{where}: the file is empty")
+    header: dict[str, list[str]] = {}
+    offset = 0
+    while True:
+        end = data.find(b"\n", offset)
+        if end < 0:
+            raise DataFormatError(f"{where}: header ends before a DATA line")
+        try:
+            line = data[offset:end].decode("ascii").strip()
+        except UnicodeDecodeError:
+            raise DataFormatError(f"{where}: header is not ASCII") from None
+        offset = end + 1
+        if not line or line.startswith("#"):
+            continue
+        key, *vals = line.split()
+        header[key.upper()] = vals
+        if key.upper() == "DATA":
+            break
+        if len(header) > 20:
+            raise DataFormatError(f"{where}: header has no DATA line")
+    for key in ("FIELDS", "SIZE", "TYPE", "POINTS"):
+        if key not in header:
+            raise DataFormatError(f"{where}: header misses {key}")
+    fields = header["FIELDS"]
+    count = header.get("COUNT", ["1"] * len(fields))
+    if not (len(header["SIZE"]) == len(header["TYPE"]) == len(count) == len(fields)):
+        raise DataFormatError(f"{where}: FIELDS, SIZE, TYPE and COUNT disagree in length")
+    if any(c != "1" for c in count):
+        raise DataFormatError(f"{where}: fields with COUNT > 1 are not supported")
+    for name in ("x", "y", "z"):
+        if name not in fields:
+            raise DataFormatError(f"{where}: FIELDS has no {name!r}")
+    try:
+        n = int(header["POINTS"][0])
+        sizes = [int(s) for s in header["SIZE"]]
+    except (ValueError, IndexError):
+        raise DataFormatError(f"{where}: POINTS and SIZE must be integers") from None
+    if n < 0:
+        raise DataFormatError(f"{where}: negative POINTS")
+    dtypes = []
+    for name, t, s in zip(fields, header["TYPE"], sizes, strict=True):
+        key = (t.upper(), s)
+        if key not in _PCD_TYPES:
+            raise DataFormatError(f"{where}: unsupported field type {t}{s} for {name!r}")
+        dtypes.append((name, _PCD_TYPES[key]))
+    mode = (header["DATA"] or [""])[0].lower()
+    body = data[offset:]
+    if mode == "binary":
+        dt = np.dtype(dtypes)
+        if len(body) < n * dt.itemsize:
+            raise DataFormatError(
+                f"{where}: binary data holds {len(body)} bytes, header promises {n * dt.itemsize}"
+            )
+        rec = np.frombuffer(body[: n * dt.itemsize], dtype=dt)
+        cols = {name: rec[name].astype(np.float32) for name in fields}
+    elif mode == "ascii":
+        try:
+            text = body.decode("ascii")
+            table = (
+                np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2)
+                if text.strip()
+                else np.zeros((0, len(fields)))
+            )
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise DataFormatError(f"{where}: ascii data is not numeric ({exc})") from None
+        if table.shape != (n, len(fields)) and not (n == 0 and table.size == 0):
+            raise DataFormatError(
+                f"{where}: ascii data has shape {table.shape}, header promises ({n}, {len(fields)})"
+            )
+        cols = {name: table[:, i].astype(np.float32) for i, name in enumerate(fields)}
+    else:
+        raise DataFormatError(f"{where}: DATA must be ascii or binary, got {mode!r}")
+    inten_name = next((f for f in ("intensity", "reflectance", "i") if f in fields), None)
+    inten = cols[inten_name] if inten_name else np.zeros(n, np.float32)
+    if inten_name and len(inten) and float(np.nanmax(inten)) > 1.0:
+        inten = inten / 255.0
+    pts = np.column_stack([cols["x"], cols["y"], cols["z"], inten]).astype(np.float32)
+    return _finish(pts, where)
+
+
+def write_pcd(path: str | Path, points: np.ndarray, binary: bool = True) -> None:
+    """Write x y z intensity as PCD v0.7 (for tests and tooling)."""
+    n = len(points)
+    head = (
+        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
+        f"SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+        f"POINTS {n}\nDATA {'binary' if binary else 'ascii'}\n"
+    )
+    pts = np.asarray(points[:, :4], dtype="<f4")
+    if binary:
+        payload = pts.tobytes()
+    else:
+        payload = "".join(" ".join(f"{v:.6f}" for v in row) + "\n" for row in pts).encode()
+    Path(path).write_bytes(head.encode() + payload)
+
+
+def read_points(path: str | Path) -> np.ndarray:
+    """Read any supported point file, choosing the reader by its name."""
+    path = Path(path)
+    return parse_points_file(path.read_bytes(), path.name)
+
+
+def parse_points_file(data: bytes, filename: str) -> np.ndarray:
+    """Parse an uploaded point file by its name: ``.pcd.bin``, ``.bin``, ``.pcd``, ``.npy``."""
+    name = filename.lower()
+    if name.endswith(".pcd.bin"):
+        return parse_raw(data, "nuscenes", filename)
+    if name.endswith(".bin"):
+        return parse_raw(data, "kitti", filename)
+    if name.endswith(".pcd"):
+        return parse_pcd(data, filename)
+    if name.endswith(".npy"):
+        return parse_npy(data, filename)
+    raise DataFormatError(f"{filename}: unknown point file type (expected .bin, .pcd.bin, .pcd or .npy)")

@@ -1,0 +1,67 @@
+"""The fixed synthetic camera: a KITTI-like calib, and KITTI labels (2D box, truncation, occlusion)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..boxes import corners_3d
+from ..kitti import KittiCalib, KittiObject, lidar_to_camera_box
+
+IMAGE_W, IMAGE_H = 1242.0, 375.0
+
+
+def synthetic_calib() -> KittiCalib:
+    """KITTI-like calibration: the camera 0.27 m ahead of and 0.08 m below the LiDAR, slightly rectified."""
+    f, cu, cv = 721.5377, 609.5593, 172.854
+    P = []
+    for tx in (0.0, -386.1448, 45.38225, -337.2877):
+        P.append(np.array([[f, 0, cu, tx], [0, f, cv, 0.2163791], [0, 0, 1, 0.002745884]]))
+    rot = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
+    cam_in_lidar = np.array([0.27, 0.0, -0.08])
+    tr = np.hstack([rot, -(rot @ cam_in_lidar)[:, None]])
+    a = np.deg2rad(0.4)
+    r0 = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    return KittiCalib(P=P, R0_rect=r0, Tr_velo_to_cam=tr)
+
+
+def occlusion_level(rays_alone: int, rays_visible: int) -> int:
+    """0 fully visible, 1 partly, 2 largely occluded, 3 unknown (no ray reaches it)."""
+    if rays_alone <= 0:
+        return 3
+    frac = rays_visible / rays_alone
+    if frac >= 0.8:
+        return 0
+    if frac >= 0.4:
+        return 1
+    return 2
+
+
+def make_label(cls: str, box: np.ndarray, calib: KittiCalib, occluded: int) -> KittiObject:
+    """A label_2 object for a LiDAR-frame box, with the 2D box and truncation of the synthetic camera."""
+    corners = calib.velo_to_rect_points(corners_3d(box)[0])
+    in_front = corners[:, 2] > 0.1
+    bbox = (0.0, 0.0, 0.0, 0.0)
+    trunc = 1.0
+    if in_front.all():
+        uv = calib.project_rect_to_image(corners)
+        u0, v0 = uv.min(0)
+        u1, v1 = uv.max(0)
+        cu0, cv0 = max(u0, 0.0), max(v0, 0.0)
+        cu1, cv1 = min(u1, IMAGE_W - 1), min(v1, IMAGE_H - 1)
+        full = max((u1 - u0) * (v1 - v0), 1e-9)
+        if cu1 > cu0 and cv1 > cv0:
+            trunc = float(np.clip(1.0 - (cu1 - cu0) * (cv1 - cv0) / full, 0.0, 1.0))
+            bbox = (float(cu0), float(cv0), float(cu1), float(cv1))
+    loc, ry = lidar_to_camera_box(box, calib)
+    alpha = ry - float(np.arctan2(loc[0], loc[2]))
+    alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
+    return KittiObject(
+        type=cls,
+        truncated=round(trunc, 2),
+        occluded=int(occluded),
+        alpha=float(alpha),
+        bbox=bbox,
+        dimensions=(float(box[5]), float(box[4]), float(box[3])),
+        location=loc,
+        rotation_y=ry,
+    )

@@ -1,0 +1,102 @@
+"""Frames and datasets of the synthetic world, written in the KITTI object format."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..kitti import KittiCalib, KittiObject, write_labels
+from .camera import make_label, occlusion_level, synthetic_calib
+from .profiles import SensorProfile, get_profile
+from .raycast import Scan, cast
+from .scene import Scene, make_scene
+
+# Labels are written for objects whose centre lies in this LiDAR-frame region (the detector's and more).
+LABEL_REGION = (-5.0, 90.0, -50.0, 50.0)
+
+
+@dataclass
+class SimFrame:
+    scene: Scene
+    scan: Scan
+    calib: KittiCalib
+    labels: list[KittiObject]
+    boxes: np.ndarray  # LiDAR-frame boxes of the labels, (N, 7)
+
+
+def frame_rng(prof: SensorProfile, seed: int, index: int) -> np.random.Generator:
+    """Deterministic per (profile, seed, frame index), whatever else is generated."""
+    return np.random.default_rng(np.random.SeedSequence([prof.index, int(seed), int(index)]))
+
+
+def simulate_frame(profile: str | SensorProfile, seed: int, index: int) -> SimFrame:
+    prof = get_profile(profile) if isinstance(profile, str) else profile
+    rng = frame_rng(prof, seed, index)
+    scene = make_scene(prof, rng)
+    scan = cast(scene, prof, rng)
+    calib = synthetic_calib()
+    labels, boxes = [], []
+    x0, x1, y0, y1 = LABEL_REGION
+    for k, obj in enumerate(scene.objects):
+        if not (x0 <= obj.box[0] <= x1 and y0 <= obj.box[1] <= y1):
+            continue
+        occ = occlusion_level(int(scan.rays_alone[k]), int(scan.rays_visible[k]))
+        labels.append(make_label(obj.cls, obj.box, calib, occ))
+        boxes.append(obj.box)
+    return SimFrame(scene, scan, calib, labels, np.array(boxes).reshape(-1, 7))
+
+
+def _write_frame(args: tuple[str, int, int, str]) -> int:
+    profile, seed, index, out = args
+    frame = simulate_frame(profile, seed, index)
+    root = Path(out)
+    name = f"{index:06d}"
+    frame.scan.points.astype("<f4").tofile(root / "velodyne" / f"{name}.bin")
+    write_labels(root / "label_2" / f"{name}.txt", frame.labels)
+    (root / "calib" / f"{name}.txt").write_text(frame.calib.to_text())
+    return len(frame.scan.points)
+
+
+def split_ids(n: int) -> dict[str, list[str]]:
+    """train / val 50:50 (the paper's split), val halved again into recal / eval."""
+    ids = [f"{i:06d}" for i in range(n)]
+    train, val = ids[0::2], ids[1::2]
+    return {"train": train, "val": val, "recal": val[0::2], "eval": val[1::2], "trainval": ids}
+
+
+def generate_dataset(
+    profile: str, frames: int, seed: int, out: str | Path, workers: int | None = None, progress: bool = True
+) -> Iterator[int] | list[int]:
+    """Write ``frames`` frames to ``out`` (velodyne/, label_2/, calib/, ImageSets/). Returns point counts."""
+    get_profile(profile)
+    root = Path(out)
+    for sub in ("velodyne", "label_2", "calib", "ImageSets"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+    for name, ids in split_ids(frames).items():
+        (root / "ImageSets" / f"{name}.txt").write_text("".join(i + "\n" for i in ids))
+    (root / "README.txt").write_text(
+        f"calidet synthetic LiDAR world: profile={profile} frames={frames} seed={seed}\n"
+        "KITTI object format; LiDAR frame x forward, y left, z up.\n"
+    )
+    jobs = [(profile, seed, i, str(root)) for i in range(frames)]
+    workers = workers or max(1, min(os.cpu_count() or 1, frames))
+    from tqdm import tqdm
+
+    counts: list[int] = []
+    bar = tqdm(total=frames, desc=f"simulate {profile}", unit="frame", disable=not progress)
+    if workers == 1:
+        for job in jobs:
+            counts.append(_write_frame(job))
+            bar.update()
+    else:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for n in pool.map(_write_frame, jobs, chunksize=max(1, frames // (workers * 8))):
+                counts.append(n)
+                bar.update()
+    bar.close()
+    return counts

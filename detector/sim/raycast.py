@@ -1,0 +1,173 @@
+"""The ray caster: one return per ray, the nearest surface, so objects occlude each other."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .profiles import SensorProfile
+from .scene import Scene
+
+
+@dataclass
+class Scan:
+    points: np.ndarray  # (N, 4) float32 x y z reflectance
+    hit_owner: np.ndarray  # (N,) object index of each point, -1 for background
+    rays_alone: np.ndarray  # (n_objects,) rays that would hit each object were it alone
+    rays_visible: np.ndarray  # (n_objects,) rays whose nearest hit is the object
+
+
+def ray_directions(
+    prof: SensorProfile, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit ray directions (B, K, 3) plus the elevation and azimuth grids (radians)."""
+    elev = np.deg2rad(np.linspace(prof.elev_max_deg, prof.elev_min_deg, prof.n_beams))
+    az = np.arange(prof.azimuth_steps) * (2 * np.pi / prof.azimuth_steps) - np.pi
+    e = elev[:, None] + np.deg2rad(prof.angle_noise_deg) * rng.standard_normal(
+        (prof.n_beams, prof.azimuth_steps)
+    )
+    a = az[None, :] + np.deg2rad(prof.angle_noise_deg) * rng.standard_normal(
+        (prof.n_beams, prof.azimuth_steps)
+    )
+    d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
+    return d, elev, az
+
+
+def _azimuth_window(cx, cy, radius, n_az: int) -> np.ndarray:
+    """Azimuth indices of the rays that can reach a disc of ``radius`` around (cx, cy)."""
+    dist = float(np.hypot(cx, cy))
+    if dist <= radius + 0.05:
+        return np.arange(n_az)
+    half = float(np.arcsin(min(1.0, radius / dist)))
+    step = 2 * np.pi / n_az
+    centre = float(np.arctan2(cy, cx))
+    lo = int(np.floor((centre - half + np.pi) / step)) - 1
+    hi = int(np.ceil((centre + half + np.pi) / step)) + 1
+    return np.arange(lo, hi + 1) % n_az
+
+
+def _elevation_window(elev: np.ndarray, dist: float, radius: float, z_lo: float, z_hi: float) -> np.ndarray:
+    r_min = max(dist - radius, 0.1)
+    r_max = dist + radius
+    e_hi = np.arctan2(z_hi, r_min if z_hi > 0 else r_max)
+    e_lo = np.arctan2(z_lo, r_min if z_lo < 0 else r_max)
+    pad = np.deg2rad(0.3)
+    return np.nonzero((elev >= e_lo - pad) & (elev <= e_hi + pad))[0]
+
+
+def cast(scene: Scene, prof: SensorProfile, rng: np.random.Generator) -> Scan:
+    """Ray-cast the scene from a sensor at the origin; noise and dropout per profile."""
+    d, elev, _ = ray_directions(prof, rng)
+    n_b, n_a = d.shape[:2]
+    t_best = np.full((n_b, n_a), np.inf)
+    albedo = np.zeros((n_b, n_a))
+    cos_inc = np.ones((n_b, n_a))
+    owner = np.full((n_b, n_a), -1, dtype=np.int64)
+    n_obj = len(scene.objects)
+    alone: list[list[np.ndarray]] = [[] for _ in range(n_obj)]
+
+    def update(bi, ai, t, alb, cosi, own):
+        better = t < t_best[bi, ai]
+        if own >= 0:
+            alone[own].append(bi * n_a + ai)
+        bi, ai = bi[better], ai[better]
+        t_best[bi, ai] = t[better]
+        albedo[bi, ai] = alb
+        cos_inc[bi, ai] = cosi[better]
+        owner[bi, ai] = own
+
+    for cx, cy, cz, l, w, h, yaw, alb, own in scene.boxes:
+        radius = 0.5 * float(np.hypot(l, w))
+        ai = _azimuth_window(cx, cy, radius, n_a)
+        bi = _elevation_window(elev, float(np.hypot(cx, cy)), radius, cz - h / 2, cz + h / 2)
+        if len(ai) == 0 or len(bi) == 0:
+            continue
+        bb, aa = np.meshgrid(bi, ai, indexing="ij")
+        bb, aa = bb.ravel(), aa.ravel()
+        dirs = d[bb, aa]
+        c, s = np.cos(yaw), np.sin(yaw)
+        # ray origin and direction in the box frame
+        o = np.array([-cx * c - cy * s, cx * s - cy * c, -cz])
+        dl = np.stack([dirs[:, 0] * c + dirs[:, 1] * s, -dirs[:, 0] * s + dirs[:, 1] * c, dirs[:, 2]], axis=1)
+        half = np.array([l / 2, w / 2, h / 2])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            inv = 1.0 / dl
+            t1 = (-half - o) * inv
+            t2 = (half - o) * inv
+        tn = np.minimum(t1, t2)
+        tf = np.maximum(t1, t2)
+        tn = np.where(np.isnan(tn), -np.inf, tn)
+        tf = np.where(np.isnan(tf), np.inf, tf)
+        t_near = tn.max(1)
+        t_far = tf.min(1)
+        hit = (t_far >= t_near) & (t_near > 0.05)
+        if not hit.any():
+            continue
+        axis = tn[hit].argmax(1)
+        cosi = np.abs(dl[hit][np.arange(hit.sum()), axis])
+        update(bb[hit], aa[hit], t_near[hit], alb, cosi, int(own))
+
+    for cx, cy, cz, rx, ry, rz, alb, own in scene.ellipsoids:
+        radius = float(max(rx, ry))
+        ai = _azimuth_window(cx, cy, radius, n_a)
+        bi = _elevation_window(elev, float(np.hypot(cx, cy)), radius, cz - rz, cz + rz)
+        if len(ai) == 0 or len(bi) == 0:
+            continue
+        bb, aa = np.meshgrid(bi, ai, indexing="ij")
+        bb, aa = bb.ravel(), aa.ravel()
+        scale = np.array([rx, ry, rz])
+        o = -np.array([cx, cy, cz]) / scale
+        dl = d[bb, aa] / scale
+        qa = (dl * dl).sum(1)
+        qb = 2 * (dl @ o)
+        qc = float(o @ o) - 1.0
+        disc = qb * qb - 4 * qa * qc
+        hit = disc >= 0
+        t = (-qb - np.sqrt(np.where(hit, disc, 0))) / (2 * qa)
+        hit &= t > 0.05
+        if not hit.any():
+            continue
+        normal = (o + t[hit, None] * dl[hit]) / scale
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        cosi = np.abs((normal * d[bb[hit], aa[hit]]).sum(1))
+        update(bb[hit], aa[hit], t[hit], alb, cosi, int(own))
+
+    _cast_ground(scene, d, t_best, albedo, cos_inc, owner, prof)
+
+    # sensor effects: range limit, range noise, dropout (worse for far, dark returns)
+    t_meas = t_best + prof.range_noise * rng.standard_normal(t_best.shape)
+    refl = np.clip(albedo * (0.25 + 0.75 * cos_inc) + 0.03 * rng.standard_normal(t_best.shape), 0.0, 1.0)
+    p_drop = prof.dropout + prof.far_dropout * (np.clip(t_best / prof.max_range, 0, 1) ** 2) * (1 - refl)
+    keep = np.isfinite(t_best) & (t_best < prof.max_range) & (rng.random(t_best.shape) >= p_drop)
+    pts = d[keep] * t_meas[keep, None]
+    points = np.column_stack([pts, refl[keep]]).astype(np.float32)
+    own_kept = owner[keep]
+    visible = np.bincount(owner[np.isfinite(t_best) & (owner >= 0)], minlength=n_obj)[:n_obj]
+    rays_alone = np.array([len(np.unique(np.concatenate(a))) if a else 0 for a in alone], dtype=np.int64)
+    return Scan(points, own_kept, rays_alone, visible.astype(np.int64))
+
+
+def _cast_ground(scene, d, t_best, albedo, cos_inc, owner, prof) -> None:
+    down = d[..., 2] < -1e-3
+    dz = d[..., 2][down]
+    dx, dy = d[..., 0][down], d[..., 1][down]
+    g = scene.ground
+    t = g.base / dz
+    for _ in range(4):
+        t = g.height(t * dx, t * dy) / dz
+    t = np.where(t > 0, t, np.inf)
+    x, y = t * dx, t * dy
+    s_road, t_lat = scene.road.to_road(x, y)
+    on_road = np.abs(t_lat) < scene.road.half_width
+    marking = (np.abs(t_lat) < 0.08) & ((s_road % 6.0) < 3.0)
+    alb = np.where(on_road, 0.12, 0.3)
+    alb = np.where(marking, 0.75, alb)
+    bi, ai = np.nonzero(down)
+    better = t < t_best[bi, ai]
+    bi, ai = bi[better], ai[better]
+    t_best[bi, ai] = t[better]
+    albedo[bi, ai] = alb[better]
+    cos_inc[bi, ai] = np.abs(dz[better])
+    owner[bi, ai] = -1
+    del prof

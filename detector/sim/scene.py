@@ -1,0 +1,374 @@
+"""Random street scenes: ground, road, kerbs, buildings, vegetation, poles, traffic and people.
+
+A scene is a set of solid primitives (yaw-rotated boxes and ellipsoids) plus labelled objects, each
+owning some primitives. The ray caster sees only primitives; labels see only objects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .profiles import SensorProfile
+
+
+@dataclass
+class Ground:
+    """A gently undulating, slightly sloped ground: z = base + slope . (x, y) + waves."""
+
+    base: float
+    slope: tuple[float, float]
+    amps: np.ndarray  # (K,)
+    freqs: np.ndarray  # (K, 2) rad/m
+    phases: np.ndarray  # (K,)
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        z = self.base + self.slope[0] * x + self.slope[1] * y
+        for a, (fx, fy), ph in zip(self.amps, self.freqs, self.phases, strict=True):
+            z = z + a * np.sin(fx * x + fy * y + ph)
+        return z
+
+
+@dataclass
+class SceneObject:
+    """A labelled object: KITTI class and its LiDAR-frame box ``[x, y, z, l, w, h, yaw]``."""
+
+    cls: str
+    box: np.ndarray
+    primitives: list[int] = field(default_factory=list)
+
+
+@dataclass
+class Road:
+    angle: float
+    offset: float
+    half_width: float
+    sidewalk: float
+
+    def to_world(self, s: np.ndarray | float, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        c, sn = np.cos(self.angle), np.sin(self.angle)
+        return s * c - t * sn, s * sn + t * c + self.offset
+
+    def to_road(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        c, sn = np.cos(self.angle), np.sin(self.angle)
+        yy = y - self.offset
+        return x * c + yy * sn, -x * sn + yy * c
+
+
+class Scene:
+    """Primitives and objects of one frame."""
+
+    def __init__(self, ground: Ground, road: Road) -> None:
+        self.ground = ground
+        self.road = road
+        self._boxes: list[tuple[float, ...]] = []  # cx cy cz l w h yaw albedo owner
+        self._ells: list[tuple[float, ...]] = []  # cx cy cz rx ry rz albedo owner
+        self.objects: list[SceneObject] = []
+        self._discs: list[tuple[float, float, float]] = []
+
+    # -- placement -------------------------------------------------------------------------------
+    def free(self, x: float, y: float, r: float) -> bool:
+        if x * x + y * y < (r + 2.2) ** 2:  # the ego vehicle stands at the origin
+            return False
+        for ox, oy, orad in self._discs:
+            if (x - ox) ** 2 + (y - oy) ** 2 < (r + orad) ** 2:
+                return False
+        return True
+
+    def reserve(self, x: float, y: float, r: float) -> None:
+        self._discs.append((x, y, r))
+
+    def add_box(self, cx, cy, bottom, l, w, h, yaw, albedo, owner=-1) -> int:
+        self._boxes.append((cx, cy, bottom + h / 2, l, w, h, yaw, albedo, owner))
+        return len(self._boxes) - 1
+
+    def add_ellipsoid(self, cx, cy, cz, rx, ry, rz, albedo, owner=-1) -> int:
+        self._ells.append((cx, cy, cz, rx, ry, rz, albedo, owner))
+        return -(len(self._ells))  # negative ids name ellipsoids
+
+    def add_object(self, cls: str, box: np.ndarray) -> SceneObject:
+        obj = SceneObject(cls, np.asarray(box, dtype=np.float64))
+        self.objects.append(obj)
+        return obj
+
+    @property
+    def boxes(self) -> np.ndarray:
+        return np.array(self._boxes, dtype=np.float64).reshape(-1, 9)
+
+    @property
+    def ellipsoids(self) -> np.ndarray:
+        return np.array(self._ells, dtype=np.float64).reshape(-1, 8)
+
+    def label_boxes(self) -> np.ndarray:
+        return np.array([o.box for o in self.objects]).reshape(-1, 7)
+
+
+# -- object builders ------------------------------------------------------------------------------
+def _car(scene: Scene, rng: np.random.Generator, x, y, yaw, prof: SensorProfile) -> None:
+    l = float(np.clip(rng.normal(*prof.car_length), 3.2, 5.6))
+    w = float(np.clip(rng.normal(*prof.car_width), 1.45, 2.1))
+    h = float(np.clip(rng.normal(*prof.car_height), 1.3, 1.95))
+    z0 = float(scene.ground.height(np.array(x), np.array(y)))
+    obj = scene.add_object("Car", np.array([x, y, z0 + h / 2, l, w, h, yaw]))
+    paint = float(rng.uniform(0.15, 0.8))
+    c, s = np.cos(yaw), np.sin(yaw)
+    body_h = 0.55 * h
+    clear = 0.18
+    obj.primitives.append(
+        scene.add_box(x, y, z0 + clear, l, w, body_h - clear, yaw, paint, len(scene.objects) - 1)
+    )
+    # wheels below the body, so the body does not float
+    for sl in (0.33, -0.33):
+        for sw in (0.5, -0.5):
+            wx = x + c * sl * l - s * sw * (w - 0.25)
+            wy = y + s * sl * l + c * sw * (w - 0.25)
+            obj.primitives.append(
+                scene.add_box(wx, wy, z0, 0.6, 0.22, clear + 0.1, yaw, 0.08, len(scene.objects) - 1)
+            )
+    cab_l = l * float(rng.uniform(0.45, 0.58))
+    shift = -l * float(rng.uniform(0.0, 0.1))
+    obj.primitives.append(
+        scene.add_box(
+            x + c * shift,
+            y + s * shift,
+            z0 + body_h,
+            cab_l,
+            0.86 * w,
+            h - body_h,
+            yaw,
+            0.1,
+            len(scene.objects) - 1,
+        )
+    )
+
+
+def _van(scene: Scene, rng: np.random.Generator, x, y, yaw) -> None:
+    l, w, h = rng.uniform(4.8, 5.8), rng.uniform(1.9, 2.1), rng.uniform(1.9, 2.5)
+    z0 = float(scene.ground.height(np.array(x), np.array(y)))
+    obj = scene.add_object("Van", np.array([x, y, z0 + h / 2, l, w, h, yaw]))
+    k = len(scene.objects) - 1
+    obj.primitives.append(scene.add_box(x, y, z0 + 0.2, l, w, h - 0.2, yaw, float(rng.uniform(0.3, 0.8)), k))
+
+
+def _truck(scene: Scene, rng: np.random.Generator, x, y, yaw) -> None:
+    l, w, h = rng.uniform(8.0, 13.0), rng.uniform(2.4, 2.6), rng.uniform(3.0, 3.8)
+    z0 = float(scene.ground.height(np.array(x), np.array(y)))
+    obj = scene.add_object("Truck", np.array([x, y, z0 + h / 2, l, w, h, yaw]))
+    k = len(scene.objects) - 1
+    c, s = np.cos(yaw), np.sin(yaw)
+    cab = 2.3
+    fx, fy = x + c * (l / 2 - cab / 2), y + s * (l / 2 - cab / 2)
+    obj.primitives.append(scene.add_box(fx, fy, z0 + 0.4, cab, w, h * 0.8 - 0.4, yaw, 0.5, k))
+    bx, by = x - c * cab / 2, y - s * cab / 2
+    obj.primitives.append(scene.add_box(bx, by, z0 + 1.0, l - cab - 0.2, w, h - 1.0, yaw, 0.6, k))
+
+
+def _pedestrian(scene: Scene, rng: np.random.Generator, x, y, yaw) -> None:
+    h = rng.uniform(1.5, 1.9)
+    z0 = float(scene.ground.height(np.array(x), np.array(y)))
+    obj = scene.add_object("Pedestrian", np.array([x, y, z0 + h / 2, 0.6, 0.5, h, yaw]))
+    k = len(scene.objects) - 1
+    obj.primitives.append(scene.add_box(x, y, z0, 0.35, 0.4, h * 0.82, yaw, float(rng.uniform(0.2, 0.6)), k))
+    obj.primitives.append(scene.add_ellipsoid(x, y, z0 + h * 0.91, 0.12, 0.12, h * 0.09, 0.3, k))
+
+
+def _cyclist(scene: Scene, rng: np.random.Generator, x, y, yaw) -> None:
+    h = rng.uniform(1.6, 1.9)
+    z0 = float(scene.ground.height(np.array(x), np.array(y)))
+    obj = scene.add_object("Cyclist", np.array([x, y, z0 + h / 2, 1.75, 0.6, h, yaw]))
+    k = len(scene.objects) - 1
+    obj.primitives.append(scene.add_box(x, y, z0, 1.7, 0.08, 1.0, yaw, 0.4, k))
+    obj.primitives.append(
+        scene.add_box(x, y, z0 + 0.9, 0.5, 0.45, h - 0.9, yaw, float(rng.uniform(0.2, 0.6)), k)
+    )
+
+
+def _tree(scene: Scene, rng: np.random.Generator, x, y) -> None:
+    z0 = float(scene.ground.height(np.array(x), np.array(y)))
+    trunk = rng.uniform(1.8, 3.0)
+    scene.add_box(x, y, z0, 0.3, 0.3, trunk, 0.0, 0.35)
+    r = rng.uniform(1.2, 2.6)
+    scene.add_ellipsoid(
+        x, y, z0 + trunk + r * 0.8, r, r, r * rng.uniform(0.8, 1.2), float(rng.uniform(0.25, 0.45))
+    )
+
+
+def _bush(scene: Scene, rng: np.random.Generator, x, y) -> None:
+    z0 = float(scene.ground.height(np.array(x), np.array(y)))
+    r = rng.uniform(0.5, 1.3)
+    scene.add_ellipsoid(x, y, z0 + r * 0.5, r * rng.uniform(1, 2), r, r * 0.8, float(rng.uniform(0.25, 0.45)))
+
+
+# -- the scene ------------------------------------------------------------------------------------
+def make_scene(prof: SensorProfile, rng: np.random.Generator) -> Scene:
+    """One random street scene around a sensor at the origin, on the road."""
+    k = 3
+    ground = Ground(
+        base=-prof.mount_height + float(rng.normal(0, 0.03)),
+        slope=(float(rng.normal(0, 0.004)), float(rng.normal(0, 0.004))),
+        amps=rng.uniform(0.02, 0.08, k),
+        freqs=rng.normal(0, 0.12, (k, 2)),
+        phases=rng.uniform(0, 2 * np.pi, k),
+    )
+    road = Road(
+        angle=float(rng.normal(0, 0.12)),
+        offset=float(rng.uniform(-2.5, 2.5)),
+        half_width=float(rng.uniform(4.5, 8.5)),
+        sidewalk=float(rng.uniform(2.0, 4.0)),
+    )
+    scene = Scene(ground, road)
+    s_min, s_max = -45.0, 95.0
+    c, s = np.cos(road.angle), np.sin(road.angle)
+
+    def place(kind, s_pos, t_pos, yaw, r, *args):
+        x, y = road.to_world(s_pos, t_pos)
+        x, y = float(x), float(y)
+        if not scene.free(x, y, r):
+            return False
+        scene.reserve(x, y, r)
+        kind(scene, rng, x, y, yaw, *args)
+        return True
+
+    # kerbs and sidewalks: long raised slabs on both sides, cut into pieces at a cross street
+    cross_s = float(rng.uniform(15, 70)) if rng.random() < 0.5 else None
+    cross_half = float(rng.uniform(5, 8))
+    for side in (-1, 1):
+        t_mid = side * (road.half_width + road.sidewalk / 2)
+        pieces = (
+            [(s_min, s_max)]
+            if cross_s is None
+            else [(s_min, cross_s - cross_half), (cross_s + cross_half, s_max)]
+        )
+        for a, b in pieces:
+            mid = (a + b) / 2
+            x, y = road.to_world(mid, t_mid)
+            zc = float(ground.height(np.array(x), np.array(y)))
+            scene.add_box(float(x), float(y), zc - 0.6, b - a, road.sidewalk, 0.75, road.angle, 0.3)
+            # buildings or a parking lot behind the sidewalk
+            t_b = side * (road.half_width + road.sidewalk)
+            if rng.random() < 0.3:
+                _parking_lot(scene, rng, prof, road, a, b, side, t_b)
+                continue
+            pos = a
+            while pos < b - 4:
+                length = float(rng.uniform(8, 30))
+                gap = float(rng.uniform(0, 8))
+                e = min(pos + length, b)
+                depth = float(rng.uniform(6, 14))
+                setback = float(rng.uniform(0.5, 6))
+                t_c = t_b + side * (setback + depth / 2)
+                bx, by = road.to_world((pos + e) / 2, t_c)
+                z0 = float(ground.height(np.array(bx), np.array(by)))
+                if rng.random() < 0.8:
+                    scene.add_box(
+                        float(bx),
+                        float(by),
+                        z0 - 0.3,
+                        e - pos,
+                        depth,
+                        float(rng.uniform(3.5, 14)),
+                        road.angle,
+                        float(rng.uniform(0.25, 0.6)),
+                    )
+                    scene.reserve(float(bx), float(by), 0.5 * float(np.hypot(e - pos, depth)))
+                else:  # a wall with vegetation behind it
+                    wx, wy = road.to_world((pos + e) / 2, t_b + side * setback)
+                    scene.add_box(
+                        float(wx),
+                        float(wy),
+                        z0 - 0.3,
+                        e - pos,
+                        0.3,
+                        float(rng.uniform(1.0, 2.5)),
+                        road.angle,
+                        0.4,
+                    )
+                    for _ in range(int(rng.integers(1, 4))):
+                        tx, ty = road.to_world(
+                            rng.uniform(pos, e), t_b + side * (setback + rng.uniform(1.5, 6))
+                        )
+                        _tree(scene, rng, float(tx), float(ty))
+                pos = e + gap
+        # poles, trees and bushes on the sidewalk, pedestrians walking there
+        for _ in range(int(rng.integers(3, 9))):
+            sp = float(rng.uniform(s_min, s_max))
+            x, y = road.to_world(sp, side * (road.half_width + 0.4))
+            if scene.free(float(x), float(y), 0.3):
+                z0 = float(ground.height(np.array(x), np.array(y)))
+                scene.add_box(float(x), float(y), z0, 0.18, 0.18, float(rng.uniform(3, 8)), 0.0, 0.6)
+                scene.reserve(float(x), float(y), 0.3)
+        for _ in range(int(rng.integers(0, 6))):
+            x, y = road.to_world(
+                float(rng.uniform(s_min, s_max)), side * (road.half_width + road.sidewalk * 0.7)
+            )
+            if scene.free(float(x), float(y), 1.5):
+                scene.reserve(float(x), float(y), 1.5)
+                (_tree if rng.random() < 0.6 else _bush)(scene, rng, float(x), float(y))
+        for _ in range(int(rng.integers(0, 5))):
+            place(
+                _pedestrian,
+                float(rng.uniform(s_min, s_max)),
+                side * (road.half_width + rng.uniform(0.5, road.sidewalk - 0.5)),
+                road.angle + (0 if rng.random() < 0.5 else np.pi) + rng.normal(0, 0.3),
+                0.5,
+            )
+
+    # parked cars along the kerbs
+    for side in (-1, 1):
+        pos = s_min + float(rng.uniform(0, 6))
+        while pos < s_max:
+            if rng.random() < 0.55 * prof.traffic:
+                heading = road.angle + (0.0 if rng.random() < 0.7 else np.pi) + float(rng.normal(0, 0.04))
+                t_pos = side * (road.half_width - 1.1 - rng.uniform(0, 0.3))
+                if rng.random() < 0.1:
+                    place(_van, pos, t_pos, heading, 3.0)
+                else:
+                    place(_car, pos, t_pos, heading, 2.4, prof)
+            pos += float(rng.uniform(4.8, 9.0))
+    # moving traffic in the lanes, both directions
+    for _ in range(int(rng.poisson(6 * prof.traffic))):
+        lane = float(rng.choice([-1, 1]))
+        heading = road.angle + (0.0 if lane < 0 else np.pi) + float(rng.normal(0, 0.03))
+        t_pos = lane * road.half_width * float(rng.uniform(0.15, 0.5))
+        sp = float(rng.uniform(s_min + 5, s_max))
+        u = rng.random()
+        if u < 0.08:
+            place(_truck, sp, t_pos, heading, 6.5)
+        elif u < 0.16:
+            place(_van, sp, t_pos, heading, 3.0)
+        elif u < 0.22:
+            place(_cyclist, sp, t_pos, heading, 1.0)
+        else:
+            place(_car, sp, t_pos, heading, 2.4, prof)
+    # cars on the cross street, turning, any heading
+    if cross_s is not None:
+        for _ in range(int(rng.integers(0, 5))):
+            t_pos = float(rng.choice([-1, 1])) * float(rng.uniform(road.half_width + 3, 40))
+            heading = road.angle + np.pi / 2 * float(rng.choice([-1, 1])) + float(rng.normal(0, 0.3))
+            place(_car, cross_s + float(rng.uniform(-2.5, 2.5)), t_pos, heading, 2.4, prof)
+    del c, s
+    return scene
+
+
+def _parking_lot(scene, rng, prof, road: Road, a, b, side, t_b) -> None:
+    """Rows of cars parked across the street direction, some with random headings."""
+    depth = float(rng.uniform(10, 25))
+    for row_t in np.arange(3.0, depth, 6.0):
+        pos = a + float(rng.uniform(0, 2))
+        while pos < b - 2:
+            if rng.random() < 0.6 * prof.traffic:
+                if rng.random() < 0.8:
+                    heading = (
+                        road.angle
+                        + side * np.pi / 2
+                        + (0 if rng.random() < 0.5 else np.pi)
+                        + rng.normal(0, 0.08)
+                    )
+                else:
+                    heading = float(rng.uniform(-np.pi, np.pi))
+                x, y = road.to_world(pos, t_b + side * row_t)
+                if scene.free(float(x), float(y), 2.4):
+                    scene.reserve(float(x), float(y), 2.4)
+                    _car(scene, rng, float(x), float(y), float(heading), prof)
+            pos += float(rng.uniform(2.6, 3.5))

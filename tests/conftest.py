@@ -1,0 +1,25 @@
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+REAL = ROOT.parent / "shared" / "data" / "real"
+
+
+@pytest.fixture(scope="session")
+def real_data() -> Path:
+    if not (REAL / "kitti" / "training" / "velodyne").is_dir():
+        pytest.skip(f"real sample data not found at {REAL} (../shared/data/real is absent)")
+    return REAL
+
+
+@pytest.fixture(scope="session")
+def sim_kitti(tmp_path_factory) -> Path:
+    """A small simulated kitti64 dataset written through the CLI code path."""
+    from detector.sim.generate import generate_dataset
+
+    out = tmp_path_factory.mktemp("sim_kitti64")
+    generate_dataset("kitti64", 6, 7, out, workers=2, progress=False)
+    return out

@@ -1,0 +1,106 @@
+"""Point readers: every format parses, and every malformed input is refused with a message naming it."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+
+from detector.errors import DataFormatError
+from detector.pointio import parse_npy, parse_pcd, parse_points_file, parse_raw, write_pcd
+
+
+def _cloud(n=50, seed=0):
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(0, 50, (n, 3)), rng.uniform(0, 1, n)]).astype(np.float32)
+
+
+def test_raw_kitti_roundtrip():
+    pts = _cloud()
+    np.testing.assert_array_equal(parse_raw(pts.tobytes(), "kitti"), pts)
+
+
+def test_raw_xyz_adds_zero_reflectance():
+    pts = _cloud()[:, :3].copy()
+    out = parse_raw(pts.tobytes(), "xyz")
+    assert out.shape == (50, 4) and not out[:, 3].any()
+
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_pcd_roundtrip(tmp_path, binary):
+    pts = _cloud()
+    write_pcd(tmp_path / "a.pcd", pts, binary=binary)
+    out = parse_points_file((tmp_path / "a.pcd").read_bytes(), "a.pcd")
+    np.testing.assert_allclose(out, pts, atol=1e-5)
+
+
+def test_pcd_without_intensity():
+    head = b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH 2\nHEIGHT 1\nPOINTS 2\nDATA ascii\n"
+    out = parse_pcd(head + b"1 2 3\n4 5 6\n")
+    np.testing.assert_allclose(out, [[1, 2, 3, 0], [4, 5, 6, 0]])
+
+
+def test_npy_shapes():
+    pts = _cloud()
+    buf = io.BytesIO()
+    np.save(buf, pts[:, :3])
+    assert parse_npy(buf.getvalue()).shape == (50, 4)
+
+
+def test_bin_size_not_multiple_of_16():
+    with pytest.raises(DataFormatError, match="not a multiple of 16"):
+        parse_raw(b"\0" * 20, "kitti", "x.bin")
+
+
+def test_nan_rows_named():
+    pts = _cloud()
+    pts[7, 1] = np.nan
+    with pytest.raises(DataFormatError, match=r"NaN.*row 7"):
+        parse_raw(pts.tobytes(), "kitti")
+
+
+def test_empty_file():
+    with pytest.raises(DataFormatError, match="empty"):
+        parse_points_file(b"", "x.bin")
+    with pytest.raises(DataFormatError, match="empty"):
+        parse_points_file(b"", "x.pcd")
+
+
+@pytest.mark.parametrize(
+    ("header", "message"),
+    [
+        (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3\n", "disagree"),
+        (b"VERSION 0.7\nFIELDS x y\nSIZE 4 4\nTYPE F F\nPOINTS 1\nDATA ascii\n1 2\n", "no 'z'"),
+        (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\n", "DATA"),
+        (
+            b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 5\nDATA binary\n" + b"\0" * 12,
+            "promises",
+        ),
+        (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA lzf\n", "ascii or binary"),
+        (b"VERSION 0.7\nFIELDS x y z\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3\n", "SIZE"),
+    ],
+)
+def test_broken_pcd_headers(header, message):
+    with pytest.raises(DataFormatError, match=message):
+        parse_pcd(header)
+
+
+def test_npy_refuses_object_arrays_and_bad_shapes():
+    buf = io.BytesIO()
+    np.save(buf, np.array([{"a": 1}], dtype=object), allow_pickle=True)
+    with pytest.raises(DataFormatError):
+        parse_npy(buf.getvalue())
+    buf = io.BytesIO()
+    np.save(buf, np.zeros((4, 7), np.float32))
+    with pytest.raises(DataFormatError, match=r"\(N, 3\) or \(N, 4\)"):
+        parse_npy(buf.getvalue())
+    with pytest.raises(DataFormatError):
+        parse_npy(b"garbage that is not npy")
+
+
+def test_unknown_extension_and_format():
+    with pytest.raises(DataFormatError, match="unknown point file type"):
+        parse_points_file(b"1234", "x.las")
+    with pytest.raises(DataFormatError, match="unknown raw format"):
+        parse_raw(b"\0" * 16, "velodyne")

@@ -1,0 +1,100 @@
+"""The synthetic LiDAR world: KITTI-format round trip, plausibility, determinism, domains."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from detector.boxes import count_points_in_boxes, points_in_box_mask
+from detector.kitti import KittiDataset
+from detector.sim.generate import generate_dataset, simulate_frame
+
+
+def test_roundtrip_through_kitti_reader(sim_kitti):
+    ds = KittiDataset(sim_kitti)
+    assert ds.frame_ids() == [f"{i:06d}" for i in range(6)]
+    assert ds.frame_ids("train") == ["000000", "000002", "000004"]
+    for fid in ds.frame_ids():
+        sf = simulate_frame("kitti64", 7, int(fid))
+        frame = ds.read(fid)
+        np.testing.assert_array_equal(frame.points, sf.scan.points)
+        assert [o.type for o in frame.objects] == [o.type for o in sf.labels]
+        d = frame.boxes - sf.boxes
+        d[:, 6] = np.angle(np.exp(1j * d[:, 6]))
+        assert np.abs(d).max() < 1e-3
+
+
+def test_deterministic_whatever_the_batch(tmp_path):
+    generate_dataset("nuscenes32", 3, 11, tmp_path / "a", workers=1, progress=False)
+    generate_dataset("nuscenes32", 5, 11, tmp_path / "b", workers=2, progress=False)
+    for i in range(3):
+        name = f"velodyne/{i:06d}.bin"
+        assert (tmp_path / "a" / name).read_bytes() == (tmp_path / "b" / name).read_bytes()
+    assert (
+        simulate_frame("kitti64", 11, 0).scan.points.shape
+        != simulate_frame("nuscenes32", 11, 0).scan.points.shape
+    )
+
+
+@pytest.mark.parametrize(
+    ("profile", "lo", "hi"), [("kitti64", 80_000, 140_000), ("nuscenes32", 20_000, 45_000)]
+)
+def test_point_counts_plausible(profile, lo, hi):
+    counts = [len(simulate_frame(profile, 3, i).scan.points) for i in range(4)]
+    assert all(lo <= n <= hi for n in counts), counts
+
+
+def test_near_unoccluded_cars_get_hundreds_far_or_occluded_few():
+    near, far, occluded = [], [], []
+    for i in range(6):
+        f = simulate_frame("kitti64", 5, i)
+        for obj, box, n in zip(f.labels, f.boxes, count_points_in_boxes(f.scan.points, f.boxes), strict=True):
+            if obj.type != "Car":
+                continue
+            dist = float(np.hypot(box[0], box[1]))
+            if dist < 15 and obj.occluded == 0:
+                near.append(n)
+            elif dist > 50:
+                far.append(n)
+            if obj.occluded == 2 and dist > 15:
+                occluded.append(n)
+    assert near and far and occluded
+    assert np.median(near) > 300
+    assert np.median(far) < 60
+    assert np.median(occluded) < 0.3 * np.median(near)
+
+
+def test_no_point_inside_a_solid_object():
+    for profile in ("kitti64", "nuscenes32"):
+        f = simulate_frame(profile, 2, 1)
+        pts = f.scan.points
+        margin = 4 * 0.05 + 0.02  # range noise can push a return a little way in
+        for cx, cy, cz, l, w, h, yaw, _, _ in f.scene.boxes:
+            if min(l, w, h) <= 2 * margin:
+                continue
+            shrunk = np.array([cx, cy, cz, l - 2 * margin, w - 2 * margin, h - 2 * margin, yaw])
+            assert points_in_box_mask(pts, shrunk).sum() == 0
+
+
+def test_labels_carry_kitti_attributes():
+    f = simulate_frame("kitti64", 0, 2)
+    levels = {o.occluded for o in f.labels}
+    assert levels <= {0, 1, 2, 3} and len(levels) >= 2
+    in_view = [o for o in f.labels if o.truncated < 0.5]
+    assert in_view and all(o.bbox[3] > o.bbox[1] for o in in_view)
+    assert any(o.difficulty() == 0 for o in f.labels)
+    assert {o.type for o in f.labels} >= {"Car"}
+
+
+def test_domains_differ_in_car_sizes():
+    def lengths(profile):
+        return [
+            b[3]
+            for i in range(5)
+            for o, b in zip(
+                simulate_frame(profile, 1, i).labels, simulate_frame(profile, 1, i).boxes, strict=True
+            )
+            if o.type == "Car"
+        ]
+
+    assert np.mean(lengths("nuscenes32")) > np.mean(lengths("kitti64")) + 0.4
