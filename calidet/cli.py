@@ -110,8 +110,14 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-# Later stages (calibration, training, serving) add their subcommands here.
-_EXTENSIONS: list[Callable[[argparse._SubParsersAction], None]] = []
+def _register_calibrate(sub: argparse._SubParsersAction) -> None:
+    from calibrators.cli import register
+
+    register(sub)
+
+
+# Each stage adds its subcommands; none imports torch or the service stack at parse time.
+_EXTENSIONS: list[Callable[[argparse._SubParsersAction], None]] = [_register_calibrate]
 
 
 def main(argv: list[str] | None = None) -> int:

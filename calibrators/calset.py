@@ -1,0 +1,277 @@
+"""A calibrator set: one score calibrator plus one calibrator per box regressor, fitted together,
+evaluated together and serialized to JSON with a schema version (never pickle)."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from detector.codec import REGRESSORS
+
+from . import metrics
+from .regression import RegressorCalibrator
+from .samples import CalibrationSamples
+from .score import (
+    IdentityScoreCalibrator,
+    IsotonicScoreCalibrator,
+    TemperatureScoreCalibrator,
+    score_calibrator_from_dict,
+)
+from .validation import CalibratorFormatError
+
+SCHEMA = "calidet.calibrators"
+SCHEMA_VERSION = 1
+FIT_METHODS = ("auto", "isotonic", "temperature", "temperature+isotonic", "identity")
+MIN_ISOTONIC = 200  # below this many samples `auto` keeps to temperature scaling (paper Fig. 6)
+
+
+def _score_for(method: str):
+    return {
+        "identity": IdentityScoreCalibrator,
+        "temperature": TemperatureScoreCalibrator,
+        "isotonic": IsotonicScoreCalibrator,
+        "temperature+isotonic": IsotonicScoreCalibrator,  # isotonic absorbs any monotone pre-map
+    }[method]()
+
+
+def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
+    return np.array_split(np.random.default_rng(seed).permutation(n), k)
+
+
+def _cv_score_ece(s, c, method: str, k: int, seed: int) -> float:
+    errs = []
+    for hold in _folds(len(s), k, seed):
+        fit = np.setdiff1d(np.arange(len(s)), hold)
+        cal = _score_for(method).fit(s[fit], c[fit])
+        errs.append(metrics.classification_ece(cal.transform(s[hold]), c[hold]) * len(hold))
+    return float(np.sum(errs) / len(s))
+
+
+def _cv_reg_ece(m, v, y, method: str, k: int, seed: int) -> float:
+    errs = []
+    for hold in _folds(len(m), k, seed):
+        fit = np.setdiff1d(np.arange(len(m)), hold)
+        cal = RegressorCalibrator(method).fit(m[fit], v[fit], y[fit])
+        errs.append(metrics.pit_ece(cal.cdf(m[hold], v[hold], y[hold])) * len(hold))
+    return float(np.sum(errs) / len(m))
+
+
+class CalibratorSet:
+    """Score + six regressor calibrators. ``method`` in auto | isotonic | temperature |
+    temperature+isotonic | identity; ``auto`` picks per variable by cross-validated ECE."""
+
+    def __init__(
+        self, method: str = "auto", min_isotonic: int = MIN_ISOTONIC, cv_folds: int = 5, seed: int = 0
+    ):
+        self.method = method
+        self.min_isotonic = min_isotonic
+        self.cv_folds = cv_folds
+        self.seed = seed
+
+    def fit(self, samples: CalibrationSamples, model_sha256: str | None = None) -> CalibratorSet:
+        if self.method not in FIT_METHODS:
+            raise ValueError(f"unknown calibration method {self.method!r} (known: {', '.join(FIT_METHODS)})")
+        if samples.n_cls < 2 or samples.n_reg < 2:
+            raise ValueError(
+                f"too few calibration samples: {samples.n_cls} scored detections and {samples.n_reg} matched boxes"
+            )
+        s, c = samples.scores, samples.correct.astype(np.float64)
+        self.chosen_: dict[str, str] = {}
+        self.chosen_["score"] = self._choose(
+            samples.n_cls,
+            lambda meth: _cv_score_ece(s, c, meth, self.cv_folds, self.seed),
+            ("temperature", "isotonic"),
+        )
+        self.score_ = _score_for(self.chosen_["score"]).fit(s, c)
+        self.regressors_: dict[str, RegressorCalibrator] = {}
+        for k, name in enumerate(REGRESSORS):
+            m, v, y = samples.mean[:, k], samples.variance[:, k], samples.target[:, k]
+            meth = self._choose(
+                samples.n_reg,
+                lambda meth, m=m, v=v, y=y: _cv_reg_ece(m, v, y, meth, self.cv_folds, self.seed),
+                ("temperature", "isotonic", "temperature+isotonic"),
+            )
+            self.chosen_[name] = meth
+            self.regressors_[name] = RegressorCalibrator(meth).fit(m, v, y)
+        self.n_samples_ = {"cls": samples.n_cls, "reg": samples.n_reg}
+        self.model_sha256_ = model_sha256
+        self.created_at_ = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+        self.fit_metrics_ = self.evaluate(samples)["table"]
+        return self
+
+    def _choose(self, n: int, cv, candidates: tuple[str, ...]) -> str:
+        if self.method != "auto":
+            return self.method
+        if n < max(self.min_isotonic, 2 * self.cv_folds):
+            return "temperature"
+        errs = {meth: cv(meth) for meth in candidates}
+        return min(errs, key=errs.get)
+
+    @classmethod
+    def identity(cls, model_sha256: str | None = None) -> CalibratorSet:
+        """The uncalibrated baseline, as a set (version 0 of a bundle without fitted calibrators)."""
+        self = cls("identity")
+        self.score_ = IdentityScoreCalibrator()
+        self.regressors_ = {
+            n: RegressorCalibrator("identity").fit(np.zeros(2), np.ones(2), np.array([-1.0, 1.0]))
+            for n in REGRESSORS
+        }
+        self.chosen_ = {"score": "identity", **{n: "identity" for n in REGRESSORS}}
+        self.n_samples_ = {"cls": 0, "reg": 0}
+        self.model_sha256_ = model_sha256
+        self.created_at_ = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+        self.fit_metrics_ = {}
+        return self
+
+    # -- applying -----------------------------------------------------------------------------------
+    def calibrate_scores(self, scores: np.ndarray) -> np.ndarray:
+        return self.score_.transform(scores)
+
+    def pit(self, mean: np.ndarray, variance: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """Calibrated PIT values, (N, 6)."""
+        return np.column_stack(
+            [
+                self.regressors_[n].cdf(mean[:, k], variance[:, k], target[:, k])
+                for k, n in enumerate(REGRESSORS)
+            ]
+        ).reshape(-1, len(REGRESSORS))
+
+    def calibrated_variance(self, variance: np.ndarray) -> np.ndarray:
+        return np.column_stack(
+            [self.regressors_[n].calibrated_variance(variance[:, k]) for k, n in enumerate(REGRESSORS)]
+        ).reshape(-1, len(REGRESSORS))
+
+    def evaluate(self, samples: CalibrationSamples, levels=(0.68, 0.95)) -> dict[str, Any]:
+        """Table II row, NLL (Gaussian part only), coverage, sharpness and ECE per distance band."""
+        scores = self.calibrate_scores(samples.scores) if samples.n_cls else samples.scores
+        pit = self.pit(samples.mean, samples.variance, samples.target) if samples.n_reg else np.zeros((0, 6))
+        table = metrics.calibration_table(scores, samples.correct, pit, REGRESSORS)
+        cal_var = self.calibrated_variance(samples.variance) if samples.n_reg else samples.variance
+        coverage = {
+            f"{lvl:g}": {n: metrics.interval_coverage(pit[:, k], lvl) for k, n in enumerate(REGRESSORS)}
+            for lvl in levels
+        }
+        bands = metrics.ece_by_distance(
+            (scores, samples.correct), samples.cls_distance, metrics.classification_ece
+        )
+        reg_bands = {
+            n: metrics.ece_by_distance((pit[:, k],), samples.reg_distance, metrics.pit_ece)
+            for k, n in enumerate(REGRESSORS)
+        }
+        return {
+            "table": table,
+            "n_cls": samples.n_cls,
+            "n_reg": samples.n_reg,
+            "mce_cls": metrics.classification_mce(scores, samples.correct),
+            "coverage": coverage,
+            "sharpness": {n: metrics.sharpness(cal_var[:, k]) for k, n in enumerate(REGRESSORS)}
+            if samples.n_reg
+            else {},
+            "ece_by_distance": {"cls": bands, **reg_bands},
+        }
+
+    # -- serialization ------------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "schema": SCHEMA,
+            "schema_version": SCHEMA_VERSION,
+            "created_at": self.created_at_,
+            "model_sha256": self.model_sha256_,
+            "method": self.method,
+            "chosen": self.chosen_,
+            "n_samples": self.n_samples_,
+            "fit_metrics": _finite_or_none(self.fit_metrics_),
+            "score": self.score_.to_dict(),
+            "regressors": {n: self.regressors_[n].to_dict() for n in REGRESSORS},
+        }
+
+    @classmethod
+    def from_dict(cls, d: Any, expected_model_sha256: str | None = None) -> CalibratorSet:
+        if not isinstance(d, dict):
+            raise CalibratorFormatError("calibrators: expected a JSON object")
+        if d.get("schema") != SCHEMA:
+            raise CalibratorFormatError(
+                f"calibrators: not a calidet calibrator file (schema {d.get('schema')!r})"
+            )
+        if d.get("schema_version") != SCHEMA_VERSION:
+            raise CalibratorFormatError(
+                f"calibrators: unsupported schema_version {d.get('schema_version')!r} (this build reads {SCHEMA_VERSION})"
+            )
+        sha = d.get("model_sha256")
+        if expected_model_sha256 is not None and sha != expected_model_sha256:
+            raise CalibratorFormatError(
+                f"calibrators: fitted for model {str(sha)[:12]}..., not for this model {expected_model_sha256[:12]}..."
+            )
+        regs = d.get("regressors")
+        if not isinstance(regs, dict) or set(regs) != set(REGRESSORS):
+            raise CalibratorFormatError(f"calibrators: regressors must be exactly {', '.join(REGRESSORS)}")
+        self = cls(str(d.get("method", "auto")))
+        self.score_ = score_calibrator_from_dict(d.get("score"))
+        self.regressors_ = {n: RegressorCalibrator.from_dict(regs[n], f"regressor {n}") for n in REGRESSORS}
+        self.chosen_ = {"score": self.score_.method, **{n: self.regressors_[n].method for n in REGRESSORS}}
+        ns = d.get("n_samples", {})
+        if not isinstance(ns, dict):
+            raise CalibratorFormatError("calibrators: n_samples must be an object")
+        self.n_samples_ = {k: int(v) for k, v in ns.items()}
+        self.model_sha256_ = sha
+        self.created_at_ = str(d.get("created_at", ""))
+        fm = d.get("fit_metrics") or {}
+        if not isinstance(fm, dict):
+            raise CalibratorFormatError("calibrators: fit_metrics must be an object")
+        self.fit_metrics_ = fm
+        return self
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=1, allow_nan=False)
+
+    @classmethod
+    def from_json(cls, text: str | bytes, expected_model_sha256: str | None = None) -> CalibratorSet:
+        try:
+            data = json.loads(text, parse_constant=_refuse_constant)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise CalibratorFormatError(f"calibrators: not valid JSON ({exc})") from None
+        return cls.from_dict(data, expected_model_sha256)
+
+    def save(self, path: str | Path) -> str:
+        """Atomic write (temp file, fsync, rename); returns the file's sha256."""
+        return atomic_write(path, self.to_json().encode())
+
+    @classmethod
+    def load(cls, path: str | Path, expected_model_sha256: str | None = None) -> CalibratorSet:
+        return cls.from_json(Path(path).read_bytes(), expected_model_sha256)
+
+
+def _refuse_constant(name: str):
+    raise CalibratorFormatError(f"calibrators: {name} is not allowed")
+
+
+def _finite_or_none(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: (float(v) if np.isfinite(v) else None) for k, v in d.items()}
+
+
+def atomic_write(path: str | Path, data: bytes) -> str:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dfd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+    return hashlib.sha256(data).hexdigest()

@@ -1,0 +1,163 @@
+"""Per-regressor recalibration of Gaussian predictions (paper Sec. V-A/B, Kuleshov et al. 2018).
+
+Every method is a location-scale map on the standardised residual: the calibrated CDF is
+``F'(y) = g(Phi((y - mu) / (s * sigma)))`` with a scale ``s = 1 / sqrt(T)`` (temperature scaling,
+sigma^2 <- sigma^2 / T) and an optional monotone map ``g`` on the PIT value (isotonic regression).
+With ``g`` present the calibrated distribution is no longer Gaussian.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.special import ndtr, ndtri
+
+from .validation import CalibratorFormatError, monotone_knots, positive
+
+METHODS = ("identity", "temperature", "isotonic", "temperature+isotonic")
+_U_EPS = 1e-7
+_GRID = (np.arange(4000) + 0.5) / 4000
+
+
+def _arrays(mean, variance, target=None):
+    m = np.asarray(mean, dtype=np.float64)
+    v = np.asarray(variance, dtype=np.float64)
+    if m.shape != v.shape:
+        raise ValueError(f"mean and variance shapes differ: {m.shape} vs {v.shape}")
+    if not (np.all(np.isfinite(m)) and np.all(np.isfinite(v))) or np.any(v <= 0):
+        raise ValueError("means must be finite and variances finite and positive")
+    if target is None:
+        return m, v
+    y = np.asarray(target, dtype=np.float64)
+    if y.shape != m.shape or not np.all(np.isfinite(y)):
+        raise ValueError("targets must be finite and shaped like the means")
+    return m, v, y
+
+
+def temperature_closed_form(mean, variance, target) -> float:
+    """NLL-optimal T for sigma^2 <- sigma^2 / T: ``T = N / sum(r^2 / sigma^2)``."""
+    m, v, y = _arrays(mean, variance, target)
+    z2 = float(np.sum((y - m) ** 2 / v))
+    if z2 <= 0:
+        raise ValueError("temperature scaling needs at least one non-zero residual")
+    return len(m) / z2
+
+
+def empirical_cdf(u: np.ndarray) -> np.ndarray:
+    """Fraction of samples <= each value (ties share the largest rank)."""
+    s = np.sort(u)
+    return np.searchsorted(s, u, side="right") / len(u)
+
+
+class RegressorCalibrator:
+    """Recalibrates one Gaussian regressor. ``method`` in identity | temperature | isotonic |
+    temperature+isotonic."""
+
+    def __init__(self, method: str = "temperature") -> None:
+        self.method = method
+
+    # -- fitting ------------------------------------------------------------------------------------
+    def fit(self, mean, variance, target) -> RegressorCalibrator:
+        if self.method not in METHODS:
+            raise ValueError(
+                f"unknown regression calibration method {self.method!r} (known: {', '.join(METHODS)})"
+            )
+        m, v, y = _arrays(mean, variance, target)
+        if len(m) < 2:
+            raise ValueError("regression calibration needs at least 2 samples")
+        self.scale_ = 1.0
+        self.u_knots_: np.ndarray | None = None
+        self.g_knots_: np.ndarray | None = None
+        if self.method in ("temperature", "temperature+isotonic"):
+            self.scale_ = float(1.0 / np.sqrt(temperature_closed_form(m, v, y)))
+        if self.method in ("isotonic", "temperature+isotonic"):
+            from sklearn.isotonic import IsotonicRegression
+
+            u = ndtr((y - m) / (np.sqrt(v) * self.scale_))
+            iso = IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip").fit(u, empirical_cdf(u))
+            x = np.r_[0.0, np.asarray(iso.X_thresholds_, float), 1.0]
+            g = np.r_[0.0, np.asarray(iso.y_thresholds_, float), 1.0]
+            self.u_knots_, self.g_knots_ = x, np.maximum.accumulate(np.clip(g, 0, 1))
+        self.n_samples_ = len(m)
+        self._moments()
+        return self
+
+    def _moments(self) -> None:
+        """Cache the inverse map and the moments of the standardised calibrated distribution."""
+        if self.u_knots_ is not None:
+            # flat steps of g make its inverse ambiguous: each g value maps back to its u-run's midpoint
+            g, first = np.unique(self.g_knots_, return_index=True)
+            _, rev = np.unique(self.g_knots_[::-1], return_index=True)
+            last = len(self.g_knots_) - 1 - rev
+            u = 0.5 * (self.u_knots_[first] + self.u_knots_[last])
+            u[0], u[-1] = 0.0, 1.0
+            self._inv = (g, u)
+        z = ndtri(np.clip(self._g_inverse(_GRID), _U_EPS, 1 - _U_EPS))
+        self.z_mean_ = float(z.mean())
+        self.z_var_ = float(z.var()) if self.u_knots_ is not None else 1.0
+
+    # -- the calibrated distribution ---------------------------------------------------------------
+    @property
+    def gaussian(self) -> bool:
+        """True when the calibrated distribution is still Gaussian (no isotonic map)."""
+        return self.u_knots_ is None
+
+    def _g(self, u: np.ndarray) -> np.ndarray:
+        return u if self.u_knots_ is None else np.interp(u, self.u_knots_, self.g_knots_)
+
+    def _g_inverse(self, p: np.ndarray) -> np.ndarray:
+        return p if self.u_knots_ is None else np.interp(p, *self._inv)
+
+    def cdf(self, mean, variance, target) -> np.ndarray:
+        """Calibrated PIT values ``F'(y)``."""
+        m, v, y = _arrays(mean, variance, target)
+        return self._g(ndtr((y - m) / (np.sqrt(v) * self.scale_)))
+
+    def ppf(self, mean, variance, level) -> np.ndarray:
+        """Calibrated quantiles ``F^-1(g^-1(p))``; ``level`` broadcasts against ``mean``."""
+        m, v = _arrays(mean, variance)
+        p = np.asarray(level, dtype=np.float64)
+        if np.any((p <= 0) | (p >= 1)):
+            raise ValueError("quantile levels must lie strictly between 0 and 1")
+        z = ndtri(np.clip(self._g_inverse(p), _U_EPS, 1 - _U_EPS))
+        return m + np.sqrt(v) * self.scale_ * z
+
+    def interval(self, mean, variance, level: float) -> tuple[np.ndarray, np.ndarray]:
+        """Central ``level`` interval."""
+        return self.ppf(mean, variance, (1 - level) / 2), self.ppf(mean, variance, (1 + level) / 2)
+
+    def calibrated_variance(self, variance) -> np.ndarray:
+        """Variance of the calibrated distribution (exact for Gaussians, by quantiles otherwise)."""
+        return np.asarray(variance, dtype=np.float64) * self.scale_**2 * self.z_var_
+
+    # -- serialization -----------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"method": self.method, "scale": self.scale_, "n_samples": self.n_samples_}
+        if self.u_knots_ is not None:
+            d["u_knots"] = self.u_knots_.tolist()
+            d["g_knots"] = self.g_knots_.tolist()
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], name: str = "regressor") -> RegressorCalibrator:
+        if not isinstance(d, dict) or d.get("method") not in METHODS:
+            raise CalibratorFormatError(
+                f"{name}: unknown method {d.get('method') if isinstance(d, dict) else d!r}"
+            )
+        self = cls(d["method"])
+        self.scale_ = positive(d.get("scale"), f"{name} scale")
+        self.n_samples_ = int(d.get("n_samples", 0))
+        self.u_knots_ = self.g_knots_ = None
+        needs_knots = d["method"] in ("isotonic", "temperature+isotonic")
+        if needs_knots:
+            u, g = monotone_knots(d, "u_knots", "g_knots", name)
+            if u[0] != 0 or u[-1] != 1 or g[0] != 0 or g[-1] != 1:
+                raise CalibratorFormatError(f"{name}: isotonic knots must run from (0, 0) to (1, 1)")
+            self.u_knots_, self.g_knots_ = u, g
+        elif "u_knots" in d:
+            raise CalibratorFormatError(f"{name}: method {d['method']} carries no isotonic knots")
+        if d["method"] in ("identity", "isotonic") and self.scale_ != 1.0:
+            raise CalibratorFormatError(f"{name}: method {d['method']} must have scale 1")
+        self._moments()
+        return self

@@ -1,0 +1,42 @@
+"""Validation of serialized calibrator state: every number finite, knots monotone, temperatures positive."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+
+class CalibratorFormatError(ValueError):
+    """A calibrator file or dict is malformed; the message names what is wrong."""
+
+
+def positive(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise CalibratorFormatError(f"{name}: expected a number, got {type(value).__name__}")
+    v = float(value)
+    if not math.isfinite(v) or v <= 0:
+        raise CalibratorFormatError(f"{name}: must be a finite positive number, got {value!r}")
+    return v
+
+
+def finite_array(value: Any, name: str, min_len: int = 1) -> np.ndarray:
+    if not isinstance(value, list) or len(value) < min_len:
+        raise CalibratorFormatError(f"{name}: expected a list of at least {min_len} numbers")
+    if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
+        raise CalibratorFormatError(f"{name}: holds a non-number")
+    arr = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise CalibratorFormatError(f"{name}: holds NaN or infinite values")
+    return arr
+
+
+def monotone_knots(d: dict[str, Any], kx: str, ky: str, name: str) -> tuple[np.ndarray, np.ndarray]:
+    x = finite_array(d.get(kx), f"{name} {kx}", 2)
+    y = finite_array(d.get(ky), f"{name} {ky}", 2)
+    if len(x) != len(y):
+        raise CalibratorFormatError(f"{name}: {kx} and {ky} differ in length")
+    if np.any(np.diff(x) < 0) or np.any(np.diff(y) < 0):
+        raise CalibratorFormatError(f"{name}: knots must be monotone non-decreasing")
+    return x, y

@@ -1,0 +1,270 @@
+"""calibrators/: metrics, recalibrators, intervals, serialization (property tests with hypothesis)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import minimize_scalar
+
+from calibrators import (
+    CalibrationSamples,
+    CalibratorFormatError,
+    CalibratorSet,
+    IsotonicScoreCalibrator,
+    RegressorCalibrator,
+    TemperatureScoreCalibrator,
+    classification_ece,
+    compute_intervals,
+    gaussian_nll,
+    gaussian_pit,
+    interval_coverage,
+    pit_ece,
+    regression_ece,
+    reliability_curve,
+    temperature_closed_form,
+)
+from calibrators.synthetic import miscalibrated_samples
+from detector.codec import REGRESSORS
+
+
+def _gauss(n, seed, factor=1.0):
+    rng = np.random.default_rng(seed)
+    mean = rng.normal(0, 3, n)
+    sigma = rng.uniform(0.1, 2.0, n)
+    target = mean + sigma * rng.standard_normal(n)
+    return mean, (sigma / factor) ** 2, target
+
+
+# -- metrics -----------------------------------------------------------------------------------------
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000))
+def test_calibrated_gaussians_have_small_ece_and_nominal_coverage(seed):
+    m, v, y = _gauss(4000, seed)
+    assert regression_ece(m, v, y) < 0.03
+    u = gaussian_pit(m, v, y)
+    assert abs(interval_coverage(u, 0.9) - 0.9) < 0.03
+    assert abs(interval_coverage(u, 0.5) - 0.5) < 0.04
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 10_000))
+def test_sigma_too_small_by_two_is_found_as_variance_factor_four(seed):
+    m, v, y = _gauss(5000, seed, factor=2.0)
+    assert regression_ece(m, v, y) > 0.08  # theory: mean |p - Phi(2 Phi^-1(p))| = 0.100
+    t = temperature_closed_form(m, v, y)
+    assert 1 / t == pytest.approx(4.0, rel=0.1)
+    cal = RegressorCalibrator("temperature").fit(m, v, y)
+    assert cal.calibrated_variance(v) / v == pytest.approx(np.full(len(v), 1 / t))
+    assert pit_ece(cal.cdf(m, v, y)) < 0.03
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.3, 3.0))
+def test_closed_form_temperature_is_the_nll_minimum(seed, factor):
+    m, v, y = _gauss(500, seed, factor)
+    t_closed = temperature_closed_form(m, v, y)
+    res = minimize_scalar(
+        lambda lt: gaussian_nll(m, v / np.exp(lt), y),
+        bounds=(-6, 6),
+        method="bounded",
+        options={"xatol": 1e-8},
+    )
+    assert np.exp(res.x) == pytest.approx(t_closed, rel=1e-4)
+
+
+@settings(max_examples=15, deadline=None)
+@given(st.integers(0, 10_000))
+def test_isotonic_on_its_own_fit_set_is_near_zero(seed):
+    s = miscalibrated_samples(3000, seed)
+    for k in range(6):
+        cal = RegressorCalibrator("isotonic").fit(s.mean[:, k], s.variance[:, k], s.target[:, k])
+        assert pit_ece(cal.cdf(s.mean[:, k], s.variance[:, k], s.target[:, k])) < 0.01
+    iso = IsotonicScoreCalibrator().fit(s.scores, s.correct)
+    assert classification_ece(iso.transform(s.scores), s.correct) < 0.01
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.integers(0, 10_000),
+    st.sampled_from(["identity", "temperature", "isotonic", "temperature+isotonic"]),
+    st.floats(0.02, 0.98),
+)
+def test_quantile_cdf_roundtrip_and_widths(seed, method, level):
+    s = miscalibrated_samples(800, seed)
+    cal = RegressorCalibrator(method).fit(s.mean[:, 3], s.variance[:, 3], s.target[:, 3])
+    m, v = s.mean[:20, 3], s.variance[:20, 3]
+    q = cal.ppf(m, v, level)
+    np.testing.assert_allclose(cal.cdf(m, v, q), level, atol=2e-3)
+    lo1, hi1 = cal.interval(m, v, min(level, 0.9))
+    lo2, hi2 = cal.interval(m, v, min(level, 0.9) + 0.05)
+    assert np.all(lo2 <= lo1 + 1e-12) and np.all(hi1 <= hi2 + 1e-12) and np.all(lo1 < hi1)
+
+
+def test_bin_edges():
+    assert reliability_curve(np.array([1.0]), np.array([1])).count[9] == 1
+    assert reliability_curve(np.array([0.1]), np.array([1])).count[1] == 1
+    assert reliability_curve(np.array([0.0]), np.array([0])).count[0] == 1
+    assert reliability_curve(np.array([0.3, 0.7]), np.array([1, 1])).count[[3, 7]].tolist() == [1, 1]
+    # perfect in-bin agreement: 10 scores of 0.35 with 35 % ... per bin weights
+    s = np.r_[np.full(100, 0.25), np.full(100, 0.95)]
+    c = np.r_[np.arange(100) < 25, np.arange(100) < 95]
+    assert classification_ece(s, c) == pytest.approx(0.0)
+    assert classification_ece(np.full(10, 0.9), np.zeros(10)) == pytest.approx(0.9)
+
+
+# -- recalibration on held-out data -------------------------------------------------------------------
+def _avg(calset, samples):
+    return calset.evaluate(samples)["table"]["avg"]
+
+
+def test_every_method_lowers_avg_ece_on_held_out_half():
+    s = miscalibrated_samples(8000, 1)
+    fit, held = s.split(0.5, seed=0)
+    base = _avg(CalibratorSet.identity(), held)
+    results = {
+        m: _avg(CalibratorSet(m).fit(fit), held)
+        for m in ("temperature", "isotonic", "temperature+isotonic", "auto")
+    }
+    assert all(v < base for v in results.values()), (base, results)
+    assert results["isotonic"] < results["temperature"]  # thousands of samples: isotonic wins
+    assert results["auto"] <= min(results.values()) + 0.005
+
+
+def test_temperature_is_more_robust_with_50_samples():
+    iso, temp = [], []
+    for seed in range(8):
+        s = miscalibrated_samples(50, seed, distortion=((2.0, 0),) * 6)
+        held = miscalibrated_samples(4000, 100 + seed, distortion=((2.0, 0),) * 6)
+        iso.append(_avg(CalibratorSet("isotonic").fit(s), held))
+        temp.append(_avg(CalibratorSet("temperature").fit(s), held))
+        assert CalibratorSet("auto").fit(s).chosen_["dx"] == "temperature"  # too few for isotonic
+    assert np.mean(temp) < np.mean(iso)
+
+
+def test_score_temperature_is_nll_optimal_and_monotone():
+    s = miscalibrated_samples(3000, 2)
+    cal = TemperatureScoreCalibrator().fit(s.scores, s.correct)
+    out = cal.transform(np.linspace(0.01, 0.99, 50))
+    assert np.all(np.diff(out) > 0)
+    assert classification_ece(cal.transform(s.scores), s.correct) < classification_ece(s.scores, s.correct)
+
+
+# -- intervals ------------------------------------------------------------------------------------------
+def test_metric_intervals_ordered_and_isotonic_says_non_gaussian():
+    s = miscalibrated_samples(3000, 4)
+    for method in ("temperature", "isotonic"):
+        cs = CalibratorSet(method).fit(s)
+        k = 25
+        pix = np.random.default_rng(0).uniform(0, 50, (k, 2))
+        mean = s.mean[:k].copy()
+        mean[:, 0], mean[:, 1] = np.cos(0.3), np.sin(0.3)
+        iv = compute_intervals(mean, s.variance[:k], pix, cs, levels=(0.68, 0.95))
+        for name in ("x", "y", "l", "w"):
+            lo68, hi68 = iv.metric[name][0.68]
+            lo95, hi95 = iv.metric[name][0.95]
+            assert np.all(lo95 <= lo68) and np.all(hi68 <= hi95) and np.all(hi68 - lo68 < hi95 - lo95)
+            if name in ("x", "y", "l", "w") and method == "temperature":
+                assert np.all(lo68 <= iv.estimate[name]) and np.all(iv.estimate[name] <= hi68)
+        assert all(iv.gaussian.values()) == (method == "temperature")
+        assert np.all(iv.variance > 0)
+
+
+# -- serialization ------------------------------------------------------------------------------------
+def test_json_roundtrip_identical_outputs(tmp_path):
+    s = miscalibrated_samples(2000, 5)
+    for method in ("auto", "temperature", "isotonic", "temperature+isotonic"):
+        cs = CalibratorSet(method).fit(s, model_sha256="ab" * 32)
+        sha = cs.save(tmp_path / "c.json")
+        assert len(sha) == 64
+        back = CalibratorSet.load(tmp_path / "c.json", expected_model_sha256="ab" * 32)
+        np.testing.assert_array_equal(back.calibrate_scores(s.scores), cs.calibrate_scores(s.scores))
+        np.testing.assert_array_equal(
+            back.pit(s.mean, s.variance, s.target), cs.pit(s.mean, s.variance, s.target)
+        )
+        np.testing.assert_array_equal(
+            back.calibrated_variance(s.variance), cs.calibrated_variance(s.variance)
+        )
+
+
+def _valid_dict():
+    return json.loads(
+        CalibratorSet("temperature+isotonic").fit(miscalibrated_samples(1000, 6), "cd" * 32).to_json()
+    )
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda d: d.update(schema_version=99), "schema_version"),
+        (lambda d: d.update(schema="other"), "schema"),
+        (lambda d: d["regressors"]["dx"].update(scale=-1.0), "positive"),
+        (lambda d: d["regressors"]["dy"]["g_knots"].reverse(), "monotone|run from"),
+        (lambda d: d["regressors"].pop("log_l"), "exactly"),
+        (lambda d: d["score"].update(method="magic"), "unknown method"),
+        (lambda d: d["regressors"]["dx"]["u_knots"].__setitem__(3, "x"), "non-number"),
+    ],
+)
+def test_corrupted_files_are_refused(mutate, message):
+    d = _valid_dict()
+    mutate(d)
+    with pytest.raises(CalibratorFormatError, match=message):
+        CalibratorSet.from_dict(d)
+
+
+def test_nan_truncated_and_wrong_model_refused():
+    text = json.dumps(_valid_dict())
+    with pytest.raises(CalibratorFormatError, match="not valid JSON"):
+        CalibratorSet.from_json(text[: len(text) // 2])
+    nan_text = text.replace('"scale": ', '"scale": NaN, "x": ', 1)
+    with pytest.raises(CalibratorFormatError):
+        CalibratorSet.from_json(nan_text)
+    with pytest.raises(CalibratorFormatError, match="not for this model"):
+        CalibratorSet.from_json(text, expected_model_sha256="ef" * 32)
+    CalibratorSet.from_json(text, expected_model_sha256="cd" * 32)
+
+
+def test_samples_roundtrip(tmp_path):
+    s = miscalibrated_samples(300, 7)
+    s.save(tmp_path / "s.npz")
+    back = CalibrationSamples.load(tmp_path / "s.npz")
+    np.testing.assert_array_equal(back.target, s.target)
+    np.testing.assert_array_equal(back.correct, s.correct)
+    assert list(REGRESSORS) == ["cos_yaw", "sin_yaw", "dx", "dy", "log_w", "log_l"]
+
+
+def test_reliability_plot_and_offline_cli(tmp_path, capsys):
+    from calibrators.plots import reliability_png
+    from calidet.cli import main
+
+    s = miscalibrated_samples(1500, 8)
+    png = reliability_png(s.scores, s.correct, np.column_stack([np.linspace(0, 1, s.n_reg)] * 6))
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    s.save(tmp_path / "fit.npz")
+    miscalibrated_samples(1500, 9).save(tmp_path / "eval.npz")
+    assert (
+        main(["calibrate", "fit", "--samples", str(tmp_path / "fit.npz"), "--out", str(tmp_path / "c.json")])
+        == 0
+    )
+    capsys.readouterr()
+    assert (
+        main(
+            [
+                "calibrate",
+                "evaluate",
+                "--calibrators",
+                str(tmp_path / "c.json"),
+                "--samples",
+                str(tmp_path / "eval.npz"),
+                "--plot",
+                str(tmp_path / "r.png"),
+            ]
+        )
+        == 0
+    )
+    out = json.loads(capsys.readouterr().out)
+    assert out["avg_ece_calibrated"] < out["avg_ece_uncalibrated"]
+    assert (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
