@@ -116,8 +116,24 @@ def _register_calibrate(sub: argparse._SubParsersAction) -> None:
     register(sub)
 
 
+def _register_training(sub: argparse._SubParsersAction) -> None:
+    from training.cli import register
+
+    register(sub)
+
+
+def _register_serve(sub: argparse._SubParsersAction) -> None:
+    from service.cli import register
+
+    register(sub)
+
+
 # Each stage adds its subcommands; none imports torch or the service stack at parse time.
-_EXTENSIONS: list[Callable[[argparse._SubParsersAction], None]] = [_register_calibrate]
+_EXTENSIONS: list[Callable[[argparse._SubParsersAction], None]] = [
+    _register_calibrate,
+    _register_training,
+    _register_serve,
+]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,0 +1,1 @@
+"""calidet's HTTP service: FastAPI + onnxruntime, calibrated detections, online recalibration. No torch."""

@@ -95,7 +95,7 @@ def generate_dataset(
             bar.update()
     else:
         with ProcessPoolExecutor(max_workers=workers) as pool:
-            for n in pool.map(_write_frame, jobs, chunksize=max(1, frames // (workers * 8))):
+            for n in pool.map(_write_frame, jobs, chunksize=4):
                 counts.append(n)
                 bar.update()
     bar.close()

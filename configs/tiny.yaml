@@ -1,0 +1,15 @@
+# A tiny config: trains end to end in CI in a minute or two (small grid, narrow layers, few frames).
+name: tiny
+geometry: {x_min: 0.0, x_max: 25.6, y_min: -12.8, y_max: 12.8, z_min: -2.5, z_max: 1.0,
+           resolution: 0.2, z_resolution: 0.5, downsample: 4}
+width: 0.25
+blocks: [1, 1, 1, 1]
+
+batch_size: 2
+epochs_plain: 2
+epochs_attenuated: 1
+lr: 0.02
+lr_attenuated: 0.005
+max_frames: 8
+val_frames: 4
+workers: 0

@@ -1,0 +1,113 @@
+"""Decoding: network output maps -> calibratable detections. Training evaluation and the service call
+:func:`decode_output`, so there is one way from maps to boxes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .codec import N_REG, decode_boxes
+from .geometry import BEVGeometry
+from .nms import rotated_nms
+
+
+@dataclass(frozen=True)
+class DecodeConfig:
+    """How maps become boxes; lives in the bundle manifest."""
+
+    score_floor: float = 0.05  # keep low scores: calibration needs the whole score range
+    pre_nms_top: int = 400
+    nms_iou: float = 0.1
+    max_detections: int = 100
+    box_z: float = -0.98  # BEV detector: fixed centre height and box height, from training statistics
+    box_h: float = 1.52
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DecodeConfig:
+        return cls(**d)
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """Regression targets are ``(t - mean) / std`` per regressor; variances scale by ``std**2``."""
+
+    mean: tuple[float, ...] = (0.0,) * N_REG
+    std: tuple[float, ...] = (1.0,) * N_REG
+
+    def to_dict(self) -> dict:
+        return {"mean": list(self.mean), "std": list(self.std)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Normalisation:
+        mean, std = tuple(float(v) for v in d["mean"]), tuple(float(v) for v in d["std"])
+        if len(mean) != N_REG or len(std) != N_REG or min(std) <= 0:
+            raise ValueError("normalisation: needs six means and six positive stds")
+        return cls(mean, std)
+
+
+@dataclass
+class Detections:
+    """Detections of one frame, all arrays indexed alike."""
+
+    boxes: np.ndarray = field(default_factory=lambda: np.zeros((0, 7)))  # LiDAR frame
+    scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    mean: np.ndarray = field(default_factory=lambda: np.zeros((0, N_REG)))  # encoding space
+    variance: np.ndarray = field(default_factory=lambda: np.ones((0, N_REG)))
+    pixel_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # metric pixel centre
+    pixel_index: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))
+
+    def __len__(self) -> int:
+        return len(self.scores)
+
+    def above(self, threshold: float) -> Detections:
+        k = self.scores >= threshold
+        return Detections(
+            self.boxes[k],
+            self.scores[k],
+            self.mean[k],
+            self.variance[k],
+            self.pixel_xy[k],
+            self.pixel_index[k],
+        )
+
+
+def decode_output(
+    score: np.ndarray,
+    reg: np.ndarray,
+    logvar: np.ndarray,
+    geom: BEVGeometry,
+    norm: Normalisation,
+    cfg: DecodeConfig = DecodeConfig(),
+) -> Detections:
+    """One frame's maps -> detections. ``score`` (H, W) probabilities, ``reg`` and ``logvar`` (6, H, W)
+    in normalised target space."""
+    score = np.asarray(score, dtype=np.float64).reshape(geom.output_shape)
+    cand = np.flatnonzero(score >= cfg.score_floor)
+    if len(cand) > cfg.pre_nms_top:
+        part = np.argpartition(-score.ravel()[cand], cfg.pre_nms_top)[: cfg.pre_nms_top]
+        cand = cand[part]
+    if len(cand) == 0:
+        return Detections()
+    ix, iy = np.unravel_index(cand, geom.output_shape)
+    r = geom.output_resolution
+    pix = np.column_stack([geom.x_min + (ix + 0.5) * r, geom.y_min + (iy + 0.5) * r])
+    mu, sd = np.asarray(norm.mean), np.asarray(norm.std)
+    reg_c = np.asarray(reg, dtype=np.float64).reshape(N_REG, -1)[:, cand].T
+    lv_c = np.asarray(logvar, dtype=np.float64).reshape(N_REG, -1)[:, cand].T
+    mean = mu + sd * reg_c
+    var = sd**2 * np.exp(np.clip(lv_c, -30.0, 30.0))
+    boxes = decode_boxes(mean, pix, cfg.box_z, cfg.box_h)
+    scores = score.ravel()[cand]
+    keep = rotated_nms(boxes, scores, cfg.nms_iou, cfg.max_detections)
+    return Detections(
+        boxes[keep],
+        scores[keep],
+        mean[keep],
+        var[keep],
+        pix[keep],
+        np.column_stack([ix, iy])[keep].astype(np.int64),
+    )

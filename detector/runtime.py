@@ -1,0 +1,70 @@
+"""The onnxruntime path from a point cloud to detections, shared by the service and ``calidet evaluate``.
+
+points -> :func:`encode_bev` -> ONNX model -> :func:`decode_output`. No torch.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .bev import encode_bev
+from .bundle import Bundle
+from .decode import Detections, decode_output
+
+
+@dataclass
+class Timing:
+    bev_ms: float = 0.0
+    inference_ms: float = 0.0
+    decode_ms: float = 0.0
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+class DetectorRuntime:
+    """One onnxruntime session over a bundle's model."""
+
+    def __init__(self, bundle: Bundle, threads: int = 2, optimization: str = "all") -> None:
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = threads
+        opts.inter_op_num_threads = 1
+        opts.graph_optimization_level = {
+            "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+            "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+            "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+            "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+        }[optimization]
+        self.bundle = bundle
+        self.session = ort.InferenceSession(str(bundle.onnx_path), opts, providers=["CPUExecutionProvider"])
+        self.input_name = self.session.get_inputs()[0].name
+
+    def infer(self, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Batch ``(B, C, nx, ny)`` -> score probabilities (B, 1, ..), normalised means and log-variances."""
+        score, reg, logvar = self.session.run(None, {self.input_name: np.ascontiguousarray(bev, np.float32)})
+        return score, reg, logvar
+
+    def detect_batch(self, clouds: list[np.ndarray]) -> tuple[list[Detections], list[Timing]]:
+        b = self.bundle
+        timings = [Timing() for _ in clouds]
+        bevs = []
+        for t, pts in zip(timings, clouds, strict=True):
+            t0 = time.perf_counter()
+            bevs.append(encode_bev(pts, b.geometry))
+            t.bev_ms = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        score, reg, logvar = self.infer(np.stack(bevs))
+        inf_ms = (time.perf_counter() - t0) * 1e3 / max(len(clouds), 1)
+        dets = []
+        for i, t in enumerate(timings):
+            t.inference_ms = inf_ms
+            t0 = time.perf_counter()
+            dets.append(decode_output(score[i, 0], reg[i], logvar[i], b.geometry, b.normalisation, b.decode))
+            t.decode_ms = (time.perf_counter() - t0) * 1e3
+        return dets, timings
+
+    def detect(self, points: np.ndarray) -> Detections:
+        return self.detect_batch([points])[0][0]

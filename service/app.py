@@ -1,0 +1,70 @@
+"""The app factory. ``create_app()`` builds the FastAPI app; its lifespan loads the bundle once per worker."""
+
+from __future__ import annotations
+
+import logging
+import time
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from starlette.concurrency import run_in_threadpool
+
+from .body_limit import BodyLimitMiddleware
+from .errors import install_error_handlers
+from .metrics import ServiceMetrics
+from .routes import calibration, detect, health
+from .settings import Settings
+from .state import AppState
+
+log = logging.getLogger("calidet.service")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    metrics = ServiceMetrics()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        app.state.calidet = await run_in_threadpool(AppState.load, settings, metrics)
+        log.info(
+            "loaded bundle %s (%s), calibration version %d",
+            settings.bundle,
+            app.state.calidet.bundle.onnx_sha256[:12],
+            app.state.calidet.store.active().version,
+        )
+        yield
+        app.state.calidet = None
+
+    app = FastAPI(
+        title="calidet",
+        version="0.1.0",
+        description="Calibrated LiDAR car detections (PIXOR with variance heads, Feng et al. 2019): scores that "
+        "mean what they say, boxes with variances and confidence intervals, online recalibration.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.calidet = None
+    install_error_handlers(app)
+    app.include_router(health.router)
+    app.include_router(detect.router)
+    app.include_router(calibration.router)
+
+    @app.middleware("http")
+    async def _observe(request: Request, call_next):
+        t0 = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        path = getattr(route, "path", "unmatched")
+        metrics.requests.labels(path, str(response.status_code)).inc()
+        metrics.latency.labels(path).observe(time.perf_counter() - t0)
+        if response.status_code >= 400:
+            metrics.errors.labels(path, str(response.status_code)).inc()
+        return response
+
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    return app
+
+
+def app_from_env() -> FastAPI:
+    """The uvicorn factory target: ``uvicorn --factory service.app:app_from_env``."""
+    return create_app(Settings())

@@ -1,0 +1,45 @@
+"""``calidet serve``: uvicorn over the app factory; flags override the CALIDET_* environment."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    if args.bundle:
+        os.environ["CALIDET_BUNDLE"] = str(args.bundle)
+    if args.state_dir:
+        os.environ["CALIDET_STATE_DIR"] = str(args.state_dir)
+    if args.threads:
+        os.environ["CALIDET_THREADS"] = str(args.threads)
+    from .settings import Settings
+
+    Settings()  # fail fast on bad settings, before workers start
+    uvicorn.run(
+        "service.app:app_from_env",
+        factory=True,
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+        log_level=args.log_level,
+        timeout_graceful_shutdown=10,
+    )
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="serve the model over HTTP (FastAPI + onnxruntime, no torch)")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument(
+        "--bundle", type=Path, default=None, help="model bundle (default: CALIDET_BUNDLE or models/default)"
+    )
+    p.add_argument("--state-dir", type=Path, default=None)
+    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads per worker")
+    p.add_argument("--log-level", default="info")
+    p.set_defaults(func=_serve)

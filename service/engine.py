@@ -1,0 +1,206 @@
+"""What the routes call: detection with calibrated uncertainty, and recalibration on a labelled batch.
+
+Blocking work (BEV, onnxruntime, decoding, fitting) runs in worker threads, never on the event loop.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from calibrators import CalibrationSamples, CalibratorSet, compute_intervals, samples_from_frame
+from detector.bundle import Bundle
+from detector.codec import REGRESSORS
+from detector.decode import Detections
+from detector.runtime import DetectorRuntime
+
+from .store import ActiveCalibration, CalibratorStore
+
+IDENTITY = CalibratorSet.identity()
+
+
+def _r(v: float, nd: int = 5) -> float | None:
+    v = float(v)
+    return round(v, nd) if math.isfinite(v) else None
+
+
+class Engine:
+    def __init__(self, bundle: Bundle, runtime: DetectorRuntime, store: CalibratorStore) -> None:
+        self.bundle = bundle
+        self.runtime = runtime
+        self.store = store
+
+    # -- detect -----------------------------------------------------------------------------------
+    def detect(
+        self, clouds: list[np.ndarray], score_threshold: float, levels: tuple[float, ...], calibrated: bool
+    ) -> dict[str, Any]:
+        cal = self.store.active()  # one consistent set for the whole request
+        dets, timings = self.runtime.detect_batch(clouds)
+        frames = []
+        geom = self.bundle.geometry
+        for pts, det, tm in zip(clouds, dets, timings, strict=True):
+            t0 = time.perf_counter()
+            body = self._frame(det, cal.calibrators if calibrated else IDENTITY, score_threshold, levels)
+            cal_ms = (time.perf_counter() - t0) * 1e3
+            in_range = int(
+                np.count_nonzero(
+                    (pts[:, 0] >= geom.x_min)
+                    & (pts[:, 0] < geom.x_max)
+                    & (pts[:, 1] >= geom.y_min)
+                    & (pts[:, 1] < geom.y_max)
+                    & (pts[:, 2] >= geom.z_min)
+                    & (pts[:, 2] < geom.z_max)
+                )
+            )
+            frames.append(
+                {
+                    "points": int(len(pts)),
+                    "points_in_range": in_range,
+                    "detections": body,
+                    "timing_ms": {
+                        "bev": _r(tm.bev_ms, 3),
+                        "inference": _r(tm.inference_ms, 3),
+                        "decode_nms": _r(tm.decode_ms, 3),
+                        "calibration": _r(cal_ms, 3),
+                    },
+                }
+            )
+        return {"calibration_version": cal.version, "calibrated": calibrated, "frames": frames}
+
+    def _frame(
+        self, det: Detections, cs: CalibratorSet, threshold: float, levels: tuple[float, ...]
+    ) -> list[dict]:
+        if len(det) == 0:
+            return []
+        scores = cs.calibrate_scores(det.scores)
+        keep = scores >= threshold
+        if not keep.any():
+            return []
+        idx = np.flatnonzero(keep)
+        iv = compute_intervals(det.mean[idx], det.variance[idx], det.pixel_xy[idx], cs, levels)
+        out = []
+        for j, i in enumerate(idx):
+            b = det.boxes[i]
+            out.append(
+                {
+                    "class": "Car",
+                    "score": _r(scores[i]),
+                    "raw_score": _r(det.scores[i]),
+                    "box": {
+                        "x": _r(b[0], 4),
+                        "y": _r(b[1], 4),
+                        "z": _r(b[2], 4),
+                        "l": _r(b[3], 4),
+                        "w": _r(b[4], 4),
+                        "h": _r(b[5], 4),
+                        "yaw": _r(b[6], 5),
+                    },
+                    "pixel": {"x": _r(det.pixel_xy[i, 0], 3), "y": _r(det.pixel_xy[i, 1], 3)},
+                    "encoding": {
+                        n: {
+                            "mean": _r(det.mean[i, k], 6),
+                            "variance_raw": _r(det.variance[i, k], 8),
+                            "variance_calibrated": _r(iv.variance[j, k], 8),
+                            "distribution": "gaussian" if iv.gaussian[n] else "non-gaussian (isotonic)",
+                        }
+                        for k, n in enumerate(REGRESSORS)
+                    },
+                    "intervals": {
+                        f"{p:g}": {
+                            m: [_r(iv.metric[m][p][0][j], 4), _r(iv.metric[m][p][1][j], 4)] for m in iv.metric
+                        }
+                        for p in levels
+                    },
+                }
+            )
+        return out
+
+    # -- recalibrate ------------------------------------------------------------------------------
+    def samples(
+        self, clouds: list[np.ndarray], labels: list[tuple[np.ndarray, np.ndarray]]
+    ) -> list[CalibrationSamples]:
+        dets, _ = self.runtime.detect_batch(clouds) if len(clouds) <= 4 else self._in_chunks(clouds)
+        return [
+            samples_from_frame(d.boxes, d.scores, d.mean, d.variance, d.pixel_xy, gb, gi)
+            for d, (gb, gi) in zip(dets, labels, strict=True)
+        ]
+
+    def _in_chunks(self, clouds: list[np.ndarray]):
+        dets = []
+        for i in range(0, len(clouds), 4):
+            d, _ = self.runtime.detect_batch(clouds[i : i + 4])
+            dets.extend(d)
+        return dets, None
+
+    def recalibrate(
+        self,
+        clouds: list[np.ndarray],
+        labels: list[tuple[np.ndarray, np.ndarray]],
+        method: str,
+        holdout: float,
+        force: bool,
+        seed: int,
+    ) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        per_frame = self.samples(clouds, labels)
+        rng = np.random.default_rng(seed)
+        order = rng.permutation(len(per_frame))
+        n_hold = int(round(len(per_frame) * holdout))
+        if len(per_frame) >= 2:
+            n_hold = min(max(n_hold, 1), len(per_frame) - 1)
+        hold_idx, fit_idx = order[:n_hold], order[n_hold:]
+        fit = CalibrationSamples.concat([per_frame[i] for i in fit_idx])
+        held = CalibrationSamples.concat([per_frame[i] for i in hold_idx])
+        if fit.n_cls < 2 or fit.n_reg < 2:
+            raise ValueError(
+                f"too few calibration samples in the fit part: {fit.n_cls} scored detections, "
+                f"{fit.n_reg} matched boxes (send more frames or labels with cars)"
+            )
+        new = CalibratorSet(method).fit(fit, model_sha256=self.bundle.onnx_sha256)
+        with self.store.locked():
+            current: ActiveCalibration = self.store.active()
+            before = current.calibrators.evaluate(held) if held.n_cls and held.n_reg else None
+            after = new.evaluate(held) if held.n_cls and held.n_reg else None
+            b_avg = before["table"]["avg"] if before else float("nan")
+            a_avg = after["table"]["avg"] if after else float("nan")
+            better = bool(math.isfinite(a_avg) and math.isfinite(b_avg) and a_avg < b_avg)
+            if force:
+                activate, reason = True, "forced"
+            elif better:
+                activate, reason = (
+                    True,
+                    f"held-out avg ECE {a_avg:.4f} < {b_avg:.4f} of version {current.version}",
+                )
+            elif before is None:
+                activate, reason = False, "no held-out samples to compare on; not activated (use force=true)"
+            else:
+                activate, reason = (
+                    False,
+                    f"held-out avg ECE {a_avg:.4f} is not below {b_avg:.4f} of version {current.version}",
+                )
+            evaluation = {
+                "holdout_frames": int(len(hold_idx)),
+                "fit_frames": int(len(fit_idx)),
+                "n_fit": {"cls": fit.n_cls, "reg": fit.n_reg},
+                "n_holdout": {"cls": held.n_cls, "reg": held.n_reg},
+                "ece_before": _table(before),
+                "ece_after": _table(after),
+                "chosen": new.chosen_,
+            }
+            version = self.store.add_version(new, current.version, method, evaluation, activate, reason)
+        return {
+            "version": version,
+            "parent": current.version,
+            "activated": activate,
+            "reason": reason,
+            "method": method,
+            **evaluation,
+            "seconds": round(time.perf_counter() - t0, 3),
+        }
+
+
+def _table(ev: dict[str, Any] | None) -> dict[str, float | None] | None:
+    return None if ev is None else {k: _r(v, 6) for k, v in ev["table"].items()}

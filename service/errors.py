@@ -1,0 +1,50 @@
+"""The one place that maps errors to HTTP status codes and JSON bodies ``{"error": ..., "detail": ...}``."""
+
+from __future__ import annotations
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from calibrators import CalibratorFormatError
+from detector.errors import DataFormatError
+
+
+class APIError(Exception):
+    def __init__(self, status: int, error: str, detail: str, headers: dict[str, str] | None = None) -> None:
+        super().__init__(detail)
+        self.status, self.error, self.detail, self.headers = status, error, detail, headers or {}
+
+
+def bad_request(detail: str) -> APIError:
+    return APIError(400, "bad_request", detail)
+
+
+def _json(status: int, error: str, detail, headers=None) -> JSONResponse:
+    return JSONResponse({"error": error, "detail": detail}, status_code=status, headers=headers)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(APIError)
+    async def _api(_: Request, exc: APIError):
+        return _json(exc.status, exc.error, exc.detail, exc.headers)
+
+    @app.exception_handler(DataFormatError)
+    async def _data(_: Request, exc: DataFormatError):
+        return _json(422, "invalid_point_cloud", str(exc))
+
+    @app.exception_handler(CalibratorFormatError)
+    async def _cal(_: Request, exc: CalibratorFormatError):
+        return _json(409, "invalid_calibrator", str(exc))
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_: Request, exc: RequestValidationError):
+        errs = [
+            {"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg", ""))} for e in exc.errors()
+        ]
+        return _json(422, "invalid_request", errs)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(_: Request, exc: StarletteHTTPException):
+        return _json(exc.status_code, "http_error", str(exc.detail), getattr(exc, "headers", None))

@@ -1,0 +1,208 @@
+"""Calibration: the active version, all versions, rollback, reliability plots, and /v1/recalibrate."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import Response
+from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import UploadFile
+
+from calibrators import FIT_METHODS
+
+from ..deps import Admin, State
+from ..errors import APIError, bad_request
+from ..parsing import labels_from_json, labels_from_kitti, read_frames
+
+router = APIRouter(tags=["calibration"])
+
+_RECAL_DOC = {
+    "requestBody": {
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "properties": {
+                        "frames": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "point files (.bin, .pcd.bin, .pcd, .npy), one per frame",
+                        },
+                        "labels": {
+                            "type": "string",
+                            "description": "JSON {frames: [{boxes: [{class, box: [x,y,z,l,w,h,yaw]}]}]}",
+                        },
+                        "label_2": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "KITTI label_2 files, one per frame (instead of labels)",
+                        },
+                        "calib": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "KITTI calib files, one per frame (with label_2)",
+                        },
+                        "method": {"type": "string", "enum": list(FIT_METHODS)},
+                        "holdout": {"type": "number"},
+                        "force": {"type": "boolean"},
+                        "seed": {"type": "integer"},
+                    },
+                }
+            }
+        },
+        "required": True,
+    }
+}
+
+
+@router.get("/v1/calibration", summary="the active calibration version, its metrics and lineage")
+async def active(state: State) -> dict:
+    cur = state.store.active()
+    lineage, v, seen = [], cur.record.get("parent"), set()
+    while v is not None and v not in seen:
+        seen.add(v)
+        lineage.append(v)
+        try:
+            v = state.store.read_version(v).record.get("parent")
+        except (KeyError, ValueError):
+            break
+    return {
+        "version": cur.version,
+        **{k: val for k, val in cur.record.items() if k != "version"},
+        "chosen": cur.calibrators.chosen_,
+        "n_samples": cur.calibrators.n_samples_,
+        "fit_metrics": cur.calibrators.fit_metrics_,
+        "lineage": lineage,
+    }
+
+
+@router.get("/v1/calibration/versions", summary="every stored calibration version")
+async def versions(state: State) -> dict:
+    return {
+        "active": state.store.active().version,
+        "versions": await run_in_threadpool(state.store.list_versions),
+    }
+
+
+@router.post("/v1/calibration/activate/{version}", summary="activate a stored version (rollback); admin")
+async def activate(version: int, state: State, _: Admin) -> dict:
+    try:
+        got = await run_in_threadpool(
+            state.store.activate, version, f"activated by admin (version {version})"
+        )
+    except KeyError as exc:
+        raise APIError(404, "not_found", str(exc.args[0])) from None
+    state.metrics.calibration_version.set(got.version)
+    return {"version": got.version, "activated": True}
+
+
+@router.get(
+    "/v1/calibration/plot.png",
+    summary="reliability diagram of a version on its recalibration hold-out",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}}},
+)
+async def plot(state: State, version: Annotated[int | None, Query(ge=0)] = None) -> Response:
+    import numpy as np
+
+    from calibrators.plots import reliability_png
+
+    try:
+        got = state.store.read_version(version) if version is not None else state.store.active()
+    except KeyError as exc:
+        raise APIError(404, "not_found", str(exc.args[0])) from None
+    cs = got.calibrators
+    # the calibration maps themselves: score in -> score out, and the regression PIT maps g(u)
+    grid = np.linspace(0.0, 1.0, 201)
+    cal_scores = cs.calibrate_scores(grid)
+    png = await run_in_threadpool(_map_plot, grid, cal_scores, cs, got.version, reliability_png)
+    return Response(png, media_type="image/png")
+
+
+def _map_plot(grid, cal_scores, cs, version, _unused) -> bytes:
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from scipy.special import ndtri
+
+    from detector.codec import REGRESSORS
+
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4.4), dpi=90)
+    a1.plot([0, 1], [0, 1], "k--", lw=1)
+    a1.plot(grid, cal_scores, color="C3")
+    a1.set_xlabel("raw score")
+    a1.set_ylabel("calibrated score")
+    a1.set_title(f"score map ({cs.chosen_['score']})")
+    a2.plot([0, 1], [0, 1], "k--", lw=1)
+    u = np.linspace(0.005, 0.995, 199)
+    z = ndtri(u)
+    for name in REGRESSORS:
+        reg = cs.regressors_[name]
+        a2.plot(u, reg.cdf(np.zeros_like(z), np.ones_like(z), z), label=f"{name} ({reg.method})")
+    a2.set_xlabel("raw PIT  F(y)")
+    a2.set_ylabel("calibrated PIT  F'(y)")
+    a2.set_title("regression maps")
+    a2.legend(fontsize=7)
+    fig.suptitle(f"calibration version {version}")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+@router.post(
+    "/v1/recalibrate",
+    summary="refit the calibrators on a labelled batch from a new domain; admin",
+    openapi_extra=_RECAL_DOC,
+)
+async def recalibrate(request: Request, state: State, _: Admin) -> dict:
+    s = state.settings
+    names, clouds, form = await read_frames(request, None, s.max_points, s.max_recal_frames, field="frames")
+    if form is None:
+        raise APIError(
+            415, "unsupported_media_type", "recalibrate takes multipart/form-data (frames + labels)"
+        )
+    method = str(form.get("method") or "auto")
+    if method not in FIT_METHODS:
+        raise bad_request(f"unknown method {method!r}: expected one of {', '.join(FIT_METHODS)}")
+    try:
+        holdout = float(form.get("holdout") or 0.5)
+        seed = int(form.get("seed") or 0)
+    except (TypeError, ValueError):
+        raise bad_request("holdout must be a number and seed an integer") from None
+    if not 0.0 <= holdout < 1.0:
+        raise bad_request("holdout must lie in [0, 1)")
+    force = str(form.get("force") or "false").lower() in ("1", "true", "yes")
+
+    async def text(item) -> str:
+        raw = await item.read() if isinstance(item, UploadFile) else str(item).encode()
+        try:
+            return raw.decode("utf-8")
+        except UnicodeDecodeError:
+            raise APIError(422, "invalid_labels", "label files must be UTF-8 text") from None
+
+    if form.get("labels") is not None:
+        labels = labels_from_json(await text(form.get("labels")), len(clouds))
+    elif form.getlist("label_2"):
+        labels = labels_from_kitti(
+            [await text(x) for x in form.getlist("label_2")],
+            [await text(x) for x in form.getlist("calib")],
+            len(clouds),
+        )
+    else:
+        raise APIError(422, "invalid_labels", "send labels (JSON) or label_2 + calib files with the frames")
+    async with state.limiter.slot():
+        try:
+            result = await run_in_threadpool(
+                state.engine.recalibrate, clouds, labels, method, holdout, force, seed
+            )
+        except ValueError as exc:
+            raise APIError(422, "recalibration_failed", str(exc)) from None
+    state.metrics.recalibrations.labels(str(result["activated"]).lower()).inc()
+    return {"frames": len(names), **result}

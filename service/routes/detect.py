@@ -1,0 +1,82 @@
+"""POST /v1/detect: point clouds in, calibrated detections with variances and intervals out."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request
+from starlette.concurrency import run_in_threadpool
+
+from ..deps import State
+from ..parsing import parse_levels, read_frames
+
+router = APIRouter(tags=["detect"])
+
+_BODY_DOC = {
+    "requestBody": {
+        "content": {
+            "application/octet-stream": {
+                "schema": {"type": "string", "format": "binary"},
+                "example": "raw little-endian float32 rows",
+            },
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "properties": {
+                        "file": {
+                            "type": "array",
+                            "items": {"type": "string", "format": "binary"},
+                            "description": "one point file per frame: .bin, .pcd.bin, .pcd or .npy",
+                        }
+                    },
+                }
+            },
+        },
+        "required": True,
+    }
+}
+
+
+@router.post("/v1/detect", summary="detect cars in one or several point clouds", openapi_extra=_BODY_DOC)
+async def detect(
+    request: Request,
+    state: State,
+    format: Annotated[
+        str | None, Query(description="raw body layout: kitti (x y z r), nuscenes (x y z i ring), xyz")
+    ] = None,
+    score_threshold: Annotated[
+        float | None, Query(ge=0.0, le=1.0, description="minimum (calibrated) score")
+    ] = None,
+    levels: Annotated[
+        str | None, Query(description="interval levels, comma-separated (default 0.68,0.95)")
+    ] = None,
+    calibrated: Annotated[bool, Query(description="apply the active calibrators")] = True,
+) -> dict:
+    t0 = time.perf_counter()
+    lv = parse_levels(levels)
+    names, clouds, _ = await read_frames(
+        request, format, state.settings.max_points, state.settings.max_frames
+    )
+    parse_ms = (time.perf_counter() - t0) * 1e3
+    thr = state.settings.default_score_threshold if score_threshold is None else score_threshold
+    async with state.limiter.slot():
+        t1 = time.perf_counter()
+        result = await run_in_threadpool(state.engine.detect, clouds, thr, lv, calibrated)
+        work_ms = (time.perf_counter() - t1) * 1e3
+    t2 = time.perf_counter()
+    for name, frame in zip(names, result["frames"], strict=True):
+        frame["name"] = name
+        for stage, ms in frame["timing_ms"].items():
+            if ms is not None:
+                state.metrics.stage.labels(stage).observe(ms / 1e3)
+        state.metrics.detections.inc(len(frame["detections"]))
+    response = {
+        "model": {"name": state.bundle.name, "sha256": state.bundle.onnx_sha256},
+        **result,
+        "levels": list(lv),
+        "score_threshold": thr,
+        "timing_ms": {"parse": round(parse_ms, 3), "pipeline": round(work_ms, 3)},
+    }
+    response["timing_ms"]["respond"] = round((time.perf_counter() - t2) * 1e3, 3)
+    return response

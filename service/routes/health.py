@@ -1,0 +1,44 @@
+"""Liveness, readiness, Prometheus metrics, the model manifest."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from ..deps import State
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/healthz", summary="liveness: the process answers")
+async def healthz() -> dict:
+    return {"status": "ok"}
+
+
+@router.get("/readyz", summary="readiness: 503 until the bundle and calibrators are loaded")
+async def readyz(request: Request):
+    state = getattr(request.app.state, "calidet", None)
+    if state is None:
+        return JSONResponse({"status": "loading"}, status_code=503, headers={"Retry-After": "1"})
+    return {
+        "status": "ready",
+        "model_sha256": state.bundle.onnx_sha256,
+        "calibration_version": state.store.active().version,
+    }
+
+
+@router.get("/metrics", summary="Prometheus metrics of this worker", response_class=Response)
+async def metrics(state: State) -> Response:
+    state.metrics.calibration_version.set(state.store.active().version)
+    state.metrics.inflight.set(state.limiter.inflight)
+    return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+
+@router.get("/v1/model", summary="the bundle manifest (geometry, normalisation, checksums, training metrics)")
+async def model(state: State) -> dict:
+    m = dict(state.bundle.manifest)
+    training = dict(m.get("training", {}))
+    training.pop("history", None)
+    m["training"] = training
+    return {**m, "name": state.bundle.name}

@@ -1,0 +1,34 @@
+"""What the lifespan loads once per worker: bundle, onnxruntime session, calibrator store, limits."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from detector.bundle import Bundle, load_bundle
+from detector.runtime import DetectorRuntime
+
+from .engine import Engine
+from .limits import ConcurrencyLimiter
+from .metrics import ServiceMetrics
+from .settings import Settings
+from .store import CalibratorStore
+
+
+@dataclass
+class AppState:
+    settings: Settings
+    bundle: Bundle
+    engine: Engine
+    store: CalibratorStore
+    limiter: ConcurrencyLimiter
+    metrics: ServiceMetrics
+
+    @classmethod
+    def load(cls, settings: Settings, metrics: ServiceMetrics) -> AppState:
+        bundle = load_bundle(settings.bundle)  # verifies the ONNX sha256
+        runtime = DetectorRuntime(bundle, threads=settings.threads)
+        store = CalibratorStore(
+            settings.state_dir, bundle.onnx_sha256, bundle.calibrators_path, settings.reload_interval_s
+        )
+        limiter = ConcurrencyLimiter(settings.max_concurrency, settings.max_queue)
+        return cls(settings, bundle, Engine(bundle, runtime, store), store, limiter, metrics)

@@ -1,0 +1,151 @@
+"""training/: the tiny config trains and its loss falls; overfitting finds the cars; ONNX matches torch;
+a 2-process torchrun (gloo) run completes like a 1-process one."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from detector.bev import encode_bev  # noqa: E402
+from detector.bundle import load_bundle  # noqa: E402
+from detector.decode import decode_output  # noqa: E402
+from detector.kitti import KittiDataset  # noqa: E402
+from detector.matching import match_detections  # noqa: E402
+from detector.runtime import DetectorRuntime  # noqa: E402
+from training.config import TrainConfig  # noqa: E402
+from training.export import export_bundle, export_onnx, onnx_torch_parity  # noqa: E402
+from training.predict import torch_detect, torch_maps  # noqa: E402
+from training.targets import split_cars  # noqa: E402
+from training.train import build_model, load_checkpoint, train  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(sim_kitti, tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny_run")
+    cfg = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
+    summary = train(cfg, str(sim_kitti), out, progress=False)
+    return out, summary
+
+
+def test_tiny_config_trains_and_loss_falls(tiny_run):
+    out, summary = tiny_run
+    losses = [h["train_loss"]["total"] for h in summary["history"]]
+    assert len(losses) == 3 and losses[-1] < losses[0]
+    assert {h["phase"] for h in summary["history"]} == {1, 2}
+    assert "val" in summary["history"][-1] and (out / "last.pt").is_file()
+
+
+def test_resume_continues_from_checkpoint(tiny_run, sim_kitti, tmp_path):
+    out, _ = tiny_run
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "last.pt").write_bytes((out / "last.pt").read_bytes())
+    cfg = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
+    cfg.epochs_attenuated = 2
+    summary = train(cfg, str(sim_kitti), run, resume=True, progress=False)
+    assert [h["epoch"] for h in summary["history"]] == [1, 2, 3, 4]
+
+
+def test_overfit_a_handful_of_frames_then_find_their_cars(sim_kitti, tmp_path):
+    cfg = TrainConfig.from_yaml(ROOT / "configs" / "overfit.yaml")
+    train(cfg, str(sim_kitti), tmp_path, progress=False)
+    model, cfg, norm, _ = load_checkpoint(tmp_path / "last.pt")
+    ds = KittiDataset(sim_kitti)
+    g = cfg.geometry
+    found = total = 0
+    for fid in ds.frame_ids(cfg.train_split)[: cfg.max_frames]:
+        f = ds.read(fid)
+        cars, _ = split_cars(f)
+        cars = cars[(cars[:, 0] >= g.x_min) & (cars[:, 0] < g.x_max) & (np.abs(cars[:, 1]) < g.y_max)]
+        det = torch_detect(model, f.points, g, norm, cfg.decode).above(0.5)
+        m = match_detections(det.boxes, det.scores, cars, None, 0.5)
+        found += int(m.true_positive.sum())
+        total += len(cars)
+    assert total >= 3 and found >= 0.8 * total, (found, total)
+
+
+def test_onnx_matches_torch_and_decodes_the_same(tmp_path, real_data):
+    cfg = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    with torch.no_grad():  # a non-trivial head so the decoder has boxes to compare
+        model.score.bias.fill_(0.0)
+    export_onnx(model, cfg.geometry.input_shape, tmp_path / "m.onnx")
+    rng = np.random.default_rng(0)
+    rand = (rng.random((2, *cfg.geometry.input_shape)) < 0.05).astype(np.float32)
+    assert onnx_torch_parity(model, tmp_path / "m.onnx", rand) < 1e-4
+    frame = KittiDataset(real_data / "kitti").read("000002")
+    bev = encode_bev(frame.points, cfg.geometry)[None]
+    assert onnx_torch_parity(model, tmp_path / "m.onnx", bev) < 1e-4
+    import onnxruntime as ort
+
+    from detector.decode import Normalisation
+
+    sess = ort.InferenceSession(str(tmp_path / "m.onnx"), providers=["CPUExecutionProvider"])
+    o_score, o_reg, o_lv = sess.run(None, {"bev": bev})
+    t_score, t_reg, t_lv = torch_maps(model, bev)
+    norm = Normalisation()
+    a = decode_output(o_score[0, 0], o_reg[0], o_lv[0], cfg.geometry, norm, cfg.decode)
+    b = decode_output(t_score[0, 0], t_reg[0], t_lv[0], cfg.geometry, norm, cfg.decode)
+    assert len(a) > 0 and len(a) == len(b)
+    np.testing.assert_allclose(a.boxes, b.boxes, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(a.variance, b.variance, rtol=1e-3)
+
+
+def test_export_bundle_runs_through_runtime(tiny_run, sim_kitti, tmp_path):
+    out, _ = tiny_run
+    info = export_bundle(out / "last.pt", tmp_path / "bundle", str(sim_kitti), "val")
+    bundle = load_bundle(tmp_path / "bundle")
+    assert (
+        bundle.onnx_sha256 == info["onnx_sha256"]
+        and bundle.geometry == TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml").geometry
+    )
+    manifest = json.loads((tmp_path / "bundle" / "manifest.json").read_text())
+    assert set(manifest) >= {"geometry", "normalisation", "decode", "class_names", "onnx_sha256", "training"}
+    rt = DetectorRuntime(bundle)
+    score, reg, logvar = rt.infer(np.zeros((3, *bundle.geometry.input_shape), np.float32))
+    assert score.shape[0] == 3 and reg.shape[1] == 6  # dynamic batch axis
+    (tmp_path / "bundle" / "detector.onnx").write_bytes(b"tampered")
+    with pytest.raises(ValueError, match="sha256"):
+        load_bundle(tmp_path / "bundle")
+
+
+def test_torchrun_two_processes_gloo(sim_kitti, tmp_path, tiny_run):
+    _, one = tiny_run
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_port",
+        "0",
+        "-m",
+        "calidet",
+        "train",
+        "--config",
+        str(ROOT / "configs" / "tiny.yaml"),
+        "--data",
+        str(sim_kitti),
+        "--out",
+        str(tmp_path),
+        "--quiet",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    two = json.loads((tmp_path / "summary.json").read_text())
+    assert two["world_size"] == 2
+    assert len(two["history"]) == len(one["history"])
+    assert [h["phase"] for h in two["history"]] == [h["phase"] for h in one["history"]]
+    assert set(two["history"][-1]["val"]) == set(one["history"][-1]["val"])

@@ -1,0 +1,87 @@
+"""``calidet train | export | evaluate``. torch is imported by train and export only."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def _train(args: argparse.Namespace) -> int:
+    from .config import TrainConfig
+    from .train import train
+
+    cfg = TrainConfig.from_yaml(args.config)
+    if args.epochs_plain is not None:
+        cfg.epochs_plain = args.epochs_plain
+    if args.epochs_attenuated is not None:
+        cfg.epochs_attenuated = args.epochs_attenuated
+    summary = train(cfg, str(args.data), args.out, resume=args.resume, progress=not args.quiet)
+    last = summary["history"][-1] if summary["history"] else {}
+    print(
+        json.dumps(
+            {
+                "out": str(args.out),
+                "train_seconds": round(summary["train_seconds"], 1),
+                "epochs": len(summary["history"]),
+                "last": last.get("val", {}).get("ap"),
+            },
+            default=float,
+        )
+    )
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from .export import export_bundle
+
+    info = export_bundle(
+        args.checkpoint,
+        args.out,
+        str(args.data) if args.data else None,
+        args.recal_split,
+        args.method,
+        args.name,
+        args.limit,
+    )
+    print(json.dumps(info, indent=1, default=float))
+    return 0
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate_bundle, summary_line
+
+    report = evaluate_bundle(args.bundle, args.data, args.split, args.out, args.limit, args.calibrators)
+    print(json.dumps(summary_line(report), indent=1, default=float))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train PIXOR with variance heads (runs under torchrun too)")
+    p.add_argument("--config", type=Path, required=True)
+    p.add_argument("--data", type=Path, required=True, help="KITTI-format dataset root")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--epochs-plain", type=int, default=None)
+    p.add_argument("--epochs-attenuated", type=int, default=None)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("export", help="export a checkpoint to a model bundle (ONNX + manifest + calibrators)")
+    p.add_argument("--checkpoint", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--data", type=Path, help="dataset whose recal split fits the calibrators")
+    p.add_argument("--recal-split", default=None)
+    p.add_argument("--method", default="auto")
+    p.add_argument("--name", default=None)
+    p.add_argument("--limit", type=int, default=None, help="use only the first N recal frames")
+    p.set_defaults(func=_export)
+
+    p = sub.add_parser("evaluate", help="BEV AP and calibration of a bundle on a split (onnxruntime)")
+    p.add_argument("--bundle", type=Path, required=True)
+    p.add_argument("--data", type=Path, required=True)
+    p.add_argument("--split", default="eval")
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--limit", type=int, default=None)
+    p.add_argument("--calibrators", type=Path, default=None, help="another calibrators.json for this model")
+    p.set_defaults(func=_evaluate)

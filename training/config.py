@@ -1,0 +1,65 @@
+"""Training configuration, read from YAML (``configs/<name>.yaml``)."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import yaml
+
+from detector.decode import DecodeConfig
+from detector.geometry import BEVGeometry
+
+
+@dataclass
+class TrainConfig:
+    name: str = "default"
+    geometry: BEVGeometry = field(default_factory=BEVGeometry)
+    width: float = 0.5
+    blocks: tuple[int, int, int, int] = (3, 6, 6, 3)
+    train_split: str = "train"
+    val_split: str = "val"
+    recal_split: str = "recal"
+    val_frames: int = 100  # frames of val evaluated after every epoch
+    batch_size: int = 2
+    epochs_plain: int = 4  # phase 1: plain smooth-L1 regression
+    epochs_attenuated: int = 3  # phase 2: loss attenuation (Eq. 1)
+    lr: float = 0.01
+    lr_attenuated: float = 0.002
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    calib_weight: float = 0.0  # lambda of the calibration loss (Eq. 5); 0 = off
+    max_frames: int | None = None  # cap on training frames (tiny configs)
+    workers: int = 1
+    threads: int = 2
+    seed: int = 0
+    decode: DecodeConfig = field(default_factory=DecodeConfig)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> TrainConfig:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+        return cls.from_dict(data)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> TrainConfig:
+        data = dict(data)
+        known = set(cls.__dataclass_fields__)
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"config: unknown keys {sorted(unknown)}")
+        if "geometry" in data:
+            data["geometry"] = BEVGeometry.from_dict(data["geometry"])
+        if "decode" in data:
+            data["decode"] = DecodeConfig.from_dict(data["decode"])
+        if "blocks" in data:
+            data["blocks"] = tuple(data["blocks"])
+        return cls(**data)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["blocks"] = list(self.blocks)
+        return d
+
+    @property
+    def total_epochs(self) -> int:
+        return self.epochs_plain + self.epochs_attenuated

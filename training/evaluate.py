@@ -1,0 +1,119 @@
+"""``calidet evaluate``: a bundle, through the service's onnxruntime path, on a KITTI-format split.
+
+BEV AP (Car, IoU 0.7, easy / moderate / hard, 40 and 11 recall points) and the calibration table of
+calibrators/ before and after the bundle's calibrators; JSON and reliability plots. No torch.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibrators import CalibrationSamples, CalibratorSet, samples_from_frame
+from detector.bundle import Bundle, load_bundle
+from detector.evaluation import calibration_gt, kitti_bev_ap
+from detector.kitti import KittiDataset
+from detector.runtime import DetectorRuntime
+
+
+def collect(
+    bundle: Bundle,
+    data_root: str | Path,
+    split: str | None,
+    limit: int | None = None,
+    threads: int = 2,
+    batch: int = 1,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Run the bundle over a split: per-frame detections for AP, and calibration samples."""
+    from tqdm import tqdm
+
+    ds = KittiDataset(data_root)
+    ids = ds.frame_ids(split)
+    if limit:
+        ids = ids[:limit]
+    rt = DetectorRuntime(bundle, threads=threads)
+    results, parts = [], []
+    t0 = time.time()
+    for i in tqdm(range(0, len(ids), batch), desc=f"evaluate {split}", disable=not progress, file=sys.stderr):
+        frames = [ds.read(fid) for fid in ids[i : i + batch]]
+        dets, _ = rt.detect_batch([f.points for f in frames])
+        for f, det in zip(frames, dets, strict=True):
+            results.append((det.boxes, det.scores, f.objects, f.boxes))
+            gt_b, gt_i = calibration_gt(f.objects, f.boxes)
+            parts.append(
+                samples_from_frame(det.boxes, det.scores, det.mean, det.variance, det.pixel_xy, gt_b, gt_i)
+            )
+    return {
+        "results": results,
+        "samples": CalibrationSamples.concat(parts),
+        "frames": len(ids),
+        "seconds": time.time() - t0,
+    }
+
+
+def evaluate_bundle(
+    bundle_dir: str | Path,
+    data_root: str | Path,
+    split: str | None,
+    out: str | Path | None,
+    limit: int | None = None,
+    calibrators: str | Path | None = None,
+) -> dict[str, Any]:
+    from calibrators.plots import reliability_png
+
+    bundle = load_bundle(bundle_dir)
+    got = collect(bundle, data_root, split, limit)
+    samples = got["samples"]
+    cal_path = Path(calibrators) if calibrators else bundle.calibrators_path
+    cs = CalibratorSet.load(cal_path, expected_model_sha256=bundle.onnx_sha256)
+    report = {
+        "command": " ".join(["calidet", *sys.argv[1:]]) if sys.argv and "calidet" in sys.argv[0] else None,
+        "bundle": str(bundle_dir),
+        "onnx_sha256": bundle.onnx_sha256,
+        "data": str(data_root),
+        "split": split,
+        "frames": got["frames"],
+        "seconds": got["seconds"],
+        "ap_bev": kitti_bev_ap(got["results"], bundle.geometry),
+        "uncalibrated": CalibratorSet.identity().evaluate(samples),
+        "calibrated": cs.evaluate(samples),
+        "calibrators": str(cal_path),
+    }
+    if out:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "metrics.json").write_text(json.dumps(report, indent=1, default=float))
+        samples.save(out / "samples.npz")
+        ident = CalibratorSet.identity()
+        reliability_png(
+            samples.scores,
+            samples.correct,
+            ident.pit(samples.mean, samples.variance, samples.target),
+            f"uncalibrated: {split}",
+            out / "reliability_uncalibrated.png",
+        )
+        reliability_png(
+            cs.calibrate_scores(samples.scores),
+            samples.correct,
+            cs.pit(samples.mean, samples.variance, samples.target),
+            f"calibrated: {split}",
+            out / "reliability_calibrated.png",
+        )
+    return report
+
+
+def summary_line(report: dict[str, Any]) -> dict[str, Any]:
+    ap = report["ap_bev"]
+    return {
+        "frames": report["frames"],
+        "ap40": {k: round(v["ap40"], 2) if np.isfinite(v["ap40"]) else None for k, v in ap.items()},
+        "ap11": {k: round(v["ap11"], 2) if np.isfinite(v["ap11"]) else None for k, v in ap.items()},
+        "avg_ece_uncalibrated": report["uncalibrated"]["table"]["avg"],
+        "avg_ece_calibrated": report["calibrated"]["table"]["avg"],
+    }

@@ -1,0 +1,207 @@
+"""The training loop: phase 1 plain regression loss, phase 2 loss attenuation (optionally + calibration
+loss), per-epoch validation (loss, AP, ECE), checkpoints, resume, and data-parallel runs under torchrun."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, DistributedSampler
+
+from calibrators import CalibrationSamples, CalibratorSet, samples_from_frame
+from detector.decode import Normalisation
+from detector.evaluation import calibration_gt, kitti_bev_ap
+from detector.kitti import KittiDataset
+
+from .config import TrainConfig
+from .data import BEVDataset
+from .losses import detection_loss
+from .model import PIXOR, ModelConfig
+from .predict import torch_detect
+
+CHECKPOINT = "last.pt"
+
+
+def _seed_all(seed: int) -> None:
+    """Fixed seeds: data-loader workers derive theirs from torch's generator (augmentation uses torch RNG)."""
+    random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def build_model(cfg: TrainConfig) -> PIXOR:
+    return PIXOR(ModelConfig(in_channels=cfg.geometry.channels, width=cfg.width, blocks=cfg.blocks))
+
+
+def validate(model: PIXOR, cfg: TrainConfig, data_root: str, norm: Normalisation) -> dict[str, Any]:
+    """AP and uncalibrated calibration table on the first ``val_frames`` of the val split."""
+    ds = KittiDataset(data_root)
+    ids = ds.frame_ids(cfg.val_split)[: cfg.val_frames]
+    results, parts = [], []
+    dy_sq = []
+    for fid in ids:
+        f = ds.read(fid)
+        det = torch_detect(model, f.points, cfg.geometry, norm, cfg.decode)
+        results.append((det.boxes, det.scores, f.objects, f.boxes))
+        gt_b, gt_i = calibration_gt(f.objects, f.boxes)
+        s = samples_from_frame(det.boxes, det.scores, det.mean, det.variance, det.pixel_xy, gt_b, gt_i)
+        parts.append(s)
+        dy_sq.append((s.target[:, 3] - s.mean[:, 3]) ** 2)
+    samples = CalibrationSamples.concat(parts)
+    ap = kitti_bev_ap(results, cfg.geometry)
+    table = CalibratorSet.identity().evaluate(samples)["table"] if samples.n_reg > 1 else {}
+    dy = np.concatenate(dy_sq) if dy_sq else np.zeros(0)
+    return {"ap": ap, "ece": table, "n_reg": samples.n_reg, "dy_l2": float(dy.mean()) if len(dy) else None}
+
+
+def train(
+    cfg: TrainConfig, data_root: str, out: str | Path, resume: bool = False, progress: bool = True
+) -> dict:
+    """Train, validating and checkpointing after every epoch; returns the history."""
+    out = Path(out)
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    distributed = world > 1
+    if distributed:
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    device = torch.device(
+        f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
+    )
+    torch.set_num_threads(max(1, cfg.threads // world))
+    _seed_all(cfg.seed + rank)
+    main_proc = rank == 0
+    if main_proc:
+        out.mkdir(parents=True, exist_ok=True)
+
+    train_ds = BEVDataset(data_root, cfg.train_split, cfg.geometry, augment=True, limit=cfg.max_frames)
+    model = build_model(cfg).to(device)
+    opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
+    start_epoch, history = 0, []
+    ckpt_path = out / CHECKPOINT
+    if resume and ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)  # our own checkpoint
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        norm = Normalisation.from_dict(ckpt["normalisation"])
+        start_epoch, history = int(ckpt["epoch"]) + 1, json.loads(ckpt["history"])
+        cfg.decode = TrainConfig.from_dict(json.loads(ckpt["config"])).decode
+    else:
+        norm, box_z, box_h = train_ds.estimate_statistics()
+        if box_z is not None:
+            cfg.decode = replace(cfg.decode, box_z=round(box_z, 3), box_h=round(box_h, 3))
+    train_ds.norm = norm
+    sampler = DistributedSampler(train_ds, world, rank, shuffle=True, seed=cfg.seed) if distributed else None
+    loader = DataLoader(
+        train_ds,
+        batch_size=cfg.batch_size,
+        shuffle=sampler is None,
+        sampler=sampler,
+        num_workers=cfg.workers,
+        drop_last=True,
+        persistent_workers=cfg.workers > 0,
+        generator=torch.Generator().manual_seed(cfg.seed),
+    )
+    net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
+    from tqdm import tqdm
+
+    t_start = time.time()
+    for epoch in range(start_epoch, cfg.total_epochs):
+        phase = 1 if epoch < cfg.epochs_plain else 2
+        for g in opt.param_groups:
+            g["lr"] = cfg.lr if phase == 1 else cfg.lr_attenuated
+        if sampler is not None:
+            sampler.set_epoch(epoch)
+        net.train()
+        sums = {"total": 0.0, "cls": 0.0, "reg": 0.0, "calib": 0.0}
+        n = 0
+        bar = tqdm(
+            loader,
+            desc=f"epoch {epoch + 1}/{cfg.total_epochs} phase {phase}",
+            disable=not (progress and main_proc),
+        )
+        t_epoch = time.time()
+        for step, (bev, cls_t, ignore, reg_t) in enumerate(bar):
+            if epoch == 0 and step < 100:  # linear warm-up
+                for g in opt.param_groups:
+                    g["lr"] = cfg.lr * (step + 1) / 100
+            bev, cls_t, ignore, reg_t = (t.to(device) for t in (bev, cls_t, ignore, reg_t))
+            score, reg, logvar = net(bev)
+            parts = detection_loss(
+                score, reg, logvar, cls_t, ignore, reg_t, phase, cfg.calib_weight if phase == 2 else 0.0
+            )
+            opt.zero_grad(set_to_none=True)
+            parts.total.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+            opt.step()
+            for k in sums:
+                sums[k] += float(getattr(parts, k).detach())
+            n += 1
+            bar.set_postfix(
+                loss=f"{sums['total'] / n:.3f}", cls=f"{sums['cls'] / n:.3f}", reg=f"{sums['reg'] / n:.3f}"
+            )
+        entry: dict[str, Any] = {
+            "epoch": epoch + 1,
+            "phase": phase,
+            "train_loss": {k: v / max(n, 1) for k, v in sums.items()},
+            "epoch_seconds": time.time() - t_epoch,
+            "iterations": n,
+        }
+        if main_proc:
+            if cfg.val_frames > 0:
+                entry["val"] = validate(model, cfg, data_root, norm)
+            history.append(entry)
+            torch.save(
+                {
+                    "model": model.state_dict(),
+                    "optimizer": opt.state_dict(),
+                    "epoch": epoch,
+                    "normalisation": norm.to_dict(),
+                    "config": json.dumps(cfg.to_dict()),
+                    "history": json.dumps(history),
+                },
+                out / f".{CHECKPOINT}.tmp",
+            )
+            os.replace(out / f".{CHECKPOINT}.tmp", ckpt_path)
+            (out / "history.json").write_text(json.dumps(history, indent=1))
+            if progress:
+                v = entry.get("val", {})
+                print(
+                    json.dumps(
+                        {
+                            "epoch": epoch + 1,
+                            "loss": entry["train_loss"]["total"],
+                            "ap_moderate": v.get("ap", {}).get("moderate", {}).get("ap40"),
+                            "avg_ece": v.get("ece", {}).get("avg"),
+                        }
+                    ),
+                    flush=True,
+                )
+        if distributed:
+            dist.barrier()
+    summary = {
+        "history": history,
+        "train_seconds": time.time() - t_start,
+        "world_size": world,
+        "normalisation": norm.to_dict(),
+    }
+    if main_proc:
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    if distributed:
+        dist.destroy_process_group()
+    return summary
+
+
+def load_checkpoint(path: str | Path) -> tuple[PIXOR, TrainConfig, Normalisation, list]:
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    cfg = TrainConfig.from_dict(json.loads(ckpt["config"]))
+    model = build_model(cfg)
+    model.load_state_dict(ckpt["model"])
+    model.eval()
+    return model, cfg, Normalisation.from_dict(ckpt["normalisation"]), json.loads(ckpt["history"])
