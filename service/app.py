@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import logging
-import time
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from .body_limit import BodyLimitMiddleware
 from .errors import install_error_handlers
 from .metrics import ServiceMetrics
+from .observe import ObserveMiddleware
 from .routes import calibration, detect, health
 from .settings import Settings
 from .state import AppState
@@ -49,18 +49,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(detect.router)
     app.include_router(calibration.router)
 
-    @app.middleware("http")
-    async def _observe(request: Request, call_next):
-        t0 = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        path = getattr(route, "path", "unmatched")
-        metrics.requests.labels(path, str(response.status_code)).inc()
-        metrics.latency.labels(path).observe(time.perf_counter() - t0)
-        if response.status_code >= 400:
-            metrics.errors.labels(path, str(response.status_code)).inc()
-        return response
-
+    app.add_middleware(ObserveMiddleware, metrics=metrics)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
     return app
 

@@ -38,7 +38,7 @@ class BodyLimitMiddleware:
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > self.max_bytes:
-                    raise BodyTooLarge
+                    raise BodyTooLarge(f"request body exceeds {self.max_bytes} bytes")
             return msg
 
         async def tracking_send(msg: Message) -> None:

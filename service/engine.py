@@ -149,7 +149,7 @@ class Engine:
         rng = np.random.default_rng(seed)
         order = rng.permutation(len(per_frame))
         n_hold = int(round(len(per_frame) * holdout))
-        if len(per_frame) >= 2:
+        if holdout > 0 and len(per_frame) >= 2:  # a hold-out was asked for: at least one frame each side
             n_hold = min(max(n_hold, 1), len(per_frame) - 1)
         hold_idx, fit_idx = order[:n_hold], order[n_hold:]
         fit = CalibrationSamples.concat([per_frame[i] for i in fit_idx])
@@ -181,7 +181,13 @@ class Engine:
                     False,
                     f"held-out avg ECE {a_avg:.4f} is not below {b_avg:.4f} of version {current.version}",
                 )
+            curves = (
+                {"before": _curves(current.calibrators, held), "after": _curves(new, held)}
+                if held.n_cls
+                else None
+            )
             evaluation = {
+                "curves": curves,
                 "holdout_frames": int(len(hold_idx)),
                 "fit_frames": int(len(fit_idx)),
                 "n_fit": {"cls": fit.n_cls, "reg": fit.n_reg},
@@ -200,6 +206,26 @@ class Engine:
             **evaluation,
             "seconds": round(time.perf_counter() - t0, 3),
         }
+
+
+def _curves(cs: CalibratorSet, held: CalibrationSamples) -> dict[str, Any]:
+    """Reliability curve of the scores and regression calibration curves on the hold-out, for plots."""
+    from calibrators.metrics import regression_calibration_curve, reliability_curve
+
+    rc = reliability_curve(cs.calibrate_scores(held.scores), held.correct)
+    out: dict[str, Any] = {
+        "score": {
+            "mean_score": [_r(v) for v in rc.mean_score],
+            "fraction_correct": [_r(v) for v in rc.fraction_correct],
+            "count": [int(c) for c in rc.count],
+        }
+    }
+    if held.n_reg:
+        pit = cs.pit(held.mean, held.variance, held.target)
+        for k, n in enumerate(REGRESSORS):
+            levels, obs = regression_calibration_curve(pit[:, k])
+            out[n] = {"levels": [_r(v) for v in levels], "observed": [_r(v) for v in obs]}
+    return out
 
 
 def _table(ev: dict[str, Any] | None) -> dict[str, float | None] | None:

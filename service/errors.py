@@ -10,6 +10,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from calibrators import CalibratorFormatError
 from detector.errors import DataFormatError
 
+from .body_limit import BodyTooLarge
+
 
 class APIError(Exception):
     def __init__(self, status: int, error: str, detail: str, headers: dict[str, str] | None = None) -> None:
@@ -29,6 +31,10 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(APIError)
     async def _api(_: Request, exc: APIError):
         return _json(exc.status, exc.error, exc.detail, exc.headers)
+
+    @app.exception_handler(BodyTooLarge)
+    async def _too_large(_: Request, exc: BodyTooLarge):
+        return _json(413, "body_too_large", str(exc))
 
     @app.exception_handler(DataFormatError)
     async def _data(_: Request, exc: DataFormatError):

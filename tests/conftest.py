@@ -23,3 +23,14 @@ def sim_kitti(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sim_kitti64")
     generate_dataset("kitti64", 6, 7, out, workers=2, progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def default_bundle() -> Path:
+    """The shipped model bundle (or CALIDET_TEST_BUNDLE while one is being trained)."""
+    import os
+
+    path = Path(os.environ.get("CALIDET_TEST_BUNDLE", ROOT / "models" / "default"))
+    if not (path / "manifest.json").is_file():
+        pytest.fail(f"no model bundle at {path}: the default model ships in models/default/")
+    return path

@@ -104,23 +104,16 @@ async def activate(version: int, state: State, _: Admin) -> dict:
     responses={200: {"content": {"image/png": {}}}},
 )
 async def plot(state: State, version: Annotated[int | None, Query(ge=0)] = None) -> Response:
-    import numpy as np
-
-    from calibrators.plots import reliability_png
-
     try:
         got = state.store.read_version(version) if version is not None else state.store.active()
     except KeyError as exc:
         raise APIError(404, "not_found", str(exc.args[0])) from None
-    cs = got.calibrators
-    # the calibration maps themselves: score in -> score out, and the regression PIT maps g(u)
-    grid = np.linspace(0.0, 1.0, 201)
-    cal_scores = cs.calibrate_scores(grid)
-    png = await run_in_threadpool(_map_plot, grid, cal_scores, cs, got.version, reliability_png)
+    png = await run_in_threadpool(_plot, got)
     return Response(png, media_type="image/png")
 
 
-def _map_plot(grid, cal_scores, cs, version, _unused) -> bytes:
+def _plot(got) -> bytes:
+    """Hold-out reliability curves (before and after) where the version has them; else its calibration maps."""
     import io
 
     import matplotlib
@@ -132,23 +125,51 @@ def _map_plot(grid, cal_scores, cs, version, _unused) -> bytes:
 
     from detector.codec import REGRESSORS
 
+    cs = got.calibrators
+    curves = (got.record.get("evaluation") or {}).get("curves")
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4.4), dpi=90)
     a1.plot([0, 1], [0, 1], "k--", lw=1)
-    a1.plot(grid, cal_scores, color="C3")
-    a1.set_xlabel("raw score")
-    a1.set_ylabel("calibrated score")
-    a1.set_title(f"score map ({cs.chosen_['score']})")
     a2.plot([0, 1], [0, 1], "k--", lw=1)
-    u = np.linspace(0.005, 0.995, 199)
-    z = ndtri(u)
-    for name in REGRESSORS:
-        reg = cs.regressors_[name]
-        a2.plot(u, reg.cdf(np.zeros_like(z), np.ones_like(z), z), label=f"{name} ({reg.method})")
-    a2.set_xlabel("raw PIT  F(y)")
-    a2.set_ylabel("calibrated PIT  F'(y)")
-    a2.set_title("regression maps")
+    if curves:
+        for tag, style in (("before", ":"), ("after", "-")):
+            c = curves[tag]["score"]
+            pts = [
+                (m, f) for m, f in zip(c["mean_score"], c["fraction_correct"], strict=True) if m is not None
+            ]
+            if pts:
+                a1.plot(*zip(*pts, strict=True), style, marker="o", label=f"{tag} (hold-out)")
+            for k, name in enumerate(REGRESSORS):
+                if name in curves[tag]:
+                    a2.plot(
+                        curves[tag][name]["levels"],
+                        curves[tag][name]["observed"],
+                        style,
+                        color=f"C{k}",
+                        label=name if tag == "after" else None,
+                    )
+        a1.set_xlabel("predicted probability")
+        a1.set_ylabel("fraction correct")
+        a2.set_xlabel("confidence level p")
+        a2.set_ylabel("observed fraction u <= p (dotted: before)")
+        a1.set_title("classification reliability")
+        a2.set_title("regression calibration curves")
+    else:  # no hold-out curves (the bundle's version 0): draw the calibration maps themselves
+        grid = np.linspace(0.0, 1.0, 201)
+        a1.plot(grid, cs.calibrate_scores(grid), color="C3", label=cs.chosen_["score"])
+        u = np.linspace(0.005, 0.995, 199)
+        z = ndtri(u)
+        for name in REGRESSORS:
+            reg = cs.regressors_[name]
+            a2.plot(u, reg.cdf(np.zeros_like(z), np.ones_like(z), z), label=f"{name} ({reg.method})")
+        a1.set_xlabel("raw score")
+        a1.set_ylabel("calibrated score")
+        a1.set_title("score calibration map")
+        a2.set_xlabel("raw PIT F(y)")
+        a2.set_ylabel("calibrated PIT F'(y)")
+        a2.set_title("regression calibration maps")
+    a1.legend(fontsize=8)
     a2.legend(fontsize=7)
-    fig.suptitle(f"calibration version {version}")
+    fig.suptitle(f"calibration version {got.version}")
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
@@ -25,6 +27,7 @@ async def readyz(request: Request):
         "status": "ready",
         "model_sha256": state.bundle.onnx_sha256,
         "calibration_version": state.store.active().version,
+        "worker_pid": os.getpid(),
     }
 
 

@@ -1,0 +1,25 @@
+# The calidet service image: FastAPI + onnxruntime, the default bundle inside, no torch, non-root.
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
+    CALIDET_BUNDLE=/app/models/default CALIDET_STATE_DIR=/var/lib/calidet
+RUN useradd --create-home --uid 10001 calidet && mkdir -p /var/lib/calidet && chown calidet /var/lib/calidet
+WORKDIR /app
+
+COPY pyproject.toml README.md Makefile ./
+COPY calidet ./calidet
+COPY detector ./detector
+COPY calibrators ./calibrators
+COPY service ./service
+COPY training ./training
+COPY models/default ./models/default
+# the same install step as `make serve`: a virtual environment with the serve extra (no torch)
+RUN python -m venv .venv-serve && .venv-serve/bin/pip install --no-cache-dir -e '.[serve]' \
+    && ! .venv-serve/bin/python -c "import torch" 2>/dev/null
+
+USER calidet
+EXPOSE 8000
+HEALTHCHECK --interval=15s --timeout=3s --start-period=20s --retries=3 \
+    CMD .venv-serve/bin/python -c "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/readyz', timeout=2).status != 200)"
+# set CALIDET_ADMIN_TOKEN to enable /v1/recalibrate and activation; without it they answer 403
+CMD [".venv-serve/bin/calidet", "serve", "--host", "0.0.0.0", "--port", "8000"]

@@ -1,0 +1,216 @@
+"""/v1/recalibrate over HTTP: versions, activation rule, rollback, restart, workers, domain shift."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import httpx
+import pytest
+
+from calibrators import CalibrationSamples, samples_from_frame
+from detector.bundle import load_bundle
+from detector.evaluation import calibration_gt
+from detector.runtime import DetectorRuntime
+from detector.sim.generate import simulate_frame
+from service.store import CalibratorStore
+
+from .service_proc import ServiceProcess
+
+TOKEN = "test-token"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+
+
+@pytest.fixture(scope="module")
+def nus_frames():
+    return [simulate_frame("nuscenes32", 77, i) for i in range(48)]
+
+
+def _payload(frames, kitti_labels: bool = False):
+    files = [("frames", (f"{i:06d}.bin", f.scan.points.tobytes())) for i, f in enumerate(frames)]
+    if kitti_labels:
+        files += [
+            ("label_2", (f"{i}.txt", "".join(o.to_line() + "\n" for o in f.labels).encode()))
+            for i, f in enumerate(frames)
+        ]
+        files += [("calib", (f"{i}.txt", f.calib.to_text().encode())) for i, f in enumerate(frames)]
+        return files, None
+    labels = {
+        "frames": [
+            {"boxes": [{"class": o.type, "box": b.tolist()} for o, b in zip(f.labels, f.boxes, strict=True)]}
+            for f in frames
+        ]
+    }
+    return files, json.dumps(labels)
+
+
+def _recal(svc, frames, data=None, kitti_labels=False, headers=AUTH):
+    files, labels = _payload(frames, kitti_labels)
+    form = dict(data or {})
+    if labels is not None:
+        form["labels"] = labels
+    return httpx.post(svc.url + "/v1/recalibrate", files=files, data=form, headers=headers, timeout=300)
+
+
+def test_recalibrate_version_rollback_restart(default_bundle, tmp_path, nus_frames):
+    state = tmp_path / "state"
+    with ServiceProcess(default_bundle, state) as svc:
+        assert httpx.get(svc.url + "/v1/calibration").json()["version"] == 0
+        r = _recal(svc, nus_frames[:12], {"method": "temperature", "holdout": "0.25"})
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert body["version"] == 1 and body["parent"] == 0 and body["frames"] == 12
+        assert body["n_fit"]["cls"] > 0 and body["n_holdout"]["reg"] > 0
+        assert set(body["ece_before"]) == set(body["ece_after"]) >= {"cls", "dx", "dy", "avg"}
+        assert body["activated"] == (body["ece_after"]["avg"] < body["ece_before"]["avg"])
+        r = _recal(svc, nus_frames[12:20], {"method": "auto", "force": "true"}, kitti_labels=True)
+        assert r.status_code == 200, r.text
+        assert r.json()["version"] == 2 and r.json()["activated"] and r.json()["reason"] == "forced"
+        cur = httpx.get(svc.url + "/v1/calibration").json()
+        assert cur["version"] == 2 and cur["lineage"] == ([1, 0] if body["activated"] else [0])
+        vers = httpx.get(svc.url + "/v1/calibration/versions").json()["versions"]
+        assert [v["version"] for v in vers] == [0, 1, 2] and all(v["valid"] for v in vers)
+        png = httpx.get(svc.url + "/v1/calibration/plot.png", params={"version": 1})
+        assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+        r = httpx.post(svc.url + "/v1/calibration/activate/1", headers=AUTH)
+        assert r.status_code == 200 and httpx.get(svc.url + "/v1/calibration").json()["version"] == 1
+        assert httpx.post(svc.url + "/v1/calibration/activate/9", headers=AUTH).status_code == 404
+        det = httpx.post(
+            svc.url + "/v1/detect",
+            content=nus_frames[30].scan.points.tobytes(),
+            headers={"Content-Type": "application/octet-stream"},
+        )
+        assert det.json()["calibration_version"] == 1
+    with ServiceProcess(default_bundle, state) as svc:  # a restart keeps the active version
+        assert httpx.get(svc.url + "/v1/calibration").json()["version"] == 1
+
+
+def test_one_percent_style_refit_lowers_heldout_ece(default_bundle, tmp_path, nus_frames):
+    """Small-scale: refit on 4 of 48 nuscenes32 frames over HTTP, evaluate on the other 44."""
+    state = tmp_path / "state"
+    with ServiceProcess(default_bundle, state) as svc:
+        r = _recal(svc, nus_frames[:4], {"method": "temperature", "holdout": "0", "force": "true"})
+        assert r.status_code == 200, r.text
+        version = r.json()["version"]
+    bundle = load_bundle(default_bundle)
+    store = CalibratorStore(state, bundle.onnx_sha256, bundle.calibrators_path)
+    rt = DetectorRuntime(bundle, threads=2)
+    parts = []
+    for f in nus_frames[4:]:
+        d = rt.detect(f.scan.points)
+        gb, gi = calibration_gt(f.labels, f.boxes)
+        parts.append(samples_from_frame(d.boxes, d.scores, d.mean, d.variance, d.pixel_xy, gb, gi))
+    held = CalibrationSamples.concat(parts)
+    before = store.read_version(0).calibrators.evaluate(held)["table"]["avg"]
+    after = store.read_version(version).calibrators.evaluate(held)["table"]["avg"]
+    assert after < before, (before, after)
+
+
+def test_bad_labels_refused_and_state_untouched(default_bundle, tmp_path, nus_frames):
+    with ServiceProcess(default_bundle, tmp_path / "state") as svc:
+        files, labels = _payload(nus_frames[:2])
+        cases = [
+            ({"labels": "{not json"}, "not valid JSON"),
+            ({"labels": json.dumps({"frames": [{"boxes": []}]})}, "2 were sent"),
+            (
+                {
+                    "labels": json.dumps(
+                        {"frames": [{"boxes": [{"class": "Car", "box": [1, 2, 3]}]}, {"boxes": []}]}
+                    )
+                },
+                "box",
+            ),
+            (
+                {
+                    "labels": '{"frames": [{"boxes": [{"class": "Car", "box": [1, 2, 3, 4, 2, 1.5, NaN]}]}, {"boxes": []}]}'
+                },
+                "finite",
+            ),
+            ({}, "send labels"),
+            ({"labels": labels, "method": "magic"}, "unknown method"),
+            ({"labels": labels, "holdout": "1.5"}, "holdout"),
+        ]
+        for form, needle in cases:
+            r = httpx.post(svc.url + "/v1/recalibrate", files=files, data=form, headers=AUTH, timeout=60)
+            assert 400 <= r.status_code < 500 and needle in r.text, (form, r.status_code, r.text)
+        bad_kitti = [
+            ("frames", ("a.bin", nus_frames[0].scan.points.tobytes())),
+            ("label_2", ("a.txt", b"Car 0 0\n")),
+            ("calib", ("a.txt", nus_frames[0].calib.to_text().encode())),
+        ]
+        r = httpx.post(svc.url + "/v1/recalibrate", files=bad_kitti, headers=AUTH, timeout=60)
+        assert r.status_code == 422 and "15 or 16 fields" in r.text
+        r = httpx.post(
+            svc.url + "/v1/recalibrate",
+            content=b"\0" * 16,
+            headers={**AUTH, "Content-Type": "application/octet-stream"},
+        )
+        assert r.status_code == 415
+        assert [v["version"] for v in httpx.get(svc.url + "/v1/calibration/versions").json()["versions"]] == [
+            0
+        ]
+
+
+def test_concurrent_recalibrations_are_serialized(default_bundle, tmp_path, nus_frames):
+    with ServiceProcess(default_bundle, tmp_path / "state") as svc:
+        results = []
+
+        def run(frames):
+            results.append(_recal(svc, frames, {"method": "temperature", "force": "true"}))
+
+        threads = [threading.Thread(target=run, args=(nus_frames[i * 6 : i * 6 + 6],)) for i in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert sorted(r.json()["version"] for r in results) == [1, 2]
+        vers = httpx.get(svc.url + "/v1/calibration/versions").json()["versions"]
+        assert all(v["valid"] for v in vers) and len(vers) == 3
+
+
+def test_two_workers_agree_after_recalibration(default_bundle, tmp_path, nus_frames):
+    with ServiceProcess(default_bundle, tmp_path / "state", workers=2) as svc:
+        r = _recal(svc, nus_frames[:6], {"method": "temperature", "force": "true"})
+        assert r.status_code == 200, r.text
+        t_done = time.time()
+        time.sleep(1.0)
+        seen: dict[int, set[int]] = {}
+        deadline = time.time() + 20
+        while time.time() < deadline and len(seen) < 2:
+            with httpx.Client() as c:  # a fresh connection each time, so either worker may answer
+                body = c.get(svc.url + "/readyz").json()
+            seen.setdefault(body["worker_pid"], set()).add(body["calibration_version"])
+        assert len(seen) == 2, "only one worker answered"
+        assert all(v == {r.json()["version"]} for v in seen.values()), seen
+        assert time.time() - t_done < 25
+
+
+def test_admin_refused_without_configured_token(default_bundle, tmp_path):
+    with ServiceProcess(default_bundle, tmp_path / "state", token=None) as svc:
+        r = httpx.post(svc.url + "/v1/calibration/activate/0", headers=AUTH)
+        assert r.status_code == 403 and "CALIDET_ADMIN_TOKEN" in r.text
+
+
+def test_overload_answers_503_with_retry_after(default_bundle, tmp_path):
+    pts = simulate_frame("kitti64", 5, 0).scan.points.tobytes()
+    with ServiceProcess(default_bundle, tmp_path / "state", max_concurrency="1", max_queue="0") as svc:
+        codes, retry = [], []
+
+        def hit():
+            r = httpx.post(
+                svc.url + "/v1/detect",
+                content=pts,
+                headers={"Content-Type": "application/octet-stream"},
+                timeout=60,
+            )
+            codes.append(r.status_code)
+            retry.append(r.headers.get("retry-after"))
+
+        threads = [threading.Thread(target=hit) for _ in range(8)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert 200 in codes and 503 in codes and set(codes) <= {200, 503}
+        assert all(r == "1" for c, r in zip(codes, retry, strict=True) if c == 503)
