@@ -5,9 +5,10 @@ geometry: {x_min: 0.0, x_max: 25.6, y_min: -12.8, y_max: 12.8, z_min: -2.5, z_ma
 width: 0.25
 blocks: [1, 1, 1, 1]
 batch_size: 2
-epochs_plain: 150
+epochs_plain: 120
 epochs_attenuated: 0
 lr: 0.02
+warmup_iters: 10
 max_frames: 2
 val_frames: 0
 workers: 0

@@ -6,9 +6,10 @@ width: 0.25
 blocks: [1, 1, 1, 1]
 
 batch_size: 2
-epochs_plain: 2
+epochs_plain: 4
 epochs_attenuated: 1
 lr: 0.02
+warmup_iters: 0
 lr_attenuated: 0.005
 max_frames: 8
 val_frames: 4

@@ -21,7 +21,7 @@ def sim_kitti(tmp_path_factory) -> Path:
     from detector.sim.generate import generate_dataset
 
     out = tmp_path_factory.mktemp("sim_kitti64")
-    generate_dataset("kitti64", 6, 7, out, workers=2, progress=False)
+    generate_dataset("kitti64", 10, 7, out, workers=2, progress=False)
     return out
 
 

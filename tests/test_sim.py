@@ -12,8 +12,8 @@ from detector.sim.generate import generate_dataset, simulate_frame
 
 def test_roundtrip_through_kitti_reader(sim_kitti):
     ds = KittiDataset(sim_kitti)
-    assert ds.frame_ids() == [f"{i:06d}" for i in range(6)]
-    assert ds.frame_ids("train") == ["000000", "000002", "000004"]
+    assert ds.frame_ids() == [f"{i:06d}" for i in range(10)]
+    assert ds.frame_ids("train") == ["000000", "000002", "000004", "000006", "000008"]
     for fid in ds.frame_ids():
         sf = simulate_frame("kitti64", 7, int(fid))
         frame = ds.read(fid)

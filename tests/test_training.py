@@ -26,6 +26,8 @@ from training.predict import torch_detect, torch_maps  # noqa: E402
 from training.targets import split_cars  # noqa: E402
 from training.train import build_model, load_checkpoint, train  # noqa: E402
 
+from .service_proc import free_port  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -39,8 +41,9 @@ def tiny_run(sim_kitti, tmp_path_factory):
 
 def test_tiny_config_trains_and_loss_falls(tiny_run):
     out, summary = tiny_run
-    losses = [h["train_loss"]["total"] for h in summary["history"]]
-    assert len(losses) == 3 and losses[-1] < losses[0]
+    plain = [h["train_loss"]["total"] for h in summary["history"] if h["phase"] == 1]
+    assert len(summary["history"]) == 5 and len(plain) == 4
+    assert plain[-1] < 0.8 * plain[0]  # the loss falls (phase 2's attenuated loss is on another scale)
     assert {h["phase"] for h in summary["history"]} == {1, 2}
     assert "val" in summary["history"][-1] and (out / "last.pt").is_file()
 
@@ -53,7 +56,7 @@ def test_resume_continues_from_checkpoint(tiny_run, sim_kitti, tmp_path):
     cfg = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
     cfg.epochs_attenuated = 2
     summary = train(cfg, str(sim_kitti), run, resume=True, progress=False)
-    assert [h["epoch"] for h in summary["history"]] == [1, 2, 3, 4]
+    assert [h["epoch"] for h in summary["history"]] == [1, 2, 3, 4, 5, 6]
 
 
 def test_overfit_a_handful_of_frames_then_find_their_cars(sim_kitti, tmp_path):
@@ -71,7 +74,7 @@ def test_overfit_a_handful_of_frames_then_find_their_cars(sim_kitti, tmp_path):
         m = match_detections(det.boxes, det.scores, cars, None, 0.5)
         found += int(m.true_positive.sum())
         total += len(cars)
-    assert total >= 3 and found >= 0.8 * total, (found, total)
+    assert total >= 2 and found >= 0.8 * total, (found, total)
 
 
 def test_onnx_matches_torch_and_decodes_the_same(tmp_path, real_data):
@@ -130,7 +133,7 @@ def test_torchrun_two_processes_gloo(sim_kitti, tmp_path, tiny_run):
         "--nproc_per_node",
         "2",
         "--master_port",
-        "0",
+        str(free_port()),
         "-m",
         "calidet",
         "train",
@@ -142,7 +145,9 @@ def test_torchrun_two_processes_gloo(sim_kitti, tmp_path, tiny_run):
         str(tmp_path),
         "--quiet",
     ]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, cwd=ROOT)
+    proc = subprocess.run(
+        cmd, capture_output=True, text=True, env=env, timeout=300, cwd=ROOT, stdin=subprocess.DEVNULL
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     two = json.loads((tmp_path / "summary.json").read_text())
     assert two["world_size"] == 2

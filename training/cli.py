@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 
@@ -17,6 +18,8 @@ def _train(args: argparse.Namespace) -> int:
     if args.epochs_attenuated is not None:
         cfg.epochs_attenuated = args.epochs_attenuated
     summary = train(cfg, str(args.data), args.out, resume=args.resume, progress=not args.quiet)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return 0
     last = summary["history"][-1] if summary["history"] else {}
     print(
         json.dumps(

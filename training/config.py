@@ -26,6 +26,7 @@ class TrainConfig:
     epochs_attenuated: int = 3  # phase 2: loss attenuation (Eq. 1)
     lr: float = 0.01
     lr_attenuated: float = 0.002
+    warmup_iters: int = 100  # linear learning-rate warm-up at the start of training
     momentum: float = 0.9
     weight_decay: float = 1e-4
     calib_weight: float = 0.0  # lambda of the calibration loss (Eq. 5); 0 = off

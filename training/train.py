@@ -128,9 +128,9 @@ def train(
         )
         t_epoch = time.time()
         for step, (bev, cls_t, ignore, reg_t) in enumerate(bar):
-            if epoch == 0 and step < 100:  # linear warm-up
+            if epoch == 0 and step < cfg.warmup_iters:  # linear warm-up
                 for g in opt.param_groups:
-                    g["lr"] = cfg.lr * (step + 1) / 100
+                    g["lr"] = cfg.lr * (step + 1) / cfg.warmup_iters
             bev, cls_t, ignore, reg_t = (t.to(device) for t in (bev, cls_t, ignore, reg_t))
             score, reg, logvar = net(bev)
             parts = detection_loss(
