@@ -59,7 +59,22 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _modelcard(args: argparse.Namespace) -> int:
+    from .modelcard import write_model_card
+
+    reports = dict(item.split("=", 1) for item in args.report)
+    commands = {str(i): c for i, c in enumerate(args.command or [])}
+    print(write_model_card(args.bundle, reports, commands))
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("modelcard", help="write a bundle's README.md from its manifest and evaluate reports")
+    p.add_argument("--bundle", type=Path, required=True)
+    p.add_argument("--report", action="append", default=[], help="NAME=path/to/metrics.json (repeatable)")
+    p.add_argument("--command", action="append", default=[], help="a command that made a figure (repeatable)")
+    p.set_defaults(func=_modelcard)
+
     p = sub.add_parser("train", help="train PIXOR with variance heads (runs under torchrun too)")
     p.add_argument("--config", type=Path, required=True)
     p.add_argument("--data", type=Path, required=True, help="KITTI-format dataset root")

@@ -114,6 +114,10 @@ def summary_line(report: dict[str, Any]) -> dict[str, Any]:
         "frames": report["frames"],
         "ap40": {k: round(v["ap40"], 2) if np.isfinite(v["ap40"]) else None for k, v in ap.items()},
         "ap11": {k: round(v["ap11"], 2) if np.isfinite(v["ap11"]) else None for k, v in ap.items()},
-        "avg_ece_uncalibrated": report["uncalibrated"]["table"]["avg"],
-        "avg_ece_calibrated": report["calibrated"]["table"]["avg"],
+        "avg_ece_uncalibrated": _finite(report["uncalibrated"]["table"]["avg"]),
+        "avg_ece_calibrated": _finite(report["calibrated"]["table"]["avg"]),
     }
+
+
+def _finite(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
