@@ -122,18 +122,14 @@ class Engine:
     def samples(
         self, clouds: list[np.ndarray], labels: list[tuple[np.ndarray, np.ndarray]]
     ) -> list[CalibrationSamples]:
-        dets, _ = self.runtime.detect_batch(clouds) if len(clouds) <= 4 else self._in_chunks(clouds)
+        """Calibration samples per frame; inference in batches of four to bound memory."""
+        dets: list[Detections] = []
+        for i in range(0, len(clouds), 4):
+            dets.extend(self.runtime.detect_batch(clouds[i : i + 4])[0])
         return [
             samples_from_frame(d.boxes, d.scores, d.mean, d.variance, d.pixel_xy, gb, gi)
             for d, (gb, gi) in zip(dets, labels, strict=True)
         ]
-
-    def _in_chunks(self, clouds: list[np.ndarray]):
-        dets = []
-        for i in range(0, len(clouds), 4):
-            d, _ = self.runtime.detect_batch(clouds[i : i + 4])
-            dets.extend(d)
-        return dets, None
 
     def recalibrate(
         self,
