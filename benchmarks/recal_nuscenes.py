@@ -1,0 +1,98 @@
+"""Full-scale domain-shift check: refit the calibrators on 1 % of a nuscenes32 set through the running
+service's /v1/recalibrate (httpx, label_2 + calib files), then compare the bundle's kitti64 calibrators
+(version 0) and the refitted ones on the other 99 %. Prints the held-out ECE table and the time taken.
+
+    python benchmarks/recal_nuscenes.py --data data/nuscenes32 [--fraction 0.01] [--method temperature]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from calibrators import CalibrationSamples, CalibratorSet, samples_from_frame  # noqa: E402
+from detector.bundle import load_bundle  # noqa: E402
+from detector.evaluation import calibration_gt  # noqa: E402
+from detector.kitti import KittiDataset  # noqa: E402
+from detector.runtime import DetectorRuntime  # noqa: E402
+from service.store import CalibratorStore  # noqa: E402
+from tests.service_proc import ServiceProcess  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--bundle", type=Path, default=ROOT / "models" / "default")
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--fraction", type=float, default=0.01)
+    ap.add_argument("--method", default="temperature")
+    ap.add_argument("--limit", type=int, default=None, help="evaluate on at most N of the other frames")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    ds = KittiDataset(args.data)
+    ids = ds.frame_ids()
+    rng = np.random.default_rng(args.seed)
+    order = rng.permutation(len(ids))
+    k = max(1, int(round(args.fraction * len(ids))))
+    fit_ids = [ids[i] for i in order[:k]]
+    rest = [ids[i] for i in order[k:]][: args.limit]
+    root = ds.root
+    files = []
+    for fid in fit_ids:
+        files.append(("frames", (f"{fid}.bin", (root / "velodyne" / f"{fid}.bin").read_bytes())))
+        files.append(("label_2", (f"{fid}.txt", (root / "label_2" / f"{fid}.txt").read_bytes())))
+        files.append(("calib", (f"{fid}.txt", (root / "calib" / f"{fid}.txt").read_bytes())))
+    with tempfile.TemporaryDirectory() as state:
+        with ServiceProcess(args.bundle, Path(state), threads="2") as svc:
+            t = time.perf_counter()
+            r = httpx.post(
+                svc.url + "/v1/recalibrate",
+                files=files,
+                data={"method": args.method, "holdout": "0", "force": "true"},
+                headers={"Authorization": "Bearer test-token"},
+                timeout=600,
+            )
+            recal_s = time.perf_counter() - t
+            r.raise_for_status()
+            body = r.json()
+        bundle = load_bundle(args.bundle)
+        store = CalibratorStore(Path(state), bundle.onnx_sha256, bundle.calibrators_path)
+        new = store.read_version(body["version"]).calibrators
+        old = store.read_version(0).calibrators
+    rt = DetectorRuntime(bundle, threads=2)
+    parts = []
+    for fid in rest:
+        f = ds.read(fid)
+        d = rt.detect(f.points)
+        gb, gi = calibration_gt(f.objects, f.boxes)
+        parts.append(samples_from_frame(d.boxes, d.scores, d.mean, d.variance, d.pixel_xy, gb, gi))
+    held = CalibrationSamples.concat(parts)
+    rows = {
+        "uncalibrated": CalibratorSet.identity().evaluate(held)["table"],
+        "kitti64 recal (version 0)": old.evaluate(held)["table"],
+        f"nuscenes32 {100 * args.fraction:g} % over HTTP ({args.method})": new.evaluate(held)["table"],
+    }
+    print(
+        f"refit on {len(fit_ids)} frames ({body['n_fit']['cls']} scored, {body['n_fit']['reg']} matched) "
+        f"in {recal_s:.1f} s over HTTP; evaluated on {len(rest)} other frames "
+        f"({held.n_cls} scored, {held.n_reg} matched)"
+    )
+    cols = list(next(iter(rows.values())))
+    print("| method | " + " | ".join(cols) + " |")
+    print("|---|" + "---|" * len(cols))
+    for name, t in rows.items():
+        print(f"| {name} | " + " | ".join(f"{t[c]:.3f}" for c in cols) + " |")
+    print(json.dumps({"recalibrate_seconds": recal_s, "rows": rows}))
+
+
+if __name__ == "__main__":
+    main()
