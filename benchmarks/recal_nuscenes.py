@@ -34,7 +34,7 @@ def main() -> None:
     ap.add_argument("--bundle", type=Path, default=ROOT / "models" / "default")
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--fraction", type=float, default=0.01)
-    ap.add_argument("--method", default="temperature")
+    ap.add_argument("--methods", default="temperature,isotonic,auto", help="comma-separated, one refit each")
     ap.add_argument("--limit", type=int, default=None, help="evaluate on at most N of the other frames")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
@@ -51,23 +51,27 @@ def main() -> None:
         files.append(("frames", (f"{fid}.bin", (root / "velodyne" / f"{fid}.bin").read_bytes())))
         files.append(("label_2", (f"{fid}.txt", (root / "label_2" / f"{fid}.txt").read_bytes())))
         files.append(("calib", (f"{fid}.txt", (root / "calib" / f"{fid}.txt").read_bytes())))
+    methods = args.methods.split(",")
+    refits, bodies, seconds = {}, {}, {}
     with tempfile.TemporaryDirectory() as state:
         with ServiceProcess(args.bundle, Path(state), threads="2") as svc:
-            t = time.perf_counter()
-            r = httpx.post(
-                svc.url + "/v1/recalibrate",
-                files=files,
-                data={"method": args.method, "holdout": "0", "force": "true"},
-                headers={"Authorization": "Bearer test-token"},
-                timeout=600,
-            )
-            recal_s = time.perf_counter() - t
-            r.raise_for_status()
-            body = r.json()
+            for method in methods:
+                t = time.perf_counter()
+                r = httpx.post(
+                    svc.url + "/v1/recalibrate",
+                    files=files,
+                    data={"method": method, "holdout": "0", "force": "true"},
+                    headers={"Authorization": "Bearer test-token"},
+                    timeout=600,
+                )
+                seconds[method] = time.perf_counter() - t
+                r.raise_for_status()
+                bodies[method] = r.json()
         bundle = load_bundle(args.bundle)
         store = CalibratorStore(Path(state), bundle.onnx_sha256, bundle.calibrators_path)
-        new = store.read_version(body["version"]).calibrators
         old = store.read_version(0).calibrators
+        for method in methods:
+            refits[method] = store.read_version(bodies[method]["version"]).calibrators
     rt = DetectorRuntime(bundle, threads=2)
     parts = []
     for fid in rest:
@@ -79,19 +83,24 @@ def main() -> None:
     rows = {
         "uncalibrated": CalibratorSet.identity().evaluate(held)["table"],
         "kitti64 recal (version 0)": old.evaluate(held)["table"],
-        f"nuscenes32 {100 * args.fraction:g} % over HTTP ({args.method})": new.evaluate(held)["table"],
     }
+    for method, cs in refits.items():
+        rows[f"nuscenes32 {100 * args.fraction:g} % over HTTP, {method} ({cs.chosen_['dx']} on dx)"] = (
+            cs.evaluate(held)["table"]
+        )
+    body = bodies[methods[0]]
     print(
-        f"refit on {len(fit_ids)} frames ({body['n_fit']['cls']} scored, {body['n_fit']['reg']} matched) "
-        f"in {recal_s:.1f} s over HTTP; evaluated on {len(rest)} other frames "
-        f"({held.n_cls} scored, {held.n_reg} matched)"
+        f"refit on {len(fit_ids)} frames ({body['n_fit']['cls']} scored, {body['n_fit']['reg']} matched); "
+        f"/v1/recalibrate took "
+        + ", ".join(f"{m} {t:.1f} s" for m, t in seconds.items())
+        + f"; evaluated on {len(rest)} other frames ({held.n_cls} scored, {held.n_reg} matched)"
     )
     cols = list(next(iter(rows.values())))
     print("| method | " + " | ".join(cols) + " |")
     print("|---|" + "---|" * len(cols))
     for name, t in rows.items():
         print(f"| {name} | " + " | ".join(f"{t[c]:.3f}" for c in cols) + " |")
-    print(json.dumps({"recalibrate_seconds": recal_s, "rows": rows}))
+    print(json.dumps({"recalibrate_seconds": seconds, "rows": rows}))
 
 
 if __name__ == "__main__":
