@@ -19,4 +19,5 @@ $CAL modelcard --bundle models/default \
   --command "calidet export --checkpoint runs/default/last.pt --out models/default --data data/kitti64 --recal-split recal --name default" \
   --command "calidet evaluate --bundle models/default --data data/kitti64 --split eval --out reports/default/kitti64_eval" \
   --command "calidet evaluate --bundle models/default --data data/nuscenes32 --split eval --out reports/default/nuscenes32_eval" \
-  --command "# or all of it: bash scripts/make_default_model.sh"
+  --command "# or all of it: bash scripts/make_default_model.sh" \
+  --note "${CARD_NOTE:-The epoch times above include whatever else the machine ran meanwhile.}"

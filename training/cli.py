@@ -64,7 +64,7 @@ def _modelcard(args: argparse.Namespace) -> int:
 
     reports = dict(item.split("=", 1) for item in args.report)
     commands = {str(i): c for i, c in enumerate(args.command or [])}
-    print(write_model_card(args.bundle, reports, commands))
+    print(write_model_card(args.bundle, reports, commands, args.note))
     return 0
 
 
@@ -73,6 +73,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--bundle", type=Path, required=True)
     p.add_argument("--report", action="append", default=[], help="NAME=path/to/metrics.json (repeatable)")
     p.add_argument("--command", action="append", default=[], help="a command that made a figure (repeatable)")
+    p.add_argument("--note", action="append", default=[], help="a line for the training section (repeatable)")
     p.set_defaults(func=_modelcard)
 
     p = sub.add_parser("train", help="train PIXOR with variance heads (runs under torchrun too)")

@@ -16,7 +16,12 @@ def _f(v: Any, nd: int = 3) -> str:
     return "n/a" if v is None or (isinstance(v, float) and v != v) else f"{float(v):.{nd}f}"
 
 
-def write_model_card(bundle: str | Path, reports: dict[str, str | Path], commands: dict[str, str]) -> Path:
+def write_model_card(
+    bundle: str | Path,
+    reports: dict[str, str | Path],
+    commands: dict[str, str],
+    notes: list[str] | None = None,
+) -> Path:
     bundle = Path(bundle)
     m = json.loads((bundle / "manifest.json").read_text())
     cfg = m["training"]["config"]
@@ -41,6 +46,7 @@ def write_model_card(bundle: str | Path, reports: dict[str, str | Path], command
         f" {cfg['epochs_attenuated']} epochs loss attenuation (paper Eq. 1) at lr {cfg['lr_attenuated']}; SGD momentum"
         f" {cfg['momentum']}, batch {cfg['batch_size']}, focal loss for the score, calibration-loss weight {cfg['calib_weight']}.",
         f"- Trained {len(hist)} epochs in {secs / 60:.1f} min on this 2-core CPU (torch eager, 2 threads).",
+        *(f"- {n}" for n in notes or []),
         "",
         "| epoch | phase | train loss | val AP mod. (R40) | val avg. ECE |",
         "|---|---|---|---|---|",

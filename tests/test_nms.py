@@ -1,0 +1,47 @@
+"""Rotated NMS keeps the best box of each cluster, in score order, and matches the brute-force rule."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from detector.boxes import bev_iou_matrix
+from detector.nms import rotated_nms
+
+
+def _brute(boxes, scores, thr, max_keep):
+    order = np.argsort(-scores, kind="stable")
+    iou = bev_iou_matrix(boxes[order], boxes[order])
+    alive = np.ones(len(boxes), bool)
+    keep = []
+    for i in range(len(boxes)):
+        if alive[i]:
+            keep.append(i)
+            if len(keep) >= max_keep:
+                break
+            alive &= iou[i] <= thr
+    return order[keep]
+
+
+def test_nms_equals_brute_force_on_random_clusters():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        centres = rng.uniform(0, 60, (15, 2))
+        pick = rng.integers(0, 15, 300)
+        xy = centres[pick] + rng.normal(0, 0.4, (300, 2))
+        boxes = np.column_stack(
+            [
+                xy,
+                np.full(300, -1.0),
+                rng.uniform(3.5, 4.5, 300),
+                rng.uniform(1.5, 1.9, 300),
+                np.full(300, 1.5),
+                rng.normal(0, 0.2, 300),
+            ]
+        )
+        scores = rng.random(300)
+        for thr in (0.1, 0.5):
+            np.testing.assert_array_equal(
+                rotated_nms(boxes, scores, thr, 100), _brute(boxes, scores, thr, 100)
+            )
+    assert len(rotated_nms(boxes, scores, 0.1, 3)) == 3
+    assert rotated_nms(np.zeros((0, 7)), np.zeros(0)).shape == (0,)
