@@ -94,7 +94,6 @@ class RegressorCalibrator:
             u[0], u[-1] = 0.0, 1.0
             self._inv = (g, u)
         z = ndtri(np.clip(self._g_inverse(_GRID), _U_EPS, 1 - _U_EPS))
-        self.z_mean_ = float(z.mean())
         self.z_var_ = float(z.var()) if self.u_knots_ is not None else 1.0
 
     # -- the calibrated distribution ---------------------------------------------------------------

@@ -78,16 +78,6 @@ class BEVGeometry:
     def output_resolution(self) -> float:
         return self.resolution * self.downsample
 
-    def output_pixel_centres(self) -> tuple[Any, Any]:
-        """Metric x and y of every output pixel centre, each of shape ``output_shape``."""
-        import numpy as np
-
-        ox, oy = self.output_shape
-        r = self.output_resolution
-        xs = self.x_min + (np.arange(ox, dtype=np.float32) + 0.5) * r
-        ys = self.y_min + (np.arange(oy, dtype=np.float32) + 0.5) * r
-        return np.meshgrid(xs, ys, indexing="ij")
-
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 

@@ -6,7 +6,7 @@ points -> :func:`encode_bev` -> ONNX model -> :func:`decode_output`. No torch.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -20,7 +20,6 @@ class Timing:
     bev_ms: float = 0.0
     inference_ms: float = 0.0
     decode_ms: float = 0.0
-    extra: dict[str, float] = field(default_factory=dict)
 
 
 class DetectorRuntime:
