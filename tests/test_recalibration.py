@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import pytest
@@ -177,10 +178,15 @@ def test_two_workers_agree_after_recalibration(default_bundle, tmp_path, nus_fra
         time.sleep(1.0)
         seen: dict[int, set[int]] = {}
         deadline = time.time() + 20
-        while time.time() < deadline and len(seen) < 2:
+
+        def ask() -> dict:
             with httpx.Client() as c:  # a fresh connection each time, so either worker may answer
-                body = c.get(svc.url + "/readyz").json()
-            seen.setdefault(body["worker_pid"], set()).add(body["calibration_version"])
+                return c.get(svc.url + "/readyz").json()
+
+        with ThreadPoolExecutor(8) as pool:  # bursts of concurrent connections reach both workers
+            while time.time() < deadline and len(seen) < 2:
+                for body in pool.map(lambda _: ask(), range(16)):
+                    seen.setdefault(body["worker_pid"], set()).add(body["calibration_version"])
         assert len(seen) == 2, "only one worker answered"
         assert all(v == {r.json()["version"]} for v in seen.values()), seen
         assert time.time() - t_done < 25
