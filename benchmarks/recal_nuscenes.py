@@ -20,7 +20,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from calibrators import CalibrationSamples, CalibratorSet, samples_from_frame  # noqa: E402
+from calibrators import CalibrationSamples, CalibratorSet, samples_from_detections  # noqa: E402
 from detector.bundle import load_bundle  # noqa: E402
 from detector.evaluation import calibration_gt  # noqa: E402
 from detector.kitti import KittiDataset  # noqa: E402
@@ -78,7 +78,7 @@ def main() -> None:
         f = ds.read(fid)
         d = rt.detect(f.points)
         gb, gi = calibration_gt(f.objects, f.boxes)
-        parts.append(samples_from_frame(d.boxes, d.scores, d.mean, d.variance, d.pixel_xy, gb, gi))
+        parts.append(samples_from_detections(d, gb, gi))
     held = CalibrationSamples.concat(parts)
     rows = {
         "uncalibrated": CalibratorSet.identity().evaluate(held)["table"],

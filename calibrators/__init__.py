@@ -17,7 +17,7 @@ from .metrics import (
     sharpness,
 )
 from .regression import RegressorCalibrator, temperature_closed_form
-from .samples import CalibrationSamples, samples_from_frame
+from .samples import CalibrationSamples, samples_from_detections, samples_from_frame
 from .score import IdentityScoreCalibrator, IsotonicScoreCalibrator, TemperatureScoreCalibrator
 from .validation import CalibratorFormatError
 
@@ -43,6 +43,7 @@ __all__ = [
     "regression_calibration_curve",
     "regression_ece",
     "reliability_curve",
+    "samples_from_detections",
     "samples_from_frame",
     "sharpness",
     "temperature_closed_form",

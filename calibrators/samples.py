@@ -119,3 +119,12 @@ def samples_from_frame(
         target,
         dist[tp],
     )
+
+
+def samples_from_detections(
+    det, gt_boxes: np.ndarray, gt_ignore: np.ndarray | None = None, cls_iou: float = 0.7, reg_iou: float = 0.5
+) -> CalibrationSamples:
+    """:func:`samples_from_frame` for a decoded :class:`detector.decode.Detections`."""
+    return samples_from_frame(
+        det.boxes, det.scores, det.mean, det.variance, det.pixel_xy, gt_boxes, gt_ignore, cls_iou, reg_iou
+    )

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from calibrators import CalibrationSamples, CalibratorSet, compute_intervals, samples_from_frame
+from calibrators import CalibrationSamples, CalibratorSet, compute_intervals, samples_from_detections
 from detector.bundle import Bundle
 from detector.codec import REGRESSORS
 from detector.decode import Detections
@@ -126,10 +126,7 @@ class Engine:
         dets: list[Detections] = []
         for i in range(0, len(clouds), 4):
             dets.extend(self.runtime.detect_batch(clouds[i : i + 4])[0])
-        return [
-            samples_from_frame(d.boxes, d.scores, d.mean, d.variance, d.pixel_xy, gb, gi)
-            for d, (gb, gi) in zip(dets, labels, strict=True)
-        ]
+        return [samples_from_detections(d, gb, gi) for d, (gb, gi) in zip(dets, labels, strict=True)]
 
     def recalibrate(
         self,

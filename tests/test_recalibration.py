@@ -10,7 +10,7 @@ from concurrent.futures import ThreadPoolExecutor
 import httpx
 import pytest
 
-from calibrators import CalibrationSamples, samples_from_frame
+from calibrators import CalibrationSamples, samples_from_detections
 from detector.bundle import load_bundle
 from detector.evaluation import calibration_gt
 from detector.runtime import DetectorRuntime
@@ -101,7 +101,7 @@ def test_one_percent_style_refit_lowers_heldout_ece(default_bundle, tmp_path, nu
     for f in nus_frames[4:]:
         d = rt.detect(f.scan.points)
         gb, gi = calibration_gt(f.labels, f.boxes)
-        parts.append(samples_from_frame(d.boxes, d.scores, d.mean, d.variance, d.pixel_xy, gb, gi))
+        parts.append(samples_from_detections(d, gb, gi))
     held = CalibrationSamples.concat(parts)
     before = store.read_version(0).calibrators.evaluate(held)["table"]["avg"]
     after = store.read_version(version).calibrators.evaluate(held)["table"]["avg"]

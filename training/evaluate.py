@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from calibrators import CalibrationSamples, CalibratorSet, samples_from_frame
+from calibrators import CalibrationSamples, CalibratorSet, samples_from_detections
 from detector.bundle import Bundle, load_bundle
 from detector.evaluation import calibration_gt, kitti_bev_ap
 from detector.kitti import KittiDataset
@@ -46,9 +46,7 @@ def collect(
         for f, det in zip(frames, dets, strict=True):
             results.append((det.boxes, det.scores, f.objects, f.boxes))
             gt_b, gt_i = calibration_gt(f.objects, f.boxes)
-            parts.append(
-                samples_from_frame(det.boxes, det.scores, det.mean, det.variance, det.pixel_xy, gt_b, gt_i)
-            )
+            parts.append(samples_from_detections(det, gt_b, gt_i))
     return {
         "results": results,
         "samples": CalibrationSamples.concat(parts),

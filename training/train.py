@@ -16,7 +16,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, DistributedSampler
 
-from calibrators import CalibrationSamples, CalibratorSet, samples_from_frame
+from calibrators import CalibrationSamples, CalibratorSet, samples_from_detections
 from detector.decode import Normalisation
 from detector.evaluation import calibration_gt, kitti_bev_ap
 from detector.kitti import KittiDataset
@@ -51,7 +51,7 @@ def validate(model: PIXOR, cfg: TrainConfig, data_root: str, norm: Normalisation
         det = torch_detect(model, f.points, cfg.geometry, norm, cfg.decode)
         results.append((det.boxes, det.scores, f.objects, f.boxes))
         gt_b, gt_i = calibration_gt(f.objects, f.boxes)
-        s = samples_from_frame(det.boxes, det.scores, det.mean, det.variance, det.pixel_xy, gt_b, gt_i)
+        s = samples_from_detections(det, gt_b, gt_i)
         parts.append(s)
         dy_sq.append((s.target[:, 3] - s.mean[:, 3]) ** 2)
     samples = CalibrationSamples.concat(parts)
