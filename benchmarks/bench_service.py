@@ -22,7 +22,7 @@ sys.path.insert(0, str(ROOT))
 
 from detector.bundle import load_bundle  # noqa: E402
 from detector.sim.generate import simulate_frame  # noqa: E402
-from tests.service_proc import ServiceProcess  # noqa: E402
+from service.launch import ServiceProcess  # noqa: E402
 
 
 def pct(xs: list[float], q: float) -> float:

@@ -26,7 +26,7 @@ from detector.evaluation import calibration_gt  # noqa: E402
 from detector.kitti import KittiDataset  # noqa: E402
 from detector.runtime import DetectorRuntime  # noqa: E402
 from service.store import CalibratorStore  # noqa: E402
-from tests.service_proc import ServiceProcess  # noqa: E402
+from service.launch import ServiceProcess  # noqa: E402
 
 
 def main() -> None:

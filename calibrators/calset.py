@@ -24,7 +24,7 @@ from .score import (
     TemperatureScoreCalibrator,
     score_calibrator_from_dict,
 )
-from .validation import CalibratorFormatError
+from .validation import CalibratorFormatError, count
 
 SCHEMA = "calidet.calibrators"
 SCHEMA_VERSION = 1
@@ -212,14 +212,17 @@ class CalibratorSet:
         regs = d.get("regressors")
         if not isinstance(regs, dict) or set(regs) != set(REGRESSORS):
             raise CalibratorFormatError(f"calibrators: regressors must be exactly {', '.join(REGRESSORS)}")
-        self = cls(str(d.get("method", "auto")))
+        method = d.get("method", "auto")
+        if not isinstance(method, str) or method not in FIT_METHODS:
+            raise CalibratorFormatError(f"calibrators: unknown fit method {method!r}")
+        self = cls(method)
         self.score_ = score_calibrator_from_dict(d.get("score"))
         self.regressors_ = {n: RegressorCalibrator.from_dict(regs[n], f"regressor {n}") for n in REGRESSORS}
         self.chosen_ = {"score": self.score_.method, **{n: self.regressors_[n].method for n in REGRESSORS}}
         ns = d.get("n_samples", {})
         if not isinstance(ns, dict):
             raise CalibratorFormatError("calibrators: n_samples must be an object")
-        self.n_samples_ = {k: int(v) for k, v in ns.items()}
+        self.n_samples_ = {str(k): count(v, f"calibrators: n_samples.{k}") for k, v in ns.items()}
         self.model_sha256_ = sha
         self.created_at_ = str(d.get("created_at", ""))
         fm = d.get("fit_metrics") or {}

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from scipy.special import ndtr, ndtri
 
-from .validation import CalibratorFormatError, monotone_knots, positive
+from .validation import CalibratorFormatError, count, monotone_knots, positive
 
 METHODS = ("identity", "temperature", "isotonic", "temperature+isotonic")
 _U_EPS = 1e-7
@@ -140,13 +140,13 @@ class RegressorCalibrator:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], name: str = "regressor") -> RegressorCalibrator:
-        if not isinstance(d, dict) or d.get("method") not in METHODS:
+        if not isinstance(d, dict) or not isinstance(d.get("method"), str) or d["method"] not in METHODS:
             raise CalibratorFormatError(
                 f"{name}: unknown method {d.get('method') if isinstance(d, dict) else d!r}"
             )
         self = cls(d["method"])
         self.scale_ = positive(d.get("scale"), f"{name} scale")
-        self.n_samples_ = int(d.get("n_samples", 0))
+        self.n_samples_ = count(d.get("n_samples", 0), f"{name} n_samples")
         self.u_knots_ = self.g_knots_ = None
         needs_knots = d["method"] in ("isotonic", "temperature+isotonic")
         if needs_knots:

@@ -21,8 +21,13 @@ class CalibrationSamples:
     variance: np.ndarray = field(default_factory=lambda: np.ones((0, N_REG)))
     target: np.ndarray = field(default_factory=lambda: np.zeros((0, N_REG)))
     reg_distance: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # BEV pixel centre (x, y) of each matched detection: with ``mean`` / ``target`` it gives metric boxes
+    # (metric-space interval coverage, error correlations). NaN where unknown (older sample files).
+    reg_pixel: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        if self.reg_pixel is None:
+            self.reg_pixel = np.full((len(self.mean), 2), np.nan)
         self.validate()
 
     def validate(self) -> None:
@@ -37,6 +42,8 @@ class CalibrationSamples:
                 raise ValueError(f"samples: {name} holds NaN or infinite values")
         if len(self.reg_distance) != m:
             raise ValueError("samples: reg_distance length differs from mean")
+        if self.reg_pixel.shape != (m, 2):
+            raise ValueError(f"samples: reg_pixel must have shape ({m}, 2), got {self.reg_pixel.shape}")
         if np.any(self.variance <= 0):
             raise ValueError("samples: variances must be positive")
         if not np.all(np.isfinite(self.scores)) or np.any((self.scores < 0) | (self.scores > 1)):
@@ -59,6 +66,7 @@ class CalibrationSamples:
             self.variance[reg_idx],
             self.target[reg_idx],
             self.reg_distance[reg_idx],
+            self.reg_pixel[reg_idx],
         )
 
     def split(self, holdout: float, seed: int = 0) -> tuple[CalibrationSamples, CalibrationSamples]:
@@ -80,13 +88,19 @@ class CalibrationSamples:
     @classmethod
     def load(cls, path: str | Path) -> CalibrationSamples:
         with np.load(path, allow_pickle=False) as z:
-            missing = [f for f in _FIELDS if f not in z]
+            missing = [f for f in _FIELDS if f not in z and f not in _OPTIONAL]
             if missing:
                 raise ValueError(f"{path}: samples file misses {', '.join(missing)}")
-            return cls(*(np.asarray(z[f], dtype=bool if f == "correct" else np.float64) for f in _FIELDS))
+            return cls(
+                *(
+                    np.asarray(z[f], dtype=bool if f == "correct" else np.float64) if f in z else None
+                    for f in _FIELDS
+                )
+            )
 
 
-_FIELDS = ("scores", "correct", "cls_distance", "mean", "variance", "target", "reg_distance")
+_FIELDS = ("scores", "correct", "cls_distance", "mean", "variance", "target", "reg_distance", "reg_pixel")
+_OPTIONAL = ("reg_pixel",)
 
 
 def samples_from_frame(
@@ -118,6 +132,7 @@ def samples_from_frame(
         np.asarray(det_var, np.float64)[tp].reshape(-1, N_REG),
         target,
         dist[tp],
+        np.asarray(det_pixel, np.float64)[tp].reshape(-1, 2),
     )
 
 

@@ -123,6 +123,6 @@ SCORE_CALIBRATORS = {
 
 def score_calibrator_from_dict(d: dict[str, Any]):
     method = d.get("method") if isinstance(d, dict) else None
-    if method not in SCORE_CALIBRATORS:
+    if not isinstance(method, str) or method not in SCORE_CALIBRATORS:
         raise CalibratorFormatError(f"score calibrator: unknown method {method!r}")
     return SCORE_CALIBRATORS[method].from_dict(d)

@@ -21,6 +21,12 @@ def positive(value: Any, name: str) -> float:
     return v
 
 
+def count(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise CalibratorFormatError(f"{name}: expected a non-negative integer, got {value!r}")
+    return value
+
+
 def finite_array(value: Any, name: str, min_len: int = 1) -> np.ndarray:
     if not isinstance(value, list) or len(value) < min_len:
         raise CalibratorFormatError(f"{name}: expected a list of at least {min_len} numbers")

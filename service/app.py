@@ -9,7 +9,7 @@ from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 
 from .body_limit import BodyLimitMiddleware
-from .errors import install_error_handlers
+from .errors import ERROR_RESPONSES, install_error_handlers
 from .metrics import ServiceMetrics
 from .observe import ObserveMiddleware
 from .routes import calibration, detect, health
@@ -45,9 +45,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.calidet = None
     install_error_handlers(app)
-    app.include_router(health.router)
-    app.include_router(detect.router)
-    app.include_router(calibration.router)
+    app.include_router(health.router, responses=ERROR_RESPONSES)
+    app.include_router(detect.router, responses=ERROR_RESPONSES)
+    app.include_router(calibration.router, responses=ERROR_RESPONSES)
 
     app.add_middleware(ObserveMiddleware, metrics=metrics)
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)

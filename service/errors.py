@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import FastAPI, Request
+from pydantic import BaseModel, Field
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -11,6 +12,34 @@ from calibrators import CalibratorFormatError
 from detector.errors import DataFormatError
 
 from .body_limit import BodyTooLarge
+
+
+class ErrorItem(BaseModel):
+    loc: list[str] = Field(description="where in the request")
+    msg: str
+
+
+class ErrorBody(BaseModel):
+    """Every 4xx / 5xx body: a stable machine-readable code and a human-readable explanation."""
+
+    error: str = Field(description="machine-readable code, e.g. invalid_point_cloud, body_too_large")
+    detail: str | list[ErrorItem] = Field(description="what is wrong (a list of fields for invalid_request)")
+
+
+_ERRORS = {
+    400: "bad request (unknown format, malformed multipart, bad query value)",
+    401: "missing or wrong admin token",
+    403: "admin endpoints are disabled (no token configured)",
+    404: "no such calibration version",
+    409: "a stored calibrator is corrupt or fitted for another model; or the refit is not better",
+    413: "body, frame count or point count over the limit",
+    415: "unsupported content type",
+    422: "the request parses but its content is invalid (point cloud, labels, parameters)",
+    503: "over the concurrency limit or not ready; retry after Retry-After seconds",
+}
+ERROR_RESPONSES: dict[int | str, dict] = {
+    code: {"model": ErrorBody, "description": text} for code, text in _ERRORS.items()
+}
 
 
 class APIError(Exception):

@@ -17,7 +17,7 @@ from detector.runtime import DetectorRuntime
 from detector.sim.generate import simulate_frame
 from service.store import CalibratorStore
 
-from .service_proc import ServiceProcess
+from service.launch import ServiceProcess
 
 TOKEN = "test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

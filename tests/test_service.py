@@ -14,7 +14,7 @@ import pytest
 from detector.pointio import write_pcd
 from detector.sim.generate import simulate_frame
 
-from .service_proc import ServiceProcess
+from service.launch import ServiceProcess
 
 TOKEN = "test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -26,7 +26,7 @@ from training.predict import torch_detect, torch_maps  # noqa: E402
 from training.targets import split_cars  # noqa: E402
 from training.train import build_model, load_checkpoint, train  # noqa: E402
 
-from .service_proc import free_port  # noqa: E402
+from service.launch import free_port  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

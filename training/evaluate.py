@@ -29,12 +29,14 @@ def collect(
     threads: int = 2,
     batch: int = 1,
     progress: bool = True,
+    ids: list[str] | None = None,
 ) -> dict[str, Any]:
-    """Run the bundle over a split: per-frame detections for AP, and calibration samples."""
+    """Run the bundle over a split (or the given frame ids): per-frame detections for AP, and
+    calibration samples, concatenated and per frame."""
     from tqdm import tqdm
 
     ds = KittiDataset(data_root)
-    ids = ds.frame_ids(split)
+    ids = list(ids) if ids is not None else ds.frame_ids(split)
     if limit:
         ids = ids[:limit]
     rt = DetectorRuntime(bundle, threads=threads)
@@ -50,6 +52,7 @@ def collect(
     return {
         "results": results,
         "samples": CalibrationSamples.concat(parts),
+        "parts": parts,
         "frames": len(ids),
         "seconds": time.time() - t0,
     }

@@ -85,6 +85,18 @@ async def versions(state: State) -> dict:
     }
 
 
+@router.get(
+    "/v1/calibration/versions/{version}/calibrators",
+    summary="a stored version's calibrators, as the calidet.calibrators JSON document",
+)
+async def calibrators_document(version: int, state: State) -> dict:
+    try:
+        got = await run_in_threadpool(state.store.read_version, version)
+    except KeyError as exc:
+        raise APIError(404, "not_found", str(exc.args[0])) from None
+    return got.calibrators.to_dict()
+
+
 @router.post("/v1/calibration/activate/{version}", summary="activate a stored version (rollback); admin")
 async def activate(version: int, state: State, _: Admin) -> dict:
     try:

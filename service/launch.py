@@ -1,4 +1,5 @@
-"""Run the real service: uvicorn in a subprocess on a free loopback port, talked to with httpx."""
+"""The real service in a subprocess (``calidet serve``: uvicorn on a free loopback port), for the
+integration tests, the benchmarks and ``calidet reproduce``, which talk to it over HTTP."""
 
 from __future__ import annotations
 

@@ -1,0 +1,213 @@
+"""training/paper: the measurements behind ``calidet reproduce`` on known inputs, and the quick mode of
+the command itself end to end (simulate, train two tiny runs, export, detect, refit over HTTP, report)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from calibrators import CalibrationSamples, CalibratorSet  # noqa: E402
+from calibrators.metrics import interval_coverage  # noqa: E402
+from calibrators.synthetic import miscalibrated_samples  # noqa: E402
+from training.config import TrainConfig  # noqa: E402
+from training.paper import experiments as ex  # noqa: E402
+from training.paper.runs import config_key, find_run, same_schedule  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _with_pixels(s: CalibrationSamples, rng: np.random.Generator) -> CalibrationSamples:
+    s.reg_pixel = rng.uniform([5.0, -20.0], [60.0, 20.0], (s.n_reg, 2))
+    return s
+
+
+def test_metric_coverage_of_x_y_l_w_equals_the_encoding_space_coverage():
+    rng = np.random.default_rng(3)
+    s = _with_pixels(miscalibrated_samples(4000, seed=3), rng)
+    s.target[:, 0], s.target[:, 1] = np.cos(0.3), np.sin(0.3)
+    for cs in (CalibratorSet.identity(), CalibratorSet("temperature").fit(s)):
+        cov = ex.metric_coverage(s, cs, 0.95)
+        pit = cs.pit(s.mean, s.variance, s.target)
+        for name, k in (("x", 2), ("y", 3), ("w", 4), ("l", 5)):
+            assert cov[name] == pytest.approx(interval_coverage(pit[:, k], 0.95), abs=1e-3)
+    # temperature scaling brings an over-confident regressor to the nominal level
+    assert abs(ex.metric_coverage(s, CalibratorSet("temperature").fit(s))["x"] - 0.95) < 0.02
+
+
+def test_yaw_coverage_wraps_around_pi():
+    rng = np.random.default_rng(0)
+    n = 2000
+    yaw = rng.choice([np.pi - 0.01, -np.pi + 0.01], n)
+    mean = np.zeros((n, 6))
+    mean[:, 0], mean[:, 1] = np.cos(yaw), np.sin(yaw)
+    true = yaw + rng.normal(0, 0.05, n)
+    target = mean.copy()
+    target[:, 0], target[:, 1] = np.cos(true), np.sin(true)
+    var = np.full((n, 6), 0.05**2)
+    s = CalibrationSamples(
+        np.full(n, 0.9),
+        np.ones(n, bool),
+        np.full(n, 10.0),
+        mean,
+        var,
+        target,
+        np.full(n, 10.0),
+        np.zeros((n, 2)),
+    )
+    cov = ex.metric_coverage(s, CalibratorSet.identity(), 0.95)
+    assert 0.92 < cov["yaw"] < 0.98  # a naive lo <= yaw <= hi test would find almost none inside
+
+
+def test_error_correlation_and_straight_ahead_selection():
+    rng = np.random.default_rng(1)
+    n = 3000
+    px = rng.uniform(5, 60, n)
+    py = rng.uniform(-20, 20, n)
+    yaw = rng.uniform(-np.pi, np.pi, n)
+    e_long = rng.normal(0, 0.3, n)
+    mean = np.zeros((n, 6))
+    mean[:, 5] = np.log(4.0)
+    target = np.zeros((n, 6))
+    target[:, 0], target[:, 1] = np.cos(yaw), np.sin(yaw)
+    target[:, 2] = e_long
+    target[:, 3] = rng.normal(0, 0.2, n)
+    target[:, 5] = np.log(4.0 + 2 * e_long + rng.normal(0, 0.1, n))
+    s = CalibrationSamples(
+        np.full(n, 0.5),
+        np.ones(n, bool),
+        np.hypot(px, py),
+        mean,
+        np.ones((n, 6)),
+        target,
+        np.hypot(px, py),
+        np.column_stack([px, py]),
+    )
+    mask = ex.straight_ahead(s)
+    truth = ex.metric_truth(s)
+    assert mask.any() and not mask.all()
+    assert np.all(np.abs(np.degrees(np.arctan2(truth["y"][mask], truth["x"][mask]))) <= 6.0)
+    assert np.all(
+        np.minimum(np.abs(truth["yaw"][mask]), np.pi - np.abs(truth["yaw"][mask])) <= np.radians(15) + 1e-9
+    )
+    corr = ex.error_correlation(s, mask)
+    assert corr["n"] == mask.sum() and corr["pearson_long_length"] > 0.9
+    assert abs(ex.error_correlation(s)["pearson_lat_length"]) < 0.1
+
+
+def test_recal_size_study_subsamples_frames_and_isotonic_needs_data():
+    parts = [miscalibrated_samples(60, seed=i) for i in range(200)]
+    ev = miscalibrated_samples(20000, seed=999)
+    study = ex.recal_size_study(parts, ev, fractions=(1.0, 0.05, 0.005), seeds=4)
+    ts, ir = study["methods"]["temperature"], study["methods"]["isotonic"]
+    assert ts["1"]["draws"] == 1 and ts["0.05"]["draws"] == 4
+    assert ts["0.05"]["frames"] == 10 and ts["0.005"]["frames"] == 1
+    assert ts["0.05"]["matched_boxes_mean"] == pytest.approx(600)
+    uncal = ex.ece_row(CalibratorSet.identity(), ev)["avg"]
+    assert ir["1"]["mean"] < ts["1"]["mean"] < uncal  # plenty of data: isotonic wins (paper Table II)
+    assert ir["0.005"]["mean"] > ir["1"]["mean"]  # and it degrades with one frame (paper Fig. 6)
+    assert len(ts["0.05"]["avg_ece"]) == 4 and ts["0.05"]["std"] > 0
+
+
+def test_config_key_ignores_labels_but_not_the_loss():
+    a = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
+    b = TrainConfig.from_yaml(ROOT / "configs" / "tiny-calib.yaml")
+    assert same_schedule(a, b) == []
+    assert config_key(a) != config_key(b)
+    c = TrainConfig.from_dict({**a.to_dict(), "name": "renamed", "threads": 1})
+    assert config_key(c) == config_key(a)
+    d = TrainConfig.from_dict({**a.to_dict(), "lr": 0.5})
+    assert config_key(d) != config_key(a) and same_schedule(a, d) == ["lr"]
+    x = TrainConfig.from_yaml(ROOT / "configs" / "default.yaml")
+    y = TrainConfig.from_yaml(ROOT / "configs" / "calib.yaml")
+    assert same_schedule(x, y) == [] and x.calib_weight == 0 and y.calib_weight > 0
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("reproduce")
+    out, runs = tmp / "report", tmp / "runs"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [sys.executable, "-m", "calidet", "reproduce", "--quick", "--out", str(out), "--runs", str(runs)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, runs, json.loads((out / "results.json").read_text()), proc
+
+
+def test_quick_reproduce_writes_every_table_and_figure(quick):
+    out, _, res, _ = quick
+    readme = (out / "README.md").read_text()
+    for heading in (
+        "Table I",
+        "Fig. 3",
+        "Fig. 4",
+        "Table II",
+        "Fig. 6",
+        "Table III",
+        "Fig. 7",
+        "coverage",
+        "distance band",
+        "real KITTI",
+        "claims",
+    ):
+        assert heading in readme, heading
+    for png in (
+        "fig3_uncalibrated",
+        "fig3_calibrated",
+        "fig4_training",
+        "fig6_recal_size",
+        "fig7_error_correlation",
+    ):
+        data = (out / f"{png}.png").read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    assert set(res["table2"]) >= {
+        "Uncalibrated (Baseline)",
+        "Calib. Loss",
+        "Temp. Scaling",
+        "Isotonic Regr.",
+        "Calib. Loss + Temp. Scaling",
+        "Calib. Loss + Isotonic Regr.",
+    }
+    assert set(res["table1"]) == {"baseline", "calib_loss"}
+    assert res["runs"]["baseline"]["calib_weight"] == 0 and res["runs"]["calib_loss"]["calib_weight"] > 0
+    assert res["runs"]["baseline"]["onnx_sha256"] != res["runs"]["calib_loss"]["onnx_sha256"]
+    # the score calibrators, fitted on recal, cut the score ECE on eval (hundreds of scored detections)
+    t2 = res["table2"]
+    assert t2["Isotonic Regr."]["cls"] < t2["Uncalibrated (Baseline)"]["cls"] / 2
+    assert np.isfinite([t2[r]["avg"] for r in t2]).all()
+    assert set(res["fig6"]["methods"]) == {"temperature", "isotonic"}
+    assert res["seconds"]["total"] > 0 and "recalibration over HTTP" in res["seconds"]
+
+
+def test_quick_reproduce_refits_through_the_service(quick):
+    _, _, res, _ = quick
+    info = res["table3_info"]
+    # three refits, three new versions on top of version 0, and version 0 is the kitti64 fit served
+    assert [info["recalibrate"][m]["version"] for m in ("temperature", "isotonic", "auto")] == [1, 2, 3]
+    assert info["version0_matches_kitti_fit"] is True
+    assert info["fit_frames"] + info["eval_frames"] == 40
+    t3 = res["table3"]
+    assert len(t3) == 7
+    refit = next(r for r in t3 if r.startswith("Isotonic Regr. (nuscenes32"))
+    assert t3[refit]["cls"] < t3["Uncalibrated (Baseline)"]["cls"]
+
+
+def test_quick_reproduce_reuses_finished_runs(quick):
+    _, runs, res, _ = quick
+    for tag, cfg in (("baseline", "tiny.yaml"), ("calib_loss", "tiny-calib.yaml")):
+        run, done = find_run(TrainConfig.from_yaml(ROOT / "configs" / cfg), runs)
+        assert done and str(run) in res["runs"][tag]["checkpoint"]
+        assert res["runs"][tag]["obtained"] == "trained"

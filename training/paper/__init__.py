@@ -1,0 +1,1 @@
+"""`calidet reproduce`: the paper's experiments, tables and figures."""

@@ -1,0 +1,415 @@
+"""``calidet reproduce``: the paper's experiments on the two synthetic domains, end to end.
+
+Runs (reused by config key, or trained) -> ONNX bundles -> detections on kitti64 recal / eval and on
+nuscenes32 -> Tables I-III, Figs. 3, 4, 6, 7, interval coverage, distance bands and the real frames ->
+``results.json``, PNGs and ``README.md`` under ``--out``. Table III's refits go through the running
+service's ``/v1/recalibrate`` over HTTP.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from calibrators import CalibrationSamples, CalibratorSet
+from calibrators.plots import reliability_png
+from detector.bundle import CALIBRATORS_NAME, load_bundle
+from detector.evaluation import kitti_bev_ap
+from detector.kitti import KittiDataset
+
+from ..config import TrainConfig
+from ..evaluate import collect
+from . import experiments as ex
+from . import figures
+from .report import write_readme
+from .runs import config_key, ensure_bundle, ensure_run, same_schedule
+
+ROOT = Path(__file__).resolve().parents[2]
+QUICK_FRAMES = {"kitti64": 48, "nuscenes32": 40}
+
+
+@dataclass
+class ReproduceOptions:
+    out: Path
+    quick: bool = False
+    baseline: Path = ROOT / "configs" / "default.yaml"
+    calib: Path = ROOT / "configs" / "calib.yaml"
+    kitti: Path = ROOT / "data" / "kitti64"
+    nuscenes: Path = ROOT / "data" / "nuscenes32"
+    runs: Path = ROOT / "runs"
+    real: Path | None = ROOT.parent / "shared" / "data" / "real" / "kitti" / "training"
+    fraction: float = 0.01  # of nuscenes32 frames sent to /v1/recalibrate (Table III)
+    seeds: int = 10  # draws per size in Fig. 6
+    seed: int = 0
+    threads: int = 2
+    train: bool = True  # train missing runs (else fail)
+    log: Any = field(default=print)
+
+
+class Stopwatch:
+    def __init__(self, log) -> None:
+        self.t0 = time.perf_counter()
+        self.last = self.t0
+        self.stages: dict[str, float] = {}
+        self.log = log
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.stages[name] = round(now - self.last, 1)
+        self.last = now
+        self.log(f"[{now - self.t0:7.1f} s] {name} done ({self.stages[name]:.1f} s)")
+
+    @property
+    def total(self) -> float:
+        return round(time.perf_counter() - self.t0, 1)
+
+
+def _quick_inputs(opts: ReproduceOptions) -> None:
+    """The smoke-test world: a few simulated frames of each domain and the tiny configs."""
+    from detector.sim.generate import generate_dataset
+
+    work = opts.runs / "quick-data"
+    for profile, n in QUICK_FRAMES.items():
+        root = work / profile
+        if not (root / "ImageSets" / "trainval.txt").is_file():
+            generate_dataset(profile, n, opts.seed, root, workers=1, progress=False)
+    opts.kitti, opts.nuscenes = work / "kitti64", work / "nuscenes32"
+    opts.baseline = ROOT / "configs" / "tiny.yaml"
+    opts.calib = ROOT / "configs" / "tiny-calib.yaml"
+    opts.seeds = min(opts.seeds, 3)
+    opts.fraction = max(opts.fraction, 0.15)  # 1 % of 40 frames is one frame: too few cars to fit
+
+
+def _ap_table(ap: dict[str, dict[str, float]]) -> dict[str, float]:
+    return {k: float(v["ap40"]) for k, v in ap.items()} | {
+        f"{k}_ap11": float(v["ap11"]) for k, v in ap.items()
+    }
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    return str(o)
+
+
+def _served_bundle(bundle_dir: Path, calset: CalibratorSet, dest: Path) -> Path:
+    """A copy of the bundle whose calibrators.json is ``calset`` (version 0 of the service's store)."""
+    shutil.copytree(bundle_dir, dest)
+    calset.model_sha256_ = load_bundle(dest).onnx_sha256
+    calset.save(dest / CALIBRATORS_NAME)
+    return dest
+
+
+def _recalibrate_over_http(
+    bundle_dir: Path, data_root: Path, fit_ids: list[str], methods: tuple[str, ...], threads: int
+) -> dict[str, Any]:
+    """Start ``calidet serve``, POST the frames + KITTI labels to /v1/recalibrate once per method and
+    download each new version's calibrators over HTTP."""
+    from service.launch import ServiceProcess
+
+    root = Path(data_root)
+    files = []
+    for fid in fit_ids:
+        files.append(("frames", (f"{fid}.bin", (root / "velodyne" / f"{fid}.bin").read_bytes())))
+        files.append(("label_2", (f"{fid}.txt", (root / "label_2" / f"{fid}.txt").read_bytes())))
+        files.append(("calib", (f"{fid}.txt", (root / "calib" / f"{fid}.txt").read_bytes())))
+    token = secrets.token_hex(16)
+    sha = load_bundle(bundle_dir).onnx_sha256
+    out: dict[str, Any] = {"methods": {}}
+    with tempfile.TemporaryDirectory() as state:
+        with ServiceProcess(bundle_dir, Path(state), token=token, threads=str(threads)) as svc:
+            with httpx.Client(base_url=svc.url, timeout=600) as client:
+                v0 = client.get("/v1/calibration").raise_for_status().json()["version"]
+                out["version0"] = CalibratorSet.from_dict(
+                    client.get(f"/v1/calibration/versions/{v0}/calibrators").raise_for_status().json(), sha
+                )
+                for method in methods:
+                    t = time.perf_counter()
+                    r = client.post(
+                        "/v1/recalibrate",
+                        files=files,
+                        data={"method": method, "holdout": "0", "force": "true"},
+                        headers={"Authorization": f"Bearer {token}"},
+                    )
+                    seconds = time.perf_counter() - t
+                    if r.status_code != 200:
+                        raise RuntimeError(
+                            f"/v1/recalibrate ({method}) answered {r.status_code}: {r.text[:500]}"
+                        )
+                    body = r.json()
+                    doc = client.get(f"/v1/calibration/versions/{body['version']}/calibrators")
+                    out["methods"][method] = {
+                        "calset": CalibratorSet.from_dict(doc.raise_for_status().json(), sha),
+                        "version": body["version"],
+                        "seconds": round(seconds, 2),
+                        "n_fit": body["n_fit"],
+                    }
+    return out
+
+
+def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
+    log = opts.log
+    if opts.quick:
+        _quick_inputs(opts)
+    sw = Stopwatch(log)
+    out = Path(opts.out)
+    out.mkdir(parents=True, exist_ok=True)
+    base_cfg, calib_cfg = TrainConfig.from_yaml(opts.baseline), TrainConfig.from_yaml(opts.calib)
+    diff = same_schedule(base_cfg, calib_cfg)
+    if diff:
+        raise ValueError(
+            f"{opts.baseline} and {opts.calib} must differ only in calib_weight; they differ in {diff}"
+        )
+    if base_cfg.calib_weight != 0 or calib_cfg.calib_weight <= 0:
+        raise ValueError(
+            "the baseline config needs calib_weight 0 and the calibration-loss config calib_weight > 0"
+        )
+    res: dict[str, Any] = {"mode": "quick" if opts.quick else "full", "runs": {}}
+
+    # -- runs and bundles --------------------------------------------------------------------------
+    ckpts = {}
+    for tag, cfg, path in (("baseline", base_cfg, opts.baseline), ("calib_loss", calib_cfg, opts.calib)):
+        if not opts.train:
+            from .runs import find_run
+
+            run, done = find_run(cfg, opts.runs)
+            if not done:
+                raise FileNotFoundError(
+                    f"no finished run for {path} (config {config_key(cfg)}) under {opts.runs}"
+                )
+        ckpt, how = ensure_run(cfg, opts.kitti, opts.runs, log=log)
+        ckpts[tag] = ckpt
+        res["runs"][tag] = {
+            "config": str(path),
+            "key": config_key(cfg),
+            "checkpoint": str(ckpt),
+            "obtained": how,
+        }
+    sw.lap("runs")
+    bundles = {t: ensure_bundle(c, c.parent / "bundle") for t, c in ckpts.items()}
+    for t, b in bundles.items():
+        bd = load_bundle(b)
+        hist = bd.manifest["training"]["history"]
+        res["runs"][t].update(
+            onnx_sha256=bd.onnx_sha256,
+            epochs=len(hist),
+            train_seconds=round(sum(h.get("epoch_seconds", 0.0) for h in hist), 1),
+            calib_weight=bd.manifest["training"]["config"]["calib_weight"],
+        )
+    sw.lap("bundles")
+
+    # -- detections on kitti64 recal / eval ----------------------------------------------------------
+    got = {}
+    for tag, b in bundles.items():
+        bd = load_bundle(b)
+        for split in ("recal", "eval"):
+            got[tag, split] = collect(bd, opts.kitti, split, threads=opts.threads, progress=False)
+    sw.lap("kitti64 detections")
+    geom = load_bundle(bundles["baseline"]).geometry
+    s = {k: v["samples"] for k, v in got.items()}
+    res["data"] = {
+        "kitti64": str(opts.kitti),
+        "nuscenes32": str(opts.nuscenes),
+        "kitti64_frames": {sp: got["baseline", sp]["frames"] for sp in ("recal", "eval")},
+        "kitti64_samples": {
+            sp: {"scored": s["baseline", sp].n_cls, "matched": s["baseline", sp].n_reg}
+            for sp in ("recal", "eval")
+        },
+    }
+
+    # Table I: AP on the whole val split (recal + eval): calibrators do not move boxes.
+    res["table1"] = {
+        tag: _ap_table(kitti_bev_ap(got[tag, "recal"]["results"] + got[tag, "eval"]["results"], geom))
+        for tag in bundles
+    }
+    # Table II and the calibrators fitted on kitti64 recal.
+    rows, fitted = ex.table2(
+        s["baseline", "recal"], s["baseline", "eval"], s["calib_loss", "recal"], s["calib_loss", "eval"]
+    )
+    res["table2"] = rows
+    res["table2_chosen"] = fitted["auto (ours, served)"].chosen_
+    ident = CalibratorSet.identity()
+    # Fig. 3: the uncalibrated detector on kitti64 eval (and, beside it, after the served calibrators).
+    be = s["baseline", "eval"]
+    reliability_png(
+        be.scores,
+        be.correct,
+        ident.pit(be.mean, be.variance, be.target),
+        "Fig. 3: uncalibrated, kitti64 eval",
+        out / "fig3_uncalibrated.png",
+    )
+    served = fitted["auto (ours, served)"]
+    reliability_png(
+        served.calibrate_scores(be.scores),
+        be.correct,
+        served.pit(be.mean, be.variance, be.target),
+        "after calibrators fitted on kitti64 recal (auto)",
+        out / "fig3_calibrated.png",
+    )
+    # Fig. 4: the val curves logged during training.
+    histories = {
+        "baseline": load_bundle(bundles["baseline"]).manifest["training"]["history"],
+        "calib. loss": load_bundle(bundles["calib_loss"]).manifest["training"]["history"],
+    }
+    figures.fig4_training(histories, out / "fig4_training.png")
+    res["fig4"] = {
+        name: [
+            {
+                "epoch": h["epoch"],
+                "phase": h["phase"],
+                "ece_dy": h["val"]["ece"].get("dy"),
+                "ece_dx": h["val"]["ece"].get("dx"),
+                "ece_avg": h["val"]["ece"].get("avg"),
+                "l2_dy": h["val"].get("dy_l2"),
+                "ap_moderate": h["val"]["ap"]["moderate"]["ap40"],
+            }
+            for h in hist
+        ]
+        for name, hist in histories.items()
+    }
+    sw.lap("tables I, II, figs 3, 4")
+    # Fig. 6
+    study = ex.recal_size_study(got["baseline", "recal"]["parts"], be, seeds=opts.seeds)
+    res["fig6"] = study
+    figures.fig6_sizes(study, out / "fig6_recal_size.png")
+    sw.lap("fig 6")
+    # Fig. 7
+    mask = ex.straight_ahead(be)
+    corr = ex.error_correlation(be, mask)
+    corr_all = ex.error_correlation(be)
+    figures.fig7_correlation(corr, out / "fig7_error_correlation.png")
+    res["fig7"] = {
+        "straight_ahead": {k: corr[k] for k in ("n", "pearson_long_length", "pearson_lat_length")},
+        "all_matched": {k: corr_all[k] for k in ("n", "pearson_long_length", "pearson_lat_length")},
+    }
+    # Coverage and distance bands on kitti64 eval.
+    res["coverage95"] = {
+        "kitti64 eval": {
+            "uncalibrated": ex.metric_coverage(be, ident),
+            "auto (kitti64 recal)": ex.metric_coverage(be, served),
+        }
+    }
+    res["distance_bands"] = {
+        "kitti64 eval": {
+            "uncalibrated": ex.distance_bands(ident, be),
+            "auto (kitti64 recal)": ex.distance_bands(served, be),
+        }
+    }
+    sw.lap("fig 7, coverage, bands")
+
+    # -- Table III: nuscenes32 ----------------------------------------------------------------------
+    nds = KittiDataset(opts.nuscenes)
+    ids = nds.frame_ids("trainval")
+    order = np.random.default_rng(opts.seed).permutation(len(ids))
+    k = max(1, int(round(opts.fraction * len(ids))))
+    fit_ids, rest_ids = sorted(ids[i] for i in order[:k]), sorted(ids[i] for i in order[k:])
+    with tempfile.TemporaryDirectory() as tmp:
+        served_dir = _served_bundle(
+            bundles["baseline"], CalibratorSet.from_dict(served.to_dict()), Path(tmp) / "bundle"
+        )
+        http = _recalibrate_over_http(
+            served_dir, opts.nuscenes, fit_ids, ("temperature", "isotonic", "auto"), opts.threads
+        )
+    sw.lap("recalibration over HTTP")
+    nus = collect(
+        load_bundle(bundles["baseline"]),
+        opts.nuscenes,
+        None,
+        threads=opts.threads,
+        progress=False,
+        ids=rest_ids,
+    )
+    ns = nus["samples"]
+    sw.lap("nuscenes32 detections")
+    m = http["methods"]
+    t3 = {
+        "Uncalibrated (Baseline)": ident,
+        "Temp. Scaling (kitti64 recal 100%)": fitted["Temp. Scaling"],
+        "Isotonic Regr. (kitti64 recal 100%)": fitted["Isotonic Regr."],
+        "auto (kitti64 recal 100%, service version 0)": http["version0"],
+        f"Temp. Scaling (nuscenes32 {100 * opts.fraction:g}%, HTTP)": m["temperature"]["calset"],
+        f"Isotonic Regr. (nuscenes32 {100 * opts.fraction:g}%, HTTP)": m["isotonic"]["calset"],
+        f"auto (nuscenes32 {100 * opts.fraction:g}%, HTTP)": m["auto"]["calset"],
+    }
+    res["table3"] = {name: ex.ece_row(cs, ns) for name, cs in t3.items()}
+    res["table3_info"] = {
+        "fit_frames": len(fit_ids),
+        "eval_frames": len(rest_ids),
+        "eval_samples": {"scored": ns.n_cls, "matched": ns.n_reg},
+        "recalibrate": {meth: {k2: v for k2, v in d.items() if k2 != "calset"} for meth, d in m.items()},
+        "auto_chosen": m["auto"]["calset"].chosen_,
+        "version0_matches_kitti_fit": http["version0"].to_dict()["regressors"]
+        == served.to_dict()["regressors"],
+        "ap_bev": _ap_table(kitti_bev_ap(nus["results"], geom)),
+    }
+    nus_auto = m["auto"]["calset"]
+    res["coverage95"]["nuscenes32 rest"] = {
+        "uncalibrated": ex.metric_coverage(ns, ident),
+        "auto (kitti64 recal)": ex.metric_coverage(ns, served),
+        f"auto (nuscenes32 {100 * opts.fraction:g}%)": ex.metric_coverage(ns, nus_auto),
+    }
+    res["distance_bands"]["nuscenes32 rest"] = {
+        "uncalibrated": ex.distance_bands(ident, ns),
+        "auto (kitti64 recal)": ex.distance_bands(served, ns),
+        f"auto (nuscenes32 {100 * opts.fraction:g}%)": ex.distance_bands(nus_auto, ns),
+    }
+    sw.lap("table III")
+
+    # -- the real KITTI frames ------------------------------------------------------------------------
+    if opts.real is not None and (Path(opts.real) / "velodyne").is_dir():
+        res["real"] = _real_frames(load_bundle(bundles["baseline"]), Path(opts.real), served, opts.threads)
+        sw.lap("real frames")
+    else:
+        res["real"] = None
+    res["seconds"] = {"total": sw.total, **sw.stages}
+    (out / "results.json").write_text(json.dumps(res, indent=1, default=_json_default))
+    write_readme(res, out / "README.md")
+    log(f"reproduce ({res['mode']}) took {sw.total:.0f} s; report in {out / 'README.md'}")
+    return res
+
+
+def _real_frames(bundle, root: Path, served: CalibratorSet, threads: int) -> dict[str, Any]:
+    """The same measurements on the real labelled frames: too few cars for an ECE, so per car too."""
+    got = collect(bundle, root, None, threads=threads, progress=False)
+    smp: CalibrationSamples = got["samples"]
+    ident = CalibratorSet.identity()
+    cars = []
+    for fid, part in zip(KittiDataset(root).frame_ids(), got["parts"], strict=True):
+        truth = ex.metric_truth(part) if part.n_reg else {}
+        for j in range(part.n_reg):
+            one = part.subset(np.zeros(0, int), np.array([j]))
+            cars.append(
+                {
+                    "frame": fid,
+                    "x": float(truth["x"][j]),
+                    "y": float(truth["y"][j]),
+                    "error_x": float(one.target[0, 2] - one.mean[0, 2]),
+                    "error_y": float(one.target[0, 3] - one.mean[0, 3]),
+                    "inside95_uncalibrated": ex.metric_coverage(one, ident),
+                    "inside95_calibrated": ex.metric_coverage(one, served),
+                }
+            )
+    gt_cars = sum(sum(o.type == "Car" for o in objs) for _, _, objs, _ in got["results"])
+    return {
+        "root": str(root),
+        "frames": got["frames"],
+        "gt_cars": int(gt_cars),
+        "detections_scored": smp.n_cls,
+        "detections_correct": int(smp.correct.sum()),
+        "matched_cars": smp.n_reg,
+        "ap_bev": _ap_table(kitti_bev_ap(got["results"], bundle.geometry)),
+        "ece_uncalibrated": ex.ece_row(ident, smp) if smp.n_cls else None,
+        "ece_calibrated": ex.ece_row(served, smp) if smp.n_cls else None,
+        "cars": cars,
+    }

@@ -1,0 +1,408 @@
+"""``reports/paper/README.md``: our tables and figures beside the paper's numbers, and each of the
+paper's claims checked against ours."""
+
+from __future__ import annotations
+
+import datetime as _dt
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .experiments import TABLE_COLUMNS
+
+# Feng et al. 2019, transcribed from ../shared/paper/feng2019-can-we-trust-you.tex.
+PAPER_TABLE1 = {
+    "PIXOR": (86.79, 80.75, 76.60),
+    "Ours": (87.48, 78.29, 75.41),
+    "Ours + Calib. Loss": (90.91, 81.81, 79.12),
+}
+PAPER_TABLE2 = {
+    "Uncalibrated (Baseline)": (0.109, 0.092, 0.117, 0.141, 0.179, 0.286, 0.186, 0.159),
+    "Calib. Loss": (0.101, 0.067, 0.091, 0.131, 0.121, 0.142, 0.152, 0.115),
+    "Temp. Scaling": (0.041, 0.079, 0.029, 0.025, 0.037, 0.126, 0.078, 0.059),
+    "Isotonic Regr.": (0.005, 0.014, 0.003, 0.015, 0.018, 0.007, 0.018, 0.011),
+    "Calib. Loss + Temp. Scaling": (0.048, 0.067, 0.016, 0.021, 0.018, 0.018, 0.060, 0.035),
+    "Calib. Loss + Isotonic Regr.": (0.004, 0.005, 0.004, 0.007, 0.007, 0.004, 0.003, 0.005),
+}
+PAPER_TABLE3 = {  # our row-name prefix -> the paper's avg. ECE on nuScenes
+    "Uncalibrated": 0.218,
+    "Temp. Scaling (kitti64": 0.126,
+    "Isotonic Regr. (kitti64": 0.120,
+    "Temp. Scaling (nuscenes32": 0.078,
+    "Isotonic Regr. (nuscenes32": 0.030,
+}
+PAPER_PCC = 0.62
+READING = Path(__file__).with_name("reading.md")
+
+
+def _f(v: Any, nd: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not np.isfinite(v)):
+        return "–"
+    return f"{v:.{nd}f}"
+
+
+def _mean_finite(values: list[float]) -> float:
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else float("nan")
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return [
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+        *("| " + " | ".join(r) + " |" for r in rows),
+    ]
+
+
+def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
+    """The paper's qualitative claims, each with our figures and whether ours agree."""
+    t1, t2, t3 = res["table1"], res["table2"], res["table3"]
+    out = []
+    gain = {d: t1["calib_loss"][d] - t1["baseline"][d] for d in ("easy", "moderate", "hard")}
+    out.append(
+        (
+            "Table I: training with the calibration loss raises BEV AP",
+            ", ".join(f"{d} {g:+.2f}" for d, g in gain.items()),
+            all(g > 0 for g in gain.values()),
+        )
+    )
+    u = t2["Uncalibrated (Baseline)"]["avg"]
+    for row in (
+        "Calib. Loss",
+        "Temp. Scaling",
+        "Isotonic Regr.",
+        "Calib. Loss + Temp. Scaling",
+        "Calib. Loss + Isotonic Regr.",
+    ):
+        out.append(
+            (
+                f"Table II: {row} lowers avg ECE below the uncalibrated baseline",
+                f"{t2[row]['avg']:.3f} vs {u:.3f}",
+                t2[row]["avg"] < u,
+            )
+        )
+    ir, ts = t2["Isotonic Regr."]["avg"], t2["Temp. Scaling"]["avg"]
+    out.append(
+        (
+            "Table II: isotonic regression beats temperature scaling (large recal set)",
+            f"{ir:.3f} vs {ts:.3f}",
+            ir < ts,
+        )
+    )
+    best = min(t2, key=lambda r: t2[r]["avg"] if r in PAPER_TABLE2 else np.inf)
+    out.append(
+        (
+            "Table II: Calib. Loss + Isotonic Regr. is the best of the six",
+            f"best: {best} ({t2[best]['avg']:.3f})",
+            best == "Calib. Loss + Isotonic Regr.",
+        )
+    )
+    f6 = res["fig6"]["methods"]
+    if "0.01" in f6["temperature"] and "1" in f6["temperature"]:
+        ts1, ts100 = f6["temperature"]["0.01"]["mean"], f6["temperature"]["1"]["mean"]
+        ir1, ir100 = f6["isotonic"]["0.01"]["mean"], f6["isotonic"]["1"]["mean"]
+        out.append(
+            (
+                "Fig. 6: both still recalibrate well with 1 % of the recal data",
+                f"TS {ts1:.3f} (100 %: {ts100:.3f}), IR {ir1:.3f} (100 %: {ir100:.3f}) vs uncalibrated {u:.3f}",
+                ts1 < u and ir1 < u,
+            )
+        )
+    if "0.004" in f6["isotonic"]:
+        ir04, ts04 = f6["isotonic"]["0.004"]["mean"], f6["temperature"]["0.004"]["mean"]
+        out.append(
+            (
+                "Fig. 6: at 0.4 % isotonic degrades more than temperature scaling",
+                f"IR {ir04:.3f} vs TS {ts04:.3f}",
+                ir04 > ts04,
+            )
+        )
+    rows = list(t3)
+    unc = t3[rows[0]]["avg"]
+    kit = [r for r in rows if "kitti64" in r and "version 0" not in r]
+    nus = [r for r in rows if "nuscenes32" in r]
+    out.append(
+        (
+            "Table III: calibrators fitted on kitti64 still lower ECE on nuscenes32",
+            ", ".join(f"{t3[r]['avg']:.3f}" for r in kit) + f" vs {unc:.3f}",
+            all(t3[r]["avg"] < unc for r in kit),
+        )
+    )
+    out.append(
+        (
+            "Table III: refitting on 1 % of nuscenes32 does better than the kitti64 calibrators",
+            ", ".join(f"{t3[r]['avg']:.3f}" for r in nus)
+            + " vs "
+            + ", ".join(f"{t3[r]['avg']:.3f}" for r in kit),
+            max(t3[r]["avg"] for r in nus[:2]) < min(t3[r]["avg"] for r in kit),
+        )
+    )
+    nir = next(r for r in nus if r.startswith("Isotonic"))
+    nts = next(r for r in nus if r.startswith("Temp."))
+    out.append(
+        (
+            "Table III: on 1 % of nuscenes32, isotonic beats temperature scaling",
+            f"{t3[nir]['avg']:.3f} vs {t3[nts]['avg']:.3f}",
+            t3[nir]["avg"] < t3[nts]["avg"],
+        )
+    )
+    pcc = res["fig7"]["straight_ahead"]["pearson_long_length"]
+    out.append(
+        (
+            f"Fig. 7: longitudinal and length errors of cars straight ahead correlate (paper PCC {PAPER_PCC})",
+            f"PCC {_f(pcc, 2)} (n={res['fig7']['straight_ahead']['n']})",
+            bool(np.isfinite(pcc) and pcc > 0.3),
+        )
+    )
+    return out
+
+
+def write_readme(res: dict[str, Any], path: Path) -> None:
+    L: list[str] = []
+    quick = res["mode"] == "quick"
+    L += [
+        "# Feng et al. 2019 on calidet's two synthetic domains",
+        "",
+        f"Regenerated by `calidet reproduce --out {path.parent}{' --quick' if quick else ''}` on "
+        f"{_dt.datetime.now(_dt.UTC).strftime('%Y-%m-%d %H:%M UTC')} in {res['seconds']['total']:.0f} s "
+        f"(stages: {', '.join(f'{k} {v:.0f} s' for k, v in res['seconds'].items() if k != 'total')}).",
+        "Every number below is in `results.json` beside this file.",
+        "",
+    ]
+    if quick:
+        L += [
+            "**Quick mode: a smoke test.** Tiny configs trained for seconds on a few dozen frames; the numbers",
+            "only show that every stage runs, not what the method achieves.",
+            "",
+        ]
+    L += ["## Runs", ""]
+    L += _table(
+        ["model", "config", "key", "obtained", "epochs", "training time", "calib. loss weight"],
+        [
+            [
+                t,
+                f"`{r['config'].split('/')[-1]}`",
+                r["key"],
+                r["obtained"],
+                str(r["epochs"]),
+                f"{r['train_seconds'] / 60:.0f} min",
+                f"{r['calib_weight']:g}",
+            ]
+            for t, r in res["runs"].items()
+        ],
+    )
+    d = res["data"]
+    L += [
+        "",
+        f"kitti64 val = recal ({d['kitti64_frames']['recal']} frames, {d['kitti64_samples']['recal']['scored']} scored "
+        f"detections, {d['kitti64_samples']['recal']['matched']} matched boxes) + eval ({d['kitti64_frames']['eval']} frames, "
+        f"{d['kitti64_samples']['eval']['scored']} / {d['kitti64_samples']['eval']['matched']}), the paper's 50:50 split of val.",
+        "",
+        "## Table I: BEV AP (Car, IoU 0.7, R40) on kitti64 val",
+        "",
+    ]
+    rows = [[name, *(_f(v, 2) for v in vals), "paper"] for name, vals in PAPER_TABLE1.items()]
+    rows += [
+        [f"**{t}** (ours)", *(_f(res["table1"][t][k], 2) for k in ("easy", "moderate", "hard")), "ours"]
+        for t in res["table1"]
+    ]
+    L += _table(["network", "easy", "moderate", "hard", "source"], rows)
+    L += [
+        "",
+        "## Fig. 3: calibration plots of the uncalibrated detector (kitti64 eval)",
+        "",
+        "![fig3](fig3_uncalibrated.png)",
+        "",
+        "After the served calibrators (auto, fitted on kitti64 recal):",
+        "",
+        "![fig3b](fig3_calibrated.png)",
+        "",
+    ]
+    L += [
+        "## Fig. 4: ECE and L2 of dy on val after loss attenuation starts",
+        "",
+        "![fig4](fig4_training.png)",
+        "",
+    ]
+    f4rows = []
+    for name, hist in res["fig4"].items():
+        for h in hist:
+            f4rows.append(
+                [
+                    name,
+                    str(h["epoch"]),
+                    str(h["phase"]),
+                    _f(h["ece_dy"]),
+                    _f(h["ece_dx"]),
+                    _f(h["ece_avg"]),
+                    _f(h["l2_dy"], 4),
+                    _f(h["ap_moderate"], 2),
+                ]
+            )
+    L += _table(["run", "epoch", "phase", "ECE dy", "ECE dx", "ECE avg", "L2 dy", "AP mod."], f4rows)
+    L += ["", "## Table II: ECE on kitti64 eval, recalibrated on kitti64 recal", "", "Ours:", ""]
+    L += _table(
+        ["method", *TABLE_COLUMNS],
+        [[n, *(_f(r[c]) for c in TABLE_COLUMNS)] for n, r in res["table2"].items()],
+    )
+    L += [
+        "",
+        f"`auto` chose per variable: {', '.join(f'{k} {v}' for k, v in res['table2_chosen'].items())}.",
+        "",
+        "The paper (KITTI eval):",
+        "",
+    ]
+    L += _table(["method", *TABLE_COLUMNS], [[n, *(_f(v) for v in vals)] for n, vals in PAPER_TABLE2.items()])
+    st = res["fig6"]
+    L += [
+        "",
+        f"## Fig. 6: avg ECE on kitti64 eval against the recalibration set size ({st['frames']} recal frames)",
+        "",
+        "![fig6](fig6_recal_size.png)",
+        "",
+    ]
+    f6rows = []
+    for frac in st["fractions"]:
+        key = f"{frac:g}"
+        ts, ir = st["methods"]["temperature"][key], st["methods"]["isotonic"][key]
+        f6rows.append(
+            [
+                f"{100 * frac:g} %",
+                str(ts["frames"]),
+                f"{ts['matched_boxes_mean']:.0f}",
+                f"{_f(ts['mean'])} ± {_f(ts['std'])}",
+                f"{_f(ir['mean'])} ± {_f(ir['std'])}",
+                f"{ts['draws']} ({ts['failed']} / {ir['failed']} too small)",
+            ]
+        )
+    L += _table(
+        [
+            "recal set",
+            "frames",
+            "matched boxes",
+            "Temp. Scaling",
+            "Isotonic Regr.",
+            "draws (unfittable TS / IR)",
+        ],
+        f6rows,
+    )
+    info = res["table3_info"]
+    times = ", ".join(f"{m} {d['seconds']:.1f} s" for m, d in info["recalibrate"].items())
+    L += [
+        "",
+        "## Table III: avg ECE on nuscenes32 (domain shift)",
+        "",
+        f"Refitted on {info['fit_frames']} nuscenes32 frames through the running service's `/v1/recalibrate` over HTTP "
+        f"({times}), evaluated on the other "
+        f"{info['eval_frames']} frames ({info['eval_samples']['scored']} scored, {info['eval_samples']['matched']} matched). "
+        f"BEV AP there: easy {_f(info['ap_bev']['easy'], 2)}, moderate {_f(info['ap_bev']['moderate'], 2)}, hard {_f(info['ap_bev']['hard'], 2)}.",
+        "",
+    ]
+    t3rows = []
+    for name, r in res["table3"].items():
+        paper = next((v for k, v in PAPER_TABLE3.items() if name.startswith(k)), None)
+        t3rows.append([name, _f(r["avg"]), _f(paper), *(_f(r[c]) for c in TABLE_COLUMNS[:-1])])
+    L += _table(["method", "avg ECE", "paper", *TABLE_COLUMNS[:-1]], t3rows)
+    L += [
+        "",
+        f"Version 0 downloaded from the service equals the kitti64 fit: {info['version0_matches_kitti_fit']}. `auto` on nuscenes32 chose: {', '.join(f'{k} {v}' for k, v in info['auto_chosen'].items())}.",
+        "",
+    ]
+    f7 = res["fig7"]
+    L += [
+        "## Fig. 7: longitudinal against length errors, cars straight ahead (kitti64 eval)",
+        "",
+        "![fig7](fig7_error_correlation.png)",
+        "",
+        f"Pearson r (longitudinal dx error, length error): {_f(f7['straight_ahead']['pearson_long_length'], 2)} for the "
+        f"{f7['straight_ahead']['n']} matched cars within 6° of straight ahead and within 15° of facing towards or away "
+        f"(paper: {PAPER_PCC}); {_f(f7['all_matched']['pearson_long_length'], 2)} over all {f7['all_matched']['n']} matched cars. "
+        f"Lateral dy against length: {_f(f7['straight_ahead']['pearson_lat_length'], 2)}. The paper's 'dy (longitudinal)' is "
+        "its camera-frame depth; our LiDAR frame has x forward, so the same quantity is our `dx`.",
+        "",
+        "## Beyond the paper: 95 % interval coverage in metric space",
+        "",
+    ]
+    cov_rows = []
+    for dom, sets in res["coverage95"].items():
+        for name, c in sets.items():
+            cov_rows.append([dom, name, *(_f(c[m]) for m in ("x", "y", "l", "w", "yaw"))])
+    L += _table(["data", "calibrators", "x", "y", "l", "w", "yaw"], cov_rows)
+    L += [
+        "",
+        "Nominal 0.950. x, y, l, w come from the served intervals exactly; yaw from the delta-method width of the service.",
+        "",
+        "## Beyond the paper: ECE per distance band",
+        "",
+    ]
+    band_rows = []
+    for dom, sets in res["distance_bands"].items():
+        for name, b in sets.items():
+            bands = list(b["cls"])
+            band_rows.append(
+                [
+                    dom,
+                    name,
+                    *(
+                        f"{_f(b['cls'][k])} / {_f(_mean_finite([b[r][k] for r in b if r != 'cls']))}"
+                        for k in bands
+                    ),
+                ]
+            )
+    first = next(iter(next(iter(res["distance_bands"].values())).values()))
+    L += _table(["data", "calibrators", *list(first["cls"])], band_rows)
+    L += ["", "Each cell: score ECE / mean regressor ECE in that band.", ""]
+    real = res.get("real")
+    L += ["## Beyond the paper: the real KITTI frames", ""]
+    if real:
+        L += [
+            f"{real['frames']} labelled frames from `{real['root']}`: {real['gt_cars']} cars, {real['detections_scored']} scored detections "
+            f"({real['detections_correct']} correct at IoU 0.7), {real['matched_cars']} matched at IoU 0.5. BEV AP easy / moderate / hard: "
+            f"{_f(real['ap_bev']['easy'], 1)} / {_f(real['ap_bev']['moderate'], 1)} / {_f(real['ap_bev']['hard'], 1)}. Far too few for an ECE "
+            "to mean anything, so per matched car:"
+            if real["cars"]
+            else "to mean anything; no car was matched.",
+            "",
+        ]
+        if real["cars"]:
+            L += _table(
+                [
+                    "frame",
+                    "x",
+                    "y",
+                    "error x",
+                    "error y",
+                    "inside 95 % (x y l w yaw), uncalibrated",
+                    "calibrated",
+                ],
+                [
+                    [
+                        c["frame"],
+                        _f(c["x"], 1),
+                        _f(c["y"], 1),
+                        _f(c["error_x"], 2),
+                        _f(c["error_y"], 2),
+                        " ".join(
+                            "y" if c["inside95_uncalibrated"][m] else "n" for m in ("x", "y", "l", "w", "yaw")
+                        ),
+                        " ".join(
+                            "y" if c["inside95_calibrated"][m] else "n" for m in ("x", "y", "l", "w", "yaw")
+                        ),
+                    ]
+                    for c in real["cars"]
+                ],
+            )
+        if real["ece_uncalibrated"]:
+            L += [
+                "",
+                f"Table II columns on these frames, uncalibrated: {', '.join(f'{k} {_f(v)}' for k, v in real['ece_uncalibrated'].items())}; calibrated: {', '.join(f'{k} {_f(v)}' for k, v in real['ece_calibrated'].items())}.",
+            ]
+    else:
+        L += ["The real frames were not found (../shared/data/real); skipped."]
+    L += ["", "## The paper's claims against ours", ""]
+    L += _table(["claim", "ours", "agrees"], [[c, o, "yes" if ok else "**no**"] for c, o, ok in claims(res)])
+    if not quick and READING.is_file():
+        L += ["", READING.read_text().strip()]
+    path.write_text("\n".join(L) + "\n")
