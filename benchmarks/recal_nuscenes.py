@@ -25,8 +25,8 @@ from detector.bundle import load_bundle  # noqa: E402
 from detector.evaluation import calibration_gt  # noqa: E402
 from detector.kitti import KittiDataset  # noqa: E402
 from detector.runtime import DetectorRuntime  # noqa: E402
-from service.store import CalibratorStore  # noqa: E402
 from service.launch import ServiceProcess  # noqa: E402
+from service.store import CalibratorStore  # noqa: E402
 
 
 def main() -> None:

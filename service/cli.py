@@ -43,3 +43,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=None, help="onnxruntime threads per worker")
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=_serve)
+    register_loadtest(sub)
+
+
+def _loadtest(args: argparse.Namespace) -> int:
+    import json
+
+    from detector.pointio import read_points
+
+    from .loadgen import run_load
+
+    body = read_points(args.frame).astype("<f4").tobytes()
+    res = run_load(args.url.rstrip("/"), body, args.clients, args.seconds)
+    print(json.dumps(res.summary()))
+    return 0 if not res.errors else 1
+
+
+def register_loadtest(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("loadtest", help="N clients POST a frame to a running service for a bounded time")
+    p.add_argument("--url", default="http://127.0.0.1:8000")
+    p.add_argument("--frame", type=Path, required=True, help="a point file (.bin, .pcd.bin, .pcd, .npy)")
+    p.add_argument("--clients", type=int, default=8)
+    p.add_argument("--seconds", type=float, default=30.0)
+    p.set_defaults(func=_loadtest)

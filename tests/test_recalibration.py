@@ -15,9 +15,8 @@ from detector.bundle import load_bundle
 from detector.evaluation import calibration_gt
 from detector.runtime import DetectorRuntime
 from detector.sim.generate import simulate_frame
-from service.store import CalibratorStore
-
 from service.launch import ServiceProcess
+from service.store import CalibratorStore
 
 TOKEN = "test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -13,7 +13,6 @@ import pytest
 
 from detector.pointio import write_pcd
 from detector.sim.generate import simulate_frame
-
 from service.launch import ServiceProcess
 
 TOKEN = "test-token"

@@ -20,13 +20,12 @@ from detector.decode import decode_output  # noqa: E402
 from detector.kitti import KittiDataset  # noqa: E402
 from detector.matching import match_detections  # noqa: E402
 from detector.runtime import DetectorRuntime  # noqa: E402
+from service.launch import free_port  # noqa: E402
 from training.config import TrainConfig  # noqa: E402
 from training.export import export_bundle, export_onnx, onnx_torch_parity  # noqa: E402
 from training.predict import torch_detect, torch_maps  # noqa: E402
 from training.targets import split_cars  # noqa: E402
 from training.train import build_model, load_checkpoint, train  # noqa: E402
-
-from service.launch import free_port  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,0 +1,197 @@
+"""Faults and load against the real service: kill -9 in the middle of a recalibration, a corrupted
+version file on disk, recalibrations racing detections, and N clients for a bounded time."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import httpx
+import pytest
+
+from detector.bundle import load_bundle
+from detector.sim.generate import simulate_frame
+from service.launch import ServiceProcess
+from service.loadgen import run_load
+from service.store import CalibratorStore
+
+from .test_recalibration import AUTH, _payload
+
+
+@pytest.fixture(scope="module")
+def nus_frames():
+    return [simulate_frame("nuscenes32", 91, i) for i in range(40)]
+
+
+@pytest.fixture(scope="module")
+def kitti_body():
+    return simulate_frame("kitti64", 5, 0).scan.points.tobytes()
+
+
+def _store(bundle_dir, state) -> CalibratorStore:
+    b = load_bundle(bundle_dir)
+    return CalibratorStore(state, b.onnx_sha256, b.calibrators_path)
+
+
+def _post_recal(url: str, frames, out: list) -> None:
+    files, labels = _payload(frames)
+    try:
+        r = httpx.post(
+            url + "/v1/recalibrate",
+            files=files,
+            data={"labels": labels, "method": "isotonic", "force": "true"},
+            headers=AUTH,
+            timeout=120,
+        )
+        out.append(r.status_code)
+    except httpx.HTTPError as exc:  # the server died under us: expected here
+        out.append(type(exc).__name__)
+
+
+@pytest.mark.parametrize("delay", [0.3, 1.0, 2.0])
+def test_kill_9_during_recalibration_leaves_a_loadable_store(default_bundle, tmp_path, nus_frames, delay):
+    state = tmp_path / "state"
+    svc = ServiceProcess(default_bundle, state).start()
+    got: list = []
+    t = threading.Thread(target=_post_recal, args=(svc.url, nus_frames, got))
+    t.start()
+    time.sleep(delay)
+    os.killpg(svc.proc.pid, signal.SIGKILL)
+    svc.proc.wait(10)
+    t.join(30)
+    # whatever moment the kill hit, the store opens on the old or the new version, never a torn one
+    store = _store(default_bundle, state)
+    active = store.active()
+    assert active.version in (0, 1)
+    listed = {v["version"]: v for v in store.list_versions()}
+    assert listed[active.version]["valid"] and listed[active.version]["active"]
+    if got and got[0] == 200:  # an answered refit was committed before the answer
+        assert active.version == 1
+    # and a restarted service serves it and can go on recalibrating with the next free number
+    with ServiceProcess(default_bundle, state) as again:
+        assert httpx.get(again.url + "/readyz").json()["calibration_version"] == active.version
+        files, labels = _payload(nus_frames[:12])
+        r = httpx.post(
+            again.url + "/v1/recalibrate",
+            files=files,
+            data={"labels": labels, "method": "temperature", "force": "true"},
+            headers=AUTH,
+            timeout=120,
+        )
+        assert r.status_code == 200, r.text
+        assert r.json()["version"] == max(store.version_numbers()) and r.json()["version"] > active.version
+
+
+def test_corrupted_version_is_refused_and_the_last_good_keeps_serving(
+    default_bundle, tmp_path, nus_frames, kitti_body
+):
+    state = tmp_path / "state"
+    with ServiceProcess(default_bundle, state) as svc:
+        files, labels = _payload(nus_frames[:12])
+        r = httpx.post(
+            svc.url + "/v1/recalibrate",
+            files=files,
+            data={"labels": labels, "method": "temperature", "force": "true"},
+            headers=AUTH,
+            timeout=120,
+        )
+        assert r.status_code == 200 and r.json()["version"] == 1
+        assert httpx.post(svc.url + "/v1/calibration/activate/0", headers=AUTH).status_code == 200
+    path = state / "calibration" / "versions" / "v000001.json"
+    path.write_bytes(path.read_bytes()[:-40] + b"garbage")  # a torn or tampered file
+    with ServiceProcess(default_bundle, state) as svc:
+        r = httpx.post(svc.url + "/v1/calibration/activate/1", headers=AUTH)
+        assert r.status_code == 409 and r.json()["error"] == "invalid_calibrator"
+        assert httpx.get(svc.url + "/v1/calibration/versions/1/calibrators").status_code == 409
+        d = httpx.post(
+            svc.url + "/v1/detect",
+            content=kitti_body,
+            headers={"Content-Type": "application/octet-stream"},
+            timeout=60,
+        )
+        assert d.status_code == 200 and d.json()["calibration_version"] == 0
+        vers = {
+            v["version"]: v["valid"]
+            for v in httpx.get(svc.url + "/v1/calibration/versions").json()["versions"]
+        }
+        assert vers == {0: True, 1: False}
+    # the active version itself corrupted while the service is down: it starts on the last good one
+    with ServiceProcess(default_bundle, state) as svc:
+        files, labels = _payload(nus_frames[12:24])
+        r = httpx.post(
+            svc.url + "/v1/recalibrate",
+            files=files,
+            data={"labels": labels, "method": "temperature", "force": "true"},
+            headers=AUTH,
+            timeout=120,
+        )
+        assert r.status_code == 200 and r.json()["version"] == 2
+    (state / "calibration" / "versions" / "v000002.json").write_text("{not json")
+    with ServiceProcess(default_bundle, state) as svc:
+        ready = httpx.get(svc.url + "/readyz").json()
+        assert ready["calibration_version"] == 0
+        d = httpx.post(
+            svc.url + "/v1/detect",
+            content=kitti_body,
+            headers={"Content-Type": "application/octet-stream"},
+            timeout=60,
+        )
+        assert d.status_code == 200 and d.json()["calibration_version"] == 0
+
+
+def test_recalibrations_and_detections_together(default_bundle, tmp_path, nus_frames, kitti_body):
+    with ServiceProcess(default_bundle, tmp_path / "state", max_queue="32") as svc:
+        results: list = []
+        done = threading.Event()
+
+        def detector() -> None:
+            last = -1
+            with httpx.Client(timeout=120) as c:
+                while not done.is_set():
+                    r = c.post(
+                        svc.url + "/v1/detect",
+                        content=kitti_body,
+                        headers={"Content-Type": "application/octet-stream"},
+                    )
+                    v = r.json().get("calibration_version") if r.status_code == 200 else None
+                    results.append((r.status_code, v, v is None or v >= last))
+                    last = v if v is not None else last
+
+        threads = [threading.Thread(target=detector) for _ in range(3)]
+        for th in threads:
+            th.start()
+        versions = []
+        for i in range(3):
+            files, labels = _payload(nus_frames[i * 10 : i * 10 + 10])
+            r = httpx.post(
+                svc.url + "/v1/recalibrate",
+                files=files,
+                data={"labels": labels, "method": "temperature", "force": "true"},
+                headers=AUTH,
+                timeout=300,
+            )
+            assert r.status_code == 200, r.text
+            versions.append(r.json()["version"])
+        time.sleep(0.5)
+        done.set()
+        for th in threads:
+            th.join()
+        assert versions == [1, 2, 3]
+        assert results and all(code == 200 for code, _, _ in results), {c for c, _, _ in results}
+        assert {v for _, v, _ in results} <= {0, 1, 2, 3}
+        assert all(monotone for _, _, monotone in results)  # a client never sees an older version again
+        assert results[-1][1] == 3
+
+
+def test_load_zero_errors_and_latency_bounded_by_the_limit(default_bundle, tmp_path, kitti_body):
+    with ServiceProcess(default_bundle, tmp_path / "state", max_concurrency="1", max_queue="1") as svc:
+        single = run_load(svc.url, kitti_body, clients=1, seconds=3).summary()
+        res = run_load(svc.url, kitti_body, clients=8, seconds=8).summary()
+    assert single["errors"] == 0 and single["ok"] > 5
+    assert res["errors"] == 0, res["first_errors"]
+    assert res["ok"] > 5 and res["shed_503"] > 0
+    # at most 2 requests in flight, so an answered request waits for at most one other: about 2x
+    assert res["p99_ms"] < 3 * single["p99_ms"] + 200, (single, res)
+    assert res["shed_p99_ms"] < 200  # shed requests are refused at once, not queued
