@@ -12,8 +12,8 @@ def rotated_nms(
 ) -> np.ndarray:
     """Indices of the boxes kept, in descending score order: greedy, suppressing BEV IoU > threshold.
 
-    Only the rows of kept boxes are computed, and only against alive boxes whose circumscribed circles
-    touch, so the cost follows the number of kept boxes and their neighbours, not n^2.
+    The rotated IoU is computed in one vectorised call, only for the pairs whose circumscribed circles
+    touch; the greedy pass then only walks a sparse "suppresses" list.
     """
     n = len(boxes)
     if n == 0:
@@ -21,19 +21,19 @@ def rotated_nms(
     order = np.argsort(-np.asarray(scores), kind="stable")
     b = as_boxes(boxes)[order]
     rad = 0.5 * np.hypot(b[:, 3], b[:, 4])
+    dist = np.hypot(b[:, None, 0] - b[None, :, 0], b[:, None, 1] - b[None, :, 1])
+    i, j = np.nonzero(np.triu(dist < rad[:, None] + rad[None, :], 1))  # row-major: i ascending
+    if len(i):
+        over = bev_iou_pairs(b[i], b[j]) > iou_threshold
+        i, j = i[over], j[over]
+    starts = np.searchsorted(i, np.arange(n + 1))
     alive = np.ones(n, dtype=bool)
     keep: list[int] = []
-    for i in range(n):
-        if not alive[i]:
+    for k in range(n):
+        if not alive[k]:
             continue
-        keep.append(i)
+        keep.append(k)
         if len(keep) >= max_keep:
             break
-        rest = np.flatnonzero(alive[i + 1 :]) + i + 1
-        if len(rest) == 0:
-            break
-        near = rest[np.hypot(b[rest, 0] - b[i, 0], b[rest, 1] - b[i, 1]) < rad[rest] + rad[i]]
-        if len(near):
-            iou = bev_iou_pairs(np.repeat(b[i : i + 1], len(near), axis=0), b[near])
-            alive[near[iou > iou_threshold]] = False
+        alive[j[starts[k] : starts[k + 1]]] = False
     return order[np.array(keep, dtype=np.int64)]

@@ -52,6 +52,8 @@ def test_detect_simulated_frame(service, frame, default_bundle):
     fr = body["frames"][0]
     assert fr["points"] == len(frame.scan.points) and 0 < fr["points_in_range"] < fr["points"]
     assert set(fr["timing_ms"]) == {"bev", "inference", "decode_nms", "calibration"}
+    timing = dict(part.split(";dur=") for part in r.headers["server-timing"].split(", "))
+    assert set(timing) == {"parse", "pipeline", "serialize"} and all(float(v) >= 0 for v in timing.values())
     dets = fr["detections"]
     assert len(dets) >= 3
     cars = frame.boxes[[o.type == "Car" for o in frame.labels]]
