@@ -21,14 +21,26 @@ class ConcurrencyLimiter:
         return self._inflight
 
     @asynccontextmanager
-    async def slot(self) -> AsyncIterator[None]:
+    async def admit(self) -> AsyncIterator[None]:
+        """Count a request from before its body is read; 503 at once when the server is full, so an
+        overloaded server does not spend time reading bodies it cannot serve."""
         if self._inflight >= self._max_waiting:
             raise APIError(
                 503, "overloaded", "too many requests in flight; retry shortly", {"Retry-After": "1"}
             )
         self._inflight += 1
         try:
-            async with self._sem:
-                yield
+            yield
         finally:
             self._inflight -= 1
+
+    @asynccontextmanager
+    async def compute(self) -> AsyncIterator[None]:
+        """One of ``max_concurrency`` inference slots (inside :meth:`admit`)."""
+        async with self._sem:
+            yield
+
+    @asynccontextmanager
+    async def slot(self) -> AsyncIterator[None]:
+        async with self.admit(), self.compute():
+            yield

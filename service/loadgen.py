@@ -36,6 +36,7 @@ class LoadResult:
             "p50_ms": round(float(np.percentile(ok, 50)), 1) if ok.size else None,
             "p99_ms": round(float(np.percentile(ok, 99)), 1) if ok.size else None,
             "max_ms": round(float(ok.max()), 1) if ok.size else None,
+            "shed_p50_ms": round(float(np.percentile(shed, 50)), 1) if shed.size else None,
             "shed_p99_ms": round(float(np.percentile(shed, 99)), 1) if shed.size else None,
             "calibration_versions": sorted(self.versions),
         }

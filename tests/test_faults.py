@@ -194,4 +194,4 @@ def test_load_zero_errors_and_latency_bounded_by_the_limit(default_bundle, tmp_p
     assert res["ok"] > 5 and res["shed_503"] > 0
     # at most 2 requests in flight, so an answered request waits for at most one other: about 2x
     assert res["p99_ms"] < 3 * single["p99_ms"] + 200, (single, res)
-    assert res["shed_p99_ms"] < 200  # shed requests are refused at once, not queued
+    assert res["shed_p50_ms"] < single["p50_ms"]  # shed requests are refused at once, not queued

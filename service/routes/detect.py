@@ -60,17 +60,18 @@ async def detect(
     ] = None,
     calibrated: Annotated[bool, Query(description="apply the active calibrators")] = True,
 ) -> Response:
-    t0 = time.perf_counter()
     lv = parse_levels(levels)
-    names, clouds, _ = await read_frames(
-        request, format, state.settings.max_points, state.settings.max_frames
-    )
-    parse_ms = (time.perf_counter() - t0) * 1e3
     thr = state.settings.default_score_threshold if score_threshold is None else score_threshold
-    async with state.limiter.slot():
-        t1 = time.perf_counter()
-        result = await run_in_threadpool(state.engine.detect, clouds, thr, lv, calibrated)
-        work_ms = (time.perf_counter() - t1) * 1e3
+    async with state.limiter.admit():
+        t0 = time.perf_counter()
+        names, clouds, _ = await read_frames(
+            request, format, state.settings.max_points, state.settings.max_frames
+        )
+        parse_ms = (time.perf_counter() - t0) * 1e3
+        async with state.limiter.compute():
+            t1 = time.perf_counter()
+            result = await run_in_threadpool(state.engine.detect, clouds, thr, lv, calibrated)
+            work_ms = (time.perf_counter() - t1) * 1e3
     t2 = time.perf_counter()
     for name, frame in zip(names, result["frames"], strict=True):
         frame["name"] = name
