@@ -29,25 +29,23 @@ from detector.runtime import DetectorRuntime  # noqa: E402
 from detector.sim.generate import simulate_frame  # noqa: E402
 
 
-def median_ms(f, reps: int = 15, warm: int = 2) -> float:
+def times_ms(f, reps: int = 15, warm: int = 2) -> list[float]:
     for _ in range(warm):
         f()
     ts = []
     for _ in range(reps):
         t = time.perf_counter()
         f()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts) * 1e3
+        ts.append((time.perf_counter() - t) * 1e3)
+    return ts
+
+
+def median_ms(f, reps: int = 15) -> float:
+    return statistics.median(times_ms(f, reps))
 
 
 def best_ms(f, reps: int = 7) -> float:
-    f()
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t)
-    return min(ts) * 1e3
+    return min(times_ms(f, reps, warm=1))
 
 
 def matmul_gflops(threads: int, n: int = 2048) -> float:

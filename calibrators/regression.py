@@ -86,13 +86,12 @@ class RegressorCalibrator:
     def _moments(self) -> None:
         """Cache the inverse map and the moments of the standardised calibrated distribution."""
         if self.u_knots_ is not None:
-            # flat steps of g make its inverse ambiguous: each g value maps back to its u-run's midpoint
+            # g is piecewise linear and non-decreasing: between two distinct values it has one linear
+            # piece, from the last knot of the lower value to the first knot of the higher one
             g, first = np.unique(self.g_knots_, return_index=True)
             _, rev = np.unique(self.g_knots_[::-1], return_index=True)
             last = len(self.g_knots_) - 1 - rev
-            u = 0.5 * (self.u_knots_[first] + self.u_knots_[last])
-            u[0], u[-1] = 0.0, 1.0
-            self._inv = (g, u)
+            self._inv = (g, self.u_knots_[first], self.u_knots_[last])
         z = ndtri(np.clip(self._g_inverse(_GRID), _U_EPS, 1 - _U_EPS))
         self.z_var_ = float(z.var()) if self.u_knots_ is not None else 1.0
 
@@ -106,7 +105,18 @@ class RegressorCalibrator:
         return u if self.u_knots_ is None else np.interp(u, self.u_knots_, self.g_knots_)
 
     def _g_inverse(self, p: np.ndarray) -> np.ndarray:
-        return p if self.u_knots_ is None else np.interp(p, *self._inv)
+        """u with g(u) = p; a value g holds on a flat run maps back to the run's midpoint."""
+        if self.u_knots_ is None:
+            return p
+        g, u_lo, u_hi = self._inv
+        p = np.clip(np.asarray(p, dtype=np.float64), g[0], g[-1])
+        k = np.clip(np.searchsorted(g, p, side="left"), 1, len(g) - 1)  # g[k-1] < p <= g[k]
+        g0, g1, a, b = g[k - 1], g[k], u_hi[k - 1], u_lo[k]
+        u = a + (p - g0) / (g1 - g0) * (b - a)
+        exact = np.searchsorted(g, p, side="left")
+        hit = (exact < len(g)) & (g[np.minimum(exact, len(g) - 1)] == p)
+        j = np.minimum(exact, len(g) - 1)
+        return np.where(hit, 0.5 * (u_lo[j] + u_hi[j]), u)
 
     def cdf(self, mean, variance, target) -> np.ndarray:
         """Calibrated PIT values ``F'(y)``."""

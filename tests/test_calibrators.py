@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.optimize import minimize_scalar
 
@@ -27,6 +27,7 @@ from calibrators import (
     reliability_curve,
     temperature_closed_form,
 )
+from calibrators.regression import _U_EPS
 from calibrators.synthetic import miscalibrated_samples
 from detector.codec import REGRESSORS
 
@@ -97,6 +98,10 @@ def test_quantile_cdf_roundtrip_and_widths(seed, method, level):
     s = miscalibrated_samples(800, seed)
     cal = RegressorCalibrator(method).fit(s.mean[:, 3], s.variance[:, 3], s.target[:, 3])
     m, v = s.mean[:20, 3], s.variance[:20, 3]
+    # quantiles are clipped at u = 1e-7 from either end (finite intervals): beyond that, an isotonic map
+    # that put mass on residuals past 5 sigma has no representable quantile, so the round trip stops there
+    lo_p, hi_p = cal._g(np.array([_U_EPS, 1 - _U_EPS]))
+    assume(lo_p + 1e-3 < level < hi_p - 1e-3)
     q = cal.ppf(m, v, level)
     np.testing.assert_allclose(cal.cdf(m, v, q), level, atol=2e-3)
     lo1, hi1 = cal.interval(m, v, min(level, 0.9))

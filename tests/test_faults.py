@@ -35,17 +35,26 @@ def _store(bundle_dir, state) -> CalibratorStore:
     return CalibratorStore(state, b.onnx_sha256, b.calibrators_path)
 
 
-def _post_recal(url: str, frames, out: list) -> None:
+def _refit(url: str, frames, method: str = "temperature") -> httpx.Response:
     files, labels = _payload(frames)
+    return httpx.post(
+        url + "/v1/recalibrate",
+        files=files,
+        data={"labels": labels, "method": method, "force": "true"},
+        headers=AUTH,
+        timeout=300,
+    )
+
+
+def _detect(url: str, body: bytes) -> httpx.Response:
+    return httpx.post(
+        url + "/v1/detect", content=body, headers={"Content-Type": "application/octet-stream"}, timeout=60
+    )
+
+
+def _post_recal(url: str, frames, out: list) -> None:
     try:
-        r = httpx.post(
-            url + "/v1/recalibrate",
-            files=files,
-            data={"labels": labels, "method": "isotonic", "force": "true"},
-            headers=AUTH,
-            timeout=120,
-        )
-        out.append(r.status_code)
+        out.append(_refit(url, frames, "isotonic").status_code)
     except httpx.HTTPError as exc:  # the server died under us: expected here
         out.append(type(exc).__name__)
 
@@ -72,14 +81,7 @@ def test_kill_9_during_recalibration_leaves_a_loadable_store(default_bundle, tmp
     # and a restarted service serves it and can go on recalibrating with the next free number
     with ServiceProcess(default_bundle, state) as again:
         assert httpx.get(again.url + "/readyz").json()["calibration_version"] == active.version
-        files, labels = _payload(nus_frames[:12])
-        r = httpx.post(
-            again.url + "/v1/recalibrate",
-            files=files,
-            data={"labels": labels, "method": "temperature", "force": "true"},
-            headers=AUTH,
-            timeout=120,
-        )
+        r = _refit(again.url, nus_frames[:12])
         assert r.status_code == 200, r.text
         assert r.json()["version"] == max(store.version_numbers()) and r.json()["version"] > active.version
 
@@ -89,14 +91,7 @@ def test_corrupted_version_is_refused_and_the_last_good_keeps_serving(
 ):
     state = tmp_path / "state"
     with ServiceProcess(default_bundle, state) as svc:
-        files, labels = _payload(nus_frames[:12])
-        r = httpx.post(
-            svc.url + "/v1/recalibrate",
-            files=files,
-            data={"labels": labels, "method": "temperature", "force": "true"},
-            headers=AUTH,
-            timeout=120,
-        )
+        r = _refit(svc.url, nus_frames[:12])
         assert r.status_code == 200 and r.json()["version"] == 1
         assert httpx.post(svc.url + "/v1/calibration/activate/0", headers=AUTH).status_code == 200
     path = state / "calibration" / "versions" / "v000001.json"
@@ -105,12 +100,7 @@ def test_corrupted_version_is_refused_and_the_last_good_keeps_serving(
         r = httpx.post(svc.url + "/v1/calibration/activate/1", headers=AUTH)
         assert r.status_code == 409 and r.json()["error"] == "invalid_calibrator"
         assert httpx.get(svc.url + "/v1/calibration/versions/1/calibrators").status_code == 409
-        d = httpx.post(
-            svc.url + "/v1/detect",
-            content=kitti_body,
-            headers={"Content-Type": "application/octet-stream"},
-            timeout=60,
-        )
+        d = _detect(svc.url, kitti_body)
         assert d.status_code == 200 and d.json()["calibration_version"] == 0
         vers = {
             v["version"]: v["valid"]
@@ -119,25 +109,13 @@ def test_corrupted_version_is_refused_and_the_last_good_keeps_serving(
         assert vers == {0: True, 1: False}
     # the active version itself corrupted while the service is down: it starts on the last good one
     with ServiceProcess(default_bundle, state) as svc:
-        files, labels = _payload(nus_frames[12:24])
-        r = httpx.post(
-            svc.url + "/v1/recalibrate",
-            files=files,
-            data={"labels": labels, "method": "temperature", "force": "true"},
-            headers=AUTH,
-            timeout=120,
-        )
+        r = _refit(svc.url, nus_frames[12:24])
         assert r.status_code == 200 and r.json()["version"] == 2
     (state / "calibration" / "versions" / "v000002.json").write_text("{not json")
     with ServiceProcess(default_bundle, state) as svc:
         ready = httpx.get(svc.url + "/readyz").json()
         assert ready["calibration_version"] == 0
-        d = httpx.post(
-            svc.url + "/v1/detect",
-            content=kitti_body,
-            headers={"Content-Type": "application/octet-stream"},
-            timeout=60,
-        )
+        d = _detect(svc.url, kitti_body)
         assert d.status_code == 200 and d.json()["calibration_version"] == 0
 
 
@@ -164,14 +142,7 @@ def test_recalibrations_and_detections_together(default_bundle, tmp_path, nus_fr
             th.start()
         versions = []
         for i in range(3):
-            files, labels = _payload(nus_frames[i * 10 : i * 10 + 10])
-            r = httpx.post(
-                svc.url + "/v1/recalibrate",
-                files=files,
-                data={"labels": labels, "method": "temperature", "force": "true"},
-                headers=AUTH,
-                timeout=300,
-            )
+            r = _refit(svc.url, nus_frames[i * 10 : i * 10 + 10])
             assert r.status_code == 200, r.text
             versions.append(r.json()["version"])
         time.sleep(0.5)
