@@ -134,6 +134,16 @@ class CalibratorSet:
     def calibrate_scores(self, scores: np.ndarray) -> np.ndarray:
         return self.score_.transform(scores)
 
+    def raw_score_cutoff(self, threshold: float, resolution: int = 10_001) -> float:
+        """A raw score below which no calibrated score reaches ``threshold``: every score map is monotone
+        non-decreasing, so raw scores under the grid point just before the first that reaches it are safe
+        to drop before NMS."""
+        grid = np.linspace(0.0, 1.0, resolution)
+        reach = np.flatnonzero(self.calibrate_scores(grid) >= threshold)
+        if len(reach) == 0:
+            return 1.0
+        return float(grid[max(reach[0] - 1, 0)])
+
     def pit(self, mean: np.ndarray, variance: np.ndarray, target: np.ndarray) -> np.ndarray:
         """Calibrated PIT values, (N, 6)."""
         return np.column_stack(

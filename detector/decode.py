@@ -82,11 +82,17 @@ def decode_output(
     geom: BEVGeometry,
     norm: Normalisation,
     cfg: DecodeConfig = DecodeConfig(),
+    min_score: float = 0.0,
 ) -> Detections:
     """One frame's maps -> detections. ``score`` (H, W) probabilities, ``reg`` and ``logvar`` (6, H, W)
-    in normalised target space."""
+    in normalised target space.
+
+    ``min_score`` drops candidates below it before NMS. Greedy NMS only suppresses downwards in score,
+    so the detections at or above ``min_score`` are exactly those of a full decode; a caller that
+    filters by score anyway (the service) saves the NMS rows of everything below.
+    """
     score = np.asarray(score, dtype=np.float64).reshape(geom.output_shape)
-    cand = np.flatnonzero(score >= cfg.score_floor)
+    cand = np.flatnonzero(score >= max(cfg.score_floor, min_score))
     if len(cand) > cfg.pre_nms_top:
         part = np.argpartition(-score.ravel()[cand], cfg.pre_nms_top)[: cfg.pre_nms_top]
         cand = cand[part]

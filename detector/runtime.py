@@ -46,7 +46,10 @@ class DetectorRuntime:
         score, reg, logvar = self.session.run(None, {self.input_name: np.ascontiguousarray(bev, np.float32)})
         return score, reg, logvar
 
-    def detect_batch(self, clouds: list[np.ndarray]) -> tuple[list[Detections], list[Timing]]:
+    def detect_batch(
+        self, clouds: list[np.ndarray], min_score: float = 0.0
+    ) -> tuple[list[Detections], list[Timing]]:
+        """Detections per cloud; ``min_score`` (raw) skips decoding what the caller would drop."""
         b = self.bundle
         timings = [Timing() for _ in clouds]
         bevs = []
@@ -61,7 +64,11 @@ class DetectorRuntime:
         for i, t in enumerate(timings):
             t.inference_ms = inf_ms
             t0 = time.perf_counter()
-            dets.append(decode_output(score[i, 0], reg[i], logvar[i], b.geometry, b.normalisation, b.decode))
+            dets.append(
+                decode_output(
+                    score[i, 0], reg[i], logvar[i], b.geometry, b.normalisation, b.decode, min_score
+                )
+            )
             t.decode_ms = (time.perf_counter() - t0) * 1e3
         return dets, timings
 

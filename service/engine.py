@@ -38,12 +38,13 @@ class Engine:
         self, clouds: list[np.ndarray], score_threshold: float, levels: tuple[float, ...], calibrated: bool
     ) -> dict[str, Any]:
         cal = self.store.active()  # one consistent set for the whole request
-        dets, timings = self.runtime.detect_batch(clouds)
+        cs = cal.calibrators if calibrated else IDENTITY
+        dets, timings = self.runtime.detect_batch(clouds, cs.raw_score_cutoff(score_threshold))
         frames = []
         geom = self.bundle.geometry
         for pts, det, tm in zip(clouds, dets, timings, strict=True):
             t0 = time.perf_counter()
-            body = self._frame(det, cal.calibrators if calibrated else IDENTITY, score_threshold, levels)
+            body = self._frame(det, cs, score_threshold, levels)
             cal_ms = (time.perf_counter() - t0) * 1e3
             in_range = int(
                 np.count_nonzero(

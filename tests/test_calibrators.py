@@ -273,3 +273,14 @@ def test_reliability_plot_and_offline_cli(tmp_path, capsys):
     out = json.loads(capsys.readouterr().out)
     assert out["avg_ece_calibrated"] < out["avg_ece_uncalibrated"]
     assert (tmp_path / "r.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000), st.sampled_from(["temperature", "isotonic", "auto"]), st.floats(0.0, 1.0))
+def test_raw_score_cutoff_never_drops_a_box_that_would_pass(seed, method, threshold):
+    s = miscalibrated_samples(600, seed)
+    cs = CalibratorSet(method).fit(s)
+    cut = cs.raw_score_cutoff(threshold)
+    raw = np.random.default_rng(seed).random(5000)
+    passing = cs.calibrate_scores(raw) >= threshold
+    assert np.all(raw[passing] >= cut)

@@ -45,3 +45,27 @@ def test_nms_equals_brute_force_on_random_clusters():
             )
     assert len(rotated_nms(boxes, scores, 0.1, 3)) == 3
     assert rotated_nms(np.zeros((0, 7)), np.zeros(0)).shape == (0,)
+
+
+def test_decode_with_min_score_equals_the_full_decode_above_it():
+    """Dropping candidates under min_score before NMS changes nothing at or above it (the service's
+    shortcut for its score threshold)."""
+    from detector.decode import DecodeConfig, Normalisation, decode_output
+    from detector.geometry import BEVGeometry
+
+    geom = BEVGeometry(0.0, 25.6, -12.8, 12.8, -2.5, 1.0, 0.2, 0.5, 4)
+    h, w = geom.output_shape
+    rng = np.random.default_rng(4)
+    norm = Normalisation(mean=[0, 0, 0, 0, 0.5, 1.4], std=[1, 1, 0.3, 0.3, 0.1, 0.1])
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        score = rng.random((h, w)) ** 6  # mostly low, a few high: like a real score map
+        reg = rng.normal(0, 1, (6, h, w))
+        logvar = rng.normal(-2, 0.5, (6, h, w))
+        full = decode_output(score, reg, logvar, geom, norm, DecodeConfig(max_detections=60))
+        for t in (0.1, 0.3, 0.6):
+            part = decode_output(score, reg, logvar, geom, norm, DecodeConfig(max_detections=60), min_score=t)
+            keep = full.scores >= t
+            np.testing.assert_array_equal(part.boxes, full.boxes[keep])
+            np.testing.assert_array_equal(part.scores, full.scores[keep])
+        assert len(part) < len(full)  # at t = 0.6 some boxes are gone
