@@ -16,15 +16,17 @@ def _serve(args: argparse.Namespace) -> int:
         os.environ["CALIDET_STATE_DIR"] = str(args.state_dir)
     if args.threads:
         os.environ["CALIDET_THREADS"] = str(args.threads)
+    if args.workers:
+        os.environ["CALIDET_WORKERS"] = str(args.workers)
     from .settings import Settings
 
-    Settings()  # fail fast on bad settings, before workers start
+    settings = Settings()  # fail fast on bad settings, before workers start
     uvicorn.run(
         "service.app:app_from_env",
         factory=True,
         host=args.host,
         port=args.port,
-        workers=args.workers,
+        workers=settings.workers,
         log_level=args.log_level,
         timeout_graceful_shutdown=10,
     )
@@ -35,12 +37,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="serve the model over HTTP (FastAPI + onnxruntime, no torch)")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--workers", type=int, default=1)
+    p.add_argument(
+        "--workers", type=int, default=None, help="worker processes (default CALIDET_WORKERS or 2)"
+    )
     p.add_argument(
         "--bundle", type=Path, default=None, help="model bundle (default: CALIDET_BUNDLE or models/default)"
     )
     p.add_argument("--state-dir", type=Path, default=None)
-    p.add_argument("--threads", type=int, default=None, help="onnxruntime threads per worker")
+    p.add_argument(
+        "--threads", type=int, default=None, help="onnxruntime threads per worker (default: cores / workers)"
+    )
     p.add_argument("--log-level", default="info")
     p.set_defaults(func=_serve)
     register_loadtest(sub)

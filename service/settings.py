@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from pydantic import Field
@@ -16,7 +17,10 @@ class Settings(BaseSettings):
     bundle: Path = Field(DEFAULT_BUNDLE, description="model bundle directory")
     state_dir: Path = Field(Path("state"), description="calibrator versions and the active pointer")
     admin_token: str | None = Field(None, description="bearer token of the admin endpoints; unset = refused")
-    threads: int = Field(2, ge=1, le=64, description="onnxruntime intra-op threads per worker")
+    # Measured on 2 cores (BENCHMARKS.md): 2 workers x 1 thread serve 21 req/s from 2 clients on, against
+    # 14 for 1 x 2; 1 x 2 answers a lone client sooner (77 vs 91 ms p50). Throughput wins the default.
+    workers: int = Field(2, ge=1, le=64, description="uvicorn worker processes (calidet serve)")
+    threads: int = Field(0, ge=0, le=64, description="onnxruntime threads per worker; 0 = cores / workers")
     max_body_mb: float = Field(64.0, gt=0, description="request body limit (413 above)")
     max_points: int = Field(400_000, ge=1, description="points per frame")
     max_frames: int = Field(8, ge=1, description="frames per detect request")
@@ -27,6 +31,10 @@ class Settings(BaseSettings):
         0.25, gt=0, description="how often workers look for a new active version"
     )
     default_score_threshold: float = Field(0.1, ge=0, le=1)
+
+    @property
+    def onnx_threads(self) -> int:
+        return self.threads or max(1, (os.cpu_count() or 1) // self.workers)
 
     @property
     def max_body_bytes(self) -> int:

@@ -26,7 +26,7 @@ class AppState:
     @classmethod
     def load(cls, settings: Settings, metrics: ServiceMetrics) -> AppState:
         bundle = load_bundle(settings.bundle)  # verifies the ONNX sha256
-        runtime = DetectorRuntime(bundle, threads=settings.threads)
+        runtime = DetectorRuntime(bundle, threads=settings.onnx_threads)
         store = CalibratorStore(
             settings.state_dir, bundle.onnx_sha256, bundle.calibrators_path, settings.reload_interval_s
         )

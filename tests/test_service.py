@@ -216,3 +216,16 @@ def test_service_process_has_no_torch(service):
     for pid in pids:
         maps = open(f"/proc/{pid}/maps").read()
         assert "libtorch" not in maps and "torch/lib" not in maps
+
+
+def test_default_split_is_two_workers_sharing_the_cores(monkeypatch):
+    import os
+
+    from service.settings import Settings
+
+    for k in ("CALIDET_WORKERS", "CALIDET_THREADS"):
+        monkeypatch.delenv(k, raising=False)
+    s = Settings()
+    assert s.workers == 2 and s.onnx_threads == max(1, (os.cpu_count() or 1) // 2)
+    assert Settings(workers=1).onnx_threads == (os.cpu_count() or 1)
+    assert Settings(threads=3, workers=2).onnx_threads == 3
