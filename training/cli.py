@@ -68,6 +68,14 @@ def _modelcard(args: argparse.Namespace) -> int:
     return 0
 
 
+def _quantize(args: argparse.Namespace) -> int:
+    from .quantize import quantize_bundle
+
+    info = quantize_bundle(args.bundle, args.out, args.data, range_frames=args.range_frames, limit=args.limit)
+    print(json.dumps(info, indent=1, default=float))
+    return 0
+
+
 def _reproduce(args: argparse.Namespace) -> int:
     import sys
 
@@ -89,6 +97,16 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "quantize", help="an int8 copy of a bundle, calibrators refitted through it (no torch)"
+    )
+    p.add_argument("--bundle", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--data", type=Path, required=True, help="train frames set the ranges, recal refits")
+    p.add_argument("--range-frames", type=int, default=32)
+    p.add_argument("--limit", type=int, default=None, help="use only the first N recal frames")
+    p.set_defaults(func=_quantize)
+
     p = sub.add_parser(
         "reproduce", help="the paper's tables and figures on the synthetic domains (reports/paper)"
     )

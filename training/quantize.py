@@ -1,0 +1,82 @@
+"""``calidet quantize``: a bundle -> an int8 bundle (static QDQ quantisation, per-channel int8 weights,
+uint8 activations), with activation ranges from training frames and calibrators refitted on the recal
+split through the quantised model itself, since quantisation moves scores and variances. No torch."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from calibrators import CalibratorSet
+from detector.bev import encode_bev
+from detector.bundle import CALIBRATORS_NAME, ONNX_NAME, load_bundle, write_manifest
+from detector.kitti import KittiDataset
+
+
+def quantize_bundle(
+    src: str | Path,
+    out: str | Path,
+    data_root: str | Path,
+    range_split: str = "train",
+    range_frames: int = 32,
+    recal_split: str = "recal",
+    method: str = "auto",
+    limit: int | None = None,
+) -> dict[str, Any]:
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    from .evaluate import collect
+
+    bundle = load_bundle(src)
+    ds = KittiDataset(data_root)
+    ids = ds.frame_ids(range_split)[:range_frames]
+    if not ids:
+        raise ValueError(f"{data_root}: split {range_split!r} has no frames for the activation ranges")
+
+    class Frames(CalibrationDataReader):
+        def __init__(self) -> None:
+            self._ids = iter(ids)
+
+        def get_next(self):
+            fid = next(self._ids, None)
+            return None if fid is None else {"bev": encode_bev(ds.read(fid).points, bundle.geometry)[None]}
+
+    out = Path(out)
+    if out.exists():
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        shutil.copy(bundle.onnx_path, Path(tmp) / "fp32.onnx")
+        quantize_static(
+            str(Path(tmp) / "fp32.onnx"),
+            str(out / ONNX_NAME),
+            Frames(),
+            quant_format=QuantFormat.QDQ,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            per_channel=True,
+        )
+    manifest = json.loads((Path(src) / "manifest.json").read_text())
+    manifest["name"] = f"{bundle.name}-int8"
+    manifest["quantization"] = {
+        "from_onnx_sha256": bundle.onnx_sha256,
+        "format": "QDQ",
+        "weights": "int8 per channel",
+        "activations": "uint8",
+        "ranges_from": f"{range_split}[:{len(ids)}]",
+    }
+    write_manifest(out, manifest)
+    q = load_bundle(out)
+    samples = collect(q, data_root, recal_split, limit=limit, progress=False)["samples"]
+    cs = CalibratorSet(method).fit(samples, model_sha256=q.onnx_sha256)
+    cs.save(out / CALIBRATORS_NAME)
+    return {
+        "bundle": str(out),
+        "onnx_sha256": q.onnx_sha256,
+        "onnx_bytes": (out / ONNX_NAME).stat().st_size,
+        "calibrators": cs.chosen_,
+        "n_samples": cs.n_samples_,
+    }
