@@ -1,5 +1,5 @@
 """End-to-end /v1/detect on a real uvicorn process (loopback): p50 / p99 latency of a ~120 k-point frame
-and the server's own breakdown (parse, BEV, inference, decode + NMS, calibration), plus onnxruntime
+and the server's own breakdown (parse, BEV, inference, decode + NMS, calibration, JSON serialisation), plus onnxruntime
 against torch eager on the same model, threads and input (when torch is installed).
 
     python benchmarks/bench_service.py [--bundle models/default] [--requests 40]
@@ -57,12 +57,14 @@ def main() -> None:
                 for k, v in js["frames"][0]["timing_ms"].items():
                     stages.setdefault(k, []).append(v)
                 stages.setdefault("parse", []).append(js["timing_ms"]["parse"])
+                timing = dict(part.split(";dur=") for part in r.headers["server-timing"].split(", "))
+                stages.setdefault("serialize", []).append(float(timing["serialize"]))
     print(
         f"/v1/detect, {len(pts)} points, {args.requests} sequential requests, {args.threads} onnxruntime threads:"
     )
     print(f"  latency p50 {pct(lat, 50):.1f} ms, p99 {pct(lat, 99):.1f} ms")
     inf = statistics.median(stages["inference"])
-    for k in ("parse", "bev", "inference", "decode_nms", "calibration"):
+    for k in ("parse", "bev", "inference", "decode_nms", "calibration", "serialize"):
         med = statistics.median(stages[k])
         print(f"  {k:<12} median {med:7.2f} ms  ({100 * med / inf:5.1f} % of inference)")
     rest = pct(lat, 50) - inf
