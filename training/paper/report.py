@@ -148,6 +148,22 @@ def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
             t3[nir]["avg"] < t3[nts]["avg"],
         )
     )
+    att = [
+        h
+        for h in res["fig4"]["baseline"]
+        if h["phase"] == 2 and h["ece_dy"] is not None and h["l2_dy"] is not None
+    ]
+    if len(att) >= 2:
+        l2_falls = att[-1]["l2_dy"] < att[0]["l2_dy"]
+        ece_rises = att[-1]["ece_dy"] > min(h["ece_dy"] for h in att)
+        out.append(
+            (
+                "Fig. 4: the L2 error of dy falls over the attenuated epochs while its ECE turns up (over-fitting)",
+                f"L2 {att[0]['l2_dy']:.4f} -> {att[-1]['l2_dy']:.4f}, ECE "
+                + " -> ".join(f"{h['ece_dy']:.3f}" for h in att),
+                l2_falls and ece_rises,
+            )
+        )
     pcc = res["fig7"]["straight_ahead"]["pearson_long_length"]
     out.append(
         (
