@@ -8,6 +8,7 @@ against torch eager on the same model, threads and input (when torch is installe
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 import sys
 import tempfile
@@ -67,6 +68,18 @@ def main() -> None:
     for k in ("parse", "bev", "inference", "decode_nms", "calibration", "serialize"):
         med = statistics.median(stages[k])
         print(f"  {k:<12} median {med:7.2f} ms  ({100 * med / inf:5.1f} % of inference)")
+    from fastapi.encoders import jsonable_encoder
+
+    def t_json(f) -> float:
+        t = time.perf_counter()
+        for _ in range(20):
+            f()
+        return (time.perf_counter() - t) / 20 * 1e3
+
+    print(
+        f"  serialising this response in-process: json.dumps {t_json(lambda: json.dumps(js)):.2f} ms, through"
+        f" FastAPI's jsonable_encoder {t_json(lambda: json.dumps(jsonable_encoder(js))):.2f} ms"
+    )
     rest = pct(lat, 50) - inf
     print(f"  everything outside inference: {rest:.1f} ms ({100 * rest / pct(lat, 50):.0f} % of p50)")
 
