@@ -17,8 +17,8 @@ class Settings(BaseSettings):
     bundle: Path = Field(DEFAULT_BUNDLE, description="model bundle directory")
     state_dir: Path = Field(Path("state"), description="calibrator versions and the active pointer")
     admin_token: str | None = Field(None, description="bearer token of the admin endpoints; unset = refused")
-    # Measured on 2 cores (BENCHMARKS.md): 2 workers x 1 thread serve 21 req/s from 2 clients on, against
-    # 14 for 1 x 2; 1 x 2 answers a lone client sooner (77 vs 91 ms p50). Throughput wins the default.
+    # Measured on 2 cores (BENCHMARKS.md): 2 workers x 1 thread serve 27-29 req/s from 2 clients on, against
+    # 21-22 for 1 x 2; 1 x 2 answers a lone client sooner (38 vs 61 ms p50). Throughput wins the default.
     workers: int = Field(2, ge=1, le=64, description="uvicorn worker processes (calidet serve)")
     threads: int = Field(0, ge=0, le=64, description="onnxruntime threads per worker; 0 = cores / workers")
     max_body_mb: float = Field(64.0, gt=0, description="request body limit (413 above)")
