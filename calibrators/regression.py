@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 from scipy.special import ndtr, ndtri
 
-from .validation import CalibratorFormatError, count, monotone_knots, positive
+from .validation import SCALE_RANGE, CalibratorFormatError, count, monotone_knots, scale
 
 METHODS = ("identity", "temperature", "isotonic", "temperature+isotonic")
 _U_EPS = 1e-7
@@ -70,7 +70,8 @@ class RegressorCalibrator:
         self.u_knots_: np.ndarray | None = None
         self.g_knots_: np.ndarray | None = None
         if self.method in ("temperature", "temperature+isotonic"):
-            self.scale_ = float(1.0 / np.sqrt(temperature_closed_form(m, v, y)))
+            # clipped to what a stored calibrator may hold, so every fitted set can be read back
+            self.scale_ = float(np.clip(1.0 / np.sqrt(temperature_closed_form(m, v, y)), *SCALE_RANGE))
         if self.method in ("isotonic", "temperature+isotonic"):
             from sklearn.isotonic import IsotonicRegression
 
@@ -155,7 +156,7 @@ class RegressorCalibrator:
                 f"{name}: unknown method {d.get('method') if isinstance(d, dict) else d!r}"
             )
         self = cls(d["method"])
-        self.scale_ = positive(d.get("scale"), f"{name} scale")
+        self.scale_ = scale(d.get("scale"), f"{name} scale")
         self.n_samples_ = count(d.get("n_samples", 0), f"{name} n_samples")
         self.u_knots_ = self.g_knots_ = None
         needs_knots = d["method"] in ("isotonic", "temperature+isotonic")

@@ -8,7 +8,7 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 from scipy.special import expit, logit
 
-from .validation import CalibratorFormatError, monotone_knots, positive
+from .validation import CalibratorFormatError, monotone_knots, scale
 
 _EPS = 1e-6
 
@@ -112,7 +112,7 @@ class TemperatureScoreCalibrator:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TemperatureScoreCalibrator:
         self = cls()
-        self.temperature_ = positive(d.get("temperature"), "score temperature")
+        self.temperature_ = scale(d.get("temperature"), "score temperature")
         return self
 
 

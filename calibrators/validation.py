@@ -21,6 +21,18 @@ def positive(value: Any, name: str) -> float:
     return v
 
 
+SCALE_RANGE = (1e-6, 1e6)  # far beyond any fitted temperature or scale; keeps squares finite
+
+
+def scale(value: Any, name: str) -> float:
+    """A positive multiplier (temperature, variance scale) within :data:`SCALE_RANGE`."""
+    v = positive(value, name)
+    lo, hi = SCALE_RANGE
+    if not lo <= v <= hi:
+        raise CalibratorFormatError(f"{name}: {v!r} is outside [{lo:g}, {hi:g}]")
+    return v
+
+
 def count(value: Any, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise CalibratorFormatError(f"{name}: expected a non-negative integer, got {value!r}")
