@@ -109,12 +109,20 @@ def _intersection_area(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(count >= 3, area, 0.0)
 
 
+def iou_from_corners(
+    corners_a: np.ndarray, corners_b: np.ndarray, area_a: np.ndarray, area_b: np.ndarray
+) -> np.ndarray:
+    """Rotated BEV IoU of paired boxes given as ccw corners (P, 4, 2) and areas, for callers that
+    compute corners once and reuse them (NMS)."""
+    inter = _intersection_area(corners_a, corners_b)
+    union = area_a + area_b - inter
+    return np.where(union > 0, inter / np.maximum(union, _EPS), 0.0)
+
+
 def bev_iou_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Rotated BEV IoU of paired boxes ``a[i]``, ``b[i]``."""
     a, b = as_boxes(a), as_boxes(b)
-    inter = _intersection_area(bev_corners(a), bev_corners(b))
-    union = a[:, 3] * a[:, 4] + b[:, 3] * b[:, 4] - inter
-    return np.where(union > 0, inter / np.maximum(union, _EPS), 0.0)
+    return iou_from_corners(bev_corners(a), bev_corners(b), a[:, 3] * a[:, 4], b[:, 3] * b[:, 4])
 
 
 def bev_iou_matrix(a: np.ndarray, b: np.ndarray) -> np.ndarray:

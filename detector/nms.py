@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .boxes import _intersection_area, as_boxes, bev_corners
+from .boxes import as_boxes, bev_corners, iou_from_corners
 
 
 def rotated_nms(
@@ -42,7 +42,8 @@ def rotated_nms(
         alive[i] = False
         near = np.flatnonzero(touch[i] & alive)
         if len(near):
-            inter = _intersection_area(np.broadcast_to(corners[i], (len(near), 4, 2)), corners[near])
-            iou = inter / np.maximum(area[i] + area[near] - inter, 1e-12)
+            iou = iou_from_corners(
+                np.broadcast_to(corners[i], (len(near), 4, 2)), corners[near], area[i], area[near]
+            )
             alive[near[iou > iou_threshold]] = False
     return order[np.array(keep, dtype=np.int64)]
