@@ -13,6 +13,7 @@ import numpy as np
 
 from calibrators import CalibrationSamples, CalibratorSet
 from calibrators.intervals import METRIC, compute_intervals
+from detector.codec import decode_boxes
 
 TABLE_COLUMNS = ("cls", "cos_yaw", "sin_yaw", "dx", "dy", "log_w", "log_l", "avg")
 FIG6_FRACTIONS = (1.0, 0.1, 0.01, 0.004, 0.001)
@@ -108,14 +109,8 @@ def recal_size_study(
 
 def metric_truth(samples: CalibrationSamples) -> dict[str, np.ndarray]:
     """Ground-truth metric box parameters of the matched samples (needs ``reg_pixel``)."""
-    t, p = samples.target, samples.reg_pixel
-    return {
-        "x": p[:, 0] + t[:, 2],
-        "y": p[:, 1] + t[:, 3],
-        "l": np.exp(t[:, 5]),
-        "w": np.exp(t[:, 4]),
-        "yaw": np.arctan2(t[:, 1], t[:, 0]),
-    }
+    b = decode_boxes(samples.target, samples.reg_pixel)  # the codec's own inverse of the targets
+    return {"x": b[:, 0], "y": b[:, 1], "l": b[:, 3], "w": b[:, 4], "yaw": b[:, 6]}
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
