@@ -111,13 +111,11 @@ class RegressorCalibrator:
             return p
         g, u_lo, u_hi = self._inv
         p = np.clip(np.asarray(p, dtype=np.float64), g[0], g[-1])
-        k = np.clip(np.searchsorted(g, p, side="left"), 1, len(g) - 1)  # g[k-1] < p <= g[k]
+        j = np.searchsorted(g, p, side="left")  # p is clipped into [g[0], g[-1]], so g[j] >= p exists
+        k = np.maximum(j, 1)  # g[k-1] < p <= g[k]
         g0, g1, a, b = g[k - 1], g[k], u_hi[k - 1], u_lo[k]
         u = a + (p - g0) / (g1 - g0) * (b - a)
-        exact = np.searchsorted(g, p, side="left")
-        hit = (exact < len(g)) & (g[np.minimum(exact, len(g) - 1)] == p)
-        j = np.minimum(exact, len(g) - 1)
-        return np.where(hit, 0.5 * (u_lo[j] + u_hi[j]), u)
+        return np.where(g[j] == p, 0.5 * (u_lo[j] + u_hi[j]), u)
 
     def cdf(self, mean, variance, target) -> np.ndarray:
         """Calibrated PIT values ``F'(y)``."""
