@@ -17,7 +17,7 @@ from service.launch import ServiceProcess
 from service.loadgen import run_load
 from service.store import CalibratorStore
 
-from .test_recalibration import AUTH, _payload
+from .test_recalibration import AUTH, _recal
 
 
 @pytest.fixture(scope="module")
@@ -35,15 +35,8 @@ def _store(bundle_dir, state) -> CalibratorStore:
     return CalibratorStore(state, b.onnx_sha256, b.calibrators_path)
 
 
-def _refit(url: str, frames, method: str = "temperature") -> httpx.Response:
-    files, labels = _payload(frames)
-    return httpx.post(
-        url + "/v1/recalibrate",
-        files=files,
-        data={"labels": labels, "method": method, "force": "true"},
-        headers=AUTH,
-        timeout=300,
-    )
+def _refit(svc: ServiceProcess, frames, method: str = "temperature") -> httpx.Response:
+    return _recal(svc, frames, {"method": method, "force": "true"})
 
 
 def _detect(url: str, body: bytes) -> httpx.Response:
@@ -52,9 +45,9 @@ def _detect(url: str, body: bytes) -> httpx.Response:
     )
 
 
-def _post_recal(url: str, frames, out: list) -> None:
+def _post_recal(svc: ServiceProcess, frames, out: list) -> None:
     try:
-        out.append(_refit(url, frames, "isotonic").status_code)
+        out.append(_refit(svc, frames, "isotonic").status_code)
     except httpx.HTTPError as exc:  # the server died under us: expected here
         out.append(type(exc).__name__)
 
@@ -64,7 +57,7 @@ def test_kill_9_during_recalibration_leaves_a_loadable_store(default_bundle, tmp
     state = tmp_path / "state"
     svc = ServiceProcess(default_bundle, state).start()
     got: list = []
-    t = threading.Thread(target=_post_recal, args=(svc.url, nus_frames, got))
+    t = threading.Thread(target=_post_recal, args=(svc, nus_frames, got))
     t.start()
     time.sleep(delay)
     os.killpg(svc.proc.pid, signal.SIGKILL)
@@ -81,7 +74,7 @@ def test_kill_9_during_recalibration_leaves_a_loadable_store(default_bundle, tmp
     # and a restarted service serves it and can go on recalibrating with the next free number
     with ServiceProcess(default_bundle, state) as again:
         assert httpx.get(again.url + "/readyz").json()["calibration_version"] == active.version
-        r = _refit(again.url, nus_frames[:12])
+        r = _refit(again, nus_frames[:12])
         assert r.status_code == 200, r.text
         assert r.json()["version"] == max(store.version_numbers()) and r.json()["version"] > active.version
 
@@ -91,7 +84,7 @@ def test_corrupted_version_is_refused_and_the_last_good_keeps_serving(
 ):
     state = tmp_path / "state"
     with ServiceProcess(default_bundle, state) as svc:
-        r = _refit(svc.url, nus_frames[:12])
+        r = _refit(svc, nus_frames[:12])
         assert r.status_code == 200 and r.json()["version"] == 1
         assert httpx.post(svc.url + "/v1/calibration/activate/0", headers=AUTH).status_code == 200
     path = state / "calibration" / "versions" / "v000001.json"
@@ -109,7 +102,7 @@ def test_corrupted_version_is_refused_and_the_last_good_keeps_serving(
         assert vers == {0: True, 1: False}
     # the active version itself corrupted while the service is down: it starts on the last good one
     with ServiceProcess(default_bundle, state) as svc:
-        r = _refit(svc.url, nus_frames[12:24])
+        r = _refit(svc, nus_frames[12:24])
         assert r.status_code == 200 and r.json()["version"] == 2
     (state / "calibration" / "versions" / "v000002.json").write_text("{not json")
     with ServiceProcess(default_bundle, state) as svc:
@@ -142,7 +135,7 @@ def test_recalibrations_and_detections_together(default_bundle, tmp_path, nus_fr
             th.start()
         versions = []
         for i in range(3):
-            r = _refit(svc.url, nus_frames[i * 10 : i * 10 + 10])
+            r = _refit(svc, nus_frames[i * 10 : i * 10 + 10])
             assert r.status_code == 200, r.text
             versions.append(r.json()["version"])
         time.sleep(0.5)
