@@ -196,29 +196,11 @@ def main() -> None:
         except Exception as exc:  # noqa: BLE001 - report and go on
             print(f"fp16 conversion failed: {exc}")
         try:
-            from onnxruntime.quantization import (
-                CalibrationDataReader,
-                QuantFormat,
-                QuantType,
-                quantize_static,
-            )
+            from training.quantize import quantize_onnx
 
-            class Reader(CalibrationDataReader):
-                def __init__(self) -> None:
-                    frames = [simulate_frame("kitti64", 123, i).scan.points for i in range(16)]
-                    self.items = iter([{"bev": encode_bev(p, bundle.geometry)[None]} for p in frames])
-
-                def get_next(self):
-                    return next(self.items, None)
-
-            quantize_static(
-                str(bundle.onnx_path),
-                str(tmp / "int8.onnx"),
-                Reader(),
-                quant_format=QuantFormat.QDQ,
-                activation_type=QuantType.QUInt8,
-                weight_type=QuantType.QInt8,
-                per_channel=True,
+            frames = (simulate_frame("kitti64", 123, i).scan.points for i in range(16))
+            quantize_onnx(
+                bundle.onnx_path, tmp / "int8.onnx", (encode_bev(p, bundle.geometry)[None] for p in frames)
             )
             variants["int8"] = variant_bundle(args.bundle, tmp / "b8", tmp / "int8.onnx")
         except Exception as exc:  # noqa: BLE001

@@ -7,13 +7,42 @@ from __future__ import annotations
 import json
 import shutil
 import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from calibrators import CalibratorSet
 from detector.bev import encode_bev
 from detector.bundle import CALIBRATORS_NAME, ONNX_NAME, load_bundle, write_manifest
 from detector.kitti import KittiDataset
+
+
+def quantize_onnx(src: str | Path, dst: str | Path, inputs: Iterable[np.ndarray]) -> None:
+    """Static QDQ int8 quantisation of an ONNX model; ``inputs`` are BEV batches that set the activation
+    ranges (consumed once)."""
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    class Frames(CalibrationDataReader):
+        def __init__(self) -> None:
+            self._it = iter(inputs)
+
+        def get_next(self):
+            x = next(self._it, None)
+            return None if x is None else {"bev": x}
+
+    with tempfile.TemporaryDirectory() as tmp:  # the quantiser writes helper files beside its input
+        shutil.copy(src, Path(tmp) / "fp32.onnx")
+        quantize_static(
+            str(Path(tmp) / "fp32.onnx"),
+            str(dst),
+            Frames(),
+            quant_format=QuantFormat.QDQ,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            per_channel=True,
+        )
 
 
 def quantize_bundle(
@@ -26,8 +55,6 @@ def quantize_bundle(
     method: str = "auto",
     limit: int | None = None,
 ) -> dict[str, Any]:
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
-
     from .evaluate import collect
 
     bundle = load_bundle(src)
@@ -35,30 +62,13 @@ def quantize_bundle(
     ids = ds.frame_ids(range_split)[:range_frames]
     if not ids:
         raise ValueError(f"{data_root}: split {range_split!r} has no frames for the activation ranges")
-
-    class Frames(CalibrationDataReader):
-        def __init__(self) -> None:
-            self._ids = iter(ids)
-
-        def get_next(self):
-            fid = next(self._ids, None)
-            return None if fid is None else {"bev": encode_bev(ds.read(fid).points, bundle.geometry)[None]}
-
     out = Path(out)
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    with tempfile.TemporaryDirectory() as tmp:
-        shutil.copy(bundle.onnx_path, Path(tmp) / "fp32.onnx")
-        quantize_static(
-            str(Path(tmp) / "fp32.onnx"),
-            str(out / ONNX_NAME),
-            Frames(),
-            quant_format=QuantFormat.QDQ,
-            activation_type=QuantType.QUInt8,
-            weight_type=QuantType.QInt8,
-            per_channel=True,
-        )
+    quantize_onnx(
+        bundle.onnx_path, out / ONNX_NAME, (encode_bev(ds.read(f).points, bundle.geometry)[None] for f in ids)
+    )
     manifest = json.loads((Path(src) / "manifest.json").read_text())
     manifest["name"] = f"{bundle.name}-int8"
     manifest["quantization"] = {
