@@ -25,7 +25,7 @@ from detector.bundle import load_bundle  # noqa: E402
 from detector.evaluation import calibration_gt  # noqa: E402
 from detector.kitti import KittiDataset  # noqa: E402
 from detector.runtime import DetectorRuntime  # noqa: E402
-from service.launch import ServiceProcess  # noqa: E402
+from service.launch import ServiceProcess, kitti_recalibration_files  # noqa: E402
 from service.store import CalibratorStore  # noqa: E402
 
 
@@ -45,12 +45,7 @@ def main() -> None:
     k = max(1, int(round(args.fraction * len(ids))))
     fit_ids = [ids[i] for i in order[:k]]
     rest = [ids[i] for i in order[k:]][: args.limit]
-    root = ds.root
-    files = []
-    for fid in fit_ids:
-        files.append(("frames", (f"{fid}.bin", (root / "velodyne" / f"{fid}.bin").read_bytes())))
-        files.append(("label_2", (f"{fid}.txt", (root / "label_2" / f"{fid}.txt").read_bytes())))
-        files.append(("calib", (f"{fid}.txt", (root / "calib" / f"{fid}.txt").read_bytes())))
+    files = kitti_recalibration_files(ds.root, fit_ids)
     methods = args.methods.split(",")
     refits, bodies, seconds = {}, {}, {}
     with tempfile.TemporaryDirectory() as state:

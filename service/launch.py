@@ -22,6 +22,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def kitti_recalibration_files(root: Path, frame_ids: list[str]) -> list[tuple[str, tuple[str, bytes]]]:
+    """The multipart fields of /v1/recalibrate for frames of a KITTI-format dataset: each frame's
+    velodyne .bin with its label_2 and calib files."""
+    files = []
+    for fid in frame_ids:
+        files.append(("frames", (f"{fid}.bin", (root / "velodyne" / f"{fid}.bin").read_bytes())))
+        files.append(("label_2", (f"{fid}.txt", (root / "label_2" / f"{fid}.txt").read_bytes())))
+        files.append(("calib", (f"{fid}.txt", (root / "calib" / f"{fid}.txt").read_bytes())))
+    return files
+
+
 class ServiceProcess:
     def __init__(
         self, bundle: Path, state_dir: Path, token: str | None = "test-token", workers: int = 1, **env: str

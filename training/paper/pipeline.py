@@ -116,14 +116,9 @@ def _recalibrate_over_http(
 ) -> dict[str, Any]:
     """Start ``calidet serve``, POST the frames + KITTI labels to /v1/recalibrate once per method and
     download each new version's calibrators over HTTP."""
-    from service.launch import ServiceProcess
+    from service.launch import ServiceProcess, kitti_recalibration_files
 
-    root = Path(data_root)
-    files = []
-    for fid in fit_ids:
-        files.append(("frames", (f"{fid}.bin", (root / "velodyne" / f"{fid}.bin").read_bytes())))
-        files.append(("label_2", (f"{fid}.txt", (root / "label_2" / f"{fid}.txt").read_bytes())))
-        files.append(("calib", (f"{fid}.txt", (root / "calib" / f"{fid}.txt").read_bytes())))
+    files = kitti_recalibration_files(Path(data_root), fit_ids)
     token = secrets.token_hex(16)
     sha = load_bundle(bundle_dir).onnx_sha256
     out: dict[str, Any] = {"methods": {}}
