@@ -128,11 +128,18 @@ def _register_serve(sub: argparse._SubParsersAction) -> None:
     register(sub)
 
 
+def _register_realism(sub: argparse._SubParsersAction) -> None:
+    from detector.sim.realism import register
+
+    register(sub)
+
+
 # Each stage adds its subcommands; none imports torch or the service stack at parse time.
 _EXTENSIONS: list[Callable[[argparse._SubParsersAction], None]] = [
     _register_calibrate,
     _register_training,
     _register_serve,
+    _register_realism,
 ]
 
 

@@ -1,0 +1,534 @@
+"""How real does the synthetic world look? Scan and label statistics of simulated vs real KITTI, side by side.
+
+``calidet realism --sim [LABEL=]DIR ... --real DIR --out DIR [--frames N]`` reads the real KITTI frames
+(split ``dev`` if the root has ``ImageSets/dev.txt``, else all frames) and the first ``N`` frames of each
+simulated root (split ``train`` if present, else all), computes the statistics below per dataset and writes
+``OUT/README.md`` (a table, real | sim columns, and the realism gates), ``OUT/realism.json`` and figures.
+
+Statistics (all from the LiDAR frame: x forward, y left, z up; range = horizontal ``hypot(x, y)``):
+
+* reflectance: median, mean, fraction of exact zeros, histogram (0..1, 50 bins);
+* elevation angle ``atan2(z, hypot(x, y))`` of returns beyond 5 m: median, p10, p90, histogram
+  (-26..+4 deg, 0.25 deg bins), which shows the beam pattern;
+* returns per 10 m range band (0-80 m) per frame and total points per frame (means over frames);
+* ground fraction, by a per-frame robust ground estimate (see :func:`ground_mask`);
+* cars: labelled ``Car`` objects **inside the camera field of view only** (2D bbox height > 0 and the
+  box in front of the camera). Real KITTI labels exist only inside the image while simulated labels are
+  360 deg, so this restriction is applied to both sides to keep the car statistics comparable. For those:
+  points inside each box (median per 10 m band), l/w/h mean and std, cars per frame, occlusion level mix
+  (0/1/2/3) and truncation mix (0, (0,0.15], (0.15,0.3], (0.3,0.5], >0.5).
+
+Gates (per sim column): reflectance median within 20 % of real; zero-reflectance fraction within 0.04
+absolute; elevation median within 1 deg; median points per car within 25 % of real in every 10 m band
+with >= 3 real cars; car height std within 0.04 m.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..boxes import count_points_in_boxes
+from ..kitti import KittiDataset, KittiFrame
+
+REFL_EDGES = np.linspace(0.0, 1.0, 51)
+ELEV_EDGES = np.arange(-26.0, 4.0 + 1e-9, 0.25)
+ELEV_MIN_RANGE = 5.0
+BAND_EDGES = np.arange(0.0, 80.0 + 1e-9, 10.0)
+BAND_NAMES = [f"{int(a)}-{int(b)}" for a, b in zip(BAND_EDGES[:-1], BAND_EDGES[1:], strict=True)]
+TRUNC_BINS = ("0", "(0,0.15]", "(0.15,0.3]", "(0.3,0.5]", ">0.5")
+GROUND_CELL = 2.0  # m
+GROUND_TOL = 0.25  # m above the cell's ground height still counts as ground
+GROUND_MAX_STEP = 0.5  # m: a cell whose lowest point is this far above the frame ground holds no ground
+
+GATES = {
+    "reflectance_median": "reflectance median within 20 % of real",
+    "reflectance_zero_fraction": "zero-reflectance fraction within 0.04 absolute",
+    "elevation_median": "elevation median within 1 deg",
+    "points_per_car": "median points per car within 25 % per 10 m band (bands with >= 3 real cars)",
+    "car_height_std": "car height std within 0.04 m",
+}
+
+
+def _f(v) -> float | None:
+    v = float(v)
+    return v if np.isfinite(v) else None
+
+
+# --------------------------------------------------------------------------------------------- statistics
+
+
+def reflectance_stats(reflectance: np.ndarray) -> dict:
+    r = np.asarray(reflectance, dtype=np.float64).ravel()
+    hist, _ = np.histogram(np.clip(r, 0.0, 1.0), bins=REFL_EDGES)
+    n = max(len(r), 1)
+    return {
+        "n": len(r),
+        "median": _f(np.median(r)) if len(r) else None,
+        "mean": _f(r.mean()) if len(r) else None,
+        "zero_fraction": float((r == 0).sum() / n),
+        "hist_edges": REFL_EDGES.tolist(),
+        "hist": (hist / n).tolist(),
+    }
+
+
+def elevation_deg(points: np.ndarray, min_range: float = ELEV_MIN_RANGE) -> np.ndarray:
+    """Elevation angles (deg) of the returns beyond ``min_range`` (horizontal)."""
+    rng = np.hypot(points[:, 0], points[:, 1])
+    keep = rng > min_range
+    return np.degrees(np.arctan2(points[keep, 2], rng[keep]))
+
+
+def elevation_stats(elevation: np.ndarray) -> dict:
+    e = np.asarray(elevation, dtype=np.float64).ravel()
+    hist, _ = np.histogram(e, bins=ELEV_EDGES)
+    n = max(len(e), 1)
+    p10, p50, p90 = np.percentile(e, [10, 50, 90]) if len(e) else (np.nan,) * 3
+    return {
+        "n": len(e),
+        "median": _f(p50),
+        "p10": _f(p10),
+        "p90": _f(p90),
+        "hist_edges": ELEV_EDGES.tolist(),
+        "hist": (hist / n).tolist(),
+    }
+
+
+def range_band_counts(points: np.ndarray) -> np.ndarray:
+    """Returns per 10 m horizontal range band (0-80 m) of one frame, shape (8,)."""
+    counts, _ = np.histogram(np.hypot(points[:, 0], points[:, 1]), bins=BAND_EDGES)
+    return counts
+
+
+def range_band_stats(per_frame_bands: np.ndarray, per_frame_points: np.ndarray) -> dict:
+    bands = np.asarray(per_frame_bands, dtype=np.float64).reshape(-1, len(BAND_NAMES))
+    pts = np.asarray(per_frame_points, dtype=np.float64)
+    return {
+        "bands": BAND_NAMES,
+        "mean_per_frame": bands.mean(0).tolist() if len(bands) else [None] * len(BAND_NAMES),
+        "points_per_frame_mean": _f(pts.mean()) if len(pts) else None,
+        "points_per_frame_std": _f(pts.std()) if len(pts) else None,
+    }
+
+
+def ground_mask(points: np.ndarray) -> np.ndarray:
+    """Which points of one frame are ground, by a per-frame robust ground estimate.
+
+    The xy plane is cut into 2 m cells; a cell's ground height is its lowest z. The frame's ground level
+    is the median of those cell minima; a cell whose minimum lies more than 0.5 m above it (a car roof,
+    a wall, a tree: no ground return in the cell) takes the frame level instead. A point is ground when
+    it lies less than 0.25 m above its cell's ground height.
+    """
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    ij = np.floor(points[:, :2] / GROUND_CELL).astype(np.int64)
+    ij -= ij.min(0)
+    inv = ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1]  # one cell key per point
+    z = points[:, 2].astype(np.float64)
+    cell_min = np.full(inv.max() + 1, np.inf)
+    np.minimum.at(cell_min, inv, z)
+    level = float(np.median(cell_min[np.isfinite(cell_min)]))
+    cell_min = np.where(cell_min > level + GROUND_MAX_STEP, level, cell_min)
+    return z < cell_min[inv] + GROUND_TOL
+
+
+def in_camera_fov(frame: KittiFrame, types: tuple[str, ...] = ("Car",)) -> np.ndarray:
+    """Indices of the objects of ``types`` inside the camera's field of view (bbox height > 0, in front)."""
+    return np.array(
+        [
+            i
+            for i, o in enumerate(frame.objects)
+            if o.type in types and o.bbox_height > 0 and o.location[2] > 0
+        ],
+        dtype=np.int64,
+    )
+
+
+def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
+    """Per-car arrays of one frame (FOV cars only): range, points inside, l, w, h, occlusion, truncation."""
+    idx = in_camera_fov(frame)
+    boxes = frame.boxes[idx] if len(idx) else np.zeros((0, 7))
+    counts = count_points_in_boxes(frame.points, boxes) if len(boxes) else np.zeros(0, dtype=np.int64)
+    return {
+        "range": np.hypot(boxes[:, 0], boxes[:, 1]),
+        "points": counts.astype(np.int64),
+        "l": boxes[:, 3],
+        "w": boxes[:, 4],
+        "h": boxes[:, 5],
+        "occluded": np.array([frame.objects[i].occluded for i in idx], dtype=np.int64),
+        "truncated": np.array([frame.objects[i].truncated for i in idx], dtype=np.float64),
+    }
+
+
+def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
+    n = len(cars["range"])
+    band = np.digitize(cars["range"], BAND_EDGES) - 1  # -1 below 0 m, 8 beyond 80 m
+    per_band_median, per_band_n = [], []
+    for b in range(len(BAND_NAMES)):
+        sel = cars["points"][band == b]
+        per_band_n.append(len(sel))
+        per_band_median.append(_f(np.median(sel)) if len(sel) else None)
+    occ = cars["occluded"]
+    occ_valid = occ[(occ >= 0) & (occ <= 3)]
+    t = cars["truncated"]
+    trunc_counts = [
+        (t <= 0).sum(),
+        ((t > 0) & (t <= 0.15)).sum(),
+        ((t > 0.15) & (t <= 0.3)).sum(),
+        ((t > 0.3) & (t <= 0.5)).sum(),
+        (t > 0.5).sum(),
+    ]
+    size = {}
+    for k in ("l", "w", "h"):
+        size[f"{k}_mean"] = _f(cars[k].mean()) if n else None
+        size[f"{k}_std"] = _f(cars[k].std()) if n else None
+    return {
+        "n": n,
+        "per_frame": n / max(n_frames, 1),
+        "points_bands": BAND_NAMES,
+        "points_median_per_band": per_band_median,
+        "n_per_band": per_band_n,
+        **size,
+        "occlusion_mix": [float((occ_valid == k).sum() / max(len(occ_valid), 1)) for k in range(4)],
+        "truncation_bins": list(TRUNC_BINS),
+        "truncation_mix": [float(c / max(n, 1)) for c in trunc_counts],
+    }
+
+
+# ---------------------------------------------------------------------------------------------- datasets
+
+
+def frame_ids(root: str | Path, split: str, limit: int | None = None) -> list[str]:
+    """``split``'s frame ids if the root lists it, else all frames; the first ``limit`` of them."""
+    ds = KittiDataset(root)
+    try:
+        ids = ds.frame_ids(split)
+    except FileNotFoundError:
+        ids = ds.frame_ids()
+    return ids[:limit] if limit is not None else ids
+
+
+def dataset_stats(root: str | Path, ids: list[str]) -> dict:
+    """All the statistics of the frames ``ids`` of a KITTI root."""
+    ds = KittiDataset(root)
+    refl, elev, bands, npts, ground = [], [], [], [], []
+    cars: dict[str, list[np.ndarray]] = {}
+    for fid in ids:
+        frame = ds.read(fid)
+        p = frame.points
+        refl.append(p[:, 3])
+        elev.append(elevation_deg(p).astype(np.float32))
+        bands.append(range_band_counts(p))
+        npts.append(len(p))
+        ground.append(int(ground_mask(p).sum()))
+        for k, v in car_records(frame).items():
+            cars.setdefault(k, []).append(v)
+    if not ids:
+        raise ValueError(f"{root}: no frames to measure")
+    car_arrays = {k: np.concatenate(v) for k, v in cars.items()}
+    total = int(np.sum(npts))
+    return {
+        "root": str(root),
+        "frames": len(ids),
+        "reflectance": reflectance_stats(np.concatenate(refl)),
+        "elevation": elevation_stats(np.concatenate(elev)),
+        "range_bands": range_band_stats(np.array(bands), np.array(npts)),
+        "ground_fraction": float(np.sum(ground) / max(total, 1)),
+        "cars": car_stats(car_arrays, len(ids)),
+        "_car_arrays": {k: v.tolist() for k, v in car_arrays.items()},
+    }
+
+
+# ------------------------------------------------------------------------------------------------- gates
+
+
+def _rel(sim: float | None, real: float | None) -> float | None:
+    if sim is None or real is None or real == 0:
+        return None
+    return sim / real
+
+
+def gates(sim: dict, real: dict) -> dict:
+    """Pass/fail of each realism gate for one simulated dataset's stats against the real stats."""
+    out = {}
+    ratio = _rel(sim["reflectance"]["median"], real["reflectance"]["median"])
+    out["reflectance_median"] = {
+        "ratio": ratio,
+        "pass": ratio is not None and abs(ratio - 1.0) <= 0.20,
+    }
+    dz = abs(sim["reflectance"]["zero_fraction"] - real["reflectance"]["zero_fraction"])
+    out["reflectance_zero_fraction"] = {"abs_diff": dz, "pass": dz <= 0.04}
+    se, re_ = sim["elevation"]["median"], real["elevation"]["median"]
+    de = abs(se - re_) if se is not None and re_ is not None else None
+    out["elevation_median"] = {"abs_diff_deg": de, "pass": de is not None and de <= 1.0}
+    band_ratios, ok = {}, True
+    for name, nr, mr, ms in zip(
+        BAND_NAMES,
+        real["cars"]["n_per_band"],
+        real["cars"]["points_median_per_band"],
+        sim["cars"]["points_median_per_band"],
+        strict=True,
+    ):
+        if nr < 3:
+            continue
+        r = _rel(ms, mr)
+        band_ratios[name] = r
+        ok = ok and r is not None and abs(r - 1.0) <= 0.25
+    out["points_per_car"] = {"ratio_per_band": band_ratios, "pass": ok}
+    sh, rh = sim["cars"]["h_std"], real["cars"]["h_std"]
+    dh = abs(sh - rh) if sh is not None and rh is not None else None
+    out["car_height_std"] = {"abs_diff_m": dh, "pass": dh is not None and dh <= 0.04}
+    return out
+
+
+def compare(
+    sim_roots: dict[str, str], real_root: str, frames: int = 200, real_frames: int | None = None
+) -> dict:
+    """Statistics of the real root and of each labelled sim root, and each sim root's gates.
+
+    Real: split ``dev`` if listed, else all frames (the first ``real_frames`` if given); each sim root:
+    the first ``frames`` of split ``train`` if listed, else of all frames.
+    """
+    if not sim_roots:
+        raise ValueError("give at least one simulated dataset")
+    real_ids = frame_ids(real_root, "dev", real_frames)
+    real = dataset_stats(real_root, real_ids)
+    sims = {label: dataset_stats(root, frame_ids(root, "train", frames)) for label, root in sim_roots.items()}
+    return {
+        "real": real,
+        "sim": sims,
+        "gates": {label: gates(s, real) for label, s in sims.items()},
+        "notes": {
+            "cars": "Car labels inside the camera field of view only (2D bbox height > 0, in front), "
+            "real and sim alike: real KITTI labels exist only inside the image, sim labels are 360 deg.",
+            "range": "horizontal range hypot(x, y) in the LiDAR frame",
+            "ground": ground_mask.__doc__.split("\n\n")[1].strip().replace("\n    ", " "),
+            "real_split": "dev if ImageSets/dev.txt exists, else all frames",
+            "sim_split": f"first {frames} frames of train if ImageSets/train.txt exists, else of all",
+        },
+    }
+
+
+# ------------------------------------------------------------------------------------------------ report
+
+
+def _fmt(v, nd: int = 3) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "PASS" if v else "FAIL"
+    if isinstance(v, int | np.integer):
+        return str(int(v))
+    return f"{v:.{nd}f}"
+
+
+def _rows(result: dict) -> list[tuple[str, list[str]]]:
+    cols = [result["real"], *result["sim"].values()]
+    rows: list[tuple[str, list[str]]] = []
+
+    def add(name: str, get, nd: int = 3) -> None:
+        rows.append((name, [_fmt(get(c), nd) for c in cols]))
+
+    add("frames", lambda c: c["frames"])
+    add("points per frame (mean)", lambda c: c["range_bands"]["points_per_frame_mean"], 0)
+    add("reflectance median", lambda c: c["reflectance"]["median"])
+    add("reflectance mean", lambda c: c["reflectance"]["mean"])
+    add("reflectance zero fraction", lambda c: c["reflectance"]["zero_fraction"])
+    add("elevation median (deg, >5 m)", lambda c: c["elevation"]["median"], 2)
+    add("elevation p10 (deg)", lambda c: c["elevation"]["p10"], 2)
+    add("elevation p90 (deg)", lambda c: c["elevation"]["p90"], 2)
+    for i, b in enumerate(BAND_NAMES):
+        add(f"returns/frame {b} m", lambda c, i=i: c["range_bands"]["mean_per_frame"][i], 0)
+    add("ground fraction", lambda c: c["ground_fraction"])
+    add("FOV cars per frame", lambda c: c["cars"]["per_frame"], 2)
+    add("FOV cars (total)", lambda c: c["cars"]["n"])
+    for i, b in enumerate(BAND_NAMES):
+        rows.append(
+            (
+                f"points/car median {b} m (n)",
+                [
+                    f"{_fmt(c['cars']['points_median_per_band'][i], 1)} ({c['cars']['n_per_band'][i]})"
+                    for c in cols
+                ],
+            )
+        )
+    for k in ("l", "w", "h"):
+        add(f"car {k} mean (m)", lambda c, k=k: c["cars"][f"{k}_mean"])
+        add(f"car {k} std (m)", lambda c, k=k: c["cars"][f"{k}_std"])
+    for j in range(4):
+        add(f"occlusion {j} fraction", lambda c, j=j: c["cars"]["occlusion_mix"][j])
+    for j, b in enumerate(TRUNC_BINS):
+        add(f"truncation {b} fraction", lambda c, j=j: c["cars"]["truncation_mix"][j])
+    return rows
+
+
+def _gate_detail(name: str, g: dict) -> str:
+    if name == "reflectance_median":
+        return f"ratio {_fmt(g['ratio'])}"
+    if name == "reflectance_zero_fraction":
+        return f"Δ {_fmt(g['abs_diff'])}"
+    if name == "elevation_median":
+        return f"Δ {_fmt(g['abs_diff_deg'], 2)}°"
+    if name == "points_per_car":
+        return " ".join(f"{b}:{_fmt(r, 2)}" for b, r in g["ratio_per_band"].items()) or "no band"
+    return f"Δ {_fmt(g['abs_diff_m'])} m"
+
+
+def markdown(result: dict) -> str:
+    labels = list(result["sim"])
+    head = "| statistic | real | " + " | ".join(f"sim {lab}" for lab in labels) + " |\n"
+    head += "|---|" + "---|" * (1 + len(labels)) + "\n"
+    body = "".join(f"| {name} | " + " | ".join(vals) + " |\n" for name, vals in _rows(result))
+    gate_head = "| gate | " + " | ".join(f"sim {lab}" for lab in labels) + " |\n"
+    gate_head += "|---|" + "---|" * len(labels) + "\n"
+    gate_body = ""
+    for name, desc in GATES.items():
+        cells = []
+        for lab in labels:
+            g = result["gates"][lab][name]
+            cells.append(f"{_fmt(g['pass'])} ({_gate_detail(name, g)})")
+        gate_body += f"| {desc} | " + " | ".join(cells) + " |\n"
+    notes = "".join(f"- {k}: {v}\n" for k, v in result["notes"].items())
+    return (
+        "# Simulator realism: sim vs real KITTI\n\n"
+        f"Real: `{result['real']['root']}`. "
+        + ", ".join(f"sim {lab}: `{s['root']}`" for lab, s in result["sim"].items())
+        + "\n\n"
+        + head
+        + body
+        + "\n## Gates\n\n"
+        + gate_head
+        + gate_body
+        + "\n## Method\n\n"
+        + notes
+    )
+
+
+def _figures(result: dict, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = {"real": result["real"], **{f"sim {k}": v for k, v in result["sim"].items()}}
+    styles = {"real": {"color": "black", "lw": 2.0}}
+
+    def style(name: str) -> dict:
+        return styles.get(name, {"lw": 1.2})
+
+    def step_fig(key: str, xlabel: str, fname: str, title: str) -> None:
+        fig, ax = plt.subplots(figsize=(8, 4.5))
+        for name, c in cols.items():
+            e = np.array(c[key]["hist_edges"])
+            ax.stairs(np.array(c[key]["hist"]), e, label=name, **style(name))
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("fraction of returns")
+        ax.set_title(title)
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / fname, dpi=110)
+        plt.close(fig)
+
+    step_fig("reflectance", "reflectance", "reflectance.png", "Reflectance")
+    step_fig("elevation", "elevation (deg), returns beyond 5 m", "elevation.png", "Elevation (beam pattern)")
+
+    centres = (BAND_EDGES[:-1] + BAND_EDGES[1:]) / 2
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    for name, c in cols.items():
+        arr = c["_car_arrays"]
+        ax.scatter(
+            arr["range"],
+            np.maximum(arr["points"], 0.5),
+            s=6,
+            alpha=0.3,
+            **({"color": "black"} if name == "real" else {}),
+        )
+        med = [np.nan if v is None else v for v in c["cars"]["points_median_per_band"]]
+        ax.plot(centres, med, marker="o", label=f"{name} (median per band)", **style(name))
+    ax.set_yscale("log")
+    ax.set_xlabel("car range (m)")
+    ax.set_ylabel("points inside box")
+    ax.set_title("Points per car (camera-FOV cars)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "points_per_car.png", dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 3, figsize=(12, 4))
+    bins = {"l": np.linspace(2.5, 6.0, 36), "w": np.linspace(1.2, 2.3, 23), "h": np.linspace(1.0, 2.2, 25)}
+    for ax, k in zip(axes, ("l", "w", "h"), strict=True):
+        for name, c in cols.items():
+            v = np.array(c["_car_arrays"][k])
+            if len(v):
+                ax.hist(v, bins=bins[k], density=True, histtype="step", label=name, **style(name))
+        ax.set_xlabel(f"car {k} (m)")
+    axes[0].set_ylabel("density")
+    axes[0].legend()
+    fig.suptitle("Car sizes (camera-FOV cars)")
+    fig.tight_layout()
+    fig.savefig(out / "car_sizes.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    width = 8.0 / max(len(cols), 1)
+    for j, (name, c) in enumerate(cols.items()):
+        vals = [np.nan if v is None else v for v in c["range_bands"]["mean_per_frame"]]
+        ax.bar(BAND_EDGES[:-1] + 1 + j * width, vals, width=width, align="edge", label=name)
+    ax.set_yscale("log")
+    ax.set_xticks(centres, BAND_NAMES)
+    ax.set_xlabel("horizontal range band (m)")
+    ax.set_ylabel("returns per frame (mean)")
+    ax.set_title("Returns per range band")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "range_bands.png", dpi=110)
+    plt.close(fig)
+
+
+def write_report(result: dict, out: str | Path, figures: bool = True) -> Path:
+    """``OUT/README.md``, ``OUT/realism.json`` and (unless ``figures=False``) the five figures."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "README.md").write_text(markdown(result))
+    (out / "realism.json").write_text(json.dumps(result, indent=1))
+    if figures:
+        _figures(result, out)
+    return out
+
+
+# --------------------------------------------------------------------------------------------------- CLI
+
+
+def parse_sim_args(values: list[str]) -> dict[str, str]:
+    """``[LABEL=]DIR`` arguments to ``{label: dir}``; an unlabelled dir is labelled by its folder name."""
+    roots: dict[str, str] = {}
+    for v in values:
+        label, sep, path = v.partition("=")
+        if not sep:
+            label, path = Path(v).name or v, v
+        if not label or not path:
+            raise ValueError(f"--sim {v!r}: expected [LABEL=]DIR")
+        if label in roots:
+            raise ValueError(f"--sim label {label!r} given twice")
+        roots[label] = path
+    return roots
+
+
+def _run(args: argparse.Namespace) -> int:
+    result = compare(parse_sim_args(args.sim), args.real, args.frames)
+    out = write_report(result, args.out)
+    summary = {label: {name: g["pass"] for name, g in gs.items()} for label, gs in result["gates"].items()}
+    print(json.dumps({"out": str(out), "gates": summary}, indent=1))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("realism", help="measure simulated datasets against real KITTI scans, side by side")
+    p.add_argument("--sim", action="append", required=True, metavar="[LABEL=]DIR", help="repeatable")
+    p.add_argument("--real", required=True, help="a real KITTI object root (split dev if listed)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--frames", type=int, default=200, help="sim frames per dataset (default 200)")
+    p.set_defaults(func=_run)

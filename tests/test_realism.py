@@ -1,0 +1,97 @@
+"""``calidet realism``: sim-vs-real statistics and gates, on a tiny simulated dataset and the real sample."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from detector.sim.realism import compare, parse_sim_args, write_report
+
+
+@pytest.fixture(scope="module")
+def tiny_sim(tmp_path_factory) -> Path:
+    """6 kitti64 frames (train = 3 of them); ``dev`` lists the same 3, so as "real" it reads the same frames."""
+    from detector.sim.generate import generate_dataset
+
+    root = tmp_path_factory.mktemp("realism_sim")
+    generate_dataset("kitti64", 6, 3, root, workers=1, progress=False)
+    shutil.copy(root / "ImageSets" / "train.txt", root / "ImageSets" / "dev.txt")
+    return root
+
+
+@pytest.fixture(scope="module")
+def dim_sim(tiny_sim, tmp_path_factory) -> Path:
+    """A copy of ``tiny_sim`` with every reflectance halved."""
+    root = tmp_path_factory.mktemp("realism_dim") / "kitti"
+    shutil.copytree(tiny_sim, root)
+    for f in (root / "velodyne").glob("*.bin"):
+        pts = np.fromfile(f, dtype="<f4").reshape(-1, 4)
+        pts[:, 3] *= np.float32(0.5)
+        pts.tofile(f)
+    return root
+
+
+def _strip(stats: dict) -> dict:
+    return {k: v for k, v in stats.items() if k != "root"}
+
+
+def test_self_compare_passes_and_matches(tiny_sim, tmp_path):
+    res = compare({"a": str(tiny_sim), "b": str(tiny_sim)}, str(tiny_sim), frames=200)
+    assert res["real"]["frames"] == res["sim"]["a"]["frames"] == 3
+    assert _strip(res["sim"]["a"]) == _strip(res["real"]) == _strip(res["sim"]["b"])
+    for label in ("a", "b"):
+        assert all(g["pass"] for g in res["gates"][label].values()), res["gates"][label]
+        assert res["gates"][label]["reflectance_median"]["ratio"] == pytest.approx(1.0)
+    cars = res["real"]["cars"]
+    assert cars["n"] > 0 and sum(cars["n_per_band"]) <= cars["n"]
+    assert sum(cars["occlusion_mix"]) == pytest.approx(1.0)
+    assert sum(cars["truncation_mix"]) == pytest.approx(1.0)
+    assert 0.0 < res["real"]["ground_fraction"] < 1.0
+    assert sum(res["real"]["reflectance"]["hist"]) == pytest.approx(1.0)
+
+    out = write_report(res, tmp_path / "report")
+    for name in ("README.md", "realism.json", "reflectance.png", "elevation.png", "points_per_car.png",
+                 "car_sizes.png", "range_bands.png"):  # fmt: skip
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    text = (out / "README.md").read_text()
+    assert "| statistic | real | sim a | sim b |" in text and "FAIL" not in text
+    assert json.loads((out / "realism.json").read_text())["gates"]["a"]["elevation_median"]["pass"]
+
+
+def test_scaled_reflectance_fails_its_gate(tiny_sim, dim_sim):
+    res = compare({"dim": str(dim_sim)}, str(tiny_sim))
+    g = res["gates"]["dim"]
+    assert not g["reflectance_median"]["pass"]
+    assert g["reflectance_median"]["ratio"] == pytest.approx(0.5, rel=1e-5)
+    assert res["sim"]["dim"]["reflectance"]["mean"] == pytest.approx(
+        0.5 * res["real"]["reflectance"]["mean"], rel=1e-5
+    )
+    # geometry and labels are untouched: every other gate still passes
+    assert all(g[k]["pass"] for k in g if k != "reflectance_median")
+
+
+def test_sim_args():
+    assert parse_sim_args(["before=/a", "after=/b/c"]) == {"before": "/a", "after": "/b/c"}
+    assert parse_sim_args(["/x/sim_new"]) == {"sim_new": "/x/sim_new"}
+    with pytest.raises(ValueError):
+        parse_sim_args(["a=/x", "a=/y"])
+
+
+def test_against_real_kitti(real_data, tiny_sim):
+    res = compare({"sim": str(tiny_sim)}, str(real_data / "kitti"), frames=2, real_frames=4)
+    real = res["real"]
+    assert real["frames"] == 4 and res["sim"]["sim"]["frames"] == 2
+    assert 0.0 < real["reflectance"]["median"] < 1.0
+    assert -20.0 < real["elevation"]["median"] < 0.0
+    assert real["range_bands"]["points_per_frame_mean"] > 50_000
+    assert set(res["gates"]["sim"]) == {
+        "reflectance_median",
+        "reflectance_zero_fraction",
+        "elevation_median",
+        "points_per_car",
+        "car_height_std",
+    }
