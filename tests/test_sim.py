@@ -69,11 +69,32 @@ def test_no_point_inside_a_solid_object():
         f = simulate_frame(profile, 2, 1)
         pts = f.scan.points
         margin = 4 * 0.05 + 0.02  # range noise can push a return a little way in
-        for cx, cy, cz, l, w, h, yaw, _, _ in f.scene.boxes:
+        for (cx, cy, cz, l, w, h, yaw, _, _), cham in zip(f.scene.boxes, f.scene.chamfers, strict=True):
+            # a chamfered box is solid inside the box without its cut edges
+            l = l - 2 * max(cham[0], cham[2])
             if min(l, w, h) <= 2 * margin:
                 continue
             shrunk = np.array([cx, cy, cz, l - 2 * margin, w - 2 * margin, h - 2 * margin, yaw])
             assert points_in_box_mask(pts, shrunk).sum() == 0
+
+
+def test_chamfered_box_is_hit_on_its_slope():
+    """A ray at the cut top-front edge of a box passes over it; one lower hits the slope, not a face."""
+    from detector.sim.raycast import _convex_hit
+
+    half = np.array([2.0, 1.0, 0.5])
+    cham = np.array([1.0, 0.5, 0.0, 0.0])  # front run 1 m, drop 0.5 m
+    o = np.array([10.0, 0.0, 0.45])  # in front of the box, just below its top
+    dl = np.array([[-1.0, 0.0, 0.0]])
+    t_near, t_far, _ = _convex_hit(o, dl, half, np.zeros(4))
+    assert t_near[0] == pytest.approx(8.0)  # the plain box: its front face
+    t_near, t_far, cosi = _convex_hit(o, dl, half, cham)
+    # the slope z = 0.5 - 0.5 * (x - 1) / 1 meets z = 0.45 at x = 1.1
+    assert t_near[0] == pytest.approx(8.9) and t_far[0] > t_near[0]
+    assert cosi[0] == pytest.approx(0.5 / np.hypot(1.0, 0.5))
+    o_high = np.array([10.0, 0.0, 0.49])
+    t_near, _, _ = _convex_hit(o_high, dl, half, cham)
+    assert t_near[0] == pytest.approx(10.0 - 1.02)
 
 
 def test_labels_carry_kitti_attributes():

@@ -25,6 +25,39 @@ class SensorProfile:
     car_width: tuple[float, float]
     car_height: tuple[float, float]
     traffic: float  # scales the number of cars
+    # Beam elevations: blocks of (top deg, bottom deg, lasers), e.g. the HDL-64E's two laser blocks;
+    # empty = ``n_beams`` uniformly spaced from ``elev_max_deg`` to ``elev_min_deg``.
+    elevation_blocks: tuple[tuple[float, float, int], ...] = ()
+    # Reflectance: gain * albedo**gamma * ((1 - incidence) + incidence * cos_inc) + noise, clipped to
+    # [0, 1] and floored to ``quantum``; a return whose received power (reflectance * (ref_range / r)**2)
+    # falls below ``zero_power`` reads 0, as the HDL-64E reports weak far returns.
+    refl_gain: float = 1.0
+    refl_gamma: float = 1.0
+    refl_incidence: float = 0.75
+    refl_noise: float = 0.03
+    refl_rel_noise: float = 0.0  # multiplicative (log-normal) noise per return
+    refl_quantum: float = 0.0
+    refl_ref_range: float = 10.0
+    refl_zero_power: float = 0.0
+    refl_zero_prob: float = 0.0  # chance that a black surface (reflectance 0) reports 0, scaled by 1 - r
+    # the city: road half width, building setback behind the sidewalk, trees / bushes per side (m, counts)
+    road_half_width: tuple[float, float] = (4.5, 8.5)
+    building_setback: tuple[float, float] = (0.5, 6.0)
+    vegetation_per_side: tuple[int, int] = (0, 6)
+    car_length_range: tuple[float, float] = (3.2, 5.6)
+    car_width_range: tuple[float, float] = (1.45, 2.1)
+    car_height_range: tuple[float, float] = (1.3, 1.95)
+
+    def elevations_deg(self) -> list[float]:
+        """Beam elevation angles, top to bottom (degrees)."""
+        if not self.elevation_blocks:
+            step = (self.elev_min_deg - self.elev_max_deg) / max(self.n_beams - 1, 1)
+            return [self.elev_max_deg + i * step for i in range(self.n_beams)]
+        out: list[float] = []
+        for top, bottom, n in self.elevation_blocks:
+            step = (bottom - top) / max(n - 1, 1)
+            out.extend(top + i * step for i in range(n))
+        return out
 
 
 PROFILES: dict[str, SensorProfile] = {
@@ -41,10 +74,31 @@ PROFILES: dict[str, SensorProfile] = {
         dropout=0.02,
         far_dropout=0.25,
         angle_noise_deg=0.01,
-        car_length=(3.9, 0.3),
-        car_width=(1.62, 0.08),
-        car_height=(1.50, 0.08),
+        # KITTI's cars (label_2 statistics): 3.88 x 1.63 x 1.53 m, height std ~0.14 m
+        car_length=(3.88, 0.40),
+        car_width=(1.63, 0.10),
+        car_height=(1.52, 0.14),
         traffic=1.0,
+        # HDL-64E: two laser blocks of 32, the upper one denser. Nominal +2.0 .. -8.33 and -8.83 .. -24.33
+        # deg; the returns of real KITTI scans (8-40 m) put the upper block at about +3.0 .. -8.4 deg
+        # (0.37 deg apart) and the lower one at -8.9 .. -24.4 (0.5 deg): the sensor as mounted, measured.
+        elevation_blocks=((3.0, -8.4, 32), (-8.9, -24.4, 32)),
+        refl_gain=0.55,
+        refl_gamma=0.35,
+        refl_incidence=0.15,
+        refl_zero_prob=0.1,
+        refl_noise=0.03,
+        refl_rel_noise=0.3,
+        refl_quantum=0.01,
+        refl_ref_range=10.0,
+        refl_zero_power=0.02,
+        # Karlsruhe's streets: narrower, buildings close to the sidewalk, more trees
+        road_half_width=(3.5, 7.0),
+        building_setback=(0.0, 3.0),
+        vegetation_per_side=(2, 9),
+        car_length_range=(3.0, 5.8),
+        car_width_range=(1.4, 2.1),
+        car_height_range=(1.2, 2.1),
     ),
     "nuscenes32": SensorProfile(
         name="nuscenes32",

@@ -22,14 +22,11 @@ def ray_directions(
     prof: SensorProfile, rng: np.random.Generator
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Unit ray directions (B, K, 3) plus the elevation and azimuth grids (radians)."""
-    elev = np.deg2rad(np.linspace(prof.elev_max_deg, prof.elev_min_deg, prof.n_beams))
+    elev = np.deg2rad(np.asarray(prof.elevations_deg()))
     az = np.arange(prof.azimuth_steps) * (2 * np.pi / prof.azimuth_steps) - np.pi
-    e = elev[:, None] + np.deg2rad(prof.angle_noise_deg) * rng.standard_normal(
-        (prof.n_beams, prof.azimuth_steps)
-    )
-    a = az[None, :] + np.deg2rad(prof.angle_noise_deg) * rng.standard_normal(
-        (prof.n_beams, prof.azimuth_steps)
-    )
+    shape = (len(elev), prof.azimuth_steps)
+    e = elev[:, None] + np.deg2rad(prof.angle_noise_deg) * rng.standard_normal(shape)
+    a = az[None, :] + np.deg2rad(prof.angle_noise_deg) * rng.standard_normal(shape)
     d = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], axis=-1)
     return d, elev, az
 
@@ -77,7 +74,7 @@ def cast(scene: Scene, prof: SensorProfile, rng: np.random.Generator) -> Scan:
         cos_inc[bi, ai] = cosi[better]
         owner[bi, ai] = own
 
-    for cx, cy, cz, l, w, h, yaw, alb, own in scene.boxes:
+    for (cx, cy, cz, l, w, h, yaw, alb, own), cham in zip(scene.boxes, scene.chamfers, strict=True):
         radius = 0.5 * float(np.hypot(l, w))
         ai = _azimuth_window(cx, cy, radius, n_a)
         bi = _elevation_window(elev, float(np.hypot(cx, cy)), radius, cz - h / 2, cz + h / 2)
@@ -90,23 +87,11 @@ def cast(scene: Scene, prof: SensorProfile, rng: np.random.Generator) -> Scan:
         # ray origin and direction in the box frame
         o = np.array([-cx * c - cy * s, cx * s - cy * c, -cz])
         dl = np.stack([dirs[:, 0] * c + dirs[:, 1] * s, -dirs[:, 0] * s + dirs[:, 1] * c, dirs[:, 2]], axis=1)
-        half = np.array([l / 2, w / 2, h / 2])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inv = 1.0 / dl
-            t1 = (-half - o) * inv
-            t2 = (half - o) * inv
-        tn = np.minimum(t1, t2)
-        tf = np.maximum(t1, t2)
-        tn = np.where(np.isnan(tn), -np.inf, tn)
-        tf = np.where(np.isnan(tf), np.inf, tf)
-        t_near = tn.max(1)
-        t_far = tf.min(1)
+        t_near, t_far, cosi = _convex_hit(o, dl, np.array([l / 2, w / 2, h / 2]), cham)
         hit = (t_far >= t_near) & (t_near > 0.05)
         if not hit.any():
             continue
-        axis = tn[hit].argmax(1)
-        cosi = np.abs(dl[hit][np.arange(hit.sum()), axis])
-        update(bb[hit], aa[hit], t_near[hit], alb, cosi, int(own))
+        update(bb[hit], aa[hit], t_near[hit], alb, cosi[hit], int(own))
 
     for cx, cy, cz, rx, ry, rz, alb, own in scene.ellipsoids:
         radius = float(max(rx, ry))
@@ -137,15 +122,78 @@ def cast(scene: Scene, prof: SensorProfile, rng: np.random.Generator) -> Scan:
 
     # sensor effects: range limit, range noise, dropout (worse for far, dark returns)
     t_meas = t_best + prof.range_noise * rng.standard_normal(t_best.shape)
-    refl = np.clip(albedo * (0.25 + 0.75 * cos_inc) + 0.03 * rng.standard_normal(t_best.shape), 0.0, 1.0)
+    refl = reflectance(albedo, cos_inc, t_best, prof, rng)
     p_drop = prof.dropout + prof.far_dropout * (np.clip(t_best / prof.max_range, 0, 1) ** 2) * (1 - refl)
     keep = np.isfinite(t_best) & (t_best < prof.max_range) & (rng.random(t_best.shape) >= p_drop)
     pts = d[keep] * t_meas[keep, None]
-    points = np.column_stack([pts, refl[keep]]).astype(np.float32)
+    rep = reported_reflectance(refl[keep], t_best[keep], prof, rng)
+    points = np.column_stack([pts, rep]).astype(np.float32)
     own_kept = owner[keep]
     visible = np.bincount(owner[np.isfinite(t_best) & (owner >= 0)], minlength=n_obj)[:n_obj]
     rays_alone = np.array([len(np.unique(np.concatenate(a))) if a else 0 for a in alone], dtype=np.int64)
     return Scan(points, own_kept, rays_alone, visible.astype(np.int64))
+
+
+def _convex_hit(
+    o: np.ndarray, dl: np.ndarray, half: np.ndarray, chamfer: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Entry and exit distances of rays (origin ``o``, directions ``dl``, box frame) through a box of
+    half-extents ``half`` whose top front / top rear edges may be cut by planes (``chamfer``), and the
+    cosine of incidence at the entry face. Slab test over the box's and the cuts' half-spaces."""
+    normals = [np.eye(3)[i] * sgn for i in range(3) for sgn in (1.0, -1.0)]
+    offsets = [half[i] for i in range(3) for _ in (1, -1)]
+    lx, hz = half[0], half[2]
+    for sgn, run, drop in ((1.0, chamfer[0], chamfer[1]), (-1.0, chamfer[2], chamfer[3])):
+        if run > 0 and drop > 0:
+            n = np.array([sgn * drop, 0.0, run]) / np.hypot(run, drop)
+            p0 = np.array([sgn * (lx - run), 0.0, hz])
+            normals.append(n)
+            offsets.append(float(n @ p0))
+    nrm = np.array(normals)  # (P, 3): inside where n . p <= offset
+    off = np.array(offsets)
+    den = dl @ nrm.T  # (R, P)
+    num = off[None, :] - (nrm @ o)[None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = num / den
+    entering = den < 0
+    exiting = den > 0
+    parallel_out = (den == 0) & (num < 0)
+    t_in = np.where(entering, t, -np.inf)
+    t_out = np.where(exiting, t, np.inf)
+    face = t_in.argmax(1)
+    t_near = t_in.max(1)
+    t_far = np.where(parallel_out.any(1), -np.inf, t_out.min(1))
+    cosi = np.abs(den[np.arange(len(den)), face])
+    return t_near, t_far, cosi
+
+
+def reflectance(
+    albedo: np.ndarray, cos_inc: np.ndarray, rng_m: np.ndarray, prof: SensorProfile, rng: np.random.Generator
+) -> np.ndarray:
+    """Surface reflectance as the sensor estimates it (0..1): material, incidence angle and noise."""
+    base = prof.refl_gain * np.power(np.clip(albedo, 0.0, None), prof.refl_gamma)
+    r = base * ((1.0 - prof.refl_incidence) + prof.refl_incidence * cos_inc)
+    if prof.refl_rel_noise > 0:
+        r = r * np.exp(prof.refl_rel_noise * rng.standard_normal(r.shape))
+    r = r + prof.refl_noise * rng.standard_normal(r.shape)
+    del rng_m
+    return np.clip(r, 0.0, 1.0)
+
+
+def reported_reflectance(
+    refl: np.ndarray, rng_m: np.ndarray, prof: SensorProfile, rng: np.random.Generator
+) -> np.ndarray:
+    """The value written per point: quantised, and 0 where the received power is below the sensor's floor
+    (and, at random, more often the darker the surface)."""
+    out = refl
+    if prof.refl_zero_power > 0:
+        power = refl * (prof.refl_ref_range / np.maximum(rng_m, prof.refl_ref_range)) ** 2
+        out = np.where(power < prof.refl_zero_power, 0.0, out)
+    if prof.refl_zero_prob > 0:
+        out = np.where(rng.random(out.shape) < prof.refl_zero_prob * (1.0 - refl), 0.0, out)
+    if prof.refl_quantum > 0:
+        out = np.floor(out / prof.refl_quantum + 1e-6) * prof.refl_quantum
+    return out
 
 
 def _cast_ground(scene, d, t_best, albedo, cos_inc, owner, prof) -> None:

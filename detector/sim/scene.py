@@ -63,6 +63,7 @@ class Scene:
         self.ground = ground
         self.road = road
         self._boxes: list[tuple[float, ...]] = []  # cx cy cz l w h yaw albedo owner
+        self._chamfers: list[tuple[float, float, float, float]] = []  # per box, see add_box
         self._ells: list[tuple[float, ...]] = []  # cx cy cz rx ry rz albedo owner
         self.objects: list[SceneObject] = []
         self._discs: list[tuple[float, float, float]] = []
@@ -79,8 +80,11 @@ class Scene:
     def reserve(self, x: float, y: float, r: float) -> None:
         self._discs.append((x, y, r))
 
-    def add_box(self, cx, cy, bottom, l, w, h, yaw, albedo, owner=-1) -> int:
+    def add_box(self, cx, cy, bottom, l, w, h, yaw, albedo, owner=-1, chamfer=(0.0, 0.0, 0.0, 0.0)) -> int:
+        """A yaw-rotated box; ``chamfer`` = (front run, front drop, rear run, rear drop) cuts its top front
+        and top rear edges into slopes (a hood, a windscreen, a rear window)."""
         self._boxes.append((cx, cy, bottom + h / 2, l, w, h, yaw, albedo, owner))
+        self._chamfers.append(tuple(float(v) for v in chamfer))
         return len(self._boxes) - 1
 
     def add_ellipsoid(self, cx, cy, cz, rx, ry, rz, albedo, owner=-1) -> int:
@@ -97,6 +101,10 @@ class Scene:
         return np.array(self._boxes, dtype=np.float64).reshape(-1, 9)
 
     @property
+    def chamfers(self) -> np.ndarray:
+        return np.array(self._chamfers, dtype=np.float64).reshape(-1, 4)
+
+    @property
     def ellipsoids(self) -> np.ndarray:
         return np.array(self._ells, dtype=np.float64).reshape(-1, 8)
 
@@ -106,40 +114,32 @@ class Scene:
 
 # -- object builders ------------------------------------------------------------------------------
 def _car(scene: Scene, rng: np.random.Generator, x, y, yaw, prof: SensorProfile) -> None:
-    l = float(np.clip(rng.normal(*prof.car_length), 3.2, 5.6))
-    w = float(np.clip(rng.normal(*prof.car_width), 1.45, 2.1))
-    h = float(np.clip(rng.normal(*prof.car_height), 1.3, 1.95))
+    l = float(np.clip(rng.normal(*prof.car_length), *prof.car_length_range))
+    w = float(np.clip(rng.normal(*prof.car_width), *prof.car_width_range))
+    h = float(np.clip(rng.normal(*prof.car_height), *prof.car_height_range))
     z0 = float(scene.ground.height(np.array(x), np.array(y)))
     obj = scene.add_object("Car", np.array([x, y, z0 + h / 2, l, w, h, yaw]))
     paint = float(rng.uniform(0.15, 0.8))
     c, s = np.cos(yaw), np.sin(yaw)
-    body_h = 0.55 * h
+    k = len(scene.objects) - 1
     clear = 0.18
-    obj.primitives.append(
-        scene.add_box(x, y, z0 + clear, l, w, body_h - clear, yaw, paint, len(scene.objects) - 1)
-    )
-    # wheels below the body, so the body does not float
-    for sl in (0.33, -0.33):
+    body_h = float(rng.uniform(0.5, 0.6)) * h
+    # the body: a sloped hood in front, a shorter slope at the boot
+    hood = (0.22 * l, 0.35 * (body_h - clear), 0.1 * l, 0.25 * (body_h - clear))
+    obj.primitives.append(scene.add_box(x, y, z0 + clear, l, w, body_h - clear, yaw, paint, k, hood))
+    # wheels below the body, so the body does not float, set into the body's corners (wheel arches)
+    for sl in (0.32, -0.32):
         for sw in (0.5, -0.5):
             wx = x + c * sl * l - s * sw * (w - 0.25)
             wy = y + s * sl * l + c * sw * (w - 0.25)
-            obj.primitives.append(
-                scene.add_box(wx, wy, z0, 0.6, 0.22, clear + 0.1, yaw, 0.08, len(scene.objects) - 1)
-            )
-    cab_l = l * float(rng.uniform(0.45, 0.58))
+            obj.primitives.append(scene.add_box(wx, wy, z0, 0.62, 0.22, clear + 0.12, yaw, 0.05, k))
+    # the greenhouse: windscreen and rear window slopes, dark glass
+    cab_l = l * float(rng.uniform(0.5, 0.65))
     shift = -l * float(rng.uniform(0.0, 0.1))
+    cab_h = h - body_h
+    glass = (0.4 * cab_l, 0.9 * cab_h, 0.25 * cab_l, 0.8 * cab_h)
     obj.primitives.append(
-        scene.add_box(
-            x + c * shift,
-            y + s * shift,
-            z0 + body_h,
-            cab_l,
-            0.86 * w,
-            h - body_h,
-            yaw,
-            0.1,
-            len(scene.objects) - 1,
-        )
+        scene.add_box(x + c * shift, y + s * shift, z0 + body_h, cab_l, 0.86 * w, cab_h, yaw, 0.08, k, glass)
     )
 
 
@@ -214,7 +214,7 @@ def make_scene(prof: SensorProfile, rng: np.random.Generator) -> Scene:
     road = Road(
         angle=float(rng.normal(0, 0.12)),
         offset=float(rng.uniform(-2.5, 2.5)),
-        half_width=float(rng.uniform(4.5, 8.5)),
+        half_width=float(rng.uniform(*prof.road_half_width)),
         sidewalk=float(rng.uniform(2.0, 4.0)),
     )
     scene = Scene(ground, road)
@@ -256,7 +256,7 @@ def make_scene(prof: SensorProfile, rng: np.random.Generator) -> Scene:
                 gap = float(rng.uniform(0, 8))
                 e = min(pos + length, b)
                 depth = float(rng.uniform(6, 14))
-                setback = float(rng.uniform(0.5, 6))
+                setback = float(rng.uniform(*prof.building_setback))
                 t_c = t_b + side * (setback + depth / 2)
                 bx, by = road.to_world((pos + e) / 2, t_c)
                 z0 = float(ground.height(np.array(bx), np.array(by)))
@@ -298,7 +298,7 @@ def make_scene(prof: SensorProfile, rng: np.random.Generator) -> Scene:
                 z0 = float(ground.height(np.array(x), np.array(y)))
                 scene.add_box(float(x), float(y), z0, 0.18, 0.18, float(rng.uniform(3, 8)), 0.0, 0.6)
                 scene.reserve(float(x), float(y), 0.3)
-        for _ in range(int(rng.integers(0, 6))):
+        for _ in range(int(rng.integers(*prof.vegetation_per_side))):
             x, y = road.to_world(
                 float(rng.uniform(s_min, s_max)), side * (road.half_width + road.sidewalk * 0.7)
             )
