@@ -72,13 +72,13 @@ PROFILES: dict[str, SensorProfile] = {
         max_range=120.0,
         range_noise=0.02,
         dropout=0.02,
-        far_dropout=0.25,
+        far_dropout=1.5,  # dark far returns: real scans lose them sooner (points per car at 30-50 m)
         angle_noise_deg=0.01,
         # KITTI's cars (label_2 statistics): 3.88 x 1.63 x 1.53 m, height std ~0.14 m
         car_length=(3.88, 0.40),
         car_width=(1.63, 0.10),
         car_height=(1.52, 0.14),
-        traffic=1.0,
+        traffic=0.7,  # real KITTI frames hold ~4 labelled cars in the camera view; 1.0 gave ~23
         # HDL-64E: two laser blocks of 32, the upper one denser. Nominal +2.0 .. -8.33 and -8.83 .. -24.33
         # deg; the returns of real KITTI scans (8-40 m) put the upper block at about +3.0 .. -8.4 deg
         # (0.37 deg apart) and the lower one at -8.9 .. -24.4 (0.5 deg): the sensor as mounted, measured.
