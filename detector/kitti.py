@@ -21,6 +21,9 @@ MIN_HEIGHT = (40.0, 25.0, 25.0)
 MAX_OCCLUSION = (0, 1, 2)
 MAX_TRUNCATION = (0.15, 0.30, 0.50)
 
+# KITTI's usual left colour image (width, height) in px; frames are 1224-1242 x 370-376.
+IMAGE_SIZE = (1242.0, 375.0)
+
 
 @dataclass
 class KittiObject:
@@ -271,3 +274,81 @@ class KittiDataset:
         if with_labels and label.is_file():
             objects = read_labels(label)
         return KittiFrame(frame_id, points, objects, calib, camera_to_lidar_boxes(objects, calib))
+
+
+def project_boxes_to_image(
+    boxes: np.ndarray,
+    calib: KittiCalib,
+    image_size: tuple[float, float] = IMAGE_SIZE,
+    clip: bool = True,
+    min_depth: float = 0.1,
+    cam: int = 2,
+) -> np.ndarray:
+    """2D image boxes ``(left, top, right, bottom)`` (px) of LiDAR-frame boxes, shape (N, 4).
+
+    The eight corners go through ``velo_to_rect`` and ``P{cam}``; the box is their extent, clipped to
+    ``[0, W - 1] x [0, H - 1]`` when ``clip``. A box with a corner at depth <= ``min_depth`` (behind or
+    at the camera), or (clipped) with no area left in the image, gets the empty box ``(0, 0, 0, 0)``:
+    its height is 0. The synthetic camera (sim/camera.py) labels its 2D boxes by the same rule.
+    """
+    from .boxes import corners_3d
+
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    out = np.zeros((len(b), 4))
+    if len(b) == 0:
+        return out
+    rect = calib.velo_to_rect_points(corners_3d(b).reshape(-1, 3)).reshape(-1, 8, 3)
+    front = np.all(rect[..., 2] > min_depth, axis=1)
+    if not front.any():
+        return out
+    uv = calib.project_rect_to_image(rect[front].reshape(-1, 3), cam).reshape(-1, 8, 2)
+    ext = np.concatenate([uv.min(1), uv.max(1)], axis=1)  # u0, v0, u1, v1
+    if clip:
+        w, h = image_size
+        ext = np.column_stack(
+            [
+                np.maximum(ext[:, 0], 0.0),
+                np.maximum(ext[:, 1], 0.0),
+                np.minimum(ext[:, 2], w - 1),
+                np.minimum(ext[:, 3], h - 1),
+            ]
+        )
+        ok = (ext[:, 2] > ext[:, 0]) & (ext[:, 3] > ext[:, 1])
+        ext = np.where(ok[:, None], ext, 0.0)
+    out[front] = ext
+    return out
+
+
+def detections_to_objects(
+    boxes: np.ndarray,
+    scores: np.ndarray,
+    calib: KittiCalib,
+    image_size: tuple[float, float] = IMAGE_SIZE,
+    cls: str = "Car",
+) -> list[KittiObject]:
+    """LiDAR-frame detections as KITTI result objects (a results/<frame>.txt line each).
+
+    Truncation and occlusion are -1 (unknown); the 2D box is :func:`project_boxes_to_image`'s;
+    location is the bottom centre in the rectified camera frame; alpha = rotation_y - atan2(x, z).
+    """
+    b = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    bbox = project_boxes_to_image(b, calib, image_size)
+    objs = []
+    for box, box2d, score in zip(b, bbox, np.asarray(scores, dtype=np.float64).reshape(-1), strict=True):
+        loc, ry = lidar_to_camera_box(box, calib)
+        alpha = ry - math.atan2(loc[0], loc[2])
+        alpha = (alpha + math.pi) % (2 * math.pi) - math.pi
+        objs.append(
+            KittiObject(
+                type=cls,
+                truncated=-1.0,
+                occluded=-1,
+                alpha=float(alpha),
+                bbox=tuple(float(v) for v in box2d),
+                dimensions=(float(box[5]), float(box[4]), float(box[3])),
+                location=loc,
+                rotation_y=ry,
+                score=float(score),
+            )
+        )
+    return objs
