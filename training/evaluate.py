@@ -1,7 +1,9 @@
 """``calidet evaluate``: a bundle, through the service's onnxruntime path, on a KITTI-format split.
 
-BEV AP (Car, IoU 0.7, easy / moderate / hard, 40 and 11 recall points) and the calibration table of
-calibrators/ before and after the bundle's calibrators; JSON and reliability plots. No torch.
+Car AP by the official KITTI protocol (detector/evaluation.py: easy / moderate / hard, R40 and R11;
+BEV and 3D at IoU 0.7 and 0.5, plus the non-official ``ap_bev_in_range``) and the calibration table of
+calibrators/ before and after the bundle's calibrators; JSON, reliability plots and, under
+``--out``, ``results/<frame>.txt`` in the KITTI result format (for the devkit itself). No torch.
 """
 
 from __future__ import annotations
@@ -16,8 +18,8 @@ import numpy as np
 
 from calibrators import CalibrationSamples, CalibratorSet, samples_from_detections
 from detector.bundle import Bundle, load_bundle
-from detector.evaluation import calibration_gt, kitti_bev_ap
-from detector.kitti import KittiDataset
+from detector.evaluation import calibration_gt, kitti_official
+from detector.kitti import KittiDataset, detections_to_objects, write_labels
 from detector.runtime import DetectorRuntime
 
 
@@ -31,8 +33,9 @@ def collect(
     progress: bool = True,
     ids: list[str] | None = None,
 ) -> dict[str, Any]:
-    """Run the bundle over a split (or the given frame ids): per-frame detections for AP, and
-    calibration samples, concatenated and per frame."""
+    """Run the bundle over a split (or the given frame ids): per-frame detections for AP
+    (``(det_boxes, det_scores, objects, gt_boxes, calib)``, in ``ids`` order), and calibration
+    samples, concatenated and per frame."""
     from tqdm import tqdm
 
     ds = KittiDataset(data_root)
@@ -46,11 +49,12 @@ def collect(
         frames = [ds.read(fid) for fid in ids[i : i + batch]]
         dets, _ = rt.detect_batch([f.points for f in frames])
         for f, det in zip(frames, dets, strict=True):
-            results.append((det.boxes, det.scores, f.objects, f.boxes))
+            results.append((det.boxes, det.scores, f.objects, f.boxes, f.calib))
             gt_b, gt_i = calibration_gt(f.objects, f.boxes)
             parts.append(samples_from_detections(det, gt_b, gt_i))
     return {
         "results": results,
+        "ids": ids,
         "samples": CalibrationSamples.concat(parts),
         "parts": parts,
         "frames": len(ids),
@@ -81,7 +85,8 @@ def evaluate_bundle(
         "split": split,
         "frames": got["frames"],
         "seconds": got["seconds"],
-        "ap_bev": kitti_bev_ap(got["results"], bundle.geometry),
+        "ap_protocol": "KITTI devkit (kitti_object_eval_python), Car; ap_bev_in_range is not official",
+        **kitti_official(got["results"], bundle.geometry),
         "uncalibrated": CalibratorSet.identity().evaluate(samples),
         "calibrated": cs.evaluate(samples),
         "calibrators": str(cal_path),
@@ -90,6 +95,7 @@ def evaluate_bundle(
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "metrics.json").write_text(json.dumps(report, indent=1, default=float))
+        write_results(out / "results", got["ids"], got["results"])
         samples.save(out / "samples.npz")
         ident = CalibratorSet.identity()
         reliability_png(
@@ -109,12 +115,25 @@ def evaluate_bundle(
     return report
 
 
+def write_results(folder: str | Path, ids: list[str], results: list[tuple]) -> None:
+    """``folder/<frame id>.txt`` per frame, one KITTI result line per detection (type Car, truncation
+    and occlusion -1, alpha, 2D box, h w l, bottom-centre x y z in the rectified camera frame,
+    rotation_y, score): what the KITTI devkit and kitti_object_eval_python read."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    for fid, (boxes, scores, *_, calib) in zip(ids, results, strict=True):
+        write_labels(folder / f"{fid}.txt", detections_to_objects(boxes, scores, calib))
+
+
 def summary_line(report: dict[str, Any]) -> dict[str, Any]:
     ap = report["ap_bev"]
     return {
         "frames": report["frames"],
         "ap40": {k: round(v["ap40"], 2) if np.isfinite(v["ap40"]) else None for k, v in ap.items()},
         "ap11": {k: round(v["ap11"], 2) if np.isfinite(v["ap11"]) else None for k, v in ap.items()},
+        "ap40_3d": {
+            k: round(v["ap40"], 2) if np.isfinite(v["ap40"]) else None for k, v in report["ap_3d"].items()
+        },
         "avg_ece_uncalibrated": _finite(report["uncalibrated"]["table"]["avg"]),
         "avg_ece_calibrated": _finite(report["calibrated"]["table"]["avg"]),
     }

@@ -395,7 +395,7 @@ def _real_frames(bundle, root: Path, served: CalibratorSet, threads: int) -> dic
                     "inside95_calibrated": ex.metric_coverage(one, served),
                 }
             )
-    gt_cars = sum(sum(o.type == "Car" for o in objs) for _, _, objs, _ in got["results"])
+    gt_cars = sum(sum(o.type == "Car" for o in r[2]) for r in got["results"])
     return {
         "root": str(root),
         "frames": got["frames"],
