@@ -11,13 +11,19 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+INTENSITY_CHANNELS = ("reflectance", "density", "none")
+DENSITY_SATURATION = 64  # points per cell at which the density channel reaches 1
+
 
 @dataclass(frozen=True)
 class BEVGeometry:
     """Bird's-eye-view grid in the LiDAR frame (x forward, y left, z up, metres).
 
     The input tensor has shape ``(channels, nx, ny)``: ``n_slices`` binary height-slice occupancy
-    channels followed by one mean-reflectance channel. The network output is ``downsample`` times coarser.
+    channels followed by one intensity channel chosen by ``intensity_channel``: ``"reflectance"`` (mean
+    reflectance of the cell, the default and the only behaviour of manifests without the key),
+    ``"density"`` (``min(1, log(1 + count) / log(64))``: for sensors whose reflectance does not transfer)
+    or ``"none"`` (no such channel). The network output is ``downsample`` times coarser.
     """
 
     x_min: float = 0.0
@@ -29,6 +35,7 @@ class BEVGeometry:
     resolution: float = 0.2
     z_resolution: float = 0.25
     downsample: int = 4
+    intensity_channel: str = "reflectance"
 
     def __post_init__(self) -> None:
         for name in ("x", "y", "z"):
@@ -45,6 +52,10 @@ class BEVGeometry:
                 )
         if self.downsample < 1:
             raise ValueError("geometry: downsample must be >= 1")
+        if self.intensity_channel not in INTENSITY_CHANNELS:
+            raise ValueError(
+                f"geometry: intensity_channel must be one of {INTENSITY_CHANNELS}, got {self.intensity_channel!r}"
+            )
         if self.nx % self.downsample or self.ny % self.downsample:
             raise ValueError(
                 f"geometry: grid {self.nx}x{self.ny} is not divisible by downsample {self.downsample}"
@@ -64,7 +75,7 @@ class BEVGeometry:
 
     @property
     def channels(self) -> int:
-        return self.n_slices + 1
+        return self.n_slices + (self.intensity_channel != "none")
 
     @property
     def input_shape(self) -> tuple[int, int, int]:

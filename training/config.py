@@ -10,6 +10,8 @@ import yaml
 from detector.decode import DecodeConfig
 from detector.geometry import BEVGeometry
 
+from .augment import AugmentConfig
+
 
 @dataclass
 class TrainConfig:
@@ -35,6 +37,13 @@ class TrainConfig:
     threads: int = 2
     seed: int = 0
     decode: DecodeConfig = field(default_factory=DecodeConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)  # training frames only
+    label_fov: str = "all"  # "camera": pixels outside the left camera's view are ignored (real KITTI)
+    fov_image_width: float = 1242.0  # px, for label_fov: camera
+
+    def __post_init__(self) -> None:
+        if self.label_fov not in ("all", "camera"):
+            raise ValueError(f"config: label_fov must be 'all' or 'camera', got {self.label_fov!r}")
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> TrainConfig:
@@ -52,6 +61,8 @@ class TrainConfig:
             data["geometry"] = BEVGeometry.from_dict(data["geometry"])
         if "decode" in data:
             data["decode"] = DecodeConfig.from_dict(data["decode"])
+        if "augment" in data:
+            data["augment"] = AugmentConfig.from_dict(data["augment"])
         if "blocks" in data:
             data["blocks"] = tuple(data["blocks"])
         return cls(**data)
@@ -59,6 +70,7 @@ class TrainConfig:
     def to_dict(self) -> dict:
         d = asdict(self)
         d["blocks"] = list(self.blocks)
+        d["augment"] = self.augment.to_dict()
         return d
 
     @property

@@ -1,10 +1,20 @@
-"""The training data pipeline: KITTI-format frames -> (BEV tensor, targets), with mirror augmentation.
+"""The training data pipeline: KITTI-format frames -> (BEV tensor, targets), with augmentation.
 
 It calls the same :func:`encode_bev` as the service, so what the model sees in training is what it sees
-when served.
+when served. Augmentation (:mod:`training.augment`) moves points and boxes together, then the cars are
+re-split into positives and ignore regions on the augmented cloud. With ``label_fov="camera"`` (real
+KITTI: labels exist only inside the left camera image) the output pixels outside the camera's view are an
+ignore region for the score loss.
+
+Split specs: ``NAME`` is ``ImageSets/NAME.txt``; ``NAME[a:b]`` is a Python slice of its ids *sorted*, so
+``dev[:16]`` / ``dev[16:]`` are a fixed, file-order-independent partition of one list.
 """
 
 from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -15,7 +25,55 @@ from detector.decode import Normalisation
 from detector.geometry import BEVGeometry
 from detector.kitti import KittiDataset
 
-from .targets import build_targets, normalisation_from, split_cars
+from .augment import AugmentConfig, Transform, draw_transform, sensor_noise
+from .targets import KITTI_IMAGE_WIDTH, build_targets, camera_fov_grid, normalisation_from, split_boxes
+
+LABEL_FOV = ("all", "camera")
+_SPLIT = re.compile(r"^(?P<name>[\w.-]+)(?:\[(?P<a>-?\d*):(?P<b>-?\d*)\])?$")
+
+
+def parse_split(spec: str) -> tuple[str, slice | None]:
+    """``"dev[:16]"`` -> ``("dev", slice(None, 16))``; ``"train"`` -> ``("train", None)``."""
+    m = _SPLIT.match(spec.strip())
+    if not m:
+        raise ValueError(f"split {spec!r}: expected NAME or NAME[a:b]")
+    if m["a"] is None:
+        return m["name"], None
+    return m["name"], slice(int(m["a"]) if m["a"] else None, int(m["b"]) if m["b"] else None)
+
+
+def split_ids(ds: KittiDataset, spec: str | None) -> list[str]:
+    """The frame ids of a split spec (see the module docstring); ``None`` is every frame."""
+    if spec is None:
+        return ds.frame_ids(None)
+    name, sl = parse_split(spec)
+    ids = ds.frame_ids(name)
+    return ids if sl is None else sorted(ids)[sl]
+
+
+def stage_splits(root: str | Path, specs: dict[str, str], where: str | Path) -> str:
+    """A dataset root under ``where`` that links ``root``'s frames and holds ``ImageSets/<key>.txt``
+    for each sliced spec, so code that only knows plain split names (validation, export) reads them."""
+    ds = KittiDataset(root)
+    stage = Path(where)
+    (stage / "ImageSets").mkdir(parents=True, exist_ok=True)
+    for sub in ("velodyne", "label_2", "calib"):
+        link = stage / sub
+        if (ds.root / sub).is_dir() and not link.exists():
+            os.symlink((ds.root / sub).resolve(), link, target_is_directory=True)
+    for key, spec in specs.items():
+        (stage / "ImageSets" / f"{key}.txt").write_text("".join(f"{i}\n" for i in split_ids(ds, spec)))
+    return str(stage)
+
+
+def staged_name(spec: str) -> str:
+    """The plain split name :func:`stage_splits` writes for a spec (``dev[:16]`` -> ``dev_0_16``)."""
+    name, sl = parse_split(spec)
+    if sl is None:
+        return name
+    return f"{name}_{'' if sl.start is None else sl.start}_{'' if sl.stop is None else sl.stop}".replace(
+        "-", "m"
+    )
 
 
 class BEVDataset(Dataset):
@@ -25,35 +83,50 @@ class BEVDataset(Dataset):
         split: str | None,
         geom: BEVGeometry,
         norm: Normalisation | None = None,
-        augment: bool = False,
+        augment: AugmentConfig | bool = False,
         limit: int | None = None,
+        label_fov: str = "all",
+        image_width: float = KITTI_IMAGE_WIDTH,
     ) -> None:
+        if label_fov not in LABEL_FOV:
+            raise ValueError(f"label_fov must be one of {LABEL_FOV}, got {label_fov!r}")
         self.ds = KittiDataset(root)
-        ids = self.ds.frame_ids(split)
+        ids = split_ids(self.ds, split)
         self.ids = ids[:limit] if limit else ids
         if not self.ids:
             raise ValueError(f"{root}: split {split!r} holds no frames")
         self.geom = geom
         self.norm = norm
-        self.augment = augment and abs(geom.y_min + geom.y_max) < 1e-9
+        self.aug = AugmentConfig.mirror_only(augment) if isinstance(augment, bool) else augment
+        self.allow_flip = abs(geom.y_min + geom.y_max) < 1e-9
+        self.label_fov = label_fov
+        self.image_width = image_width
 
     def __len__(self) -> int:
         return len(self.ids)
 
-    def raw(self, i: int, flip: bool = False):
+    def raw(self, i: int, rng: np.random.Generator | None = None):
+        """Points, positive and ignored cars, and the labelled output pixels (None: all) of frame ``i``,
+        augmented with draws from ``rng`` when given."""
         frame = self.ds.read(self.ids[i])
-        pos, ign = split_cars(frame)
-        pts = frame.points
-        if flip:
-            pts = pts * np.array([1, -1, 1, 1], np.float32)
-            pos = pos * np.array([1, -1, 1, 1, 1, 1, -1])
-            ign = ign * np.array([1, -1, 1, 1, 1, 1, -1])
-        return pts, pos, ign
+        pts, cars, tf = frame.points, frame.boxes_of("Car"), Transform()
+        if rng is not None and self.aug.enabled:
+            pts = sensor_noise(pts, self.aug, rng)
+            tf = draw_transform(self.aug, rng, self.allow_flip)
+            if not tf.is_identity:
+                pts, cars = tf.points(pts), tf.boxes(cars)
+        pos, ign = split_boxes(pts, cars)
+        labelled = None
+        if self.label_fov == "camera":
+            to_recorded = None if tf.is_identity else tf.inverse_xy
+            labelled = camera_fov_grid(frame.calib, self.geom, self.image_width, to_recorded)
+        return pts, pos, ign, labelled
 
     def __getitem__(self, i: int):
-        flip = self.augment and bool(torch.rand(()) < 0.5)  # torch RNG: seeded per loader worker
-        pts, pos, ign = self.raw(i, flip)
-        t = build_targets(pos, ign, self.geom)
+        # torch RNG: seeded per loader worker; numpy draws from a generator seeded by it
+        rng = np.random.default_rng(int(torch.randint(0, 2**62, ()))) if self.aug.enabled else None
+        pts, pos, ign, labelled = self.raw(i, rng)
+        t = build_targets(pos, ign, self.geom, labelled)
         norm = self.norm or Normalisation()
         reg = (t.reg - np.asarray(norm.mean, np.float32)[:, None, None]) / np.asarray(norm.std, np.float32)[
             :, None, None
@@ -71,8 +144,8 @@ class BEVDataset(Dataset):
         idx = np.linspace(0, len(self) - 1, min(n, len(self))).astype(int)
         targets, cars = [], []
         for i in idx:
-            _, pos, ign = self.raw(int(i))
-            targets.append(build_targets(pos, ign, self.geom))
+            _, pos, ign, labelled = self.raw(int(i))
+            targets.append(build_targets(pos, ign, self.geom, labelled))
             cars.append(pos)
         allc = np.concatenate(cars) if cars else np.zeros((0, 7))
         z, h = (float(allc[:, 2].mean()), float(allc[:, 5].mean())) if len(allc) else (None, None)

@@ -1,8 +1,10 @@
 """Training targets on the output grid: positives are the output pixels whose centre lies inside a GT car;
-regression targets are the core codec's encodings, normalised with dataset statistics."""
+regression targets are the core codec's encodings, normalised with dataset statistics. Pixels outside the
+labelled region (the camera's field of view, for real KITTI) can be made an ignore region."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -11,9 +13,12 @@ from detector.boxes import count_points_in_boxes
 from detector.codec import N_REG, encode_boxes
 from detector.decode import Normalisation
 from detector.geometry import BEVGeometry
-from detector.kitti import KittiFrame
+from detector.kitti import KittiCalib, KittiFrame
 
 MIN_POINTS = 3  # a car with fewer returns is an ignore region, not a positive
+KITTI_IMAGE_WIDTH = 1242.0  # px: KITTI's left colour images are 1224-1242 wide
+FOV_HEIGHTS = (-1.6, -0.8, 0.0)  # LiDAR-frame z (m) at which pixel columns are projected: ground to roof
+MIN_DEPTH = 0.5  # m in front of the camera
 
 
 @dataclass
@@ -53,12 +58,19 @@ def pixels_in_boxes(boxes: np.ndarray, geom: BEVGeometry) -> tuple[np.ndarray, n
 
 def split_cars(frame: KittiFrame, min_points: int = MIN_POINTS) -> tuple[np.ndarray, np.ndarray]:
     """Cars to learn (enough returns) and cars to ignore (too few to be seen)."""
-    cars = frame.boxes_of("Car")
+    return split_boxes(frame.points, frame.boxes_of("Car"), min_points)
+
+
+def split_boxes(
+    points: np.ndarray, cars: np.ndarray, min_points: int = MIN_POINTS
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`split_cars` on given points and boxes (after augmentation moved or thinned them)."""
+    cars = np.asarray(cars, dtype=np.float64).reshape(-1, 7)
     if len(cars) == 0:
         return cars, cars
     # only points near some car can be inside one: cut the cloud to the cars' extent first
     reach = np.hypot(cars[:, 3], cars[:, 4]).max()
-    p = frame.points
+    p = points
     near = (p[:, 0] >= cars[:, 0].min() - reach) & (p[:, 0] <= cars[:, 0].max() + reach)
     near &= (p[:, 1] >= cars[:, 1].min() - reach) & (p[:, 1] <= cars[:, 1].max() + reach)
     near &= p[:, 2] >= cars[:, 2].min() - 2.0
@@ -66,10 +78,67 @@ def split_cars(frame: KittiFrame, min_points: int = MIN_POINTS) -> tuple[np.ndar
     return cars[n >= min_points], cars[n < min_points]
 
 
-def build_targets(positive: np.ndarray, ignored: np.ndarray, geom: BEVGeometry) -> Targets:
+def output_pixel_centres(geom: BEVGeometry) -> np.ndarray:
+    """BEV centres of the output pixels, shape ``(ox, oy, 2)``."""
+    ox, oy = geom.output_shape
+    r = geom.output_resolution
+    cx = geom.x_min + (np.arange(ox) + 0.5) * r
+    cy = geom.y_min + (np.arange(oy) + 0.5) * r
+    return np.stack(np.meshgrid(cx, cy, indexing="ij"), axis=-1)
+
+
+def camera_fov(
+    calib: KittiCalib, xy: np.ndarray, image_width: float = KITTI_IMAGE_WIDTH, cam: int = 2
+) -> np.ndarray:
+    """Which LiDAR-frame BEV positions ``xy`` (..., 2) the camera sees: at some height of
+    :data:`FOV_HEIGHTS` the point is ``MIN_DEPTH`` in front of it and projects into ``0 <= u < width``."""
+    flat = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    nh = len(FOV_HEIGHTS)
+    pts = np.column_stack([np.repeat(flat, nh, axis=0), np.tile(FOV_HEIGHTS, len(flat))])
+    rect = calib.velo_to_rect_points(pts)
+    front = rect[:, 2] > MIN_DEPTH
+    u = np.full(len(rect), -1.0)
+    u[front] = calib.project_rect_to_image(rect[front], cam)[:, 0]
+    seen = front & (u >= 0) & (u < image_width)
+    return seen.reshape(-1, nh).any(axis=1).reshape(np.shape(xy)[:-1])
+
+
+_FOV_CACHE: dict[tuple, np.ndarray] = {}
+
+
+def camera_fov_grid(
+    calib: KittiCalib,
+    geom: BEVGeometry,
+    image_width: float = KITTI_IMAGE_WIDTH,
+    to_recorded: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> np.ndarray:
+    """The output pixels inside the left camera's view, ``(ox, oy)`` bool. ``to_recorded`` maps
+    augmented BEV positions back to the recorded frame; without it the mask is cached per calib."""
+    if to_recorded is not None:
+        return camera_fov(calib, to_recorded(output_pixel_centres(geom)), image_width)
+    key = (
+        np.asarray(calib.P[2], np.float64).tobytes(),
+        calib.velo_to_rect.tobytes(),
+        geom,
+        float(image_width),
+    )
+    mask = _FOV_CACHE.get(key)
+    if mask is None:
+        if len(_FOV_CACHE) >= 64:  # a dataset has a handful of calibrations (one per drive)
+            _FOV_CACHE.clear()
+        mask = _FOV_CACHE[key] = camera_fov(calib, output_pixel_centres(geom), image_width)
+        mask.flags.writeable = False
+    return mask
+
+
+def build_targets(
+    positive: np.ndarray, ignored: np.ndarray, geom: BEVGeometry, labelled: np.ndarray | None = None
+) -> Targets:
+    """Targets from positive and ignored cars. ``labelled`` (``(ox, oy)`` bool) marks where the labels
+    cover the scene: pixels outside it are ignored, except the positives of labelled cars."""
     ox, oy = geom.output_shape
     cls = np.zeros((ox, oy), np.float32)
-    ignore = np.zeros((ox, oy), bool)
+    ignore = np.zeros((ox, oy), bool) if labelled is None else ~labelled
     reg = np.zeros((N_REG, ox, oy), np.float32)
     _, ix, iy = pixels_in_boxes(ignored, geom)
     ignore[ix, iy] = True

@@ -80,7 +80,15 @@ def train(
     if main_proc:
         out.mkdir(parents=True, exist_ok=True)
 
-    train_ds = BEVDataset(data_root, cfg.train_split, cfg.geometry, augment=True, limit=cfg.max_frames)
+    train_ds = BEVDataset(
+        data_root,
+        cfg.train_split,
+        cfg.geometry,
+        augment=cfg.augment,
+        limit=cfg.max_frames,
+        label_fov=cfg.label_fov,
+        image_width=cfg.fov_image_width,
+    )
     model = build_model(cfg).to(device)
     opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
     start_epoch, history = 0, []

@@ -1,0 +1,231 @@
+"""Augmentation moves points and boxes together; the intensity-channel options of the geometry; the camera
+field-of-view ignore region of real KITTI frames; split specs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from detector.bev import encode_bev
+from detector.boxes import count_points_in_boxes
+from detector.geometry import BEVGeometry
+from detector.kitti import KittiDataset
+
+pytest.importorskip("torch")
+
+from training.augment import AugmentConfig, Transform, beam_index, draw_transform, sensor_noise  # noqa: E402
+from training.config import TrainConfig  # noqa: E402
+from training.data import BEVDataset, parse_split, split_ids, stage_splits, staged_name  # noqa: E402
+from training.targets import build_targets, camera_fov_grid, output_pixel_centres  # noqa: E402
+
+GEOM = BEVGeometry(x_max=70.4, y_min=-32.0, y_max=32.0)  # configs/default.yaml's grid
+TRANSFORMS = [
+    Transform(flip=True),
+    Transform(angle=0.39),
+    Transform(angle=-0.3, scale=1.05),
+    Transform(flip=True, angle=0.2, scale=0.95),
+]
+
+
+def _scene(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    boxes = np.column_stack(
+        [
+            rng.uniform(8, 50, 6),
+            rng.uniform(-15, 15, 6),
+            np.full(6, -0.9),
+            rng.uniform(3.5, 4.5, 6),
+            rng.uniform(1.5, 1.8, 6),
+            rng.uniform(1.4, 1.6, 6),
+            rng.uniform(-np.pi, np.pi, 6),
+        ]
+    )
+    clutter = np.column_stack([rng.uniform(0, 70, (4000, 2)) - [0, 35], rng.uniform(-2, 1, 4000)])
+    local = rng.uniform(-0.5, 0.5, (6, 50, 3)) * boxes[:, None, 3:6]
+    c, s = np.cos(boxes[:, 6:7]), np.sin(boxes[:, 6:7])
+    inside = np.stack(
+        [c * local[..., 0] - s * local[..., 1], s * local[..., 0] + c * local[..., 1], local[..., 2]], -1
+    )
+    inside = (inside + boxes[:, None, :3]).reshape(-1, 3)
+    pts = np.vstack([clutter, inside])
+    return np.column_stack([pts, rng.uniform(0, 1, len(pts))]), boxes
+
+
+@pytest.mark.parametrize("tf", TRANSFORMS)
+def test_points_inside_boxes_stay_inside(tf):
+    pts, boxes = _scene(np.random.default_rng(0))
+    before = count_points_in_boxes(pts, boxes)
+    after = count_points_in_boxes(tf.points(pts), tf.boxes(boxes))
+    np.testing.assert_array_equal(before, after)
+    assert (before >= 50).all()
+
+
+def test_points_inside_real_cars_stay_inside(real_data):
+    f = KittiDataset(real_data / "kitti").read("000002")
+    cars = f.boxes_of("Car")
+    pts = f.points.astype(np.float64)
+    before = count_points_in_boxes(pts, cars)
+    assert before.sum() > 0
+    for tf in TRANSFORMS:
+        np.testing.assert_array_equal(count_points_in_boxes(tf.points(pts), tf.boxes(cars)), before)
+
+
+@pytest.mark.parametrize("tf", TRANSFORMS)
+def test_yaw_and_size_follow_the_transform(tf):
+    box = np.array([[20.0, 5.0, -0.9, 4.0, 1.6, 1.5, 2.9]])
+    front = box[:, :3] + np.array([[np.cos(2.9), np.sin(2.9), 0.0]]) * 2.0  # middle of the front face
+    moved = tf.boxes(box)[0]
+    want = tf.points(front)[0]
+    np.testing.assert_allclose(
+        moved[:3] + [np.cos(moved[6]) * moved[3] / 2, np.sin(moved[6]) * moved[3] / 2, 0], want
+    )
+    np.testing.assert_allclose(moved[3:6], box[0, 3:6] * tf.scale)
+    assert -np.pi <= moved[6] < np.pi
+    np.testing.assert_allclose(tf.inverse_xy(tf.points(front)[:, :2]), front[:, :2])
+
+
+def test_flip_negates_y_and_yaw():
+    b = Transform(flip=True).boxes(np.array([[10.0, 3.0, -1.0, 4.0, 1.7, 1.5, 0.4]]))[0]
+    np.testing.assert_allclose(b, [10.0, -3.0, -1.0, 4.0, 1.7, 1.5, -0.4])
+
+
+def test_draws_stay_in_their_ranges():
+    cfg = AugmentConfig(rotation=0.39, scale=(0.95, 1.05))
+    rng = np.random.default_rng(0)
+    tfs = [draw_transform(cfg, rng) for _ in range(200)]
+    assert all(abs(t.angle) <= 0.39 and 0.95 <= t.scale <= 1.05 for t in tfs)
+    assert 50 < sum(t.flip for t in tfs) < 150
+    assert not any(t.flip for t in (draw_transform(cfg, rng, allow_flip=False) for _ in range(20)))
+
+
+def test_sensor_noise_drops_points_and_whole_beams_and_clips_reflectance():
+    rng = np.random.default_rng(1)
+    n = 20000
+    elev = np.radians(rng.choice(np.arange(-24.0, 2.0, 0.4), n) + 0.2)  # 65 beams, mid-bin
+    rng_xy = rng.uniform(5, 60, n)
+    az = rng.uniform(-np.pi, np.pi, n)
+    pts = np.column_stack(
+        [rng_xy * np.cos(az), rng_xy * np.sin(az), rng_xy * np.tan(elev), rng.uniform(0, 1, n)]
+    )
+    cfg = AugmentConfig(point_dropout=0.0, beam_dropout=8, reflectance_gain=0.5, reflectance_noise=0.3)
+    beams = set(np.unique(beam_index(pts, 0.4)))
+    lost = []
+    for seed in range(6):
+        out = sensor_noise(pts, cfg, np.random.default_rng(seed))
+        left = set(np.unique(beam_index(out, 0.4)))
+        gone = beams - left
+        lost.append(len(gone))
+        # a dropped beam loses all its points, a kept one none
+        assert len(out) == int(np.isin(beam_index(pts, 0.4), sorted(left)).sum())
+        assert out[:, 3].min() >= 0 and out[:, 3].max() <= 1
+    assert max(lost) > 0 and max(lost) <= 8
+    out = sensor_noise(pts, AugmentConfig(point_dropout=0.3, reflectance_gain=0, reflectance_noise=0), rng)
+    assert 0.7 * n <= len(out) <= n
+    np.testing.assert_array_equal(pts[:, 3].min() <= out[:, 3], True)  # reflectance untouched
+
+
+def test_augment_config_roundtrips_and_validates():
+    cfg = TrainConfig.from_dict({"augment": {"rotation": 0.2, "scale": [0.9, 1.1], "beam_dropout": 4}})
+    assert cfg.augment.scale == (0.9, 1.1) and cfg.augment.point_dropout == 0.1
+    assert TrainConfig.from_dict(cfg.to_dict()) == cfg
+    assert TrainConfig.from_dict({"augment": False}).augment.enabled is False
+    with pytest.raises(ValueError, match="unknown keys"):
+        TrainConfig.from_dict({"augment": {"rotate": 1}})
+    with pytest.raises(ValueError, match="label_fov"):
+        TrainConfig.from_dict({"label_fov": "left"})
+
+
+# --- the intensity channel -------------------------------------------------------------------------------
+
+
+def test_intensity_channel_roundtrips_and_old_manifests_load():
+    for mode in ("reflectance", "density", "none"):
+        g = BEVGeometry(intensity_channel=mode)
+        assert BEVGeometry.from_json(g.to_json()) == g
+    old = {k: v for k, v in BEVGeometry().to_dict().items() if k != "intensity_channel"}
+    assert BEVGeometry.from_dict(old).intensity_channel == "reflectance"
+    assert BEVGeometry(intensity_channel="none").channels == BEVGeometry().channels - 1
+    with pytest.raises(ValueError, match="intensity_channel"):
+        BEVGeometry(intensity_channel="colour")
+
+
+def test_density_and_none_channels():
+    kw = dict(x_max=8.0, y_min=-4.0, y_max=4.0, z_min=-2.0, z_max=0.0, resolution=0.5, z_resolution=0.5)
+    cells = [(0.1, -3.9)] * 1 + [(2.1, 0.1)] * 7 + [(7.9, 3.9)] * 200
+    pts = np.array([[x, y, -1.0, 0.3] for x, y in cells], np.float32)
+    ref = encode_bev(pts, BEVGeometry(**kw))
+    dens = encode_bev(pts, BEVGeometry(**kw, intensity_channel="density"))
+    none = encode_bev(pts, BEVGeometry(**kw, intensity_channel="none"))
+    assert dens.shape == ref.shape == (5, 16, 16) and none.shape == (4, 16, 16)
+    np.testing.assert_array_equal(dens[:4], ref[:4])
+    np.testing.assert_array_equal(none, ref[:4])
+    assert dens[4, 0, 0] == pytest.approx(np.log(2) / np.log(64))
+    assert dens[4, 4, 8] == pytest.approx(np.log(8) / np.log(64)) == pytest.approx(0.5)
+    assert dens[4, 15, 15] == 1.0 and dens[4].sum() == pytest.approx(1 / 6 + 0.5 + 1.0)
+    assert ref[4, 0, 0] == pytest.approx(0.3)
+
+
+# --- the camera field of view --------------------------------------------------------------------------------
+
+
+def _pixel(geom: BEVGeometry, x: float, y: float) -> tuple[int, int]:
+    r = geom.output_resolution
+    return int((x - geom.x_min) // r), int((y - geom.y_min) // r)
+
+
+def test_camera_fov_ignores_what_the_camera_cannot_see(real_data):
+    f = KittiDataset(real_data / "kitti").read("000002")
+    seen = camera_fov_grid(f.calib, GEOM)
+    assert seen.shape == GEOM.output_shape and camera_fov_grid(f.calib, GEOM) is seen  # cached per calib
+    for x in (5.0, 20.0, 60.0):
+        assert seen[_pixel(GEOM, x, 0.0)]
+    for x, y in ((5.0, 30.0), (5.0, -30.0), (0.5, 0.0), (30.0, 31.0)):
+        assert not seen[_pixel(GEOM, x, y)], (x, y)
+    assert 0.25 < seen.mean() < 0.75
+    # the horizontal field of view is a wedge of ~ +-40 degrees
+    xy = output_pixel_centres(GEOM)
+    ang = np.degrees(np.arctan2(xy[..., 1], xy[..., 0]))
+    assert seen[np.abs(ang) < 35].all() and not seen[np.abs(ang) > 45].any()
+    # under augmentation the region moves with the scene: a mirrored scene sees the mirrored wedge
+    flipped = camera_fov_grid(f.calib, GEOM, to_recorded=Transform(flip=True).inverse_xy)
+    assert (flipped != seen[:, ::-1]).mean() < 0.01
+    rot = camera_fov_grid(f.calib, GEOM, to_recorded=Transform(angle=0.3).inverse_xy)
+    assert rot[_pixel(GEOM, 20.0, 20.0 * np.tan(0.9))] and not seen[_pixel(GEOM, 20.0, 20.0 * np.tan(0.9))]
+
+
+def test_fov_targets_keep_positives(real_data):
+    f = KittiDataset(real_data / "kitti").read("000002")
+    seen = camera_fov_grid(f.calib, GEOM)
+    car = np.array([[10.0, 12.0, -0.9, 4.0, 1.7, 1.5, 0.0]])  # outside the view, yet labelled
+    t = build_targets(car, np.zeros((0, 7)), GEOM, seen)
+    assert t.cls.sum() > 0 and not t.ignore[t.cls > 0].any()
+    assert (t.ignore | (t.cls > 0) == ~seen | (t.cls > 0)).all()
+
+
+def test_dataset_with_camera_fov_and_augmentation(real_data):
+    ds = BEVDataset(str(real_data / "kitti"), "dev[:4]", GEOM, augment=AugmentConfig(), label_fov="camera")
+    assert ds.ids == sorted(KittiDataset(real_data / "kitti").frame_ids("dev"))[:4]
+    import torch
+
+    torch.manual_seed(0)
+    bev, cls, ignore, reg = ds[2]
+    assert bev.shape == GEOM.input_shape and cls.shape == ignore.shape == GEOM.output_shape
+    assert cls.sum() > 0 and not ignore[cls > 0].any() and 0.2 < float(ignore.float().mean()) < 0.8
+    norm, z, h = ds.estimate_statistics()
+    assert z is not None and -2 < z < 0 and 1 < h < 2
+
+
+# --- split specs -----------------------------------------------------------------------------------------
+
+
+def test_split_specs(real_data, tmp_path):
+    assert parse_split("dev") == ("dev", None) and parse_split("dev[16:]") == ("dev", slice(16, None))
+    with pytest.raises(ValueError):
+        parse_split("dev[1]")
+    ds = KittiDataset(real_data / "kitti")
+    ids = sorted(ds.frame_ids("dev"))
+    assert split_ids(ds, "dev[:16]") == ids[:16] and split_ids(ds, "dev[16:]") == ids[16:]
+    assert split_ids(ds, "dev[-8:]") == ids[16:]
+    root = stage_splits(real_data / "kitti", {staged_name("dev[16:]"): "dev[16:]"}, tmp_path / "stage")
+    staged = KittiDataset(root)
+    assert staged.frame_ids(staged_name("dev[16:]")) == ids[16:] and staged_name("dev[16:]") == "dev_16_"
+    assert len(staged.read(ids[16]).points) == len(ds.read(ids[16]).points)

@@ -1,0 +1,134 @@
+"""Training-time augmentation of one frame: points and boxes move together.
+
+Geometric: y-mirror, rotation about the sensor's z axis, scaling about the sensor origin (one linear map,
+:class:`Transform`, which also maps output pixels back to the recorded frame for the camera field of
+view). Sensor: per-point dropout, per-beam dropout (beams from quantised elevation), reflectance jitter.
+Every draw comes from the ``np.random.Generator`` the caller passes (the dataset seeds it from torch's
+RNG, so each loader worker draws its own stream).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """The ``augment:`` mapping of a training config. Defaults are on and modest; ``enabled: false``
+    turns everything off."""
+
+    enabled: bool = True
+    flip: bool = True  # mirror y with p = 0.5 (grids symmetric about y = 0 only)
+    rotation: float = 0.39  # rotate about z by U(-rotation, +rotation) rad
+    scale: tuple[float, float] = (0.95, 1.05)  # scale xyz and box sizes by U(lo, hi)
+    point_dropout: float = 0.1  # drop a U(0, point_dropout) fraction of the points
+    beam_dropout: int = 0  # drop U{0..beam_dropout} of the beams present
+    beam_step_deg: float = 0.4  # elevation quantum that defines a beam (HDL-64: ~0.42 deg apart)
+    reflectance_gain: float = 0.1  # reflectance *= U(1 - gain, 1 + gain) per frame
+    reflectance_noise: float = 0.02  # then += N(0, noise) per point, clipped to 0..1
+
+    def __post_init__(self) -> None:
+        lo, hi = self.scale
+        if not (0 < lo <= hi):
+            raise ValueError(f"augment: scale must be 0 < lo <= hi, got {self.scale}")
+        if not (0 <= self.point_dropout < 1):
+            raise ValueError("augment: point_dropout must be in [0, 1)")
+        if self.rotation < 0 or self.beam_dropout < 0 or self.beam_step_deg <= 0:
+            raise ValueError("augment: rotation and beam_dropout must be >= 0, beam_step_deg > 0")
+        if not (0 <= self.reflectance_gain < 1) or self.reflectance_noise < 0:
+            raise ValueError("augment: reflectance_gain must be in [0, 1), reflectance_noise >= 0")
+
+    @classmethod
+    def mirror_only(cls, enabled: bool = True) -> AugmentConfig:
+        """The augmentation before this module existed: the y-mirror alone."""
+        return cls(enabled, True, 0.0, (1.0, 1.0), 0.0, 0, 0.4, 0.0, 0.0)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | bool | None) -> AugmentConfig:
+        if data is None or isinstance(data, bool):
+            return cls(enabled=bool(data))
+        unknown = set(data) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"augment: unknown keys {sorted(unknown)}")
+        data = dict(data)
+        if "scale" in data:
+            data["scale"] = tuple(float(v) for v in data["scale"])
+        return cls(**data)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["scale"] = list(self.scale)
+        return d
+
+
+@dataclass(frozen=True)
+class Transform:
+    """``xy' = scale * R(angle) @ F @ xy`` with ``F`` the optional y-mirror; ``z' = scale * z``."""
+
+    flip: bool = False
+    angle: float = 0.0
+    scale: float = 1.0
+
+    @property
+    def is_identity(self) -> bool:
+        return not self.flip and self.angle == 0.0 and self.scale == 1.0
+
+    @property
+    def matrix(self) -> np.ndarray:
+        c, s = np.cos(self.angle), np.sin(self.angle)
+        return self.scale * np.array([[c, -s], [s, c]]) @ np.diag([1.0, -1.0 if self.flip else 1.0])
+
+    def points(self, pts: np.ndarray) -> np.ndarray:
+        out = pts.copy()
+        out[:, :2] = pts[:, :2] @ self.matrix.T.astype(pts.dtype)
+        out[:, 2] = pts[:, 2] * self.scale
+        return out
+
+    def boxes(self, boxes: np.ndarray) -> np.ndarray:
+        out = np.array(boxes, dtype=np.float64, copy=True).reshape(-1, 7)
+        out[:, :2] = out[:, :2] @ self.matrix.T
+        out[:, 2:6] *= self.scale
+        yaw = (-out[:, 6] if self.flip else out[:, 6]) + self.angle
+        out[:, 6] = (yaw + np.pi) % (2 * np.pi) - np.pi
+        return out
+
+    def inverse_xy(self, xy: np.ndarray) -> np.ndarray:
+        """Where augmented BEV positions were in the recorded frame."""
+        return xy @ np.linalg.inv(self.matrix).T
+
+
+def draw_transform(cfg: AugmentConfig, rng: np.random.Generator, allow_flip: bool = True) -> Transform:
+    flip = bool(cfg.flip and allow_flip and rng.random() < 0.5)
+    angle = float(rng.uniform(-cfg.rotation, cfg.rotation)) if cfg.rotation > 0 else 0.0
+    lo, hi = cfg.scale
+    scale = float(rng.uniform(lo, hi)) if hi > lo else float(lo)
+    return Transform(flip, angle, scale)
+
+
+def beam_index(pts: np.ndarray, step_deg: float) -> np.ndarray:
+    """A beam id per point: its elevation seen from the sensor origin, quantised to ``step_deg``."""
+    elev = np.arctan2(pts[:, 2], np.hypot(pts[:, 0], pts[:, 1]))
+    return np.floor(np.degrees(elev) / step_deg).astype(np.int64)
+
+
+def sensor_noise(pts: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) -> np.ndarray:
+    """Point and beam dropout, then reflectance jitter (a new array; the input is left alone)."""
+    keep = np.ones(len(pts), bool)
+    if cfg.point_dropout > 0:
+        keep &= rng.random(len(pts)) >= rng.uniform(0.0, cfg.point_dropout)
+    if cfg.beam_dropout > 0 and len(pts):
+        beam = beam_index(pts, cfg.beam_step_deg)
+        present = np.unique(beam)
+        k = min(int(rng.integers(0, cfg.beam_dropout + 1)), len(present))
+        if k:
+            keep &= ~np.isin(beam, rng.choice(present, k, replace=False))
+    out = pts[keep]  # fancy indexing: a copy
+    if out.shape[1] > 3 and (cfg.reflectance_gain > 0 or cfg.reflectance_noise > 0):
+        r = out[:, 3] * rng.uniform(1 - cfg.reflectance_gain, 1 + cfg.reflectance_gain)
+        if cfg.reflectance_noise > 0:
+            r = r + rng.normal(0.0, cfg.reflectance_noise, len(out))
+        out[:, 3] = np.clip(r, 0.0, 1.0)
+    return out
