@@ -25,7 +25,7 @@ from training.config import TrainConfig  # noqa: E402
 from training.export import export_bundle, export_onnx, onnx_torch_parity  # noqa: E402
 from training.predict import torch_detect, torch_maps  # noqa: E402
 from training.targets import split_cars  # noqa: E402
-from training.train import build_model, load_checkpoint, train  # noqa: E402
+from training.train import build_model, load_checkpoint, load_init, train  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -155,3 +155,40 @@ def test_torchrun_two_processes_gloo(sim_kitti, tmp_path, tiny_run):
     assert len(two["history"]) == len(one["history"])
     assert [h["phase"] for h in two["history"]] == [h["phase"] for h in one["history"]]
     assert set(two["history"][-1]["val"]) == set(one["history"][-1]["val"])
+
+
+def test_init_fine_tunes_from_a_checkpoint_on_real_frames(tiny_run, sim_kitti, real_data, tmp_path):
+    out, _ = tiny_run
+    ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
+    cfg = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
+    model = build_model(cfg)
+    norm = load_init(cfg, out / "last.pt", model)
+    assert norm.to_dict() == ckpt["normalisation"]
+    assert cfg.decode == TrainConfig.from_dict(json.loads(ckpt["config"])).decode
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, ckpt["model"][k]), k
+    with pytest.raises(ValueError, match="width"):
+        load_init(TrainConfig.from_dict({**cfg.to_dict(), "width": 0.5}), out / "last.pt", build_model(cfg))
+
+    ft = cfg.to_dict() | {
+        "train_split": "dev[:4]",
+        "val_split": "dev[-2:]",
+        "val_frames": 2,
+        "max_frames": None,
+        "epochs_plain": 0,
+        "epochs_attenuated": 1,
+        "label_fov": "camera",
+        "mix_ratio": 0.5,
+    }
+    (tmp_path / "ft.yaml").write_text(json.dumps(ft))  # JSON is YAML
+    from calidet.cli import main
+
+    args = ["train", "--config", str(tmp_path / "ft.yaml"), "--data", str(real_data / "kitti")]
+    args += ["--out", str(tmp_path / "run"), "--init", str(out / "last.pt"), "--mix-data", str(sim_kitti)]
+    assert main([*args, "--quiet"]) == 0
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["normalisation"] == ckpt["normalisation"]  # the checkpoint's encodings, not re-estimated
+    (h,) = summary["history"]
+    assert h["phase"] == 2 and h["iterations"] == 3 and "val" in h  # (4 real + 2 simulated) / batch 2
+    staged = KittiDataset(tmp_path / "run" / "splits")
+    assert staged.frame_ids("dev_m2_") == sorted(KittiDataset(real_data / "kitti").frame_ids("dev"))[-2:]

@@ -17,7 +17,11 @@ def _train(args: argparse.Namespace) -> int:
         cfg.epochs_plain = args.epochs_plain
     if args.epochs_attenuated is not None:
         cfg.epochs_attenuated = args.epochs_attenuated
-    summary = train(cfg, str(args.data), args.out, resume=args.resume, progress=not args.quiet)
+    if args.mix_data is not None:
+        cfg.mix_data = str(args.mix_data)
+    summary = train(
+        cfg, str(args.data), args.out, resume=args.resume, progress=not args.quiet, init=args.init
+    )
     if int(os.environ.get("RANK", "0")) != 0:
         return 0
     last = summary["history"][-1] if summary["history"] else {}
@@ -139,6 +143,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, required=True, help="KITTI-format dataset root")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="fine-tune: start from this checkpoint's weights, normalisation and decoding (fresh optimizer)",
+    )
+    p.add_argument(
+        "--mix-data", type=Path, default=None, help="dataset mixed into each epoch (config mix_data)"
+    )
     p.add_argument("--epochs-plain", type=int, default=None)
     p.add_argument("--epochs-attenuated", type=int, default=None)
     p.add_argument("--quiet", action="store_true")

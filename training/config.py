@@ -40,10 +40,15 @@ class TrainConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)  # training frames only
     label_fov: str = "all"  # "camera": pixels outside the left camera's view are ignored (real KITTI)
     fov_image_width: float = 1242.0  # px, for label_fov: camera
+    mix_data: str | None = None  # fine-tuning: a second (simulated) dataset root mixed into each epoch
+    mix_split: str = "train"
+    mix_ratio: float = 0.0  # frames of mix_data per training frame, drawn afresh every epoch
 
     def __post_init__(self) -> None:
         if self.label_fov not in ("all", "camera"):
             raise ValueError(f"config: label_fov must be 'all' or 'camera', got {self.label_fov!r}")
+        if self.mix_ratio < 0:
+            raise ValueError("config: mix_ratio must be >= 0")
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> TrainConfig:

@@ -150,3 +150,17 @@ class BEVDataset(Dataset):
         allc = np.concatenate(cars) if cars else np.zeros((0, 7))
         z, h = (float(allc[:, 2].mean()), float(allc[:, 5].mean())) if len(allc) else (None, None)
         return normalisation_from(targets), z, h
+
+
+class RandomFrames(Dataset):
+    """``n`` frames of ``ds`` drawn at random (with replacement, torch RNG) on every access: mixes a few
+    frames of another domain into each epoch without fixing which."""
+
+    def __init__(self, ds: Dataset, n: int) -> None:
+        self.ds, self.n = ds, n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int):
+        return self.ds[int(torch.randint(len(self.ds), ()))]

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader, DistributedSampler
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSampler
 
 from calibrators import CalibrationSamples, CalibratorSet, samples_from_detections
 from detector.decode import Normalisation
@@ -22,7 +22,7 @@ from detector.evaluation import calibration_gt, kitti_bev_ap
 from detector.kitti import KittiDataset
 
 from .config import TrainConfig
-from .data import BEVDataset
+from .data import BEVDataset, RandomFrames, stage_splits, staged_name
 from .losses import detection_loss
 from .model import PIXOR, ModelConfig
 from .predict import torch_detect
@@ -61,10 +61,58 @@ def validate(model: PIXOR, cfg: TrainConfig, data_root: str, norm: Normalisation
     return {"ap": ap, "ece": table, "n_reg": samples.n_reg, "dy_l2": float(dy.mean()) if len(dy) else None}
 
 
+def _dataset(cfg: TrainConfig, root: str, split: str, label_fov: str, limit: int | None) -> BEVDataset:
+    return BEVDataset(
+        root,
+        split,
+        cfg.geometry,
+        augment=cfg.augment,
+        limit=limit,
+        label_fov=label_fov,
+        image_width=cfg.fov_image_width,
+    )
+
+
+def load_init(cfg: TrainConfig, path: str | Path, model: PIXOR) -> Normalisation:
+    """Fine-tuning: the weights of checkpoint ``path`` into ``model``; ``cfg.decode`` and the returned
+    normalisation become the checkpoint's, so its encodings stay identical. The grid and architecture
+    must match (a different grid would mean different inputs)."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    src = TrainConfig.from_dict(json.loads(ckpt["config"]))
+    for key in ("geometry", "width", "blocks"):
+        if getattr(src, key) != getattr(cfg, key):
+            raise ValueError(
+                f"--init {path}: its {key} {getattr(src, key)} differs from the config's {getattr(cfg, key)}"
+            )
+    model.load_state_dict(ckpt["model"])
+    cfg.decode = src.decode
+    return Normalisation.from_dict(ckpt["normalisation"])
+
+
+def _validation_root(cfg: TrainConfig, data_root: str, out: Path) -> tuple[TrainConfig, str]:
+    """The config and root :func:`validate` reads: a sliced ``val_split`` (``dev[16:]``) is staged as a
+    plain split of a linked root under ``OUT/splits`` (also usable by ``calidet export --data``)."""
+    specs = {staged_name(s): s for s in (cfg.train_split, cfg.val_split, cfg.recal_split) if "[" in s}
+    if not specs:
+        return cfg, data_root
+    specs[staged_name(cfg.val_split)] = cfg.val_split
+    root = stage_splits(data_root, specs, out / "splits")
+    return replace(cfg, val_split=staged_name(cfg.val_split)), root
+
+
 def train(
-    cfg: TrainConfig, data_root: str, out: str | Path, resume: bool = False, progress: bool = True
+    cfg: TrainConfig,
+    data_root: str,
+    out: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    init: str | Path | None = None,
 ) -> dict:
-    """Train, validating and checkpointing after every epoch; returns the history."""
+    """Train, validating and checkpointing after every epoch; returns the history.
+
+    ``init``: start from that checkpoint's weights, normalisation and decoding (fine-tuning) with a fresh
+    optimizer; ``resume`` from ``OUT/last.pt`` takes precedence. ``cfg.mix_data``: each epoch also draws
+    ``mix_ratio`` x (training frames) random frames of that dataset's ``mix_split`` (all labelled)."""
     out = Path(out)
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -80,15 +128,10 @@ def train(
     if main_proc:
         out.mkdir(parents=True, exist_ok=True)
 
-    train_ds = BEVDataset(
-        data_root,
-        cfg.train_split,
-        cfg.geometry,
-        augment=cfg.augment,
-        limit=cfg.max_frames,
-        label_fov=cfg.label_fov,
-        image_width=cfg.fov_image_width,
-    )
+    train_ds = _dataset(cfg, data_root, cfg.train_split, cfg.label_fov, cfg.max_frames)
+    mix_ds = None
+    if cfg.mix_data and cfg.mix_ratio > 0:
+        mix_ds = _dataset(cfg, cfg.mix_data, cfg.mix_split, "all", None)
     model = build_model(cfg).to(device)
     opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
     start_epoch, history = 0, []
@@ -100,14 +143,21 @@ def train(
         norm = Normalisation.from_dict(ckpt["normalisation"])
         start_epoch, history = int(ckpt["epoch"]) + 1, json.loads(ckpt["history"])
         cfg.decode = TrainConfig.from_dict(json.loads(ckpt["config"])).decode
+    elif init is not None:
+        norm = load_init(cfg, init, model)
     else:
         norm, box_z, box_h = train_ds.estimate_statistics()
         if box_z is not None:
             cfg.decode = replace(cfg.decode, box_z=round(box_z, 3), box_h=round(box_h, 3))
     train_ds.norm = norm
-    sampler = DistributedSampler(train_ds, world, rank, shuffle=True, seed=cfg.seed) if distributed else None
+    data: Dataset = train_ds
+    if mix_ds is not None:
+        mix_ds.norm = norm
+        data = ConcatDataset([train_ds, RandomFrames(mix_ds, max(1, round(cfg.mix_ratio * len(train_ds))))])
+    val_cfg, val_root = _validation_root(cfg, data_root, out) if main_proc else (cfg, data_root)
+    sampler = DistributedSampler(data, world, rank, shuffle=True, seed=cfg.seed) if distributed else None
     loader = DataLoader(
-        train_ds,
+        data,
         batch_size=cfg.batch_size,
         shuffle=sampler is None,
         sampler=sampler,
@@ -136,9 +186,9 @@ def train(
         )
         t_epoch = time.time()
         for step, (bev, cls_t, ignore, reg_t) in enumerate(bar):
-            if epoch == 0 and step < cfg.warmup_iters:  # linear warm-up
+            if epoch == 0 and step < cfg.warmup_iters:  # linear warm-up (to phase 2's rate when it starts)
                 for g in opt.param_groups:
-                    g["lr"] = cfg.lr * (step + 1) / cfg.warmup_iters
+                    g["lr"] = (cfg.lr if phase == 1 else cfg.lr_attenuated) * (step + 1) / cfg.warmup_iters
             bev, cls_t, ignore, reg_t = (t.to(device) for t in (bev, cls_t, ignore, reg_t))
             score, reg, logvar = net(bev)
             parts = detection_loss(
@@ -163,7 +213,7 @@ def train(
         }
         if main_proc:
             if cfg.val_frames > 0:
-                entry["val"] = validate(model, cfg, data_root, norm)
+                entry["val"] = validate(model, val_cfg, val_root, norm)
             history.append(entry)
             torch.save(
                 {

@@ -1,0 +1,35 @@
+# Fine-tune the shipped default model (configs/default.yaml: same grid and network, which --init checks) on
+# the 24 real KITTI frames of data/real/kitti (ImageSets/dev.txt only). The split is fixed: the ids of
+# dev.txt sorted, the first 16 fine-tune (dev[:16]), the last 8 validate (dev[16:]; also the recal split,
+# staged as OUT/splits/ImageSets/dev_16_.txt for `calidet export --data OUT/splits --recal-split dev_16_`).
+#   calidet train --config configs/finetune-real.yaml --data ../shared/data/real/kitti \
+#       --init runs/default/last.pt --out runs/finetune-real [--mix-data data/kitti64]
+# Weights, normalisation and decoding come from the checkpoint; the optimizer is fresh. Phase 2 (loss
+# attenuation) only, at a low rate, 40 epochs of 16 frames with strong augmentation. label_fov: camera makes
+# the output pixels outside the left camera's view an ignore region (KITTI labels exist only there).
+# --mix-data (or mix_data:) adds mix_ratio x 16 = 8 random simulated frames to every epoch against forgetting.
+name: finetune-real
+geometry: {x_min: 0.0, x_max: 70.4, y_min: -32.0, y_max: 32.0, z_min: -2.5, z_max: 1.0,
+           resolution: 0.2, z_resolution: 0.25, downsample: 4}
+width: 0.5
+blocks: [2, 3, 3, 2]
+train_split: "dev[:16]"
+val_split: "dev[16:]"
+recal_split: "dev[16:]"
+val_frames: 8
+batch_size: 2
+epochs_plain: 0
+epochs_attenuated: 40
+lr_attenuated: 0.0005
+warmup_iters: 16
+momentum: 0.9
+weight_decay: 0.0001
+calib_weight: 0.0
+label_fov: camera
+augment: {rotation: 0.39, scale: [0.9, 1.1], point_dropout: 0.2, beam_dropout: 6, beam_step_deg: 0.4,
+          reflectance_gain: 0.3, reflectance_noise: 0.05}
+mix_split: train
+mix_ratio: 0.5
+workers: 1
+threads: 2
+seed: 0
