@@ -119,3 +119,17 @@ def test_domains_differ_in_car_sizes():
         ]
 
     assert np.mean(lengths("nuscenes32")) > np.mean(lengths("kitti64")) + 0.4
+
+
+def test_generate_resumes_and_refuses_another_world(tmp_path):
+    from detector.sim.generate import generate_dataset
+
+    out = tmp_path / "w"
+    generate_dataset("nuscenes32", 2, 0, out, workers=1, progress=False)
+    first = (out / "velodyne" / "000001.bin").read_bytes()
+    (out / "calib" / "000001.txt").unlink()  # an interrupted frame: no calib yet
+    (out / "velodyne" / "000001.bin").write_bytes(b"partial")
+    generate_dataset("nuscenes32", 2, 0, out, workers=1, progress=False)
+    assert (out / "velodyne" / "000001.bin").read_bytes() == first
+    with pytest.raises(ValueError, match="another world"):
+        generate_dataset("nuscenes32", 2, 1, out, workers=1, progress=False)

@@ -53,11 +53,17 @@ def simulate_frame(profile: str | SensorProfile, seed: int, index: int) -> SimFr
 
 def _write_frame(args: tuple[str, int, int, str]) -> int:
     profile, seed, index, out = args
-    frame = simulate_frame(profile, seed, index)
     root = Path(out)
     name = f"{index:06d}"
-    frame.scan.points.astype("<f4").tofile(root / "velodyne" / f"{name}.bin")
+    velo = root / "velodyne" / f"{name}.bin"
+    if velo.is_file() and (root / "calib" / f"{name}.txt").is_file():  # written by an earlier run
+        return velo.stat().st_size // 16
+    frame = simulate_frame(profile, seed, index)
     write_labels(root / "label_2" / f"{name}.txt", frame.labels)
+    tmp = velo.with_suffix(".tmp")
+    frame.scan.points.astype("<f4").tofile(tmp)
+    tmp.replace(velo)
+    # the calib file is written last: its presence marks the frame complete (resume skips it)
     (root / "calib" / f"{name}.txt").write_text(frame.calib.to_text())
     return len(frame.scan.points)
 
@@ -79,9 +85,13 @@ def generate_dataset(
         (root / sub).mkdir(parents=True, exist_ok=True)
     for name, ids in split_ids(frames).items():
         (root / "ImageSets" / f"{name}.txt").write_text("".join(i + "\n" for i in ids))
-    (root / "README.txt").write_text(
-        f"calidet synthetic LiDAR world: profile={profile} frames={frames} seed={seed}\n"
-        "KITTI object format; LiDAR frame x forward, y left, z up.\n"
+    stamp = f"calidet synthetic LiDAR world: profile={profile} seed={seed}\n"
+    readme = root / "README.txt"
+    if readme.is_file() and not readme.read_text().startswith(stamp):
+        raise ValueError(f"{root} holds another world ({readme.read_text().splitlines()[0]}); not mixing")
+    readme.write_text(
+        stamp + f"frames={frames}\nKITTI object format; LiDAR frame x forward, y left, z up.\n"
+        "Frames already present (calib written last) are kept: rerunning resumes.\n"
     )
     jobs = [(profile, seed, i, str(root)) for i in range(frames)]
     workers = workers or max(1, min(os.cpu_count() or 1, frames))

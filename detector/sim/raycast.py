@@ -139,31 +139,36 @@ def _convex_hit(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Entry and exit distances of rays (origin ``o``, directions ``dl``, box frame) through a box of
     half-extents ``half`` whose top front / top rear edges may be cut by planes (``chamfer``), and the
-    cosine of incidence at the entry face. Slab test over the box's and the cuts' half-spaces."""
-    normals = [np.eye(3)[i] * sgn for i in range(3) for sgn in (1.0, -1.0)]
-    offsets = [half[i] for i in range(3) for _ in (1, -1)]
+    cosine of incidence at the entry face: the slab test, then each cut's half-space."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / dl
+        t1 = (-half - o) * inv
+        t2 = (half - o) * inv
+    tn = np.minimum(t1, t2)
+    tf = np.maximum(t1, t2)
+    tn = np.where(np.isnan(tn), -np.inf, tn)
+    tf = np.where(np.isnan(tf), np.inf, tf)
+    axis = tn.argmax(1)
+    rows = np.arange(len(dl))
+    t_near = tn[rows, axis]
+    t_far = tf.min(1)
+    cosi = np.abs(dl[rows, axis])
     lx, hz = half[0], half[2]
     for sgn, run, drop in ((1.0, chamfer[0], chamfer[1]), (-1.0, chamfer[2], chamfer[3])):
-        if run > 0 and drop > 0:
-            n = np.array([sgn * drop, 0.0, run]) / np.hypot(run, drop)
-            p0 = np.array([sgn * (lx - run), 0.0, hz])
-            normals.append(n)
-            offsets.append(float(n @ p0))
-    nrm = np.array(normals)  # (P, 3): inside where n . p <= offset
-    off = np.array(offsets)
-    den = dl @ nrm.T  # (R, P)
-    num = off[None, :] - (nrm @ o)[None, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = num / den
-    entering = den < 0
-    exiting = den > 0
-    parallel_out = (den == 0) & (num < 0)
-    t_in = np.where(entering, t, -np.inf)
-    t_out = np.where(exiting, t, np.inf)
-    face = t_in.argmax(1)
-    t_near = t_in.max(1)
-    t_far = np.where(parallel_out.any(1), -np.inf, t_out.min(1))
-    cosi = np.abs(den[np.arange(len(den)), face])
+        if run <= 0 or drop <= 0:
+            continue
+        # inside where n . p <= n . p0, p0 a point on the cut
+        n = np.array([sgn * drop, 0.0, run]) / np.hypot(run, drop)
+        num = float(n @ np.array([sgn * (lx - run), 0.0, hz]) - n @ o)
+        den = dl @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = num / den
+        enter = (den < 0) & (t > t_near)
+        t_near = np.where(enter, t, t_near)
+        cosi = np.where(enter, np.abs(den), cosi)
+        t_far = np.where(den > 0, np.minimum(t_far, t), t_far)
+        if num < 0:  # the origin lies outside the cut: a ray parallel to it never enters
+            t_far = np.where(den == 0, -np.inf, t_far)
     return t_near, t_far, cosi
 
 
