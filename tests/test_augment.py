@@ -7,13 +7,21 @@ import numpy as np
 import pytest
 
 from detector.bev import encode_bev
-from detector.boxes import count_points_in_boxes
+from detector.boxes import bev_iou_matrix, count_points_in_boxes
 from detector.geometry import BEVGeometry
 from detector.kitti import KittiDataset
 
 pytest.importorskip("torch")
 
-from training.augment import AugmentConfig, Transform, beam_index, draw_transform, sensor_noise  # noqa: E402
+from training.augment import (  # noqa: E402
+    AugmentConfig,
+    CarDatabase,
+    Transform,
+    beam_index,
+    draw_transform,
+    paste_cars,
+    sensor_noise,
+)
 from training.config import TrainConfig  # noqa: E402
 from training.data import BEVDataset, parse_split, split_ids, stage_splits, staged_name  # noqa: E402
 from training.targets import build_targets, camera_fov_grid, output_pixel_centres  # noqa: E402
@@ -229,3 +237,36 @@ def test_split_specs(real_data, tmp_path):
     staged = KittiDataset(root)
     assert staged.frame_ids(staged_name("dev[16:]")) == ids[16:] and staged_name("dev[16:]") == "dev_16_"
     assert len(staged.read(ids[16]).points) == len(ds.read(ids[16]).points)
+
+
+# --- ground-truth sampling --------------------------------------------------------------------------------
+
+
+def test_paste_cars_avoids_collisions_and_brings_their_points():
+    rng = np.random.default_rng(3)
+    pts, boxes = _scene(rng)
+    db = CarDatabase.build([(pts, boxes)], min_points=20)
+    assert len(db) == 6 and db.offsets[-1] == len(db.points)
+    scene, occupied = _scene(np.random.default_rng(4))
+    out, pasted = paste_cars(scene, occupied, db, 6, np.random.default_rng(0))
+    assert 0 < len(pasted) <= 6
+    assert (bev_iou_matrix(pasted, occupied) <= 0).all()
+    iou = bev_iou_matrix(pasted, pasted)
+    assert (iou[~np.eye(len(pasted), dtype=bool)] <= 0).all()
+    assert (count_points_in_boxes(out, pasted) >= 50).all()  # its own cluster, the scene's points removed
+    before = count_points_in_boxes(scene, occupied)
+    np.testing.assert_array_equal(count_points_in_boxes(out, occupied), before)  # the scene's cars untouched
+    assert paste_cars(scene, occupied, db, 0, rng)[0] is scene
+
+
+def test_dataset_gt_sampling_adds_positives(real_data):
+    aug = AugmentConfig.mirror_only()
+    aug = AugmentConfig.from_dict(
+        {**aug.to_dict(), "flip": False, "gt_sampling": 8, "gt_database_frames": 24}
+    )
+    ds = BEVDataset(str(real_data / "kitti"), "dev", GEOM, augment=aug)
+    assert ds.cars is not None and len(ds.cars) > 10
+    rng = np.random.default_rng(0)
+    plain = BEVDataset(str(real_data / "kitti"), "dev", GEOM)
+    more = sum(len(ds.raw(i, rng)[1]) - len(plain.raw(i)[1]) for i in range(4))
+    assert more > 0

@@ -3,16 +3,20 @@
 Geometric: y-mirror, rotation about the sensor's z axis, scaling about the sensor origin (one linear map,
 :class:`Transform`, which also maps output pixels back to the recorded frame for the camera field of
 view). Sensor: per-point dropout, per-beam dropout (beams from quantised elevation), reflectance jitter.
-Every draw comes from the ``np.random.Generator`` the caller passes (the dataset seeds it from torch's
+Ground-truth sampling pastes cars of a :class:`CarDatabase` (their points, at their recorded pose)
+into frames where they collide with no labelled object. Every draw comes from the ``np.random.Generator`` the caller passes (the dataset seeds it from torch's
 RNG, so each loader worker draws its own stream).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
+
+from detector.boxes import bev_iou_matrix, points_in_box_mask
 
 
 @dataclass(frozen=True)
@@ -29,6 +33,9 @@ class AugmentConfig:
     beam_step_deg: float = 0.4  # elevation quantum that defines a beam (HDL-64: ~0.42 deg apart)
     reflectance_gain: float = 0.1  # reflectance *= U(1 - gain, 1 + gain) per frame
     reflectance_noise: float = 0.02  # then += N(0, noise) per point, clipped to 0..1
+    gt_sampling: int = 0  # paste up to this many database cars per frame (0: off)
+    gt_database_frames: int = 200  # training frames whose cars make the database
+    gt_min_points: int = 20  # database cars need this many returns
 
     def __post_init__(self) -> None:
         lo, hi = self.scale
@@ -40,11 +47,20 @@ class AugmentConfig:
             raise ValueError("augment: rotation and beam_dropout must be >= 0, beam_step_deg > 0")
         if not (0 <= self.reflectance_gain < 1) or self.reflectance_noise < 0:
             raise ValueError("augment: reflectance_gain must be in [0, 1), reflectance_noise >= 0")
+        if self.gt_sampling < 0 or self.gt_database_frames < 1 or self.gt_min_points < 1:
+            raise ValueError("augment: gt_sampling >= 0, gt_database_frames and gt_min_points >= 1")
 
     @classmethod
     def mirror_only(cls, enabled: bool = True) -> AugmentConfig:
         """The augmentation before this module existed: the y-mirror alone."""
-        return cls(enabled, True, 0.0, (1.0, 1.0), 0.0, 0, 0.4, 0.0, 0.0)
+        return cls(
+            enabled,
+            rotation=0.0,
+            scale=(1.0, 1.0),
+            point_dropout=0.0,
+            reflectance_gain=0.0,
+            reflectance_noise=0.0,
+        )
 
     @classmethod
     def from_dict(cls, data: dict[str, Any] | bool | None) -> AugmentConfig:
@@ -132,3 +148,59 @@ def sensor_noise(pts: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator) 
             r = r + rng.normal(0.0, cfg.reflectance_noise, len(out))
         out[:, 3] = np.clip(r, 0.0, 1.0)
     return out
+
+
+@dataclass(frozen=True)
+class CarDatabase:
+    """Car point clusters for ground-truth sampling: ``points[offsets[i]:offsets[i + 1]]`` lie in
+    ``boxes[i]``, both in the frame they were recorded in (so range, density and shadowing stay plausible)."""
+
+    boxes: np.ndarray  # (N, 7)
+    points: np.ndarray  # (M, 4) float32
+    offsets: np.ndarray  # (N + 1,)
+
+    def __len__(self) -> int:
+        return len(self.boxes)
+
+    @classmethod
+    def build(cls, frames: Iterable[tuple[np.ndarray, np.ndarray]], min_points: int = 20) -> CarDatabase:
+        """From ``(points, car boxes)`` pairs: each car with at least ``min_points`` returns."""
+        boxes, clusters = [], []
+        for pts, cars in frames:
+            for box in np.asarray(cars, dtype=np.float64).reshape(-1, 7):
+                inside = pts[points_in_box_mask(pts, box)]
+                if len(inside) >= min_points:
+                    boxes.append(box)
+                    clusters.append(inside.astype(np.float32))
+        sizes = np.array([len(c) for c in clusters], dtype=np.int64)
+        return cls(
+            np.array(boxes).reshape(-1, 7),
+            np.concatenate(clusters) if clusters else np.zeros((0, 4), np.float32),
+            np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64),
+        )
+
+
+def paste_cars(
+    pts: np.ndarray, occupied: np.ndarray, db: CarDatabase, k: int, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Paste up to ``k`` random database cars that overlap (BEV) no box of ``occupied`` nor each other.
+    The scene's points inside a pasted box are removed. Returns the points and the pasted boxes."""
+    if k <= 0 or len(db) == 0:
+        return pts, np.zeros((0, 7))
+    cand = rng.choice(len(db), min(k, len(db)), replace=False)
+    boxes = db.boxes[cand]
+    keep = np.ones(len(cand), bool)
+    if len(occupied):
+        keep &= bev_iou_matrix(boxes, np.asarray(occupied).reshape(-1, 7)).max(axis=1) <= 0
+    iou = bev_iou_matrix(boxes, boxes)
+    for i in range(len(cand)):  # greedy over at most k candidates: the first of two that overlap wins
+        if keep[i]:
+            keep[i + 1 :] &= iou[i, i + 1 :] <= 0
+    cand, boxes = cand[keep], boxes[keep]
+    if not len(cand):
+        return pts, boxes
+    inside = np.zeros(len(pts), bool)
+    for b in boxes:
+        inside |= points_in_box_mask(pts, b, margin=0.1)
+    pasted = [db.points[db.offsets[c] : db.offsets[c + 1]].astype(pts.dtype) for c in cand]
+    return np.concatenate([pts[~inside], *pasted]), boxes

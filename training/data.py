@@ -4,7 +4,8 @@ It calls the same :func:`encode_bev` as the service, so what the model sees in t
 when served. Augmentation (:mod:`training.augment`) moves points and boxes together, then the cars are
 re-split into positives and ignore regions on the augmented cloud. With ``label_fov="camera"`` (real
 KITTI: labels exist only inside the left camera image) the output pixels outside the camera's view are an
-ignore region for the score loss.
+ignore region for the score loss. Ground-truth sampling (``augment.gt_sampling``) pastes cars collected
+from the first ``gt_database_frames`` frames of the split.
 
 Split specs: ``NAME`` is ``ImageSets/NAME.txt``; ``NAME[a:b]`` is a Python slice of its ids *sorted*, so
 ``dev[:16]`` / ``dev[16:]`` are a fixed, file-order-independent partition of one list.
@@ -25,7 +26,7 @@ from detector.decode import Normalisation
 from detector.geometry import BEVGeometry
 from detector.kitti import KittiDataset
 
-from .augment import AugmentConfig, Transform, draw_transform, sensor_noise
+from .augment import AugmentConfig, CarDatabase, Transform, draw_transform, paste_cars, sensor_noise
 from .targets import KITTI_IMAGE_WIDTH, build_targets, camera_fov_grid, normalisation_from, split_boxes
 
 LABEL_FOV = ("all", "camera")
@@ -101,6 +102,15 @@ class BEVDataset(Dataset):
         self.allow_flip = abs(geom.y_min + geom.y_max) < 1e-9
         self.label_fov = label_fov
         self.image_width = image_width
+        self.cars: CarDatabase | None = None
+        if self.aug.enabled and self.aug.gt_sampling > 0:
+            self.cars = CarDatabase.build(
+                (
+                    (f.points, split_boxes(f.points, f.boxes_of("Car"))[0])
+                    for f in (self.ds.read(fid) for fid in self.ids[: self.aug.gt_database_frames])
+                ),
+                self.aug.gt_min_points,
+            )
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -111,6 +121,10 @@ class BEVDataset(Dataset):
         frame = self.ds.read(self.ids[i])
         pts, cars, tf = frame.points, frame.boxes_of("Car"), Transform()
         if rng is not None and self.aug.enabled:
+            if self.cars is not None:
+                occupied = frame.boxes[[o.type != "DontCare" for o in frame.objects]]
+                pts, pasted = paste_cars(pts, occupied, self.cars, self.aug.gt_sampling, rng)
+                cars = np.concatenate([cars.reshape(-1, 7), pasted])
             pts = sensor_noise(pts, self.aug, rng)
             tf = draw_transform(self.aug, rng, self.allow_flip)
             if not tf.is_identity:
