@@ -1,10 +1,14 @@
-# The shipped default model (models/default/): PIXOR with variance heads on synthetic kitti64.
-# Sized for this 2-core CPU: 0.2 m grid, 70.4 m x 64 m, half width, a shallower backbone than the
-# published (3, 6, 6, 3): 0.25 s per training frame instead of 0.41 s, so ~16 k frame-iterations fit in
-# about 70 minutes. Data: calidet simulate --profile kitti64 --frames 4000 --seed 0 --out data/kitti64
+# The shipped default model (models/default/): PIXOR with variance heads, pre-trained on the synthetic
+# kitti64 world (the HDL-64E-like simulator measured in reports/realism), then fine-tuned on real KITTI
+# frames (configs/finetune-real.yaml). Sized for this 2-core CPU: 0.2 m grid, 70.4 m x 64 m, half width, a
+# shallower backbone than the published (3, 6, 6, 3): ~0.25 s per training frame, so the 12 k
+# frame-iterations below take about 50 minutes idle.
+# Data: calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 (train: 1500 frames)
+# Input: the last channel is point density, not reflectance: simulated reflectance matches the real
+# histogram only in the aggregate (reports/realism), and a user's sensor may report another scale.
 name: default
 geometry: {x_min: 0.0, x_max: 70.4, y_min: -32.0, y_max: 32.0, z_min: -2.5, z_max: 1.0,
-           resolution: 0.2, z_resolution: 0.25, downsample: 4}
+           resolution: 0.2, z_resolution: 0.25, downsample: 4, intensity_channel: density}
 width: 0.5
 blocks: [2, 3, 3, 2]
 batch_size: 2
@@ -15,6 +19,9 @@ lr_attenuated: 0.002
 momentum: 0.9
 weight_decay: 0.0001
 calib_weight: 0.0
+# standard LiDAR augmentation: mirror, rotation about the sensor, scaling, point and beam dropout
+augment: {rotation: 0.39, scale: [0.95, 1.05], point_dropout: 0.1, beam_dropout: 4, beam_step_deg: 0.4,
+          reflectance_gain: 0.1, reflectance_noise: 0.02}
 val_frames: 100
 workers: 1
 threads: 2

@@ -49,7 +49,7 @@ def validate(model: PIXOR, cfg: TrainConfig, data_root: str, norm: Normalisation
     for fid in ids:
         f = ds.read(fid)
         det = torch_detect(model, f.points, cfg.geometry, norm, cfg.decode)
-        results.append((det.boxes, det.scores, f.objects, f.boxes))
+        results.append((det.boxes, det.scores, f.objects, f.boxes, f.calib))  # official protocol
         gt_b, gt_i = calibration_gt(f.objects, f.boxes)
         s = samples_from_detections(det, gt_b, gt_i)
         parts.append(s)
