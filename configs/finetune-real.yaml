@@ -1,6 +1,6 @@
-# Fine-tune the shipped default model (configs/default.yaml: same grid and network, which --init checks) on
-# the 24 real KITTI frames of data/real/kitti (ImageSets/dev.txt only). The split is fixed: the ids of
-# dev.txt sorted, the first 16 fine-tune (dev[:16]), the last 8 validate (dev[16:]; also the recal split,
+# Fine-tune the shipped default model (configs/default.yaml: same grid, input channels and network, which
+# --init checks) on the 24 real KITTI frames of data/real/kitti (ImageSets/dev.txt only). The split is
+# fixed: the ids of dev.txt sorted, the first 16 fine-tune (dev[:16]), the last 8 validate (dev[16:]; also the recal split,
 # staged as OUT/splits/ImageSets/dev_16_.txt for `calidet export --data OUT/splits --recal-split dev_16_`).
 #   calidet train --config configs/finetune-real.yaml --data ../shared/data/real/kitti \
 #       --init runs/default/last.pt --out runs/finetune-real [--mix-data data/kitti64]
@@ -10,7 +10,7 @@
 # --mix-data (or mix_data:) adds mix_ratio x 16 = 8 random simulated frames to every epoch against forgetting.
 name: finetune-real
 geometry: {x_min: 0.0, x_max: 70.4, y_min: -32.0, y_max: 32.0, z_min: -2.5, z_max: 1.0,
-           resolution: 0.2, z_resolution: 0.25, downsample: 4}
+           resolution: 0.2, z_resolution: 0.25, downsample: 4, intensity_channel: density}
 width: 0.5
 blocks: [2, 3, 3, 2]
 train_split: "dev[:16]"
@@ -26,6 +26,7 @@ momentum: 0.9
 weight_decay: 0.0001
 calib_weight: 0.0
 label_fov: camera
+# strong augmentation (reflectance jitter is moot with the density channel, kept for reflectance models)
 augment: {rotation: 0.39, scale: [0.9, 1.1], point_dropout: 0.2, beam_dropout: 6, beam_step_deg: 0.4,
           reflectance_gain: 0.3, reflectance_noise: 0.05}
 mix_split: train
