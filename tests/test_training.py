@@ -21,7 +21,9 @@ from detector.kitti import KittiDataset  # noqa: E402
 from detector.matching import match_detections  # noqa: E402
 from detector.runtime import DetectorRuntime  # noqa: E402
 from service.launch import free_port  # noqa: E402
+from training.augment import AugmentConfig  # noqa: E402
 from training.config import TrainConfig  # noqa: E402
+from training.data import stage_splits  # noqa: E402
 from training.export import export_bundle, export_onnx, onnx_torch_parity  # noqa: E402
 from training.predict import torch_detect, torch_maps  # noqa: E402
 from training.targets import split_cars  # noqa: E402
@@ -40,11 +42,12 @@ def tiny_run(sim_kitti, tmp_path_factory):
 
 def test_tiny_config_trains_and_loss_falls(tiny_run):
     out, summary = tiny_run
-    plain = [h["train_loss"]["total"] for h in summary["history"] if h["phase"] == 1]
+    plain = [h["train_loss"] for h in summary["history"] if h["phase"] == 1]
     assert len(summary["history"]) == 5 and len(plain) == 4
-    # the loss falls (phase 2's attenuated loss is on another scale); an epoch is 4 augmented iterations,
-    # so its mean is noisy: compare the best later epoch
-    assert min(plain[1:]) < 0.8 * plain[0]
+    # the loss falls (phase 2's attenuated loss is on another scale). An epoch is 4 iterations on augmented
+    # frames with a handful of cars: the regression term swings with the cars drawn, the score term falls.
+    assert plain[-1]["cls"] < 0.9 * plain[0]["cls"]
+    assert min(p["total"] for p in plain[1:]) < plain[0]["total"]
     assert {h["phase"] for h in summary["history"]} == {1, 2}
     assert "val" in summary["history"][-1] and (out / "last.pt").is_file()
 
@@ -60,17 +63,28 @@ def test_resume_continues_from_checkpoint(tiny_run, sim_kitti, tmp_path):
     assert [h["epoch"] for h in summary["history"]] == [1, 2, 3, 4, 5, 6]
 
 
+def _cars_in_grid(frame, g) -> np.ndarray:
+    cars, _ = split_cars(frame)
+    return cars[(cars[:, 0] >= g.x_min) & (cars[:, 0] < g.x_max) & (np.abs(cars[:, 1]) < g.y_max)]
+
+
 def test_overfit_a_handful_of_frames_then_find_their_cars(sim_kitti, tmp_path):
     cfg = TrainConfig.from_yaml(ROOT / "configs" / "overfit.yaml")
-    train(cfg, str(sim_kitti), tmp_path, progress=False)
-    model, cfg, norm, _ = load_checkpoint(tmp_path / "last.pt")
+    cfg.augment = AugmentConfig.mirror_only()  # memorising is the point: no rotation, scaling, dropout
     ds = KittiDataset(sim_kitti)
     g = cfg.geometry
+    # the frames with the most cars in the small grid, as a split of a staged root (not the first frames:
+    # how many cars those hold is up to the simulator)
+    ids = ds.frame_ids(cfg.train_split)
+    busy = sorted(ids, key=lambda fid: -len(_cars_in_grid(ds.read(fid), g)))[: cfg.max_frames]
+    root = stage_splits(sim_kitti, {"busy": busy}, tmp_path / "stage")
+    cfg.train_split = "busy"
+    train(cfg, root, tmp_path / "run", progress=False)
+    model, cfg, norm, _ = load_checkpoint(tmp_path / "run" / "last.pt")
     found = total = 0
-    for fid in ds.frame_ids(cfg.train_split)[: cfg.max_frames]:
+    for fid in busy:
         f = ds.read(fid)
-        cars, _ = split_cars(f)
-        cars = cars[(cars[:, 0] >= g.x_min) & (cars[:, 0] < g.x_max) & (np.abs(cars[:, 1]) < g.y_max)]
+        cars = _cars_in_grid(f, g)
         det = torch_detect(model, f.points, g, norm, cfg.decode).above(0.5)
         m = match_detections(det.boxes, det.scores, cars, None, 0.5)
         found += int(m.true_positive.sum())

@@ -52,9 +52,10 @@ def split_ids(ds: KittiDataset, spec: str | None) -> list[str]:
     return ids if sl is None else sorted(ids)[sl]
 
 
-def stage_splits(root: str | Path, specs: dict[str, str], where: str | Path) -> str:
+def stage_splits(root: str | Path, specs: dict[str, str | list[str]], where: str | Path) -> str:
     """A dataset root under ``where`` that links ``root``'s frames and holds ``ImageSets/<key>.txt``
-    for each sliced spec, so code that only knows plain split names (validation, export) reads them."""
+    for each split spec (or list of ids), so code that only knows plain split names (validation,
+    export) reads them."""
     ds = KittiDataset(root)
     stage = Path(where)
     (stage / "ImageSets").mkdir(parents=True, exist_ok=True)
@@ -63,7 +64,8 @@ def stage_splits(root: str | Path, specs: dict[str, str], where: str | Path) -> 
         if (ds.root / sub).is_dir() and not link.exists():
             os.symlink((ds.root / sub).resolve(), link, target_is_directory=True)
     for key, spec in specs.items():
-        (stage / "ImageSets" / f"{key}.txt").write_text("".join(f"{i}\n" for i in split_ids(ds, spec)))
+        ids = split_ids(ds, spec) if isinstance(spec, str) else spec
+        (stage / "ImageSets" / f"{key}.txt").write_text("".join(f"{i}\n" for i in ids))
     return str(stage)
 
 
@@ -154,13 +156,18 @@ class BEVDataset(Dataset):
         )
 
     def estimate_statistics(self, n: int = 300) -> tuple[Normalisation, float | None, float | None]:
-        """Target normalisation, and the mean centre height and height of the cars (for decoding)."""
+        """Target normalisation, and the mean centre height and height of the cars (for decoding).
+
+        The normalisation is that of the targets training sees, augmented ones when augmentation is on
+        (rotation spreads sin_yaw far beyond a road-aligned dataset's spread; fixed draws, torch's RNG
+        untouched); the heights are those of the recorded cars, which inference decodes."""
         idx = np.linspace(0, len(self) - 1, min(n, len(self))).astype(int)
+        rng = np.random.default_rng(0) if self.aug.enabled else None
         targets, cars = [], []
         for i in idx:
-            _, pos, ign, labelled = self.raw(int(i))
+            _, pos, ign, labelled = self.raw(int(i), rng)
             targets.append(build_targets(pos, ign, self.geom, labelled))
-            cars.append(pos)
+            cars.append(pos if rng is None else self.raw(int(i))[1])
         allc = np.concatenate(cars) if cars else np.zeros((0, 7))
         z, h = (float(allc[:, 2].mean()), float(allc[:, 5].mean())) if len(allc) else (None, None)
         return normalisation_from(targets), z, h
