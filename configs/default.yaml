@@ -1,8 +1,8 @@
 # The shipped default model (models/default/): PIXOR with variance heads, pre-trained on the synthetic
 # kitti64 world (the HDL-64E-like simulator measured in reports/realism), then fine-tuned on real KITTI
 # frames (configs/finetune-real.yaml). Sized for this 2-core CPU: 0.2 m grid, 70.4 m x 64 m, half width, a
-# shallower backbone than the published (3, 6, 6, 3): ~0.25 s per training frame, so the 12 k
-# frame-iterations below take about 50 minutes idle.
+# shallower backbone than the published (3, 6, 6, 3): ~0.55 s per training frame on one thread (measured), so the 7.5 k
+# frame-iterations below take about 75 minutes here (1 torch thread + 1 loader worker).
 # Data: calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 (train: 1500 frames)
 # Input: the last channel is point density, not reflectance: simulated reflectance matches the real
 # histogram only in the aggregate (reports/realism), and a user's sensor may report another scale.
@@ -12,8 +12,8 @@ geometry: {x_min: 0.0, x_max: 70.4, y_min: -32.0, y_max: 32.0, z_min: -2.5, z_ma
 width: 0.5
 blocks: [2, 3, 3, 2]
 batch_size: 2
-epochs_plain: 5
-epochs_attenuated: 3
+epochs_plain: 3
+epochs_attenuated: 2
 lr: 0.01
 lr_attenuated: 0.002
 momentum: 0.9
@@ -24,5 +24,5 @@ augment: {rotation: 0.39, scale: [0.95, 1.05], point_dropout: 0.1, beam_dropout:
           reflectance_gain: 0.1, reflectance_noise: 0.02}
 val_frames: 100
 workers: 1
-threads: 2
+threads: 1  # one core for the network, one for the augmenting loader worker
 seed: 0
