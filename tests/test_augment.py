@@ -270,3 +270,11 @@ def test_dataset_gt_sampling_adds_positives(real_data):
     plain = BEVDataset(str(real_data / "kitti"), "dev", GEOM)
     more = sum(len(ds.raw(i, rng)[1]) - len(plain.raw(i)[1]) for i in range(4))
     assert more > 0
+
+
+def test_normalisation_follows_the_augmented_targets(real_data):
+    plain = BEVDataset(str(real_data / "kitti"), "dev[:8]", GEOM).estimate_statistics()
+    rot = BEVDataset(str(real_data / "kitti"), "dev[:8]", GEOM, augment=AugmentConfig()).estimate_statistics()
+    assert rot[0] != plain[0] and rot[1:] == plain[1:]  # the decoding heights are the recorded cars'
+    none = AugmentConfig.from_dict({**AugmentConfig.mirror_only().to_dict(), "flip": False})
+    assert BEVDataset(str(real_data / "kitti"), "dev[:8]", GEOM, augment=none).estimate_statistics() == plain
