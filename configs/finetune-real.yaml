@@ -1,13 +1,15 @@
-# Fine-tune the shipped default model (configs/default.yaml: same grid, input channels and network, which
-# --init checks) on the 24 real KITTI frames of data/real/kitti (ImageSets/dev.txt only). The split is
-# fixed: the ids of dev.txt sorted, the first 16 fine-tune (dev[:16]), the last 8 validate (dev[16:]; also the recal split,
-# staged as OUT/splits/ImageSets/dev_16_.txt for `calidet export --data OUT/splits --recal-split dev_16_`).
-#   calidet train --config configs/finetune-real.yaml --data ../shared/data/real/kitti \
-#       --init runs/default/last.pt --out runs/finetune-real [--mix-data data/kitti64]
+# Few-shot real adaptation of the simulation-pretrained default model (configs/default.yaml: same grid,
+# input channels and network, which --init checks) on the 24 real KITTI frames of ImageSets/dev.txt, read
+# in place from ../shared/data/real/kitti and never copied into the project.
+#   calidet adapt --init runs/default/last.pt --real ../shared/data/real/kitti --out runs/real \
+#       --mix-data data/kitti64
+# runs two cross-fitted fine-tunes (ids sorted; dev[12:] -> predicts dev[:12], dev[:12] -> predicts dev[12:])
+# for out-of-fold AP and calibration, then the shipped one on all 24 (runs/real/all/last.pt). The split
+# specs below are what a single `calidet train --config ... --init ...` uses.
 # Weights, normalisation and decoding come from the checkpoint; the optimizer is fresh. Phase 2 (loss
-# attenuation) only, at a low rate, 40 epochs of 16 frames with strong augmentation. label_fov: camera makes
-# the output pixels outside the left camera's view an ignore region (KITTI labels exist only there).
-# --mix-data (or mix_data:) adds mix_ratio x 16 = 8 random simulated frames to every epoch against forgetting.
+# attenuation) only, at a low rate, 25 epochs with strong augmentation. label_fov: camera makes the output
+# pixels outside the left camera's view an ignore region (KITTI labels exist only there). mix_ratio 0.5
+# adds half as many random simulated frames to every epoch, against forgetting the simulated domain.
 name: finetune-real
 geometry: {x_min: 0.0, x_max: 70.4, y_min: -32.0, y_max: 32.0, z_min: -2.5, z_max: 1.0,
            resolution: 0.2, z_resolution: 0.25, downsample: 4, intensity_channel: density}
@@ -19,8 +21,8 @@ recal_split: "dev[16:]"
 val_frames: 8
 batch_size: 2
 epochs_plain: 0
-epochs_attenuated: 40
-lr_attenuated: 0.0005
+epochs_attenuated: 25
+lr_attenuated: 0.001
 warmup_iters: 16
 momentum: 0.9
 weight_decay: 0.0001
@@ -32,5 +34,5 @@ augment: {rotation: 0.39, scale: [0.9, 1.1], point_dropout: 0.2, beam_dropout: 6
 mix_split: train
 mix_ratio: 0.5
 workers: 1
-threads: 2
+threads: 1
 seed: 0

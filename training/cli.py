@@ -50,8 +50,38 @@ def _export(args: argparse.Namespace) -> int:
         args.method,
         args.name,
         args.limit,
+        args.samples,
     )
     print(json.dumps(info, indent=1, default=float))
+    return 0
+
+
+def _adapt(args: argparse.Namespace) -> int:
+    from .adapt import adapt
+
+    report = adapt(
+        args.config,
+        args.init,
+        str(args.real),
+        args.out,
+        mix_data=str(args.mix_data) if args.mix_data else None,
+        method=args.method,
+        progress=not args.quiet,
+    )
+    oof = report["out_of_fold"]
+    print(
+        json.dumps(
+            {
+                "out": str(args.out),
+                "shipped_checkpoint": report["shipped_checkpoint"],
+                "out_of_fold_ap_bev": oof["ap_bev"],
+                "cross_fitted_avg_ece": {
+                    k: v["calibrated"]["table"]["avg"] for k, v in report["cross_fitted_calibration"].items()
+                },
+            },
+            default=float,
+        )
+    )
     return 0
 
 
@@ -165,7 +195,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--method", default="auto")
     p.add_argument("--name", default=None)
     p.add_argument("--limit", type=int, default=None, help="use only the first N recal frames")
+    p.add_argument(
+        "--samples", type=Path, default=None, help="fit the calibrators on these samples (.npz) instead"
+    )
     p.set_defaults(func=_export)
+
+    p = sub.add_parser(
+        "adapt",
+        help="fine-tune on real KITTI frames: 2-fold cross-fitted AP and calibration, then on all frames",
+    )
+    p.add_argument("--config", type=Path, default=Path("configs/finetune-real.yaml"))
+    p.add_argument("--init", type=Path, required=True, help="the simulation-pretrained checkpoint")
+    p.add_argument("--real", type=Path, required=True, help="KITTI root with ImageSets/dev.txt")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--mix-data", type=Path, default=None, help="simulated frames mixed into each epoch")
+    p.add_argument("--method", default="auto")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_adapt)
 
     p = sub.add_parser("evaluate", help="BEV AP and calibration of a bundle on a split (onnxruntime)")
     p.add_argument("--bundle", type=Path, required=True)

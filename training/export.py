@@ -62,8 +62,11 @@ def export_bundle(
     method: str = "auto",
     name: str | None = None,
     limit: int | None = None,
+    samples: str | Path | None = None,
 ) -> dict[str, Any]:
-    from calibrators import CalibratorSet
+    """``samples``: fit the calibrators on these saved calibration samples (e.g. the out-of-fold samples
+    of ``calidet adapt`` on real frames) instead of running the bundle over ``data_root``'s recal split."""
+    from calibrators import CalibrationSamples, CalibratorSet
 
     model, cfg, norm, history = load_checkpoint(checkpoint)
     out = Path(out)
@@ -91,12 +94,16 @@ def export_bundle(
     }
     write_manifest(out, manifest)
     bundle = load_bundle(out)
-    if data_root:
+    if samples is not None or data_root:
         from .evaluate import collect
 
-        samples = collect(bundle, data_root, recal_split or cfg.recal_split, limit=limit)["samples"]
-        if samples.n_cls >= 2 and samples.n_reg >= 2:
-            cs = CalibratorSet(method).fit(samples, model_sha256=bundle.onnx_sha256)
+        fit = (
+            CalibrationSamples.load(samples)
+            if samples is not None
+            else collect(bundle, data_root, recal_split or cfg.recal_split, limit=limit)["samples"]
+        )
+        if fit.n_cls >= 2 and fit.n_reg >= 2:
+            cs = CalibratorSet(method).fit(fit, model_sha256=bundle.onnx_sha256)
         else:  # a model that finds nothing yet (a smoke-test run) ships the identity calibrators
             cs = CalibratorSet.identity(bundle.onnx_sha256)
     else:
