@@ -98,7 +98,23 @@ def _modelcard(args: argparse.Namespace) -> int:
 
     reports = dict(item.split("=", 1) for item in args.report)
     commands = {str(i): c for i, c in enumerate(args.command or [])}
-    print(write_model_card(args.bundle, reports, commands, args.note))
+    stages = {}
+    for item in args.stage:
+        name, paths = item.split("=", 1)
+        real, sim = paths.split(",", 1)
+        stages[name] = (real, sim)
+    print(
+        write_model_card(
+            args.bundle,
+            reports,
+            commands,
+            args.note,
+            pretrain_history=args.pretrain_history,
+            adapt_report=args.adapt,
+            stages=stages,
+            calibration_note=args.calibration_note,
+        )
+    )
     return 0
 
 
@@ -166,6 +182,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--report", action="append", default=[], help="NAME=path/to/metrics.json (repeatable)")
     p.add_argument("--command", action="append", default=[], help="a command that made a figure (repeatable)")
     p.add_argument("--note", action="append", default=[], help="a line for the training section (repeatable)")
+    p.add_argument("--pretrain-history", type=Path, default=None, help="history.json of the pre-training run")
+    p.add_argument("--adapt", type=Path, default=None, help="adapt.json of calidet adapt (real frames)")
+    p.add_argument(
+        "--stage",
+        action="append",
+        default=[],
+        help="NAME=real_metrics.json,sim_metrics.json: a row of the recipe table (repeatable)",
+    )
+    p.add_argument("--calibration-note", default="calibrators fitted on the kitti64 recal split")
     p.set_defaults(func=_modelcard)
 
     p = sub.add_parser("train", help="train PIXOR with variance heads (runs under torchrun too)")

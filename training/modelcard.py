@@ -16,38 +16,15 @@ def _f(v: Any, nd: int = 3) -> str:
     return "n/a" if v is None or (isinstance(v, float) and v != v) else f"{float(v):.{nd}f}"
 
 
-def write_model_card(
-    bundle: str | Path,
-    reports: dict[str, str | Path],
-    commands: dict[str, str],
-    notes: list[str] | None = None,
-) -> Path:
-    bundle = Path(bundle)
-    m = json.loads((bundle / "manifest.json").read_text())
-    cfg = m["training"]["config"]
-    hist = m["training"]["history"]
-    secs = sum(h.get("epoch_seconds", 0.0) for h in hist)
-    g = m["geometry"]
+INPUT_CHANNEL = {
+    "reflectance": "mean reflectance",
+    "density": "point density (log-count; no reflectance)",
+    "none": "no intensity channel",
+}
+
+
+def _history_table(hist: list[dict], caption: str) -> list[str]:
     lines = [
-        f"# Model card: {m['name']}",
-        "",
-        "PIXOR with variance heads (Feng et al. 2019) for **Car** in bird's-eye view, exported to ONNX.",
-        "",
-        "## Model",
-        f"- Input: BEV {g['x_min']}..{g['x_max']} m (x) x {g['y_min']}..{g['y_max']} m (y), z {g['z_min']}..{g['z_max']} m,"
-        f" {g['resolution']} m cells, {g['z_resolution']} m height slices + mean reflectance; output at 1/{g['downsample']}.",
-        f"- Width {cfg['width']}, bottleneck blocks {cfg['blocks']} per stage, {m['model']['parameters']:,} parameters,"
-        f" ONNX sha256 `{m['onnx_sha256'][:16]}...`.",
-        "- Heads: score (sigmoid), six regressor means `[cos_yaw, sin_yaw, dx, dy, log_w, log_l]` and their log-variances.",
-        "",
-        "## Training",
-        f"- Data: synthetic kitti64 world, split `{cfg['train_split']}` (see the commands below).",
-        f"- Schedule: {cfg['epochs_plain']} epochs plain smooth-L1 regression at lr {cfg['lr']}, then"
-        f" {cfg['epochs_attenuated']} epochs loss attenuation (paper Eq. 1) at lr {cfg['lr_attenuated']}; SGD momentum"
-        f" {cfg['momentum']}, batch {cfg['batch_size']}, focal loss for the score, calibration-loss weight {cfg['calib_weight']}.",
-        f"- Trained {len(hist)} epochs in {secs / 60:.1f} min on this 2-core CPU (torch eager, 2 threads).",
-        *(f"- {n}" for n in notes or []),
-        "",
         "| epoch | phase | train loss | val AP mod. (R40) | val avg. ECE |",
         "|---|---|---|---|---|",
     ]
@@ -57,7 +34,133 @@ def write_model_card(
             f"| {h['epoch']} | {h['phase']} | {_f(h['train_loss']['total'])} | "
             f"{_f(v.get('ap', {}).get('moderate', {}).get('ap40'), 2)} | {_f(v.get('ece', {}).get('avg'))} |"
         )
-    lines += ["", "(val: the first frames of the val split, the torch model, after each epoch.)", ""]
+    return [*lines, "", caption, ""]
+
+
+def _stage_rows(stages: dict[str, tuple[str | Path, str | Path]]) -> list[str]:
+    """The recipe table: each stage's real and simulated BEV AP (official protocol) and avg ECE."""
+    lines = [
+        "| stage | real dev BEV AP mod. R40 | real avg ECE uncal. -> cal. | kitti64 eval BEV AP mod. R40 |",
+        "|---|---|---|---|",
+    ]
+    for name, (real, sim) in stages.items():
+        r = json.loads(Path(real).read_text())
+        k = json.loads(Path(sim).read_text())
+        lines.append(
+            f"| {name} | {_f(r['ap_bev']['moderate']['ap40'], 2)} ({r['frames']} frames) | "
+            f"{_f(r['uncalibrated']['table']['avg'])} -> {_f(r['calibrated']['table']['avg'])} | "
+            f"{_f(k['ap_bev']['moderate']['ap40'], 2)} ({k['frames']} frames) |"
+        )
+    return [*lines, ""]
+
+
+def _adapt_section(a: dict[str, Any]) -> list[str]:
+    """Out-of-fold AP and cross-fitted calibration of ``calidet adapt`` on the real frames."""
+    oof = a["out_of_fold"]
+    lines = [
+        "## Real KITTI: out-of-fold (cross-fitted) figures",
+        "",
+        f"{len(a['frames'])} real frames (`{a['real_root']}`, ImageSets/dev.txt). Two fine-tunes, each on one half"
+        " of the sorted ids, each predicting the other half: every detection below comes from a model that"
+        " did not see its frame. The shipped model is the same fine-tune on all of them.",
+        "",
+        "| folds | fine-tuned on | predicted |",
+        "|---|---|---|",
+        *(f"| {f['fold']} | `{f['fine_tuned_on']}` | {', '.join(f['held_out'])} |" for f in a["folds"]),
+        "",
+        "Official KITTI protocol, Car, pooled out-of-fold detections:",
+        "",
+        "| | easy | moderate | hard |",
+        "|---|---|---|---|",
+    ]
+    for key, label in (
+        ("ap_bev", "BEV AP@0.7 R40"),
+        ("ap_3d", "3D AP@0.7 R40"),
+        ("ap_bev_iou05", "BEV AP@0.5 R40"),
+    ):
+        ap = oof[key]
+        lines.append(
+            f"| {label} | " + " | ".join(_f(ap[d]["ap40"], 2) for d in ("easy", "moderate", "hard")) + " |"
+        )
+    ap = oof["ap_bev"]
+    lines += [
+        f"| cars counted | {ap['easy']['n_gt']} | {ap['moderate']['n_gt']} | {ap['hard']['n_gt']} |",
+        "",
+        "Calibration, cross-fitted: calibrators fitted (`CalibratorSet.fit`, as `/v1/recalibrate`) on one"
+        " half's out-of-fold samples, evaluated on the other half's:",
+        "",
+        "| fitted on -> evaluated on | n fit (cls / reg) | avg ECE uncal. -> cal. | 95 % coverage dx, dy, log_w, log_l |",
+        "|---|---|---|---|",
+    ]
+    for name, c in a["cross_fitted_calibration"].items():
+        if "skipped" in c:
+            lines.append(f"| {name} | {c['skipped']} | | |")
+            continue
+        cov = c["calibrated"]["coverage"].get("0.95", {})
+        lines.append(
+            f"| {name} -> other half | {c['n_fit']['cls']} / {c['n_fit']['reg']} | "
+            f"{_f(c['uncalibrated']['table']['avg'])} -> {_f(c['calibrated']['table']['avg'])} | "
+            + ", ".join(_f(cov.get(n), 2) for n in ("dx", "dy", "log_w", "log_l"))
+            + " |"
+        )
+    return [*lines, ""]
+
+
+def write_model_card(
+    bundle: str | Path,
+    reports: dict[str, str | Path],
+    commands: dict[str, str],
+    notes: list[str] | None = None,
+    pretrain_history: str | Path | None = None,
+    adapt_report: str | Path | None = None,
+    stages: dict[str, tuple[str | Path, str | Path]] | None = None,
+    calibration_note: str = "calibrators fitted on the kitti64 recal split",
+) -> Path:
+    bundle = Path(bundle)
+    m = json.loads((bundle / "manifest.json").read_text())
+    cfg = m["training"]["config"]
+    hist = m["training"]["history"]
+    pre = json.loads(Path(pretrain_history).read_text()) if pretrain_history else []
+    secs = sum(h.get("epoch_seconds", 0.0) for h in [*pre, *hist])
+    g = m["geometry"]
+    channel = INPUT_CHANNEL.get(g.get("intensity_channel", "reflectance"), g.get("intensity_channel"))
+    lines = [
+        f"# Model card: {m['name']}",
+        "",
+        "PIXOR with variance heads (Feng et al. 2019) for **Car** in bird's-eye view, exported to ONNX.",
+        "",
+        "## Model",
+        f"- Input: BEV {g['x_min']}..{g['x_max']} m (x) x {g['y_min']}..{g['y_max']} m (y), z {g['z_min']}..{g['z_max']} m,"
+        f" {g['resolution']} m cells, {g['z_resolution']} m height slices + {channel}; output at 1/{g['downsample']}.",
+        f"- Width {cfg['width']}, bottleneck blocks {cfg['blocks']} per stage, {m['model']['parameters']:,} parameters,"
+        f" ONNX sha256 `{m['onnx_sha256'][:16]}...`.",
+        "- Heads: score (sigmoid), six regressor means `[cos_yaw, sin_yaw, dx, dy, log_w, log_l]` and their log-variances.",
+        "",
+        "## Training",
+        *(
+            [f"- Pre-training: synthetic kitti64 world, {len(pre)} epochs (table below), then fine-tuning."]
+            if pre
+            else []
+        ),
+        f"- Data{' (fine-tune)' if pre else ''}: split `{cfg['train_split']}` (see the commands below)"
+        + (f", label region `{cfg.get('label_fov', 'all')}`." if pre else "."),
+        f"- Schedule: {cfg['epochs_plain']} epochs plain smooth-L1 regression at lr {cfg['lr']}, then"
+        f" {cfg['epochs_attenuated']} epochs loss attenuation (paper Eq. 1) at lr {cfg['lr_attenuated']}; SGD momentum"
+        f" {cfg['momentum']}, batch {cfg['batch_size']}, focal loss for the score, calibration-loss weight {cfg['calib_weight']}.",
+        f"- Trained {len(pre) + len(hist)} epochs in {secs / 60:.1f} min on this 2-core CPU (torch eager,"
+        f" {cfg.get('threads', 2)} thread(s)).",
+        *(f"- {n}" for n in notes or []),
+        "",
+    ]
+    if pre:
+        lines += _history_table(pre, "(pre-training; val: the first frames of the kitti64 val split, torch.)")
+    lines += _history_table(
+        hist, "(val: the first frames of the val split, the torch model, after each epoch.)"
+    )
+    if stages:
+        lines += ["## The recipe, stage by stage", "", *_stage_rows(stages)]
+    if adapt_report:
+        lines += _adapt_section(json.loads(Path(adapt_report).read_text()))
     for name, path in reports.items():
         r = json.loads(Path(path).read_text())
         ap = r["ap_bev"]
@@ -73,7 +176,7 @@ def write_model_card(
             f"| cars counted | {ap['easy']['n_gt']} | {ap['moderate']['n_gt']} | {ap['hard']['n_gt']} |",
             "",
             f"ECE ({r['uncalibrated']['n_cls']} scored detections, {r['uncalibrated']['n_reg']} matched boxes);"
-            " calibrators fitted on the kitti64 recal split:",
+            f" {calibration_note}:",
             "",
             "| | " + " | ".join(COLS) + " |",
             "|---|" + "---|" * len(COLS),
