@@ -1,23 +1,52 @@
 #!/usr/bin/env bash
-# Rebuilds models/default/ from nothing: data, training (resumable), export with calibrators, evaluation on
-# held-out kitti64 and on nuscenes32, and the model card. Run from the repository root in the .venv.
-# Training resumes from runs/default/last.pt if it is there: rerun this script after an interruption.
+# Rebuilds models/default/ from nothing: simulated data, pre-training on kitti64 (resumable), few-shot
+# adaptation on the real KITTI dev frames (2-fold cross-fitted, then all frames; resumable), export with
+# the real-domain calibrators, evaluation on held-out kitti64, nuscenes32 and the real frames, the model card.
+# Run from the repository root in the .venv; rerun after an interruption: every step resumes or is skipped.
+# REAL points at the real KITTI root (read in place, never copied).
 set -euo pipefail
 CAL=${CAL:-.venv/bin/calidet}
-[ -d data/kitti64/velodyne ] || $CAL simulate --profile kitti64 --frames 4000 --seed 0 --out data/kitti64
-[ -d data/nuscenes32/velodyne ] || $CAL simulate --profile nuscenes32 --frames 2000 --seed 0 --out data/nuscenes32
+REAL=${REAL:-../shared/data/real/kitti}
+[ -f data/kitti64/ImageSets/eval.txt ] && [ -f data/kitti64/calib/002999.txt ] ||
+  $CAL simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64
+[ -f data/nuscenes32/calib/001999.txt ] ||
+  $CAL simulate --profile nuscenes32 --frames 2000 --seed 0 --out data/nuscenes32
+
+# 1. pre-training on the simulated world; its bundle (simulated-recal calibrators) is the recipe's middle row
 $CAL train --config configs/default.yaml --data data/kitti64 --out runs/default --resume
-$CAL export --checkpoint runs/default/last.pt --out models/default --data data/kitti64 --recal-split recal --name default
+[ -f runs/pretrained/manifest.json ] ||
+  $CAL export --checkpoint runs/default/last.pt --out runs/pretrained --data data/kitti64 --recal-split recal --name pretrained
+$CAL evaluate --bundle runs/pretrained --data "$REAL" --split dev --out reports/default/pretrained_real_dev
+$CAL evaluate --bundle runs/pretrained --data data/kitti64 --split eval --out reports/default/pretrained_kitti64_eval
+
+# 2. few-shot real adaptation: out-of-fold figures in runs/real/adapt.json, the shipped fine-tune runs/real/all
+[ -f runs/real/adapt.json ] ||
+  $CAL adapt --init runs/default/last.pt --real "$REAL" --out runs/real --mix-data data/kitti64
+
+# 3. the shipped bundle: calibrators fitted on the out-of-fold real samples (the fit /v1/recalibrate runs)
+$CAL export --checkpoint runs/real/all/last.pt --out models/default --samples runs/real/oof_samples.npz --name default
 $CAL evaluate --bundle models/default --data data/kitti64 --split eval --out reports/default/kitti64_eval
 $CAL evaluate --bundle models/default --data data/nuscenes32 --split eval --out reports/default/nuscenes32_eval
+$CAL evaluate --bundle models/default --data "$REAL" --split dev --out reports/default/real_dev_seen
+
 $CAL modelcard --bundle models/default \
+  --pretrain-history runs/default/history.json \
+  --adapt runs/real/adapt.json \
+  --stage "previous default (old simulator, reflectance input)=${OLD_REAL:-reports/previous/real_dev/metrics.json},${OLD_SIM:-reports/previous/kitti64_eval/metrics.json}" \
+  --stage "pre-trained: realistic kitti64 + augmentation + density input=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \
+  --stage "+ real fine-tune (shipped; real figure in-sample, see the out-of-fold section)=reports/default/real_dev_seen/metrics.json,reports/default/kitti64_eval/metrics.json" \
   --report "kitti64 held-out=reports/default/kitti64_eval/metrics.json" \
   --report "nuscenes32 (domain shift)=reports/default/nuscenes32_eval/metrics.json" \
-  --command "calidet simulate --profile kitti64 --frames 4000 --seed 0 --out data/kitti64" \
+  --report "real KITTI dev frames (seen in fine-tuning: in-sample)=reports/default/real_dev_seen/metrics.json" \
+  --calibration-note "calibrators fitted on the out-of-fold samples of the 24 real dev frames (calidet adapt)" \
+  --command "calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64" \
   --command "calidet simulate --profile nuscenes32 --frames 2000 --seed 0 --out data/nuscenes32" \
   --command "calidet train --config configs/default.yaml --data data/kitti64 --out runs/default" \
-  --command "calidet export --checkpoint runs/default/last.pt --out models/default --data data/kitti64 --recal-split recal --name default" \
+  --command "calidet export --checkpoint runs/default/last.pt --out runs/pretrained --data data/kitti64 --recal-split recal --name pretrained" \
+  --command "calidet adapt --init runs/default/last.pt --real ../shared/data/real/kitti --out runs/real --mix-data data/kitti64" \
+  --command "calidet export --checkpoint runs/real/all/last.pt --out models/default --samples runs/real/oof_samples.npz --name default" \
   --command "calidet evaluate --bundle models/default --data data/kitti64 --split eval --out reports/default/kitti64_eval" \
   --command "calidet evaluate --bundle models/default --data data/nuscenes32 --split eval --out reports/default/nuscenes32_eval" \
+  --command "calidet evaluate --bundle models/default --data ../shared/data/real/kitti --split dev --out reports/default/real_dev_seen" \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --note "${CARD_NOTE:-The epoch times above include whatever else the machine ran meanwhile.}"
