@@ -365,13 +365,54 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
     if opts.real is not None and (Path(opts.real) / "velodyne").is_dir():
         res["real"] = _real_frames(load_bundle(bundles["baseline"]), Path(opts.real), served, opts.threads)
         sw.lap("real frames")
+        with tempfile.TemporaryDirectory() as tmp:
+            served_dir = _served_bundle(
+                bundles["baseline"], CalibratorSet.from_dict(served.to_dict()), Path(tmp) / "bundle"
+            )
+            res["real_refit"] = real_refit_over_http(served_dir, Path(opts.real), opts.threads)
+        sw.lap("real frames refit over HTTP")
     else:
-        res["real"] = None
+        res["real"] = res["real_refit"] = None
     res["seconds"] = {"total": sw.total, **sw.stages}
     (out / "results.json").write_text(json.dumps(res, indent=1, default=_json_default))
     write_readme(res, out / "README.md")
     log(f"reproduce ({res['mode']}) took {sw.total:.0f} s; report in {out / 'README.md'}")
     return res
+
+
+def real_refit_over_http(
+    bundle_dir: Path,
+    root: Path,
+    threads: int = 1,
+    methods: tuple[str, ...] = ("temperature", "isotonic", "auto"),
+) -> dict[str, Any]:
+    """The real frames before and after a refit on half of them through the running service's
+    /v1/recalibrate: AP (official protocol), ECE, 95 % coverage per variable and ECE per distance band on
+    the other half (ids sorted; the first half fits)."""
+    ids = sorted(KittiDataset(root).frame_ids())
+    half = len(ids) // 2
+    fit_ids, eval_ids = ids[:half], ids[half:]
+    http = _recalibrate_over_http(Path(bundle_dir), Path(root), fit_ids, methods, threads)
+    bundle = load_bundle(bundle_dir)
+    got = collect(bundle, root, None, threads=threads, progress=False, ids=eval_ids)
+    smp: CalibrationSamples = got["samples"]
+    rows = {
+        "uncalibrated": CalibratorSet.identity(),
+        "bundle calibrators (service version 0)": http["version0"],
+        **{
+            f"{m} refit on {len(fit_ids)} real frames (HTTP)": d["calset"] for m, d in http["methods"].items()
+        },
+    }
+    return {
+        "fit_frames": fit_ids,
+        "eval_frames": eval_ids,
+        "eval_samples": {"scored": smp.n_cls, "matched": smp.n_reg},
+        "ap_bev": _ap_table(kitti_bev_ap(got["results"], bundle.geometry)),
+        "ece": {name: ex.ece_row(cs, smp) for name, cs in rows.items()},
+        "coverage95": {name: ex.metric_coverage(smp, cs) for name, cs in rows.items()},
+        "distance_bands": {name: ex.distance_bands(cs, smp) for name, cs in rows.items()},
+        "recalibrate": {m: {k: v for k, v in d.items() if k != "calset"} for m, d in http["methods"].items()},
+    }
 
 
 def _real_frames(bundle, root: Path, served: CalibratorSet, threads: int) -> dict[str, Any]:

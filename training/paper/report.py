@@ -417,8 +417,41 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
             ]
     else:
         L += ["The real frames were not found (../shared/data/real); skipped."]
+    L += real_refit_section(res.get("real_refit"))
     L += ["", "## The paper's claims against ours", ""]
     L += _table(["claim", "ours", "agrees"], [[c, o, "yes" if ok else "**no**"] for c, o, ok in claims(res)])
     if not quick and READING.is_file():
         L += ["", READING.read_text().strip()]
     path.write_text("\n".join(L) + "\n")
+
+
+def real_refit_section(rr: dict[str, Any] | None) -> list[str]:
+    """Markdown for :func:`training.paper.pipeline.real_refit_over_http`."""
+    if not rr:
+        return []
+    L = [
+        "",
+        "### Real KITTI: a refit on half of the frames through /v1/recalibrate",
+        "",
+        f"Fitted over HTTP on {len(rr['fit_frames'])} frames ({', '.join(rr['fit_frames'])}), measured on the"
+        f" other {len(rr['eval_frames'])} ({rr['eval_samples']['scored']} scored detections,"
+        f" {rr['eval_samples']['matched']} matched cars). BEV AP easy / moderate / hard there:"
+        f" {_f(rr['ap_bev']['easy'], 1)} / {_f(rr['ap_bev']['moderate'], 1)} / {_f(rr['ap_bev']['hard'], 1)}.",
+        "",
+    ]
+    names = list(rr["ece"])
+    cols = list(next(iter(rr["ece"].values())))
+    L += _table(["calibrators", *cols], [[n, *(_f(rr["ece"][n][c]) for c in cols)] for n in names])
+    cov_cols = list(next(iter(rr["coverage95"].values())))
+    L += ["", "95 % interval coverage in metric space (nominal 0.95):", ""]
+    L += _table(
+        ["calibrators", *cov_cols], [[n, *(_f(rr["coverage95"][n][c], 2) for c in cov_cols)] for n in names]
+    )
+    for var in ("cls", "dx", "dy"):
+        band_names = list(rr["distance_bands"][names[0]][var])
+        L += ["", f"ECE per distance band ({var}):", ""]
+        L += _table(
+            ["calibrators", *band_names],
+            [[n, *(_f(rr["distance_bands"][n][var][b]) for b in band_names)] for n in names],
+        )
+    return L
