@@ -1,0 +1,64 @@
+"""The model card is written from files: the manifest, evaluate reports, the adapt report."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+from training.modelcard import write_model_card
+
+from .conftest import ROOT
+
+PREV = ROOT / "reports" / "previous"
+
+
+def _adapt_report(real: dict) -> dict:
+    cal = {
+        "table": {"avg": 0.04},
+        "coverage": {"0.95": {"dx": 0.93, "dy": 0.95, "log_w": 0.97, "log_l": 0.91}},
+    }
+    return {
+        "real_root": "../shared/data/real/kitti",
+        "frames": ["000000", "000001"],
+        "folds": [
+            {"fold": 0, "fine_tuned_on": "dev[1:]", "held_out": ["000000"]},
+            {"fold": 1, "fine_tuned_on": "dev[:1]", "held_out": ["000001"]},
+        ],
+        "out_of_fold": {k: real[k] for k in ("ap_bev", "ap_3d", "ap_bev_iou05")},
+        "cross_fitted_calibration": {
+            "fit_fold0": {
+                "n_fit": {"cls": 40, "reg": 12},
+                "uncalibrated": {"table": {"avg": 0.2}},
+                "calibrated": cal,
+            },
+            "fit_fold1": {"skipped": "too few samples: fit 1/0"},
+        },
+    }
+
+
+def test_model_card_from_manifest_reports_and_adapt(tmp_path):
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    shutil.copy(ROOT / "models" / "default" / "manifest.json", bundle / "manifest.json")
+    real = json.loads((PREV / "real_dev" / "metrics.json").read_text())
+    (tmp_path / "adapt.json").write_text(json.dumps(_adapt_report(real)))
+    hist = json.loads((bundle / "manifest.json").read_text())["training"]["history"]
+    (tmp_path / "history.json").write_text(json.dumps(hist[:2]))
+    path = write_model_card(
+        bundle,
+        {"real frames": PREV / "real_dev" / "metrics.json"},
+        {"0": "calidet evaluate ..."},
+        pretrain_history=tmp_path / "history.json",
+        adapt_report=tmp_path / "adapt.json",
+        stages={"previous": (PREV / "real_dev" / "metrics.json", PREV / "kitti64_eval" / "metrics.json")},
+        calibration_note="fitted on the test's samples",
+    )
+    text = path.read_text()
+    moderate = real["ap_bev"]["moderate"]["ap40"]
+    sim = json.loads((PREV / "kitti64_eval" / "metrics.json").read_text())["ap_bev"]["moderate"]["ap40"]
+    assert f"| previous | {moderate:.2f} (24 frames) |" in text and f"{sim:.2f} (300 frames)" in text
+    assert "## Real KITTI: out-of-fold (cross-fitted) figures" in text
+    assert "| fit_fold0 -> other half | 40 / 12 | 0.200 -> 0.040 | 0.93, 0.95, 0.97, 0.91 |" in text
+    assert "too few samples: fit 1/0" in text
+    assert "fitted on the test's samples:" in text and "mean reflectance" in text
+    assert text.count("| 1 | 1 |") >= 2  # epoch 1 in the pre-training and in the bundle's own history
