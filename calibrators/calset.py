@@ -3,11 +3,13 @@ evaluated together and serialized to JSON with a schema version (never pickle)."
 
 from __future__ import annotations
 
+import copy
 import datetime as _dt
 import hashlib
 import json
 import os
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +32,8 @@ SCHEMA = "calidet.calibrators"
 SCHEMA_VERSION = 1
 FIT_METHODS = ("auto", "isotonic", "temperature", "temperature+isotonic", "identity")
 MIN_ISOTONIC = 200  # below this many samples `auto` keeps to temperature scaling (paper Fig. 6)
+PARTS = ("score", *REGRESSORS)  # the calibrators of a set, as named in ``chosen_`` (and ``combine``)
+TABLE_COLUMN = {"score": "cls", **{n: n for n in REGRESSORS}}  # part -> its ECE column in ``evaluate``
 
 
 def _score_for(method: str):
@@ -128,6 +132,51 @@ class CalibratorSet:
         self.model_sha256_ = model_sha256
         self.created_at_ = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
         self.fit_metrics_ = {}
+        return self
+
+    @classmethod
+    def combine(
+        cls, current: CalibratorSet, new: CalibratorSet, take_new: Mapping[str, bool]
+    ) -> CalibratorSet:
+        """A set holding, for each part (``"score"`` and the six regressors, see :data:`PARTS`), the
+        calibrator of ``new`` where ``take_new[part]`` is true and that of ``current`` otherwise.
+
+        Both sets must be bound to the same model (``model_sha256_``); the result is bound to it too.
+        ``chosen_`` and the ``fit_metrics_`` columns follow each part's source (each column is that
+        calibrator's metric on its own fit samples; ``avg`` is their mean when all seven are known);
+        ``n_samples_`` gives ``cls`` of the score calibrator's source and ``reg`` of ``new`` when any
+        regressor comes from it (each regressor also carries its own count). The calibrators are
+        copied, so neither input is shared with the result. ``method`` is the common fit method of the
+        sources used, ``auto`` (chosen per variable) where they differ.
+        """
+        if set(take_new) != set(PARTS):
+            raise ValueError(f"take_new must name exactly {', '.join(PARTS)} (got {', '.join(take_new)})")
+        if current.model_sha256_ != new.model_sha256_:
+            raise ValueError(
+                f"cannot combine calibrators of model {str(current.model_sha256_)[:12]}... "
+                f"with those of model {str(new.model_sha256_)[:12]}..."
+            )
+        src = {p: new if take_new[p] else current for p in PARTS}
+        methods = {s.method for s in src.values()}
+        self = cls(methods.pop() if len(methods) == 1 else "auto", new.min_isotonic, new.cv_folds, new.seed)
+        self.score_ = copy.deepcopy(src["score"].score_)
+        self.regressors_ = {n: copy.deepcopy(src[n].regressors_[n]) for n in REGRESSORS}
+        self.chosen_ = {p: src[p].chosen_[p] for p in PARTS}
+        reg_src = new if any(take_new[n] for n in REGRESSORS) else current
+        self.n_samples_ = {
+            "cls": int(src["score"].n_samples_.get("cls", 0)),
+            "reg": int(reg_src.n_samples_.get("reg", 0)),
+        }
+        self.model_sha256_ = new.model_sha256_
+        self.created_at_ = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
+        fm: dict[str, float] = {}
+        for p in PARTS:
+            v = src[p].fit_metrics_.get(TABLE_COLUMN[p])
+            if isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v):
+                fm[TABLE_COLUMN[p]] = float(v)
+        if len(fm) == len(PARTS):
+            fm["avg"] = float(np.mean(list(fm.values())))
+        self.fit_metrics_ = fm
         return self
 
     # -- applying -----------------------------------------------------------------------------------

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -27,6 +28,7 @@ from calibrators import (
     reliability_curve,
     temperature_closed_form,
 )
+from calibrators.calset import PARTS, TABLE_COLUMN
 from calibrators.regression import _U_EPS
 from calibrators.synthetic import miscalibrated_samples
 from detector.codec import REGRESSORS
@@ -156,6 +158,74 @@ def test_score_temperature_is_nll_optimal_and_monotone():
     out = cal.transform(np.linspace(0.01, 0.99, 50))
     assert np.all(np.diff(out) > 0)
     assert classification_ece(cal.transform(s.scores), s.correct) < classification_ece(s.scores, s.correct)
+
+
+# -- combining two sets per variable --------------------------------------------------------------------
+def _without_stamp(d):
+    return {k: v for k, v in d.items() if k != "created_at"}
+
+
+def test_combine_keeps_the_better_calibrator_per_variable():
+    sha = "ab" * 32
+    fit, held = miscalibrated_samples(4000, 8).split(0.5, seed=0)
+    # current: a good score calibrator, regressors fitted on variances 100x too large (10x too narrow later)
+    wide = dataclasses.replace(fit, variance=fit.variance * 100)
+    current = CalibratorSet("isotonic").fit(wide, model_sha256=sha)
+    # new: good regressors, a score calibrator fitted on labels that say nothing about the score
+    noise = np.random.default_rng(1).random(fit.n_cls) < 0.5
+    blind = dataclasses.replace(fit, correct=noise)
+    new = CalibratorSet("temperature").fit(blind, model_sha256=sha)
+    cur_t, new_t = current.evaluate(held)["table"], new.evaluate(held)["table"]
+    assert new_t["cls"] > cur_t["cls"] and all(new_t[n] < cur_t[n] for n in REGRESSORS), (cur_t, new_t)
+
+    take = {p: new_t[TABLE_COLUMN[p]] < cur_t[TABLE_COLUMN[p]] for p in PARTS}
+    assert take == {"score": False, **{n: True for n in REGRESSORS}}
+    both = CalibratorSet.combine(current, new, take)
+    d, dc, dn = both.to_dict(), current.to_dict(), new.to_dict()
+    assert d["score"] == dc["score"] and d["regressors"] == dn["regressors"]
+    assert both.chosen_ == {"score": "isotonic", **{n: "temperature" for n in REGRESSORS}}
+    assert both.model_sha256_ == sha and both.method == "auto"  # mixed fit methods
+    assert both.n_samples_ == {"cls": current.n_samples_["cls"], "reg": new.n_samples_["reg"]}
+    assert both.fit_metrics_["cls"] == current.fit_metrics_["cls"]
+    assert all(both.fit_metrics_[n] == new.fit_metrics_[n] for n in REGRESSORS)
+    assert both.score_ is not current.score_ and both.regressors_["dx"] is not new.regressors_["dx"]
+    got = both.evaluate(held)["table"]
+    assert got["cls"] == cur_t["cls"] and all(got[n] == new_t[n] for n in REGRESSORS)
+    assert got["avg"] < min(cur_t["avg"], new_t["avg"])
+    # a valid document, still bound to the model, reading back to the same outputs
+    back = CalibratorSet.from_json(both.to_json(), expected_model_sha256=sha)
+    assert _without_stamp(back.to_dict()) == _without_stamp(d)
+    np.testing.assert_array_equal(
+        back.pit(held.mean, held.variance, held.target), both.pit(held.mean, held.variance, held.target)
+    )
+    with pytest.raises(CalibratorFormatError, match="not for this model"):
+        CalibratorSet.from_json(both.to_json(), expected_model_sha256="cd" * 32)
+    # all current / all new are the inputs' calibrators
+    assert (
+        CalibratorSet.combine(current, new, dict.fromkeys(PARTS, False)).to_dict()["regressors"]
+        == dc["regressors"]
+    )
+    all_new = CalibratorSet.combine(current, new, dict.fromkeys(PARTS, True))
+    assert _without_stamp(all_new.to_dict()) == _without_stamp(dn)
+
+
+def test_combine_refuses_other_models_and_incomplete_choices():
+    s = miscalibrated_samples(400, 9)
+    a = CalibratorSet("temperature").fit(s, model_sha256="ab" * 32)
+    b = CalibratorSet("temperature").fit(s, model_sha256="cd" * 32)
+    with pytest.raises(ValueError, match="model"):
+        CalibratorSet.combine(a, b, dict.fromkeys(PARTS, True))
+    with pytest.raises(ValueError, match="exactly"):
+        CalibratorSet.combine(a, a, {"score": True})
+    with pytest.raises(ValueError, match="exactly"):
+        CalibratorSet.combine(a, a, {**dict.fromkeys(PARTS, True), "cls": True})
+    ident = CalibratorSet.identity("ab" * 32)  # no fit metrics: the combined set has only the known columns
+    mixed = CalibratorSet.combine(ident, a, {**dict.fromkeys(PARTS, False), "dx": True})
+    assert mixed.fit_metrics_ == {"dx": a.fit_metrics_["dx"]} and mixed.chosen_["dx"] == "temperature"
+    assert (
+        mixed.chosen_["score"] == "identity"
+        and json.loads(mixed.to_json())["fit_metrics"] == mixed.fit_metrics_
+    )
 
 
 # -- intervals ------------------------------------------------------------------------------------------
