@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from calibrators import CalibrationSamples, CalibratorSet, compute_intervals, samples_from_detections
+from calibrators.calset import PARTS, TABLE_COLUMN
 from detector.bundle import Bundle
 from detector.codec import REGRESSORS
 from detector.decode import Detections
@@ -20,6 +21,7 @@ from detector.runtime import DetectorRuntime
 from .store import ActiveCalibration, CalibratorStore
 
 IDENTITY = CalibratorSet.identity()
+VARIABLES = ("cls", *REGRESSORS)  # the hold-out table's columns, judged one by one
 
 
 def _r(v: float, nd: int = 5) -> float | None:
@@ -138,6 +140,10 @@ class Engine:
         force: bool,
         seed: int,
     ) -> dict[str, Any]:
+        """Fit a new set on the fit part of the batch and judge it per variable on the hold-out (see
+        :func:`judge`): the version stored is the active set with the better refitted calibrators swapped
+        in (activated), the refit itself when no variable improves or there is no hold-out (not
+        activated), or the refit whole with ``force`` (activated)."""
         t0 = time.perf_counter()
         per_frame = self.samples(clouds, labels)
         rng = np.random.default_rng(seed)
@@ -157,26 +163,34 @@ class Engine:
         with self.store.locked():
             current: ActiveCalibration = self.store.active()
             before = current.calibrators.evaluate(held) if held.n_cls and held.n_reg else None
-            after = new.evaluate(held) if held.n_cls and held.n_reg else None
-            b_avg = before["table"]["avg"] if before else float("nan")
-            a_avg = after["table"]["avg"] if after else float("nan")
-            better = bool(math.isfinite(a_avg) and math.isfinite(b_avg) and a_avg < b_avg)
+            refit = new.evaluate(held) if held.n_cls and held.n_reg else None
+            per_variable = judge(_raw(before), _raw(refit), force)
+            take_new = {p: per_variable[TABLE_COLUMN[p]]["taken"] == "new" for p in PARTS}
+            n_new = sum(take_new.values())
             if force:
-                activate, reason = True, "forced"
-            elif better:
-                activate, reason = (
-                    True,
-                    f"held-out avg ECE {a_avg:.4f} < {b_avg:.4f} of version {current.version}",
-                )
+                stored, activate, decision, reason = new, True, "forced", "forced"
             elif before is None:
-                activate, reason = False, "no held-out samples to compare on; not activated (use force=true)"
-            else:
-                activate, reason = (
-                    False,
-                    f"held-out avg ECE {a_avg:.4f} is not below {b_avg:.4f} of version {current.version}",
+                stored, activate, decision = new, False, "no_holdout"
+                reason = "no held-out samples to compare on; not activated (use force=true)"
+            elif n_new == 0:  # stored for the record (activate it by hand), not activated
+                stored, activate, decision = new, False, "kept_current"
+                reason = (
+                    f"no variable's held-out ECE is below version {current.version}'s "
+                    f"(new vs current: {_compare(per_variable)}); not activated"
                 )
+            else:
+                combined = n_new < len(PARTS)
+                stored = CalibratorSet.combine(current.calibrators, new, take_new) if combined else new
+                activate, decision = True, "mixed" if combined else "new"
+                kept = [v for v, d in per_variable.items() if d["taken"] == "current"]
+                reason = f"held-out ECE (new vs current) lower for {_compare(per_variable, 'new')}" + (
+                    f"; kept version {current.version}'s calibrators for {', '.join(kept)}" if kept else ""
+                )
+            after = refit if stored is new else stored.evaluate(held)
+            if activate and not force:
+                reason += f"; held-out avg ECE {after['table']['avg']:.4f} <= {before['table']['avg']:.4f}"
             curves = (
-                {"before": _curves(current.calibrators, held), "after": _curves(new, held)}
+                {"before": _curves(current.calibrators, held), "after": _curves(stored, held)}
                 if held.n_cls
                 else None
             )
@@ -188,9 +202,13 @@ class Engine:
                 "n_holdout": {"cls": held.n_cls, "reg": held.n_reg},
                 "ece_before": _table(before),
                 "ece_after": _table(after),
-                "chosen": new.chosen_,
+                "ece_refit": _table(refit),
+                "per_variable": per_variable,
+                "decision": decision,
+                "stored": "refit" if stored is new else "combined",
+                "chosen": stored.chosen_,
             }
-            version = self.store.add_version(new, current.version, method, evaluation, activate, reason)
+            version = self.store.add_version(stored, current.version, method, evaluation, activate, reason)
         return {
             "version": version,
             "parent": current.version,
@@ -224,3 +242,39 @@ def _curves(cs: CalibratorSet, held: CalibrationSamples) -> dict[str, Any]:
 
 def _table(ev: dict[str, Any] | None) -> dict[str, float | None] | None:
     return None if ev is None else {k: _r(v, 6) for k, v in ev["table"].items()}
+
+
+def _raw(ev: dict[str, Any] | None) -> dict[str, float] | None:
+    return None if ev is None else ev["table"]
+
+
+def judge(
+    before: dict[str, float] | None, refit: dict[str, float] | None, force: bool
+) -> dict[str, dict[str, Any]]:
+    """Per variable (``cls`` and each regressor): the hold-out ECE of the active calibrator and of the
+    refit, and which of the two serves that variable from now on. The refit is taken where its ECE is
+    strictly lower (ties and incomparable values keep the current one), or everywhere with ``force``."""
+    out: dict[str, dict[str, Any]] = {}
+    for var in VARIABLES:
+        cur = float(before[var]) if before and var in before else float("nan")
+        new = float(refit[var]) if refit and var in refit else float("nan")
+        better = math.isfinite(cur) and math.isfinite(new) and new < cur
+        out[var] = {
+            "ece_current": _r(cur, 6),
+            "ece_new": _r(new, 6),
+            "taken": "new" if force or better else "current",
+        }
+    return out
+
+
+def _compare(per_variable: dict[str, dict[str, Any]], taken: str | None = None) -> str:
+    """``cls 0.1800 vs 0.0960, ...`` (new vs current) for the variables that took ``taken`` (all if None)."""
+
+    def f(v: float | None) -> str:
+        return "n/a" if v is None else f"{v:.4f}"
+
+    return ", ".join(
+        f"{var} {f(d['ece_new'])} vs {f(d['ece_current'])}"
+        for var, d in per_variable.items()
+        if taken is None or d["taken"] == taken
+    )

@@ -8,16 +8,19 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import httpx
+import numpy as np
 import pytest
 
-from calibrators import CalibrationSamples, samples_from_detections
+from calibrators import CalibrationSamples, CalibratorSet, samples_from_detections
 from detector.bundle import load_bundle
 from detector.evaluation import calibration_gt
 from detector.runtime import DetectorRuntime
 from detector.sim.generate import simulate_frame
+from service.engine import VARIABLES, judge
 from service.launch import ServiceProcess
 from service.store import CalibratorStore
 
+TABLE_COLUMN_INV = {"cls": "score", **{v: v for v in VARIABLES[1:]}}
 TOKEN = "test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
@@ -64,9 +67,12 @@ def test_recalibrate_version_rollback_restart(default_bundle, tmp_path, nus_fram
         assert body["n_fit"]["cls"] > 0 and body["n_holdout"]["reg"] > 0
         assert set(body["ece_before"]) == set(body["ece_after"]) >= {"cls", "dx", "dy", "avg"}
         assert body["activated"] == (body["ece_after"]["avg"] < body["ece_before"]["avg"])
+        assert body["activated"] == any(d["taken"] == "new" for d in body["per_variable"].values())
+        assert body["decision"] in (("new", "mixed") if body["activated"] else ("kept_current",))
         r = _recal(svc, nus_frames[12:20], {"method": "auto", "force": "true"}, kitti_labels=True)
         assert r.status_code == 200, r.text
         assert r.json()["version"] == 2 and r.json()["activated"] and r.json()["reason"] == "forced"
+        assert r.json()["decision"] == "forced" and r.json()["ece_before"] is not None
         cur = httpx.get(svc.url + "/v1/calibration").json()
         assert cur["version"] == 2 and cur["lineage"] == ([1, 0] if body["activated"] else [0])
         vers = httpx.get(svc.url + "/v1/calibration/versions").json()["versions"]
@@ -84,6 +90,100 @@ def test_recalibrate_version_rollback_restart(default_bundle, tmp_path, nus_fram
         assert det.json()["calibration_version"] == 1
     with ServiceProcess(default_bundle, state) as svc:  # a restart keeps the active version
         assert httpx.get(svc.url + "/v1/calibration").json()["version"] == 1
+
+
+def test_judge_per_variable_ties_and_force():
+    cur = {"cls": 0.10, "cos_yaw": 0.05, "sin_yaw": 0.05, "dx": 0.2, "dy": 0.2, "log_w": 0.1, "log_l": 0.1}
+    new = {**cur, "cls": 0.18, "dx": 0.1, "log_w": float("nan")}  # worse, better, incomparable; rest tie
+    got = judge(cur, new, force=False)
+    assert {v: d["taken"] for v, d in got.items()} == {
+        **dict.fromkeys(VARIABLES, "current"),
+        "dx": "new",
+    }
+    assert got["cls"] == {"ece_current": 0.1, "ece_new": 0.18, "taken": "current"}
+    assert got["log_w"]["ece_new"] is None
+    assert all(d["taken"] == "new" for d in judge(cur, new, force=True).values())
+    assert all(
+        d["taken"] == "current" and d["ece_current"] is None for d in judge(None, None, False).values()
+    )
+
+
+def _doc_part(doc: dict, var: str) -> dict:
+    return doc["score"] if var == "cls" else doc["regressors"][var]
+
+
+def test_refit_is_taken_per_variable_and_force_takes_all(default_bundle, tmp_path, nus_frames):
+    """The active version is made good on cls / yaw (isotonic fitted on the very frames that will be
+    the hold-out) and bad on dx, dy, log_w, log_l (intervals 30x too wide); a temperature refit on 4
+    other frames is taken only where it is better on the hold-out (some of those four), the rest kept,
+    and the active version's calibrators are that mix; force=true then takes the refit whole."""
+    state = tmp_path / "state"
+    hold, fit = nus_frames[20:24], nus_frames[24:28]
+    bad = ("dx", "dy", "log_w", "log_l")
+    bundle = load_bundle(default_bundle)
+    with ServiceProcess(default_bundle, state) as svc:
+        r = _recal(svc, hold, {"method": "isotonic", "holdout": "0", "force": "true"})
+        assert r.status_code == 200 and r.json()["version"] == 1, r.text
+        assert all(d["taken"] == "new" and d["ece_new"] is None for d in r.json()["per_variable"].values())
+        # a version sharing the state directory, written the way another worker would
+        store = CalibratorStore(state, bundle.onnx_sha256, bundle.calibrators_path)
+        doc = store.read_version(1).calibrators.to_dict()
+        for n in bad:
+            doc["regressors"][n] = {"method": "temperature", "scale": 30.0, "n_samples": 2}
+        with store.locked():
+            store.add_version(CalibratorSet.from_dict(doc, bundle.onnx_sha256), 1, "test", {}, True, "test")
+        deadline = time.time() + 10
+        while httpx.get(svc.url + "/v1/calibration").json()["version"] != 2 and time.time() < deadline:
+            time.sleep(0.1)
+        # the engine's split (seed 0, holdout 0.5) puts exactly the `hold` frames in the hold-out
+        order = np.random.default_rng(0).permutation(8)
+        frames = [None] * 8
+        for i, f in enumerate(hold + fit):
+            frames[order[i]] = f
+        form = {"method": "temperature", "holdout": "0.5", "seed": "0"}
+        r = _recal(svc, frames, form)
+        assert r.status_code == 200, r.text
+        body = r.json()
+        pv = body["per_variable"]
+        assert set(pv) == set(VARIABLES) and body["holdout_frames"] == 4
+        taken_new = {v for v, d in pv.items() if d["taken"] == "new"}
+        # the refit never beats isotonic fitted on the hold-out itself; it beats 30x too wide intervals
+        # on some of the four (how many depends on the model: on 4 frames it can be worse still)
+        assert taken_new and taken_new <= set(bad), json.dumps(pv)
+        assert body["activated"] and body["decision"] == "mixed" and body["stored"] == "combined"
+        assert body["version"] == 3 and body["parent"] == 2 and "kept version 2" in body["reason"]
+        for v, d in pv.items():
+            assert d["ece_current"] == body["ece_before"][v] and d["ece_new"] == body["ece_refit"][v]
+            assert (d["taken"] == "new") == (d["ece_new"] < d["ece_current"])
+            assert body["ece_after"][v] == min(d["ece_new"], d["ece_current"])
+        assert body["ece_after"]["avg"] < body["ece_before"]["avg"]
+        assert body["ece_after"]["avg"] < body["ece_refit"]["avg"]
+        cur = httpx.get(svc.url + "/v1/calibration").json()
+        assert cur["version"] == 3 and cur["evaluation"]["per_variable"] == pv
+        assert cur["evaluation"]["decision"] == "mixed" and cur["chosen"]["dx"] == "temperature"
+        assert cur["chosen"]["score"] == "isotonic"
+
+        r = _recal(svc, frames, {**form, "force": "true"})  # the same refit, forced
+        assert r.status_code == 200, r.text
+        forced = r.json()
+        assert forced["version"] == 4 and forced["activated"] and forced["decision"] == "forced"
+        assert forced["stored"] == "refit" and forced["ece_after"] == forced["ece_refit"]
+        assert all(d["taken"] == "new" for d in forced["per_variable"].values())
+        assert {v: d["ece_new"] for v, d in forced["per_variable"].items()} == {
+            v: d["ece_new"] for v, d in pv.items()
+        }
+        docs = {v: httpx.get(svc.url + f"/v1/calibration/versions/{v}/calibrators").json() for v in (2, 3, 4)}
+        for var, d in pv.items():
+            want = docs[4] if d["taken"] == "new" else docs[2]
+            assert _doc_part(docs[3], var) == _doc_part(want, var), var
+            assert docs[3]["chosen"][TABLE_COLUMN_INV[var]] == want["chosen"][TABLE_COLUMN_INV[var]]
+        assert docs[3]["model_sha256"] == bundle.onnx_sha256
+        assert httpx.get(svc.url + "/v1/calibration").json()["version"] == 4
+        r = _recal(svc, hold, {"method": "temperature", "holdout": "0"})  # nothing to judge on
+        assert r.status_code == 200, r.text
+        assert not r.json()["activated"] and r.json()["decision"] == "no_holdout"
+        assert all(d["taken"] == "current" for d in r.json()["per_variable"].values())
+        assert httpx.get(svc.url + "/v1/calibration").json()["version"] == 4
 
 
 def test_one_percent_style_refit_lowers_heldout_ece(default_bundle, tmp_path, nus_frames):

@@ -9,6 +9,7 @@ import sys
 import pytest
 
 from calibrators import CalibratorFormatError, CalibratorSet
+from calibrators.calset import PARTS
 from calibrators.synthetic import miscalibrated_samples
 from service.store import CalibratorStore
 
@@ -64,6 +65,27 @@ def test_corrupted_version_is_refused_and_the_last_good_keeps_serving(store, tmp
     # a restart with a bad pointer falls back to a valid version instead of failing
     again = CalibratorStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json")
     assert again.active().version in (0, v)
+
+
+def _part(cs: CalibratorSet, p: str) -> dict:
+    return cs.score_.to_dict() if p == "score" else cs.regressors_[p].to_dict()
+
+
+def test_a_combined_set_is_stored_and_read_back_bound_to_the_model(store):
+    current = store.active().calibrators
+    new = CalibratorSet("isotonic").fit(miscalibrated_samples(800, 4), model_sha256=SHA)
+    take = {p: p in ("dx", "log_l") for p in PARTS}
+    both = CalibratorSet.combine(current, new, take)
+    evaluation = {"per_variable": {"dx": {"ece_current": 0.2, "ece_new": 0.1, "taken": "new"}}}
+    with store.locked():
+        v = store.add_version(both, 0, "isotonic", evaluation, True, "mixed")
+    got = store.active()
+    assert got.version == v and got.record["evaluation"] == evaluation
+    for p in PARTS:
+        src = new if take[p] else current
+        assert _part(got.calibrators, p) == _part(src, p), p
+        assert got.calibrators.chosen_[p] == src.chosen_[p]
+    assert got.calibrators.model_sha256_ == SHA
 
 
 def test_calibrators_of_another_model_are_refused(store, tmp_path):
