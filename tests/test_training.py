@@ -176,8 +176,10 @@ def test_init_fine_tunes_from_a_checkpoint_on_real_frames(tiny_run, sim_kitti, r
     ckpt = torch.load(out / "last.pt", map_location="cpu", weights_only=True)
     cfg = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
     model = build_model(cfg)
-    norm = load_init(cfg, out / "last.pt", model)
+    norm, lineage = load_init(cfg, out / "last.pt", model)
     assert norm.to_dict() == ckpt["normalisation"]
+    (src,) = json.loads(lineage)  # the tiny run had no lineage of its own
+    assert src["config"] == json.loads(ckpt["config"]) and src["history"] == json.loads(ckpt["history"])
     assert cfg.decode == TrainConfig.from_dict(json.loads(ckpt["config"])).decode
     for k, v in model.state_dict().items():
         assert torch.equal(v, ckpt["model"][k]), k
@@ -204,5 +206,15 @@ def test_init_fine_tunes_from_a_checkpoint_on_real_frames(tiny_run, sim_kitti, r
     assert summary["normalisation"] == ckpt["normalisation"]  # the checkpoint's encodings, not re-estimated
     (h,) = summary["history"]
     assert h["phase"] == 2 and h["iterations"] == 3 and "val" in h  # (4 real + 2 simulated) / batch 2
+    # the fine-tuned checkpoint records what it was initialised from, and a bundle carries it
+    from training.export import export_bundle
+    from training.train import checkpoint_lineage
+
+    assert [r["checkpoint"] for r in checkpoint_lineage(tmp_path / "run" / "last.pt")] == [
+        str(out / "last.pt")
+    ]
+    export_bundle(tmp_path / "run" / "last.pt", tmp_path / "bundle")
+    manifest = json.loads((tmp_path / "bundle" / "manifest.json").read_text())
+    assert manifest["training"]["initialised_from"][0]["history"] == json.loads(ckpt["history"])
     staged = KittiDataset(tmp_path / "run" / "splits")
     assert staged.frame_ids("dev_m2_") == sorted(KittiDataset(real_data / "kitti").frame_ids("dev"))[-2:]

@@ -16,7 +16,7 @@ from torch import nn
 
 from detector.bundle import CALIBRATORS_NAME, ONNX_NAME, load_bundle, write_manifest
 
-from .train import load_checkpoint
+from .train import checkpoint_lineage, load_checkpoint
 
 
 class ExportWrapper(nn.Module):
@@ -90,7 +90,11 @@ def export_bundle(
                 "logvar": "log variance of normalised targets",
             },
         },
-        "training": {"config": cfg.to_dict(), "history": history},
+        "training": {
+            "config": cfg.to_dict(),
+            "history": history,
+            "initialised_from": checkpoint_lineage(checkpoint),
+        },
     }
     write_manifest(out, manifest)
     bundle = load_bundle(out)

@@ -73,10 +73,11 @@ def _dataset(cfg: TrainConfig, root: str, split: str, label_fov: str, limit: int
     )
 
 
-def load_init(cfg: TrainConfig, path: str | Path, model: PIXOR) -> Normalisation:
+def load_init(cfg: TrainConfig, path: str | Path, model: PIXOR) -> tuple[Normalisation, str]:
     """Fine-tuning: the weights of checkpoint ``path`` into ``model``; ``cfg.decode`` and the returned
     normalisation become the checkpoint's, so its encodings stay identical. The grid and architecture
-    must match (a different grid would mean different inputs)."""
+    must match (a different grid would mean different inputs). Also returns the lineage to record: the
+    source's config and history (and its own lineage), as JSON."""
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
     src = TrainConfig.from_dict(json.loads(ckpt["config"]))
     for key in ("geometry", "width", "blocks"):
@@ -86,7 +87,15 @@ def load_init(cfg: TrainConfig, path: str | Path, model: PIXOR) -> Normalisation
             )
     model.load_state_dict(ckpt["model"])
     cfg.decode = src.decode
-    return Normalisation.from_dict(ckpt["normalisation"])
+    lineage = [
+        {
+            "checkpoint": str(path),
+            "config": json.loads(ckpt["config"]),
+            "history": json.loads(ckpt["history"]),
+        },
+        *json.loads(ckpt.get("pretrained", "[]")),
+    ]
+    return Normalisation.from_dict(ckpt["normalisation"]), json.dumps(lineage)
 
 
 def _validation_root(cfg: TrainConfig, data_root: str, out: Path) -> tuple[TrainConfig, str]:
@@ -135,6 +144,7 @@ def train(
     model = build_model(cfg).to(device)
     opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
     start_epoch, history = 0, []
+    pretrained = "[]"  # the runs this one was initialised from, newest first
     ckpt_path = out / CHECKPOINT
     if resume and ckpt_path.is_file():
         ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)  # our own checkpoint
@@ -143,8 +153,9 @@ def train(
         norm = Normalisation.from_dict(ckpt["normalisation"])
         start_epoch, history = int(ckpt["epoch"]) + 1, json.loads(ckpt["history"])
         cfg.decode = TrainConfig.from_dict(json.loads(ckpt["config"])).decode
+        pretrained = ckpt.get("pretrained", "[]")
     elif init is not None:
-        norm = load_init(cfg, init, model)
+        norm, pretrained = load_init(cfg, init, model)
     else:
         norm, box_z, box_h = train_ds.estimate_statistics()
         if box_z is not None:
@@ -223,6 +234,7 @@ def train(
                     "normalisation": norm.to_dict(),
                     "config": json.dumps(cfg.to_dict()),
                     "history": json.dumps(history),
+                    "pretrained": pretrained,
                 },
                 out / f".{CHECKPOINT}.tmp",
             )
@@ -254,6 +266,12 @@ def train(
     if distributed:
         dist.destroy_process_group()
     return summary
+
+
+def checkpoint_lineage(path: str | Path) -> list[dict]:
+    """The runs a checkpoint was fine-tuned from (config and history each), newest first; [] if none."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    return json.loads(ckpt.get("pretrained", "[]"))
 
 
 def load_checkpoint(path: str | Path) -> tuple[PIXOR, TrainConfig, Normalisation, list]:
