@@ -30,7 +30,6 @@ $CAL evaluate --bundle models/default --data data/nuscenes32 --split eval --out 
 $CAL evaluate --bundle models/default --data "$REAL" --split dev --out reports/default/real_dev_seen
 
 $CAL modelcard --bundle models/default \
-  --pretrain-history runs/default/history.json \
   --adapt runs/real/adapt.json \
   --stage "previous default (old simulator, reflectance input)=${OLD_REAL:-reports/previous/real_dev/metrics.json},${OLD_SIM:-reports/previous/kitti64_eval/metrics.json}" \
   --stage "pre-trained: realistic kitti64 + augmentation + density input=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \

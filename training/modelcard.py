@@ -120,7 +120,11 @@ def write_model_card(
     m = json.loads((bundle / "manifest.json").read_text())
     cfg = m["training"]["config"]
     hist = m["training"]["history"]
-    pre = json.loads(Path(pretrain_history).read_text()) if pretrain_history else []
+    lineage = m["training"].get("initialised_from") or []
+    if pretrain_history:
+        pre = json.loads(Path(pretrain_history).read_text())
+    else:  # the bundle's own record of the run it was fine-tuned from
+        pre = lineage[0]["history"] if lineage else []
     secs = sum(h.get("epoch_seconds", 0.0) for h in [*pre, *hist])
     g = m["geometry"]
     channel = INPUT_CHANNEL.get(g.get("intensity_channel", "reflectance"), g.get("intensity_channel"))
