@@ -8,6 +8,7 @@ With ``g`` present the calibrated distribution is no longer Gaussian.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -48,6 +49,17 @@ def empirical_cdf(u: np.ndarray) -> np.ndarray:
     """Fraction of samples <= each value (ties share the largest rank)."""
     s = np.sort(u)
     return np.searchsorted(s, u, side="right") / len(u)
+
+
+def interval_quantiles(level: float) -> tuple[float, float]:
+    """The lower and upper quantile levels of a central ``level`` interval; ValueError where float64
+    cannot tell them from 0 or 1 (``level = 0.9999999999999999`` gives an upper level of exactly 1)."""
+    lo, hi = (1.0 - level) / 2.0, (1.0 + level) / 2.0
+    if not (math.isfinite(level) and 0.0 < lo < hi < 1.0):
+        raise ValueError(
+            f"interval level {level!r}: its quantiles {lo!r}, {hi!r} must lie strictly between 0 and 1"
+        )
+    return lo, hi
 
 
 class RegressorCalibrator:
@@ -133,7 +145,8 @@ class RegressorCalibrator:
 
     def interval(self, mean, variance, level: float) -> tuple[np.ndarray, np.ndarray]:
         """Central ``level`` interval."""
-        return self.ppf(mean, variance, (1 - level) / 2), self.ppf(mean, variance, (1 + level) / 2)
+        lo, hi = interval_quantiles(level)
+        return self.ppf(mean, variance, lo), self.ppf(mean, variance, hi)
 
     def calibrated_variance(self, variance) -> np.ndarray:
         """Variance of the calibrated distribution (exact for Gaussians, by quantiles otherwise)."""

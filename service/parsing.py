@@ -11,6 +11,7 @@ from fastapi import Request
 from pydantic import BaseModel, Field, ValidationError, field_validator
 from starlette.datastructures import UploadFile
 
+from calibrators.regression import interval_quantiles
 from detector.errors import DataFormatError
 from detector.kitti import camera_to_lidar_boxes, parse_calib, parse_labels
 from detector.pointio import parse_points_file, parse_raw
@@ -86,6 +87,11 @@ def parse_levels(levels: str | None) -> tuple[float, ...]:
         raise bad_request(f"levels must be comma-separated numbers, got {levels!r}") from None
     if not vals or len(vals) > 8 or any(not (0 < v < 1) or math.isnan(v) for v in vals):
         raise bad_request("levels must be 1 to 8 numbers strictly between 0 and 1")
+    for v in vals:
+        try:
+            interval_quantiles(v)
+        except ValueError as exc:
+            raise bad_request(f"levels: {exc}") from None
     return vals
 
 

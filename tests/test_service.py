@@ -127,6 +127,13 @@ def test_several_frames_in_one_request(service, frame):
     assert [f["name"] for f in r.json()["frames"]] == ["a.bin", "b.bin"]
 
 
+def test_a_level_whose_quantile_rounds_to_one_is_a_400_not_a_500(service, frame):
+    # (1 + 0.9999999999999999) / 2 == 1.0 in float64: no quantile exists, whatever the detections
+    r = _detect(service, frame.scan.points.tobytes(), {"levels": "0.68,0.9999999999999999"})
+    assert r.status_code == 400, r.text
+    assert "levels" in r.json()["detail"] and "0.9999999999999999" in r.json()["detail"]
+
+
 def test_uncalibrated_and_levels(service, frame):
     r = _detect(
         service,
