@@ -129,6 +129,9 @@ def parse_pcd(data: bytes, where: str = "pcd") -> np.ndarray:
     count = header.get("COUNT", ["1"] * len(fields))
     if not (len(header["SIZE"]) == len(header["TYPE"]) == len(count) == len(fields)):
         raise DataFormatError(f"{where}: FIELDS, SIZE, TYPE and COUNT disagree in length")
+    if len(set(fields)) != len(fields):
+        dup = sorted({f for f in fields if fields.count(f) > 1})
+        raise DataFormatError(f"{where}: FIELDS names {', '.join(dup)} more than once")
     if any(c != "1" for c in count):
         raise DataFormatError(f"{where}: fields with COUNT > 1 are not supported")
     for name in ("x", "y", "z"):

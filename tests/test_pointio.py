@@ -79,6 +79,10 @@ def test_empty_file():
         ),
         (b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA lzf\n", "ascii or binary"),
         (b"VERSION 0.7\nFIELDS x y z\nTYPE F F F\nPOINTS 1\nDATA ascii\n1 2 3\n", "SIZE"),
+        (  # a repeated field name (numpy refuses the record dtype: it was a 500)
+            b"VERSION 0.7\nFIELDS x y z x\nSIZE 4 4 4 4\nTYPE F F F F\nPOINTS 1\nDATA binary\n" + b"\0" * 16,
+            "x more than once",
+        ),
     ],
 )
 def test_broken_pcd_headers(header, message):
