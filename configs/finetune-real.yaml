@@ -7,7 +7,7 @@
 # for out-of-fold AP and calibration, then the shipped one on all 24 (runs/real/all/last.pt). The split
 # specs below are what a single `calidet train --config ... --init ...` uses.
 # Weights, normalisation and decoding come from the checkpoint; the optimizer is fresh. Phase 2 (loss
-# attenuation) only, at a low rate, 25 epochs with strong augmentation. label_fov: camera makes the output
+# attenuation) only, at a low rate, 20 epochs with strong augmentation. label_fov: camera makes the output
 # pixels outside the left camera's view an ignore region (KITTI labels exist only there). mix_ratio 0.5
 # adds half as many random simulated frames to every epoch, against forgetting the simulated domain.
 name: finetune-real
@@ -21,7 +21,7 @@ recal_split: "dev[16:]"
 val_frames: 8
 batch_size: 2
 epochs_plain: 0
-epochs_attenuated: 25
+epochs_attenuated: 20
 lr_attenuated: 0.001
 warmup_iters: 16
 momentum: 0.9

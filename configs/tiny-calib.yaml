@@ -15,3 +15,5 @@ max_frames: 8
 val_frames: 4
 workers: 0
 calib_weight: 5.0
+# smoke runs learn a few frames in seconds: no augmentation (tests/test_augment.py covers it)
+augment: false

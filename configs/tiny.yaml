@@ -14,3 +14,5 @@ lr_attenuated: 0.005
 max_frames: 8
 val_frames: 4
 workers: 0
+# smoke runs learn a few frames in seconds: no augmentation (tests/test_augment.py covers it)
+augment: false
