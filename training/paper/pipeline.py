@@ -86,7 +86,7 @@ def _quick_inputs(opts: ReproduceOptions) -> None:
     opts.baseline = ROOT / "configs" / "tiny.yaml"
     opts.calib = ROOT / "configs" / "tiny-calib.yaml"
     opts.seeds = min(opts.seeds, 3)
-    opts.fraction = max(opts.fraction, 0.15)  # 1 % of 40 frames is one frame: too few cars to fit
+    opts.fraction = max(opts.fraction, 0.5)  # 1 % of 40 frames is one frame: too few cars for the tiny model
 
 
 def _ap_table(ap: dict[str, dict[str, float]]) -> dict[str, float]:
