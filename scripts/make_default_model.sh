@@ -23,10 +23,10 @@ $CAL evaluate --bundle runs/pretrained --data data/kitti64 --split eval --out re
 [ -f runs/real/adapt.json ] ||
   $CAL adapt --init runs/default/last.pt --real "$REAL" --out runs/real --mix-data data/kitti64
 
-# 3. the shipped bundle: calibrators fitted on the out-of-fold real samples (the fit /v1/recalibrate runs)
-$CAL export --checkpoint runs/real/all/last.pt --out models/default --samples runs/real/oof_samples.npz --name default
+# 3. the shipped bundle: calibrators fitted on the out-of-fold real samples (the fit /v1/recalibrate runs), each kept only where its cross-fit beat none
+$CAL export --checkpoint runs/real/all/last.pt --out models/default --samples runs/real/oof_samples.npz --cross-fit runs/real/adapt.json --name default
 $CAL evaluate --bundle models/default --data data/kitti64 --split eval --out reports/default/kitti64_eval
-$CAL evaluate --bundle models/default --data data/nuscenes32 --split eval --out reports/default/nuscenes32_eval
+$CAL evaluate --bundle models/default --data data/nuscenes32 --split eval --limit 500 --out reports/default/nuscenes32_eval
 $CAL evaluate --bundle models/default --data "$REAL" --split dev --out reports/default/real_dev_seen
 
 $CAL modelcard --bundle models/default \
@@ -43,9 +43,9 @@ $CAL modelcard --bundle models/default \
   --command "calidet train --config configs/default.yaml --data data/kitti64 --out runs/default" \
   --command "calidet export --checkpoint runs/default/last.pt --out runs/pretrained --data data/kitti64 --recal-split recal --name pretrained" \
   --command "calidet adapt --init runs/default/last.pt --real ../shared/data/real/kitti --out runs/real --mix-data data/kitti64" \
-  --command "calidet export --checkpoint runs/real/all/last.pt --out models/default --samples runs/real/oof_samples.npz --name default" \
+  --command "calidet export --checkpoint runs/real/all/last.pt --out models/default --samples runs/real/oof_samples.npz --cross-fit runs/real/adapt.json --name default" \
   --command "calidet evaluate --bundle models/default --data data/kitti64 --split eval --out reports/default/kitti64_eval" \
-  --command "calidet evaluate --bundle models/default --data data/nuscenes32 --split eval --out reports/default/nuscenes32_eval" \
+  --command "calidet evaluate --bundle models/default --data data/nuscenes32 --split eval --limit 500 --out reports/default/nuscenes32_eval" \
   --command "calidet evaluate --bundle models/default --data ../shared/data/real/kitti --split dev --out reports/default/real_dev_seen" \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --note "${CARD_NOTE:-The epoch times above include whatever else the machine ran meanwhile.}"

@@ -88,3 +88,18 @@ def test_cross_fit_evaluates_each_fit_on_the_other_fold_only():
         # the synthetic samples are miscalibrated: a fit on one fold fixes the other
         assert got["calibrated"]["table"]["avg"] < got["uncalibrated"]["table"]["avg"]
     assert "skipped" in cross_fit([a[:0], b], "temperature")["fit_fold0"]
+
+
+def test_cross_fit_choice_keeps_a_fit_only_where_it_beat_none_on_held_out_frames():
+    from calibrators.calset import PARTS
+    from training.adapt import cross_fit_choice
+
+    cols = ("cls", "cos_yaw", "sin_yaw", "dx", "dy", "log_w", "log_l")
+    uncal = dict.fromkeys(cols, 0.1)
+    fold0 = {"uncalibrated": {"table": uncal}, "calibrated": {"table": {**uncal, "cls": 0.02, "dx": 0.3}}}
+    fold1 = {"uncalibrated": {"table": uncal}, "calibrated": {"table": {**uncal, "cls": 0.04, "dx": 0.05}}}
+    got = cross_fit_choice({"cross_fitted_calibration": {"fit_fold0": fold0, "fit_fold1": fold1}})
+    assert set(got) == set(PARTS)
+    assert got["score"] is True  # better in both folds
+    assert got["dx"] is False  # better in one, much worse in the other: the mean decides
+    assert not any(got[p] for p in PARTS if p not in ("score", "dx"))  # ties keep none

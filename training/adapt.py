@@ -148,3 +148,18 @@ def fit_real_calibrators(samples_path: str | Path, model_sha256: str, method: st
     """The shipped real-domain calibrators: ``CalibratorSet(method).fit`` (the fit of /v1/recalibrate) on
     the out-of-fold samples, bound to the shipped model."""
     return CalibratorSet(method).fit(CalibrationSamples.load(samples_path), model_sha256=model_sha256)
+
+
+def cross_fit_choice(report: dict[str, Any]) -> dict[str, bool]:
+    """Per calibrator part, whether the cross-fitted calibrators beat none on held-out real frames (ECE
+    averaged over the folds): the same per-variable judgement ``/v1/recalibrate`` makes on its hold-out."""
+    from calibrators.calset import PARTS, TABLE_COLUMN
+
+    folds = [c for c in report["cross_fitted_calibration"].values() if "skipped" not in c]
+    if not folds:
+        return dict.fromkeys(PARTS, True)
+
+    def mean(tag: str, col: str) -> float:
+        return sum(float(c[tag]["table"][col]) for c in folds) / len(folds)
+
+    return {p: mean("calibrated", TABLE_COLUMN[p]) < mean("uncalibrated", TABLE_COLUMN[p]) for p in PARTS}

@@ -51,6 +51,7 @@ def _export(args: argparse.Namespace) -> int:
         args.name,
         args.limit,
         args.samples,
+        args.cross_fit,
     )
     print(json.dumps(info, indent=1, default=float))
     return 0
@@ -222,6 +223,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=int, default=None, help="use only the first N recal frames")
     p.add_argument(
         "--samples", type=Path, default=None, help="fit the calibrators on these samples (.npz) instead"
+    )
+    p.add_argument(
+        "--cross-fit",
+        type=Path,
+        default=None,
+        help="calidet adapt's adapt.json: keep a fitted calibrator only where its cross-fit beat none",
     )
     p.set_defaults(func=_export)
 

@@ -63,9 +63,12 @@ def export_bundle(
     name: str | None = None,
     limit: int | None = None,
     samples: str | Path | None = None,
+    cross_fit: str | Path | None = None,
 ) -> dict[str, Any]:
     """``samples``: fit the calibrators on these saved calibration samples (e.g. the out-of-fold samples
-    of ``calidet adapt`` on real frames) instead of running the bundle over ``data_root``'s recal split."""
+    of ``calidet adapt`` on real frames) instead of running the bundle over ``data_root``'s recal split.
+    ``cross_fit``: that adapt report; each part keeps the fitted calibrator only where the cross-fitted
+    ones beat none on held-out frames (identity otherwise)."""
     from calibrators import CalibrationSamples, CalibratorSet
 
     model, cfg, norm, history = load_checkpoint(checkpoint)
@@ -108,6 +111,11 @@ def export_bundle(
         )
         if fit.n_cls >= 2 and fit.n_reg >= 2:
             cs = CalibratorSet(method).fit(fit, model_sha256=bundle.onnx_sha256)
+            if cross_fit is not None:
+                from .adapt import cross_fit_choice
+
+                take = cross_fit_choice(json.loads(Path(cross_fit).read_text()))
+                cs = CalibratorSet.combine(CalibratorSet.identity(bundle.onnx_sha256), cs, take)
         else:  # a model that finds nothing yet (a smoke-test run) ships the identity calibrators
             cs = CalibratorSet.identity(bundle.onnx_sha256)
     else:
