@@ -60,5 +60,11 @@ def test_model_card_from_manifest_reports_and_adapt(tmp_path):
     assert "## Real KITTI: out-of-fold (cross-fitted) figures" in text
     assert "| fit_fold0 -> other half | 40 / 12 | 0.200 -> 0.040 | 0.93, 0.95, 0.97, 0.91 |" in text
     assert "too few samples: fit 1/0" in text
-    assert "fitted on the test's samples:" in text and "mean reflectance" in text
-    assert text.count("| 1 | 1 |") >= 2  # epoch 1 in the pre-training and in the bundle's own history
+    from training.modelcard import INPUT_CHANNEL
+
+    g = json.loads((bundle / "manifest.json").read_text())["geometry"]
+    assert "fitted on the test's samples:" in text
+    assert INPUT_CHANNEL[g.get("intensity_channel", "reflectance")] in text
+    first = hist[0]
+    row = f"| {first['epoch']} | {first['phase']} | {first['train_loss']['total']:.3f} |"
+    assert text.count(row) >= 2  # in the given pre-training history and in the bundle's own
