@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..boxes import corners_3d
-from ..kitti import KittiCalib, KittiObject, lidar_to_camera_box
+from ..kitti import KittiCalib, KittiObject, lidar_to_camera_box, project_boxes_to_image
 
 IMAGE_W, IMAGE_H = 1242.0, 375.0
 
@@ -38,20 +37,16 @@ def occlusion_level(rays_alone: int, rays_visible: int) -> int:
 
 def make_label(cls: str, box: np.ndarray, calib: KittiCalib, occluded: int) -> KittiObject:
     """A label_2 object for a LiDAR-frame box, with the 2D box and truncation of the synthetic camera."""
-    corners = calib.velo_to_rect_points(corners_3d(box)[0])
-    in_front = corners[:, 2] > 0.1
+    size = (IMAGE_W, IMAGE_H)
     bbox = (0.0, 0.0, 0.0, 0.0)
     trunc = 1.0
-    if in_front.all():
-        uv = calib.project_rect_to_image(corners)
-        u0, v0 = uv.min(0)
-        u1, v1 = uv.max(0)
-        cu0, cv0 = max(u0, 0.0), max(v0, 0.0)
-        cu1, cv1 = min(u1, IMAGE_W - 1), min(v1, IMAGE_H - 1)
+    clipped = project_boxes_to_image(box, calib, size)[0]
+    if clipped[2] > clipped[0] and clipped[3] > clipped[1]:
+        u0, v0, u1, v1 = project_boxes_to_image(box, calib, size, clip=False)[0]
         full = max((u1 - u0) * (v1 - v0), 1e-9)
-        if cu1 > cu0 and cv1 > cv0:
-            trunc = float(np.clip(1.0 - (cu1 - cu0) * (cv1 - cv0) / full, 0.0, 1.0))
-            bbox = (float(cu0), float(cv0), float(cu1), float(cv1))
+        area = (clipped[2] - clipped[0]) * (clipped[3] - clipped[1])
+        trunc = float(np.clip(1.0 - area / full, 0.0, 1.0))
+        bbox = tuple(float(v) for v in clipped)
     loc, ry = lidar_to_camera_box(box, calib)
     alpha = ry - float(np.arctan2(loc[0], loc[2]))
     alpha = (alpha + np.pi) % (2 * np.pi) - np.pi

@@ -122,7 +122,7 @@ def cast(scene: Scene, prof: SensorProfile, rng: np.random.Generator) -> Scan:
 
     # sensor effects: range limit, range noise, dropout (worse for far, dark returns)
     t_meas = t_best + prof.range_noise * rng.standard_normal(t_best.shape)
-    refl = reflectance(albedo, cos_inc, t_best, prof, rng)
+    refl = reflectance(albedo, cos_inc, prof, rng)
     p_drop = prof.dropout + prof.far_dropout * (np.clip(t_best / prof.max_range, 0, 1) ** 2) * (1 - refl)
     keep = np.isfinite(t_best) & (t_best < prof.max_range) & (rng.random(t_best.shape) >= p_drop)
     pts = d[keep] * t_meas[keep, None]
@@ -173,7 +173,7 @@ def _convex_hit(
 
 
 def reflectance(
-    albedo: np.ndarray, cos_inc: np.ndarray, rng_m: np.ndarray, prof: SensorProfile, rng: np.random.Generator
+    albedo: np.ndarray, cos_inc: np.ndarray, prof: SensorProfile, rng: np.random.Generator
 ) -> np.ndarray:
     """Surface reflectance as the sensor estimates it (0..1): material, incidence angle and noise."""
     base = prof.refl_gain * np.power(np.clip(albedo, 0.0, None), prof.refl_gamma)
@@ -181,7 +181,6 @@ def reflectance(
     if prof.refl_rel_noise > 0:
         r = r * np.exp(prof.refl_rel_noise * rng.standard_normal(r.shape))
     r = r + prof.refl_noise * rng.standard_normal(r.shape)
-    del rng_m
     return np.clip(r, 0.0, 1.0)
 
 
