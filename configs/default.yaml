@@ -1,8 +1,8 @@
 # The shipped default model (models/default/): PIXOR with variance heads, pre-trained on the synthetic
 # kitti64 world (the HDL-64E-like simulator measured in reports/realism), then fine-tuned on real KITTI
 # frames (configs/finetune-real.yaml). Sized for this 2-core CPU: 0.2 m grid, 70.4 m x 64 m, half width, a
-# shallower backbone than the published (3, 6, 6, 3): ~0.55 s per training frame on one thread (measured), so the 7.5 k
-# frame-iterations below take about 75 minutes here (1 torch thread + 1 loader worker).
+# shallower backbone than the published (3, 6, 6, 3): ~0.55 s per training frame on one thread (measured), so the 13.5 k
+# frame-iterations below take about 2 h 15 min here (1 torch thread + 1 loader worker).
 # Data: calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 (train: 1500 frames)
 # Input: the last channel is point density, not reflectance: simulated reflectance matches the real
 # histogram only in the aggregate (reports/realism), and a user's sensor may report another scale.
@@ -13,9 +13,10 @@ width: 0.5
 blocks: [2, 3, 3, 2]
 batch_size: 2
 epochs_plain: 3
-epochs_attenuated: 2
+epochs_attenuated: 6
 lr: 0.01
 lr_attenuated: 0.002
+lr_decay_epochs: [9]  # the last epoch at a tenth of the rate
 momentum: 0.9
 weight_decay: 0.0001
 calib_weight: 0.0

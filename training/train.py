@@ -184,7 +184,7 @@ def train(
     for epoch in range(start_epoch, cfg.total_epochs):
         phase = 1 if epoch < cfg.epochs_plain else 2
         for g in opt.param_groups:
-            g["lr"] = cfg.lr if phase == 1 else cfg.lr_attenuated
+            g["lr"] = cfg.learning_rate(epoch)
         if sampler is not None:
             sampler.set_epoch(epoch)
         net.train()
@@ -199,7 +199,7 @@ def train(
         for step, (bev, cls_t, ignore, reg_t) in enumerate(bar):
             if epoch == 0 and step < cfg.warmup_iters:  # linear warm-up (to phase 2's rate when it starts)
                 for g in opt.param_groups:
-                    g["lr"] = (cfg.lr if phase == 1 else cfg.lr_attenuated) * (step + 1) / cfg.warmup_iters
+                    g["lr"] = cfg.learning_rate(epoch) * (step + 1) / cfg.warmup_iters
             bev, cls_t, ignore, reg_t = (t.to(device) for t in (bev, cls_t, ignore, reg_t))
             score, reg, logvar = net(bev)
             parts = detection_loss(
