@@ -18,7 +18,7 @@ from detector.codec import REGRESSORS
 from detector.decode import Detections
 from detector.runtime import DetectorRuntime
 
-from .store import ActiveCalibration, CalibratorStore
+from .store import ActiveCalibration, CalibrationStore
 
 IDENTITY = CalibratorSet.identity()
 VARIABLES = ("cls", *REGRESSORS)  # the hold-out table's columns, judged one by one
@@ -30,7 +30,7 @@ def _r(v: float, nd: int = 5) -> float | None:
 
 
 class Engine:
-    def __init__(self, bundle: Bundle, runtime: DetectorRuntime, store: CalibratorStore) -> None:
+    def __init__(self, bundle: Bundle, runtime: DetectorRuntime, store: CalibrationStore) -> None:
         self.bundle = bundle
         self.runtime = runtime
         self.store = store
@@ -145,6 +145,8 @@ class Engine:
         in (activated), the refit itself when no variable improves or there is no hold-out (not
         activated), or the refit whole with ``force`` (activated)."""
         t0 = time.perf_counter()
+        with self.store.transaction():
+            pass  # a read-only store refuses now, before the fit's work (StoreUnwritable)
         per_frame = self.samples(clouds, labels)
         rng = np.random.default_rng(seed)
         order = rng.permutation(len(per_frame))
@@ -160,7 +162,7 @@ class Engine:
                 f"{fit.n_reg} matched boxes (send more frames or labels with cars)"
             )
         new = CalibratorSet(method).fit(fit, model_sha256=self.bundle.onnx_sha256)
-        with self.store.locked():
+        with self.store.transaction():
             current: ActiveCalibration = self.store.active()
             before = current.calibrators.evaluate(held) if held.n_cls and held.n_reg else None
             refit = new.evaluate(held) if held.n_cls and held.n_reg else None

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
@@ -12,6 +14,9 @@ from calibrators import CalibratorFormatError
 from detector.errors import DataFormatError
 
 from .body_limit import BodyTooLarge
+from .store import StoreUnwritable, VersionNotFound
+
+log = logging.getLogger("calidet.service")
 
 
 class ErrorItem(BaseModel):
@@ -35,7 +40,9 @@ _ERRORS = {
     413: "body, frame count or point count over the limit",
     415: "unsupported content type",
     422: "the request parses but its content is invalid (point cloud, labels, parameters)",
-    503: "over the concurrency limit or not ready; retry after Retry-After seconds",
+    500: "an unexpected server error (logged); the body says no more",
+    503: "over the concurrency limit or not ready (retry after Retry-After seconds); or the calibration "
+    "store cannot be written now (state_unwritable: detection still works)",
 }
 ERROR_RESPONSES: dict[int | str, dict] = {
     code: {"model": ErrorBody, "description": text} for code, text in _ERRORS.items()
@@ -72,6 +79,19 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(CalibratorFormatError)
     async def _cal(_: Request, exc: CalibratorFormatError):
         return _json(409, "invalid_calibrator", str(exc))
+
+    @app.exception_handler(VersionNotFound)
+    async def _missing(_: Request, exc: VersionNotFound):
+        return _json(404, "not_found", str(exc))
+
+    @app.exception_handler(StoreUnwritable)
+    async def _unwritable(_: Request, exc: StoreUnwritable):
+        return _json(503, "state_unwritable", str(exc), {"Retry-After": "30"})
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception):
+        log.error("unhandled %s on %s %s", type(exc).__name__, request.method, request.url.path)
+        return _json(500, "internal_error", f"unexpected server error ({type(exc).__name__}); see the logs")
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_: Request, exc: RequestValidationError):

@@ -11,7 +11,7 @@ from .engine import Engine
 from .limits import ConcurrencyLimiter
 from .metrics import ServiceMetrics
 from .settings import Settings
-from .store import CalibratorStore
+from .store import CalibrationStore, open_store
 
 
 @dataclass
@@ -19,7 +19,7 @@ class AppState:
     settings: Settings
     bundle: Bundle
     engine: Engine
-    store: CalibratorStore
+    store: CalibrationStore
     limiter: ConcurrencyLimiter
     metrics: ServiceMetrics
 
@@ -27,8 +27,6 @@ class AppState:
     def load(cls, settings: Settings, metrics: ServiceMetrics) -> AppState:
         bundle = load_bundle(settings.bundle)  # verifies the ONNX sha256
         runtime = DetectorRuntime(bundle, threads=settings.onnx_threads)
-        store = CalibratorStore(
-            settings.state_dir, bundle.onnx_sha256, bundle.calibrators_path, settings.reload_interval_s
-        )
+        store = open_store(settings, bundle)
         limiter = ConcurrencyLimiter(settings.max_concurrency, settings.max_queue)
         return cls(settings, bundle, Engine(bundle, runtime, store), store, limiter, metrics)

@@ -34,3 +34,37 @@ def default_bundle() -> Path:
     if not (path / "manifest.json").is_file():
         pytest.fail(f"no model bundle at {path}: the default model ships in models/default/")
     return path
+
+
+@pytest.fixture
+def unwritable():
+    """``with unwritable(dir):`` makes a directory tree refuse new files (chattr +i as root, where the
+    permission bits do not stop writes; chmod otherwise) and restores it afterwards."""
+    import contextlib
+    import os
+    import shutil
+    import subprocess
+
+    @contextlib.contextmanager
+    def freeze(root: Path):
+        dirs = [root, *(p for p in root.rglob("*") if p.is_dir())]
+        if os.geteuid() == 0:
+            if shutil.which("chattr") is None:
+                pytest.skip("running as root without chattr: cannot make a directory unwritable")
+            if subprocess.run(["chattr", "+i", *map(str, dirs)], capture_output=True).returncode != 0:
+                pytest.skip("chattr +i is not permitted here")
+            try:
+                yield
+            finally:
+                subprocess.run(["chattr", "-i", *map(str, dirs)], check=True)
+        else:
+            modes = {d: d.stat().st_mode for d in dirs}
+            for d in dirs:
+                d.chmod(0o555)
+            try:
+                yield
+            finally:
+                for d, m in modes.items():
+                    d.chmod(m)
+
+    return freeze

@@ -7,15 +7,17 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 
 import httpx
 import pytest
 
+from calibrators import CalibratorSet
 from detector.bundle import load_bundle
 from detector.sim.generate import simulate_frame
 from service.launch import ServiceProcess
 from service.loadgen import run_load
-from service.store import CalibratorStore
+from service.store import FileStore
 
 from .test_recalibration import AUTH, _recal
 
@@ -30,9 +32,9 @@ def kitti_body():
     return simulate_frame("kitti64", 5, 0).scan.points.tobytes()
 
 
-def _store(bundle_dir, state) -> CalibratorStore:
+def _store(bundle_dir, state) -> FileStore:
     b = load_bundle(bundle_dir)
-    return CalibratorStore(state, b.onnx_sha256, b.calibrators_path)
+    return FileStore(state, b.onnx_sha256, b.calibrators_path)
 
 
 def _refit(svc: ServiceProcess, frames, method: str = "temperature") -> httpx.Response:
@@ -67,7 +69,7 @@ def test_kill_9_during_recalibration_leaves_a_loadable_store(default_bundle, tmp
     store = _store(default_bundle, state)
     active = store.active()
     assert active.version in (0, 1)
-    listed = {v["version"]: v for v in store.list_versions()}
+    listed = {v["version"]: v for v in store.versions()}
     assert listed[active.version]["valid"] and listed[active.version]["active"]
     if got and got[0] == 200:  # an answered refit was committed before the answer
         assert active.version == 1
@@ -159,3 +161,85 @@ def test_load_zero_errors_and_latency_bounded_by_the_limit(default_bundle, tmp_p
     # at most 2 requests in flight, so an answered request waits for at most one other: about 2x
     assert res["p99_ms"] < 3 * single["p99_ms"] + 200, (single, res)
     assert res["shed_p50_ms"] < single["p50_ms"]  # shed requests are refused at once, not queued
+
+
+def _workers(svc: ServiceProcess) -> list[int]:
+    """The uvicorn worker processes under the supervisor started by ``calidet serve``."""
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == svc.proc.pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def test_an_unwritable_state_dir_keeps_serving_and_answers_writes_503(
+    default_bundle, tmp_path, nus_frames, kitti_body, unwritable
+):
+    state = tmp_path / "state"
+    with ServiceProcess(default_bundle, state, workers=2) as svc:
+        assert _refit(svc, nus_frames[:12]).json()["version"] == 1
+        with unwritable(state):  # the disk goes read-only under a running service
+            r = _refit(svc, nus_frames[12:24])
+            assert r.status_code == 503 and r.json()["error"] == "state_unwritable", r.text
+            r = httpx.post(svc.url + "/v1/calibration/activate/0", headers=AUTH)
+            assert r.status_code == 503 and r.json()["error"] == "state_unwritable"
+            for pid in _workers(svc):  # workers restarting on it start and serve read-only
+                os.kill(pid, signal.SIGKILL)
+            deadline = time.time() + 60
+            while time.time() < deadline and len(_workers(svc)) < 2:
+                time.sleep(0.2)
+            time.sleep(0.5)
+            for _ in range(4):
+                d = _detect(svc.url, kitti_body)
+                assert d.status_code == 200 and d.json()["calibration_version"] == 1
+            assert svc.proc.poll() is None
+            assert httpx.get(svc.url + "/v1/calibration").json()["read_only"]
+        versions = sorted(p.name for p in (state / "calibration" / "versions").glob("v*.json"))
+        assert versions == ["v000000.json", "v000001.json"]  # nothing half-written
+    with unwritable(state):  # and a whole service started on it
+        with ServiceProcess(default_bundle, state, workers=2) as svc:
+            assert _detect(svc.url, kitti_body).json()["calibration_version"] == 1
+            assert _refit(svc, nus_frames[12:24]).status_code == 503
+
+
+@pytest.mark.parametrize("pointer", ['{"version": 1e999}', '{"version": 2, "sha256": "' + "0" * 64 + '"}'])
+def test_a_bad_pointer_restarts_on_the_last_activated_version_in_every_worker(
+    default_bundle, tmp_path, nus_frames, kitti_body, pointer
+):
+    state = tmp_path / "state"
+    with ServiceProcess(default_bundle, state) as svc:
+        assert _refit(svc, nus_frames[:12]).json()["version"] == 1
+        assert _refit(svc, nus_frames[12:24]).json()["version"] == 2
+        assert httpx.post(svc.url + "/v1/calibration/activate/1", headers=AUTH).status_code == 200
+    (state / "calibration" / "active.json").write_text(pointer)
+    with ServiceProcess(default_bundle, state, workers=2) as svc:
+        for path in ("/readyz", "/metrics", "/v1/calibration", "/v1/calibration/versions"):
+            assert httpx.get(svc.url + path).status_code == 200, path
+        for _ in range(6):  # whichever worker answers: the rollback target, never the newer version 2
+            d = _detect(svc.url, kitti_body)
+            assert d.status_code == 200 and d.json()["calibration_version"] == 1
+
+
+def test_calibration_answers_from_memory(default_bundle, tmp_path, nus_frames):
+    state = tmp_path / "state"
+    with ServiceProcess(default_bundle, state) as svc:
+        assert _refit(svc, nus_frames[:12]).json()["version"] == 1
+        first = httpx.get(svc.url + "/v1/calibration").json()
+        assert first["version"] == 1 and first["lineage"] == [0]
+        (state / "calibration" / "versions" / "v000000.json").unlink()  # ancestors are not re-read
+        for _ in range(3):
+            assert httpx.get(svc.url + "/v1/calibration").json() == first
+        png = httpx.get(svc.url + "/v1/calibration/plot.png")
+        assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+        assert httpx.get(svc.url + "/v1/calibration/plot.png").content == png.content
+        r = httpx.get(svc.url + "/v1/calibration/versions/0/calibrators")  # version 0 is the bundle's
+        assert (
+            r.status_code == 200
+            and r.json() == CalibratorSet.load(load_bundle(default_bundle).calibrators_path).to_dict()
+        )
+        r = httpx.get(svc.url + "/v1/calibration/versions/7/calibrators")
+        assert r.status_code == 404 and r.json()["error"] == "not_found"

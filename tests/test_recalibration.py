@@ -18,7 +18,7 @@ from detector.runtime import DetectorRuntime
 from detector.sim.generate import simulate_frame
 from service.engine import VARIABLES, judge
 from service.launch import ServiceProcess
-from service.store import CalibratorStore
+from service.store import FileStore
 
 TABLE_COLUMN_INV = {"cls": "score", **{v: v for v in VARIABLES[1:]}}
 TOKEN = "test-token"
@@ -126,11 +126,11 @@ def test_refit_is_taken_per_variable_and_force_takes_all(default_bundle, tmp_pat
         assert r.status_code == 200 and r.json()["version"] == 1, r.text
         assert all(d["taken"] == "new" and d["ece_new"] is None for d in r.json()["per_variable"].values())
         # a version sharing the state directory, written the way another worker would
-        store = CalibratorStore(state, bundle.onnx_sha256, bundle.calibrators_path)
-        doc = store.read_version(1).calibrators.to_dict()
+        store = FileStore(state, bundle.onnx_sha256, bundle.calibrators_path)
+        doc = store.get(1).calibrators.to_dict()
         for n in bad:
             doc["regressors"][n] = {"method": "temperature", "scale": 30.0, "n_samples": 2}
-        with store.locked():
+        with store.transaction():
             store.add_version(CalibratorSet.from_dict(doc, bundle.onnx_sha256), 1, "test", {}, True, "test")
         deadline = time.time() + 10
         while httpx.get(svc.url + "/v1/calibration").json()["version"] != 2 and time.time() < deadline:
@@ -194,7 +194,7 @@ def test_one_percent_style_refit_lowers_heldout_ece(default_bundle, tmp_path, nu
         assert r.status_code == 200, r.text
         version = r.json()["version"]
     bundle = load_bundle(default_bundle)
-    store = CalibratorStore(state, bundle.onnx_sha256, bundle.calibrators_path)
+    store = FileStore(state, bundle.onnx_sha256, bundle.calibrators_path)
     rt = DetectorRuntime(bundle, threads=2)
     parts = []
     for f in nus_frames[4:]:
@@ -202,8 +202,8 @@ def test_one_percent_style_refit_lowers_heldout_ece(default_bundle, tmp_path, nu
         gb, gi = calibration_gt(f.labels, f.boxes)
         parts.append(samples_from_detections(d, gb, gi))
     held = CalibrationSamples.concat(parts)
-    before = store.read_version(0).calibrators.evaluate(held)["table"]["avg"]
-    after = store.read_version(version).calibrators.evaluate(held)["table"]["avg"]
+    before = store.get(0).calibrators.evaluate(held)["table"]["avg"]
+    after = store.get(version).calibrators.evaluate(held)["table"]["avg"]
     assert after < before, (before, after)
 
 

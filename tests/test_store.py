@@ -11,7 +11,7 @@ import pytest
 from calibrators import CalibratorFormatError, CalibratorSet
 from calibrators.calset import PARTS
 from calibrators.synthetic import miscalibrated_samples
-from service.store import CalibratorStore
+from service.store import FileStore, StoreUnwritable, VersionNotFound
 
 SHA = "ab" * 32
 
@@ -20,12 +20,12 @@ SHA = "ab" * 32
 def store(tmp_path):
     cs = CalibratorSet("temperature").fit(miscalibrated_samples(500, 0), model_sha256=SHA)
     cs.save(tmp_path / "bundle_calibrators.json")
-    return CalibratorStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json", reload_interval=0.0)
+    return FileStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json", reload_interval=0.0)
 
 
 def _new(store, seed=1, activate=True):
     cs = CalibratorSet("isotonic").fit(miscalibrated_samples(800, seed), model_sha256=SHA)
-    with store.locked():
+    with store.transaction():
         return store.add_version(cs, store.active().version, "isotonic", {}, activate, "test")
 
 
@@ -39,9 +39,9 @@ def test_add_activate_and_restart(store, tmp_path):
     _new(store, 2, activate=False)
     assert store.active().version == 1 and store.version_numbers() == [0, 1, 2]
     store.activate(0, "rollback")
-    again = CalibratorStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json")
+    again = FileStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json")
     assert again.active().version == 0
-    with pytest.raises(KeyError):
+    with pytest.raises(VersionNotFound):
         store.activate(7, "nope")
 
 
@@ -60,10 +60,10 @@ def test_corrupted_version_is_refused_and_the_last_good_keeps_serving(store, tmp
     ptr.update(version=v, sha256="0" * 64)
     (store.root / "active.json").write_text(json.dumps(ptr))
     assert store.active().version == 0
-    listing = {e["version"]: e["valid"] for e in store.list_versions()}
+    listing = {e["version"]: e["valid"] for e in store.versions()}
     assert listing[0] is True
     # a restart with a bad pointer falls back to a valid version instead of failing
-    again = CalibratorStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json")
+    again = FileStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json")
     assert again.active().version in (0, v)
 
 
@@ -77,7 +77,7 @@ def test_a_combined_set_is_stored_and_read_back_bound_to_the_model(store):
     take = {p: p in ("dx", "log_l") for p in PARTS}
     both = CalibratorSet.combine(current, new, take)
     evaluation = {"per_variable": {"dx": {"ece_current": 0.2, "ece_new": 0.1, "taken": "new"}}}
-    with store.locked():
+    with store.transaction():
         v = store.add_version(both, 0, "isotonic", evaluation, True, "mixed")
     got = store.active()
     assert got.version == v and got.record["evaluation"] == evaluation
@@ -93,10 +93,125 @@ def test_calibrators_of_another_model_are_refused(store, tmp_path):
     record = {"version": 5, "parent": 0, "calibrators": cs.to_dict()}
     (store.versions_dir / "v000005.json").write_text(json.dumps(record))
     with pytest.raises(CalibratorFormatError, match="not for this model"):
-        store.read_version(5)
+        store.get(5)
 
 
 def test_importing_the_service_leaves_torch_out():
     code = "import sys, service.app, calidet.cli; service.app.create_app(); calidet.cli.build_parser(); print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def _reopen(tmp_path) -> FileStore:
+    return FileStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json", reload_interval=0.0)
+
+
+@pytest.mark.parametrize(
+    "pointer",
+    [b'{"version": 1e999, "sha256": null}', b'{"version": true}', b'{"version": -1}', b"[1]", b"\xff{"],
+)
+def test_a_malformed_pointer_falls_back_to_the_last_activated_never_a_newer_version(store, tmp_path, pointer):
+    assert _new(store, 1) == 1  # activated
+    assert _new(store, 2, activate=False) == 2  # newer, valid, never activated
+    (store.root / "active.json").write_bytes(pointer)
+    assert store.active().version == 1  # a running worker keeps what it serves
+    again = _reopen(tmp_path)  # a restarting one takes the last activated version, not version 2
+    assert again.active().version == 1 and "fallback" in again.active().record
+    store.activate(1, "repaired")  # a repaired pointer reaches both
+    assert again.active().version == 1 and "fallback" not in again.active().record
+
+
+def test_rollback_then_a_bad_pointer_restarts_on_the_rollback(store, tmp_path):
+    _new(store, 1)
+    _new(store, 2)
+    store.activate(1, "rollback")
+    (store.root / "active.json").write_text("{not json")
+    assert _reopen(tmp_path).active().version == 1
+
+
+def test_a_version_failing_its_checksum_is_listed_invalid_and_a_repair_is_picked_up(store, tmp_path):
+    v = _new(store, 1)
+    path = store.versions_dir / f"v{v:06d}.json"
+    good = path.read_bytes()
+    path.write_bytes(good.replace(b'"test"', b'"tamp"'))  # still valid JSON and calibrators
+    listing = {e["version"]: e for e in store.versions()}
+    assert listing[0]["valid"] and not listing[v]["valid"] and "sha256" in listing[v]["problem"]
+    again = _reopen(tmp_path)  # the active version fails: serve the last activated one that passes
+    assert again.active().version == 0
+    path.write_bytes(good)  # repaired in place: the pointer did not change, the store still retries
+    assert again.active().version == v
+    assert {e["version"]: e["valid"] for e in again.versions()} == {0: True, 1: True}
+
+
+def test_versions_and_lineage_read_each_file_once(store, tmp_path, monkeypatch):
+    _new(store, 1)
+    _new(store, 2)
+    _new(store, 3)
+    reads = []
+    real = FileStore._read
+    monkeypatch.setattr(FileStore, "_read", lambda self, v: (reads.append(v), real(self, v))[1])
+    store = _reopen(tmp_path)
+    assert reads == [3]
+    for _ in range(3):
+        assert [e["version"] for e in store.versions()] == [0, 1, 2, 3]
+        assert store.lineage(3) == [2, 1, 0]
+    assert sorted(reads) == [0, 1, 2, 3]  # each file read once, the active one at start
+
+
+def test_an_unwritable_state_dir_serves_read_only_and_takes_writes_once_repaired(store, tmp_path, unwritable):
+    v = _new(store, 1)
+    with unwritable(tmp_path / "state"):
+        ro = _reopen(tmp_path)
+        assert ro.active().version == v and ro.read_only_reason and "not writable" in ro.read_only_reason
+        with pytest.raises(StoreUnwritable, match="not writable"):
+            with ro.transaction():
+                pass
+        with pytest.raises(StoreUnwritable):
+            ro.activate(0, "rollback")
+        assert ro.active().version == v
+    assert _new(ro, 2) == 2 and ro.read_only_reason is None  # probed again on the next write
+
+
+def test_an_unwritable_empty_state_dir_serves_the_bundle_from_memory(tmp_path, unwritable):
+    cs = CalibratorSet("temperature").fit(miscalibrated_samples(500, 0), model_sha256=SHA)
+    cs.save(tmp_path / "bundle_calibrators.json")
+    (tmp_path / "state").mkdir()
+    with unwritable(tmp_path / "state"):
+        ro = _reopen(tmp_path)
+        assert ro.active().version == 0 and ro.active().calibrators.chosen_["dx"] == "temperature"
+        assert [e["version"] for e in ro.versions() if e["valid"]] == [0]
+        assert not (tmp_path / "state" / "calibration").exists()
+
+
+def test_a_failed_pointer_write_leaves_no_version_claiming_activation(store, monkeypatch):
+    import errno
+
+    def full(*_args, **_kw):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(FileStore, "_point_at", full)
+    with pytest.raises(StoreUnwritable, match="No space left"):
+        _new(store, 1)
+    assert store.version_numbers() == [0] and store.active().version == 0
+    assert sorted(p.name for p in store.versions_dir.iterdir()) == ["v000000.json", "v000000.sha256"]
+
+
+def test_a_failed_activation_is_not_logged_as_one(store, tmp_path, monkeypatch):
+    import errno
+
+    import service.store.files as files
+
+    v = _new(store, 1)
+    log_before = (store.root / "activations.jsonl").read_bytes()
+    real = files.atomic_write
+
+    def failing(path, data):
+        if path.name == "active.json":
+            raise OSError(errno.EROFS, "Read-only file system", str(path))
+        return real(path, data)
+
+    monkeypatch.setattr(files, "atomic_write", failing)
+    with pytest.raises(StoreUnwritable, match="Read-only"):
+        store.activate(0, "rollback")
+    assert (store.root / "activations.jsonl").read_bytes() == log_before
+    assert store.active().version == v and _reopen(tmp_path).active().version == v

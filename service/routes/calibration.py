@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import Response
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
@@ -14,8 +14,11 @@ from calibrators import FIT_METHODS
 from ..deps import Admin, State
 from ..errors import APIError, bad_request
 from ..parsing import labels_from_json, labels_from_kitti, read_frames
+from ..plotting import PlotCache
+from ..store import MAX_VERSION
 
 router = APIRouter(tags=["calibration"])
+_PLOTS = PlotCache()
 
 _RECAL_DOC = {
     "requestBody": {
@@ -59,14 +62,7 @@ _RECAL_DOC = {
 @router.get("/v1/calibration", summary="the active calibration version, its metrics and lineage")
 async def active(state: State) -> dict:
     cur = state.store.active()
-    lineage, v, seen = [], cur.record.get("parent"), set()
-    while v is not None and v not in seen:
-        seen.add(v)
-        lineage.append(v)
-        try:
-            v = state.store.read_version(v).record.get("parent")
-        except (KeyError, ValueError):
-            break
+    lineage = await run_in_threadpool(state.store.lineage, cur.version)  # cached after the first call
     return {
         "version": cur.version,
         **{k: val for k, val in cur.record.items() if k != "version"},
@@ -74,6 +70,7 @@ async def active(state: State) -> dict:
         "n_samples": cur.calibrators.n_samples_,
         "fit_metrics": cur.calibrators.fit_metrics_,
         "lineage": lineage,
+        "read_only": state.store.read_only_reason,
     }
 
 
@@ -81,7 +78,7 @@ async def active(state: State) -> dict:
 async def versions(state: State) -> dict:
     return {
         "active": state.store.active().version,
-        "versions": await run_in_threadpool(state.store.list_versions),
+        "versions": await run_in_threadpool(state.store.versions),
     }
 
 
@@ -89,22 +86,14 @@ async def versions(state: State) -> dict:
     "/v1/calibration/versions/{version}/calibrators",
     summary="a stored version's calibrators, as the calidet.calibrators JSON document",
 )
-async def calibrators_document(version: int, state: State) -> dict:
-    try:
-        got = await run_in_threadpool(state.store.read_version, version)
-    except KeyError as exc:
-        raise APIError(404, "not_found", str(exc.args[0])) from None
+async def calibrators_document(version: Annotated[int, Path(ge=0, le=MAX_VERSION)], state: State) -> dict:
+    got = await run_in_threadpool(state.store.get, version)
     return got.calibrators.to_dict()
 
 
 @router.post("/v1/calibration/activate/{version}", summary="activate a stored version (rollback); admin")
-async def activate(version: int, state: State, _: Admin) -> dict:
-    try:
-        got = await run_in_threadpool(
-            state.store.activate, version, f"activated by admin (version {version})"
-        )
-    except KeyError as exc:
-        raise APIError(404, "not_found", str(exc.args[0])) from None
+async def activate(version: Annotated[int, Path(ge=0, le=MAX_VERSION)], state: State, _: Admin) -> dict:
+    got = await run_in_threadpool(state.store.activate, version, f"activated by admin (version {version})")
     state.metrics.calibration_version.set(got.version)
     return {"version": got.version, "activated": True}
 
@@ -115,78 +104,11 @@ async def activate(version: int, state: State, _: Admin) -> dict:
     response_class=Response,
     responses={200: {"content": {"image/png": {}}}},
 )
-async def plot(state: State, version: Annotated[int | None, Query(ge=0)] = None) -> Response:
-    try:
-        got = state.store.read_version(version) if version is not None else state.store.active()
-    except KeyError as exc:
-        raise APIError(404, "not_found", str(exc.args[0])) from None
-    png = await run_in_threadpool(_plot, got)
+async def plot(state: State, version: Annotated[int | None, Query(ge=0, le=MAX_VERSION)] = None) -> Response:
+    cur = state.store.active()
+    got = cur if version is None or version == cur.version else None
+    png = await run_in_threadpool(_PLOTS.png, got or version, state.store)
     return Response(png, media_type="image/png")
-
-
-def _plot(got) -> bytes:
-    """Hold-out reliability curves (before and after) where the version has them; else its calibration maps."""
-    import io
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
-    from scipy.special import ndtri
-
-    from detector.codec import REGRESSORS
-
-    cs = got.calibrators
-    curves = (got.record.get("evaluation") or {}).get("curves")
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4.4), dpi=90)
-    a1.plot([0, 1], [0, 1], "k--", lw=1)
-    a2.plot([0, 1], [0, 1], "k--", lw=1)
-    if curves:
-        for tag, style in (("before", ":"), ("after", "-")):
-            c = curves[tag]["score"]
-            pts = [
-                (m, f) for m, f in zip(c["mean_score"], c["fraction_correct"], strict=True) if m is not None
-            ]
-            if pts:
-                a1.plot(*zip(*pts, strict=True), style, marker="o", label=f"{tag} (hold-out)")
-            for k, name in enumerate(REGRESSORS):
-                if name in curves[tag]:
-                    a2.plot(
-                        curves[tag][name]["levels"],
-                        curves[tag][name]["observed"],
-                        style,
-                        color=f"C{k}",
-                        label=name if tag == "after" else None,
-                    )
-        a1.set_xlabel("predicted probability")
-        a1.set_ylabel("fraction correct")
-        a2.set_xlabel("confidence level p")
-        a2.set_ylabel("observed fraction u <= p (dotted: before)")
-        a1.set_title("classification reliability")
-        a2.set_title("regression calibration curves")
-    else:  # no hold-out curves (the bundle's version 0): draw the calibration maps themselves
-        grid = np.linspace(0.0, 1.0, 201)
-        a1.plot(grid, cs.calibrate_scores(grid), color="C3", label=cs.chosen_["score"])
-        u = np.linspace(0.005, 0.995, 199)
-        z = ndtri(u)
-        for name in REGRESSORS:
-            reg = cs.regressors_[name]
-            a2.plot(u, reg.cdf(np.zeros_like(z), np.ones_like(z), z), label=f"{name} ({reg.method})")
-        a1.set_xlabel("raw score")
-        a1.set_ylabel("calibrated score")
-        a1.set_title("score calibration map")
-        a2.set_xlabel("raw PIT F(y)")
-        a2.set_ylabel("calibrated PIT F'(y)")
-        a2.set_title("regression calibration maps")
-    a1.legend(fontsize=8)
-    a2.legend(fontsize=7)
-    fig.suptitle(f"calibration version {got.version}")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png")
-    plt.close(fig)
-    return buf.getvalue()
 
 
 @router.post(

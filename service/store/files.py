@@ -1,0 +1,425 @@
+"""The calibrator store on a (shared) directory: immutable version files, an atomically replaced active
+pointer, an append-only activation log, a file lock.
+
+Layout under ``state_dir/calibration/``::
+
+    versions/v000000.json    the bundle's calibrators (version 0), then one file per recalibration
+    versions/v000000.sha256  that file's sha256, written before it: a version that fails it is refused
+    active.json              {"version": n, "sha256": <of that version file>, "activated_at": ..., "reason": ...}
+    activations.jsonl        every activation, oldest first: where a restart falls back to
+    lock                     flock target: recalibrations and activations of all workers are serialised
+
+Every worker re-reads ``active.json`` when it changes (checked at most every ``reload_interval``), so a
+new version reaches all workers and replicas sharing the directory within a second. A pointer or version
+that fails its checks is refused: a running worker keeps the version it serves, a starting one takes the
+most recently *activated* version that passes (never a newer, unactivated one), and both retry the pointer
+until it is repaired. A directory the worker cannot write is served read-only: writes raise
+:class:`StoreUnwritable` (answered 503) and are retried once the directory is writable again.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import fcntl
+import hashlib
+import json
+import logging
+import os
+import re
+import tempfile
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from calibrators import CalibratorFormatError, CalibratorSet
+from calibrators.calset import atomic_write
+
+from .base import MAX_VERSION, ActiveCalibration, StoreUnwritable, VersionNotFound
+
+log = logging.getLogger("calidet.store")
+_NAME = re.compile(r"^v(\d{6})\.json$")
+_SHA = re.compile(r"^[0-9a-f]{64}$")
+_LOADED = 4  # calibrator sets kept parsed (the active one is held apart)
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
+
+
+def parse_pointer(raw: bytes) -> tuple[int, str | None, dict[str, Any]]:
+    """``active.json`` as (version, sha256, the whole pointer); CalibratorFormatError when malformed."""
+    try:
+        ptr = json.loads(raw)
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise CalibratorFormatError(f"active.json is not valid JSON ({exc})") from None
+    if not isinstance(ptr, dict):
+        raise CalibratorFormatError("active.json must hold a JSON object")
+    version, sha = ptr.get("version"), ptr.get("sha256")
+    if type(version) is not int or not 0 <= version <= MAX_VERSION:
+        raise CalibratorFormatError(f"active.json: version must be an integer in [0, {MAX_VERSION}]")
+    if sha is not None and not (isinstance(sha, str) and _SHA.match(sha)):
+        raise CalibratorFormatError("active.json: sha256 must be 64 lowercase hex digits")
+    return version, sha, ptr
+
+
+def _strerror(exc: OSError) -> str:
+    return f"{exc.strerror or exc}" + (f" ({exc.filename})" if exc.filename else "")
+
+
+class FileStore:
+    """:class:`~service.store.base.CalibrationStore` on a local or shared directory."""
+
+    def __init__(
+        self, state_dir: Path, model_sha256: str, bundle_calibrators: Path, reload_interval: float = 0.25
+    ) -> None:
+        self.root = Path(state_dir) / "calibration"
+        self.versions_dir = self.root / "versions"
+        self.model_sha256 = model_sha256
+        self.reload_interval = reload_interval
+        self._mutex = threading.Lock()
+        self._checked = 0.0
+        self._pointer_raw: bytes | None = None
+        self._failed: tuple | None = (
+            None  # the pointer (and file state) last refused: retried when it changes
+        )
+        self._records: dict[int, tuple[tuple, dict[str, Any] | str]] = {}  # metadata, by file state
+        self._lineage: dict[int, list[int]] = {}
+        self._loaded: dict[int, tuple[tuple, str | None, ActiveCalibration]] = {}  # recently read sets
+        self._cache_lock = threading.Lock()
+        self._zero = self._version_zero(bundle_calibrators)
+        self.read_only_reason: str | None = self._probe()
+        if self.read_only_reason is None:
+            try:
+                with self.transaction():
+                    self._init_version_zero()
+            except (OSError, StoreUnwritable) as exc:
+                self.read_only_reason = f"cannot initialise the calibration store: {exc}"
+        if self.read_only_reason is not None:
+            log.error("calibration store is read-only: %s", self.read_only_reason)
+        self._active = self._load_active_or_fallback()
+
+    # -- writability and locking ------------------------------------------------------------------
+    def _probe(self) -> str | None:
+        """None when new files can be created in the store's directories; else why not."""
+        try:
+            self.versions_dir.mkdir(parents=True, exist_ok=True)
+            for d in (self.root, self.versions_dir):
+                fd, tmp = tempfile.mkstemp(prefix=".probe.", dir=d)
+                os.close(fd)
+                os.unlink(tmp)
+        except OSError as exc:
+            return f"state directory {self.root} is not writable: {_strerror(exc)}"
+        return None
+
+    @contextmanager
+    def transaction(self) -> Iterator[None]:
+        """Serialise writers across threads and processes; StoreUnwritable while the directory cannot
+        take new files (probed on every attempt: a repaired directory takes writes again)."""
+        self.read_only_reason = self._probe()
+        if self.read_only_reason is not None:
+            raise StoreUnwritable(self.read_only_reason)
+        with self._mutex:
+            try:
+                fh = open(self.root / "lock", "a+")  # noqa: SIM115 (held for the whole block)
+            except OSError as exc:
+                raise StoreUnwritable(f"cannot open the store's lock file: {_strerror(exc)}") from None
+            with fh:
+                fcntl.flock(fh, fcntl.LOCK_EX)
+                try:
+                    yield
+                finally:
+                    fcntl.flock(fh, fcntl.LOCK_UN)
+
+    # -- files ------------------------------------------------------------------------------------
+    def _path(self, version: int) -> Path:
+        return self.versions_dir / f"v{version:06d}.json"
+
+    def _sidecar(self, version: int) -> Path:
+        return self.versions_dir / f"v{version:06d}.sha256"
+
+    def _version_zero(self, bundle_calibrators: Path) -> dict[str, Any]:
+        if bundle_calibrators.is_file():
+            cs = CalibratorSet.load(bundle_calibrators, expected_model_sha256=self.model_sha256)
+        else:
+            cs = CalibratorSet.identity(self.model_sha256)
+        return {
+            "version": 0,
+            "parent": None,
+            "created_at": None,  # made with the bundle, not at the server's first start (which is unknown)
+            "source": "bundle",
+            "method": cs.method,
+            "evaluation": None,
+            "calibrators": cs.to_dict(),
+        }
+
+    def _init_version_zero(self) -> None:
+        if not self._path(0).is_file():
+            data = json.dumps(self._zero, indent=1, allow_nan=False).encode()
+            sha = hashlib.sha256(data).hexdigest()
+            atomic_write(self._sidecar(0), sha.encode())
+            atomic_write(self._path(0), data)
+        if not (self.root / "active.json").is_file():
+            self._point_at(0, hashlib.sha256(self._path(0).read_bytes()).hexdigest(), "bundle calibrators")
+
+    def _point_at(self, version: int, sha: str, reason: str) -> None:
+        """Replace the pointer, then log the activation; a failed log write puts the old pointer back, so
+        the log never names a version that was not activated."""
+        entry = {"version": version, "sha256": sha, "activated_at": _now(), "reason": reason}
+        pointer = self.root / "active.json"
+        try:
+            previous: bytes | None = pointer.read_bytes()
+        except FileNotFoundError:
+            previous = None
+        atomic_write(pointer, json.dumps(entry).encode())
+        try:
+            fd = os.open(self.root / "activations.jsonl", os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            try:
+                os.write(fd, (json.dumps(entry) + "\n").encode())
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        except OSError:
+            try:
+                if previous is None:
+                    pointer.unlink(missing_ok=True)
+                else:
+                    atomic_write(pointer, previous)
+            except OSError:
+                log.error("activation of version %d could not be logged nor undone", version)
+            raise
+
+    def _state_key(self, version: int) -> tuple:
+        """What identifies the bytes of a version on disk without reading them."""
+        out: list[Any] = [version]
+        for p in (self._path(version), self._sidecar(version)):
+            try:
+                st = p.stat()
+                out.append((st.st_ino, st.st_mtime_ns, st.st_size))
+            except OSError:
+                out.append(None)
+        return tuple(out)
+
+    def get(self, version: int, expected_sha: str | None = None) -> ActiveCalibration:
+        """A stored version, verified; the last few are kept while their files stay unchanged."""
+        key = self._state_key(version)
+        hit = self._loaded.get(version)
+        if hit is not None and hit[0] == key:
+            sha, got = hit[1], hit[2]
+        else:
+            sha, got = self._read(version)
+            with self._cache_lock:
+                self._loaded.pop(version, None)
+                self._loaded[version] = (key, sha, got)
+                while len(self._loaded) > _LOADED:
+                    self._loaded.pop(next(iter(self._loaded)))
+        if expected_sha is not None and sha != expected_sha:
+            raise CalibratorFormatError(f"calibration version {version}: file fails the pointer's sha256")
+        return got
+
+    def _read(self, version: int) -> tuple[str | None, ActiveCalibration]:
+        try:
+            raw = self._path(version).read_bytes()
+        except FileNotFoundError:
+            if version == 0:  # a read-only store that was never initialised: the bundle's, from memory
+                record = {k: v for k, v in self._zero.items() if k != "calibrators"}
+                cs = CalibratorSet.from_dict(self._zero["calibrators"], self.model_sha256)
+                return None, ActiveCalibration(0, cs, record)
+            raise VersionNotFound(version) from None
+        sha = hashlib.sha256(raw).hexdigest()
+        try:
+            recorded: str | None = self._sidecar(version).read_text().strip()
+        except FileNotFoundError:
+            recorded = None  # written before checksums were kept
+        if recorded is not None and recorded != sha:
+            raise CalibratorFormatError(f"calibration version {version}: file fails its sha256 check")
+        try:
+            record = json.loads(raw)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise CalibratorFormatError(f"calibration version {version}: not valid JSON ({exc})") from None
+        if not isinstance(record, dict) or record.get("version") != version:
+            raise CalibratorFormatError(f"calibration version {version}: record is malformed")
+        cs = CalibratorSet.from_dict(record.get("calibrators"), expected_model_sha256=self.model_sha256)
+        return sha, ActiveCalibration(version, cs, {k: v for k, v in record.items() if k != "calibrators"})
+
+    def version_numbers(self) -> list[int]:
+        try:
+            found = {int(m.group(1)) for p in self.versions_dir.iterdir() if (m := _NAME.match(p.name))}
+        except OSError:
+            found = set()
+        return sorted(found | {0})
+
+    def _record(self, version: int) -> dict[str, Any] | str:
+        """A version's record without calibrators, or why it is refused; cached by the file's state."""
+        key = self._state_key(version)
+        hit = self._records.get(version)
+        if hit is not None and hit[0] == key:
+            return hit[1]
+        try:
+            value: dict[str, Any] | str = self.get(version).record
+        except (ValueError, OSError) as exc:
+            value = str(exc)
+        self._records[version] = (key, value)
+        return value
+
+    # -- the active version -----------------------------------------------------------------------
+    def _activation_log(self) -> list[tuple[int, str | None]]:
+        try:
+            lines = (self.root / "activations.jsonl").read_bytes().splitlines()
+        except OSError:
+            return []
+        out = []
+        for line in lines:
+            try:
+                version, sha, _ = parse_pointer(line)
+            except ValueError:
+                continue  # a torn last line
+            out.append((version, sha))
+        return out
+
+    def _load_active_or_fallback(self) -> ActiveCalibration:
+        raw = b""
+        try:
+            raw = (self.root / "active.json").read_bytes()
+            version, sha, ptr = parse_pointer(raw)
+            got = self.get(version, sha)
+            self._pointer_raw = raw
+            return ActiveCalibration(got.version, got.calibrators, {**got.record, "pointer": ptr})
+        except (OSError, ValueError, VersionNotFound) as exc:
+            problem = str(exc)
+        self._pointer_raw = raw
+        self._failed = (raw,)
+        for version, sha in reversed(self._activation_log()):
+            try:
+                got = self.get(version, sha)
+            except (OSError, ValueError, VersionNotFound) as exc:
+                log.error("previously activated calibration version %d refused: %s", version, exc)
+                continue
+            log.error(
+                "active calibration unusable (%s); serving version %d, the last activated", problem, version
+            )
+            return ActiveCalibration(got.version, got.calibrators, {**got.record, "fallback": problem})
+        log.error("active calibration unusable (%s); serving the bundle's calibrators (version 0)", problem)
+        zero = {k: v for k, v in self._zero.items() if k != "calibrators"}
+        cs = CalibratorSet.from_dict(self._zero["calibrators"], self.model_sha256)
+        return ActiveCalibration(0, cs, {**zero, "fallback": problem})
+
+    def active(self) -> ActiveCalibration:
+        """The active set; picks up a version activated by another worker or replica."""
+        now = time.monotonic()
+        if now - self._checked >= self.reload_interval:
+            self._checked = now
+            self._refresh()
+        return self._active
+
+    def _refresh(self) -> None:
+        try:
+            raw = (self.root / "active.json").read_bytes()
+        except OSError as exc:
+            log.error("cannot read active.json: %s", exc)
+            return
+        if raw == self._pointer_raw and self._failed is None:
+            return
+        key: tuple = (raw,)
+        try:
+            version, sha, ptr = parse_pointer(raw)
+            key = (raw, self._state_key(version))
+            if key == self._failed:
+                return  # refused before and nothing changed since
+            new = self.get(version, sha)
+        except (OSError, ValueError, VersionNotFound) as exc:
+            if self._failed is None or self._failed[0] != raw:
+                log.error("activated calibration refused, keeping version %d: %s", self._active.version, exc)
+            self._pointer_raw, self._failed = raw, key
+            return
+        self._active = ActiveCalibration(new.version, new.calibrators, {**new.record, "pointer": ptr})
+        self._pointer_raw, self._failed = raw, None
+
+    # -- listing ----------------------------------------------------------------------------------
+    def versions(self) -> list[dict[str, Any]]:
+        active = self.active().version
+        out = []
+        for v in self.version_numbers():
+            rec = self._record(v)
+            if isinstance(rec, dict):
+                out.append({**rec, "active": v == active, "valid": True})
+            else:
+                out.append({"version": v, "active": v == active, "valid": False, "problem": rec})
+        return out
+
+    def lineage(self, version: int) -> list[int]:
+        hit = self._lineage.get(version)
+        if hit is not None:
+            return list(hit)
+        out: list[int] = []
+        rec = self._active.record if version == self._active.version else self._record(version)
+        parent = rec.get("parent") if isinstance(rec, dict) else None
+        while isinstance(parent, int) and parent not in out and parent != version:
+            out.append(parent)
+            rec = self._record(parent)
+            parent = rec.get("parent") if isinstance(rec, dict) else None
+        self._lineage[version] = out  # versions are immutable: their ancestry never changes
+        return list(out)
+
+    # -- writing ----------------------------------------------------------------------------------
+    def add_version(
+        self,
+        cs: CalibratorSet,
+        parent: int,
+        method: str,
+        evaluation: dict[str, Any],
+        activate: bool,
+        reason: str,
+    ) -> int:
+        """Store a new immutable version (and activate it); call inside :meth:`transaction`. A failed
+        write (disk full, read-only) removes what it wrote and raises StoreUnwritable."""
+        version = max(self.version_numbers()) + 1
+        if version > MAX_VERSION:
+            raise StoreUnwritable(f"the store holds its maximum of {MAX_VERSION} versions")
+        record = {
+            "version": version,
+            "parent": parent,
+            "created_at": _now(),
+            "source": "recalibrate",
+            "method": method,
+            "evaluation": evaluation,
+            "activated_on_creation": activate,
+            "reason": reason,
+            "calibrators": cs.to_dict(),
+        }
+        data = json.dumps(record, indent=1, allow_nan=False).encode()
+        sha = hashlib.sha256(data).hexdigest()
+        try:
+            atomic_write(self._sidecar(version), sha.encode())
+            atomic_write(self._path(version), data)
+            if activate:
+                self._point_at(version, sha, reason)
+        except OSError as exc:
+            for p in (self._path(version), self._sidecar(version)):
+                try:
+                    p.unlink(missing_ok=True)
+                except OSError:
+                    pass
+            raise StoreUnwritable(f"could not store calibration version {version}: {_strerror(exc)}") from exc
+        if activate:
+            self._checked = 0.0
+        return version
+
+    def activate(self, version: int, reason: str) -> ActiveCalibration:
+        """Point at an existing version (rollback); refuses one that fails its checks."""
+        with self.transaction():
+            try:
+                raw = self._path(version).read_bytes()
+            except FileNotFoundError:
+                raise VersionNotFound(version) from None
+            sha = hashlib.sha256(raw).hexdigest()
+            got = self.get(version, sha)
+            try:
+                self._point_at(version, sha, reason)
+            except OSError as exc:
+                raise StoreUnwritable(f"could not activate version {version}: {_strerror(exc)}") from exc
+        self._checked = 0.0
+        self._refresh()
+        return got
