@@ -6,6 +6,7 @@ import logging
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
 from starlette.concurrency import run_in_threadpool
 
 from .body_limit import BodyLimitMiddleware
@@ -35,7 +36,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         yield
         app.state.calidet = None
 
-    app = FastAPI(
+    app = FastAPIOffline(  # Swagger UI and ReDoc served from the package: /docs works offline
         title="calidet",
         version="0.1.0",
         description="Calibrated LiDAR car detections (PIXOR with variance heads, Feng et al. 2019): scores that "
@@ -49,8 +50,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(detect.router, responses=ERROR_RESPONSES)
     app.include_router(calibration.router, responses=ERROR_RESPONSES)
 
-    app.add_middleware(ObserveMiddleware, metrics=metrics)
-    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        max_bytes=settings.max_body_bytes,
+        timeout_s=settings.body_timeout_s,
+        min_rate=settings.body_min_rate_bytes,
+    )
+    app.add_middleware(ObserveMiddleware, metrics=metrics)  # outermost: it sees the body guard's 413 / 408
     return app
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import re
 
 import httpx
 import numpy as np
@@ -216,6 +217,17 @@ def test_health_model_metrics_openapi(service):
     spec = httpx.get(service.url + "/openapi.json").json()
     assert {"/v1/detect", "/v1/recalibrate", "/v1/calibration", "/readyz"} <= set(spec["paths"])
     assert httpx.get(service.url + "/docs").status_code == 200
+
+
+@pytest.mark.parametrize("page", ["/docs", "/redoc"])
+def test_api_docs_need_no_network(service, page):
+    html = httpx.get(service.url + page).text
+    assert "cdn." not in html and "https://" not in html.replace("https://fastapi.tiangolo.com", "")
+    assets = re.findall(r'(?:src|href)="(/[^"]+\.(?:js|css))"', html)
+    assert assets, html  # the page's scripts and styles, each served by the service itself
+    for url in assets:
+        r = httpx.get(service.url + url)
+        assert r.status_code == 200 and len(r.content) > 1000, url
 
 
 def test_service_process_has_no_torch(service):
