@@ -1,7 +1,8 @@
 """Measure and fix miscalibration of a probabilistic detector (numpy + scikit-learn; no torch)."""
 
-from .calset import FIT_METHODS, CalibratorSet
+from .calset import CalibratorSet
 from .intervals import Intervals, compute_intervals
+from .methods import FIT_METHODS, METHODS, Method
 from .metrics import (
     calibration_table,
     classification_ece,
@@ -23,6 +24,8 @@ from .validation import CalibratorFormatError
 
 __all__ = [
     "FIT_METHODS",
+    "METHODS",
+    "Method",
     "CalibrationSamples",
     "CalibratorFormatError",
     "CalibratorSet",

@@ -18,31 +18,21 @@ import numpy as np
 from detector.codec import REGRESSORS
 
 from . import metrics
+from .methods import AUTO, AUTO_FALLBACK, auto_candidates, check_fit_method, method
 from .regression import RegressorCalibrator
 from .samples import CalibrationSamples
-from .score import (
-    IdentityScoreCalibrator,
-    IsotonicScoreCalibrator,
-    TemperatureScoreCalibrator,
-    score_calibrator_from_dict,
-)
+from .score import score_calibrator_from_dict
 from .validation import CalibratorFormatError, count
 
 SCHEMA = "calidet.calibrators"
 SCHEMA_VERSION = 1
-FIT_METHODS = ("auto", "isotonic", "temperature", "temperature+isotonic", "identity")
 MIN_ISOTONIC = 200  # below this many samples `auto` keeps to temperature scaling (paper Fig. 6)
 PARTS = ("score", *REGRESSORS)  # the calibrators of a set, as named in ``chosen_`` (and ``combine``)
 TABLE_COLUMN = {"score": "cls", **{n: n for n in REGRESSORS}}  # part -> its ECE column in ``evaluate``
 
 
-def _score_for(method: str):
-    return {
-        "identity": IdentityScoreCalibrator,
-        "temperature": TemperatureScoreCalibrator,
-        "isotonic": IsotonicScoreCalibrator,
-        "temperature+isotonic": IsotonicScoreCalibrator,  # isotonic absorbs any monotone pre-map
-    }[method]()
+def _score_for(name: str):
+    return method(name).score_calibrator()
 
 
 def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
@@ -68,11 +58,11 @@ def _cv_reg_ece(m, v, y, method: str, k: int, seed: int) -> float:
 
 
 class CalibratorSet:
-    """Score + six regressor calibrators. ``method`` in auto | isotonic | temperature |
-    temperature+isotonic | identity; ``auto`` picks per variable by cross-validated ECE."""
+    """Score + six regressor calibrators. ``method`` is ``auto`` (per variable, the candidate of
+    ``calibrators.methods`` with the lowest cross-validated ECE) or one registered method for all."""
 
     def __init__(
-        self, method: str = "auto", min_isotonic: int = MIN_ISOTONIC, cv_folds: int = 5, seed: int = 0
+        self, method: str = AUTO, min_isotonic: int = MIN_ISOTONIC, cv_folds: int = 5, seed: int = 0
     ):
         self.method = method
         self.min_isotonic = min_isotonic
@@ -80,8 +70,7 @@ class CalibratorSet:
         self.seed = seed
 
     def fit(self, samples: CalibrationSamples, model_sha256: str | None = None) -> CalibratorSet:
-        if self.method not in FIT_METHODS:
-            raise ValueError(f"unknown calibration method {self.method!r} (known: {', '.join(FIT_METHODS)})")
+        check_fit_method(self.method)
         if samples.n_cls < 2 or samples.n_reg < 2:
             raise ValueError(
                 f"too few calibration samples: {samples.n_cls} scored detections and {samples.n_reg} matched boxes"
@@ -91,7 +80,7 @@ class CalibratorSet:
         self.chosen_["score"] = self._choose(
             samples.n_cls,
             lambda meth: _cv_score_ece(s, c, meth, self.cv_folds, self.seed),
-            ("temperature", "isotonic"),
+            auto_candidates("score"),
         )
         self.score_ = _score_for(self.chosen_["score"]).fit(s, c)
         self.regressors_: dict[str, RegressorCalibrator] = {}
@@ -100,7 +89,7 @@ class CalibratorSet:
             meth = self._choose(
                 samples.n_reg,
                 lambda meth, m=m, v=v, y=y: _cv_reg_ece(m, v, y, meth, self.cv_folds, self.seed),
-                ("temperature", "isotonic", "temperature+isotonic"),
+                auto_candidates("regressor"),
             )
             self.chosen_[name] = meth
             self.regressors_[name] = RegressorCalibrator(meth).fit(m, v, y)
@@ -111,10 +100,10 @@ class CalibratorSet:
         return self
 
     def _choose(self, n: int, cv, candidates: tuple[str, ...]) -> str:
-        if self.method != "auto":
+        if self.method != AUTO:
             return self.method
         if n < max(self.min_isotonic, 2 * self.cv_folds):
-            return "temperature"
+            return AUTO_FALLBACK
         errs = {meth: cv(meth) for meth in candidates}
         return min(errs, key=errs.get)
 
@@ -122,7 +111,7 @@ class CalibratorSet:
     def identity(cls, model_sha256: str | None = None) -> CalibratorSet:
         """The uncalibrated baseline, as a set (version 0 of a bundle without fitted calibrators)."""
         self = cls("identity")
-        self.score_ = IdentityScoreCalibrator()
+        self.score_ = method("identity").score_calibrator()
         self.regressors_ = {
             n: RegressorCalibrator("identity").fit(np.zeros(2), np.ones(2), np.array([-1.0, 1.0]))
             for n in REGRESSORS
@@ -158,7 +147,7 @@ class CalibratorSet:
             )
         src = {p: new if take_new[p] else current for p in PARTS}
         methods = {s.method for s in src.values()}
-        self = cls(methods.pop() if len(methods) == 1 else "auto", new.min_isotonic, new.cv_folds, new.seed)
+        self = cls(methods.pop() if len(methods) == 1 else AUTO, new.min_isotonic, new.cv_folds, new.seed)
         self.score_ = copy.deepcopy(src["score"].score_)
         self.regressors_ = {n: copy.deepcopy(src[n].regressors_[n]) for n in REGRESSORS}
         self.chosen_ = {p: src[p].chosen_[p] for p in PARTS}
@@ -271,10 +260,11 @@ class CalibratorSet:
         regs = d.get("regressors")
         if not isinstance(regs, dict) or set(regs) != set(REGRESSORS):
             raise CalibratorFormatError(f"calibrators: regressors must be exactly {', '.join(REGRESSORS)}")
-        method = d.get("method", "auto")
-        if not isinstance(method, str) or method not in FIT_METHODS:
-            raise CalibratorFormatError(f"calibrators: unknown fit method {method!r}")
-        self = cls(method)
+        try:
+            fit_method = check_fit_method(d.get("method", AUTO))
+        except ValueError as exc:
+            raise CalibratorFormatError(f"calibrators: {exc}") from None
+        self = cls(fit_method)
         self.score_ = score_calibrator_from_dict(d.get("score"))
         self.regressors_ = {n: RegressorCalibrator.from_dict(regs[n], f"regressor {n}") for n in REGRESSORS}
         self.chosen_ = {"score": self.score_.method, **{n: self.regressors_[n].method for n in REGRESSORS}}

@@ -6,7 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from .calset import FIT_METHODS, CalibratorSet
+from .calset import CalibratorSet
+from .methods import FIT_METHODS
 from .samples import CalibrationSamples
 
 

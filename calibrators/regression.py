@@ -14,9 +14,9 @@ from typing import Any
 import numpy as np
 from scipy.special import ndtr, ndtri
 
+from .methods import METHODS, method
 from .validation import SCALE_RANGE, CalibratorFormatError, count, monotone_knots, scale
 
-METHODS = ("identity", "temperature", "isotonic", "temperature+isotonic")
 _U_EPS = 1e-7
 _GRID = (np.arange(4000) + 0.5) / 4000
 
@@ -63,28 +63,24 @@ def interval_quantiles(level: float) -> tuple[float, float]:
 
 
 class RegressorCalibrator:
-    """Recalibrates one Gaussian regressor. ``method`` in identity | temperature | isotonic |
-    temperature+isotonic."""
+    """Recalibrates one Gaussian regressor; ``method`` names an entry of ``calibrators.methods.METHODS``."""
 
     def __init__(self, method: str = "temperature") -> None:
         self.method = method
 
     # -- fitting ------------------------------------------------------------------------------------
     def fit(self, mean, variance, target) -> RegressorCalibrator:
-        if self.method not in METHODS:
-            raise ValueError(
-                f"unknown regression calibration method {self.method!r} (known: {', '.join(METHODS)})"
-            )
+        spec = method(self.method)
         m, v, y = _arrays(mean, variance, target)
         if len(m) < 2:
             raise ValueError("regression calibration needs at least 2 samples")
         self.scale_ = 1.0
         self.u_knots_: np.ndarray | None = None
         self.g_knots_: np.ndarray | None = None
-        if self.method in ("temperature", "temperature+isotonic"):
+        if spec.scale:
             # clipped to what a stored calibrator may hold, so every fitted set can be read back
             self.scale_ = float(np.clip(1.0 / np.sqrt(temperature_closed_form(m, v, y)), *SCALE_RANGE))
-        if self.method in ("isotonic", "temperature+isotonic"):
+        if spec.pit_map:
             from sklearn.isotonic import IsotonicRegression
 
             u = ndtr((y - m) / (np.sqrt(v) * self.scale_))
@@ -170,15 +166,15 @@ class RegressorCalibrator:
         self.scale_ = scale(d.get("scale"), f"{name} scale")
         self.n_samples_ = count(d.get("n_samples", 0), f"{name} n_samples")
         self.u_knots_ = self.g_knots_ = None
-        needs_knots = d["method"] in ("isotonic", "temperature+isotonic")
-        if needs_knots:
+        spec = METHODS[d["method"]]
+        if spec.pit_map:
             u, g = monotone_knots(d, "u_knots", "g_knots", name)
             if u[0] != 0 or u[-1] != 1 or g[0] != 0 or g[-1] != 1:
                 raise CalibratorFormatError(f"{name}: isotonic knots must run from (0, 0) to (1, 1)")
             self.u_knots_, self.g_knots_ = u, g
         elif "u_knots" in d:
             raise CalibratorFormatError(f"{name}: method {d['method']} carries no isotonic knots")
-        if d["method"] in ("identity", "isotonic") and self.scale_ != 1.0:
+        if not spec.scale and self.scale_ != 1.0:
             raise CalibratorFormatError(f"{name}: method {d['method']} must have scale 1")
         self._moments()
         return self

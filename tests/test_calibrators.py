@@ -354,3 +354,20 @@ def test_raw_score_cutoff_never_drops_a_box_that_would_pass(seed, method, thresh
     raw = np.random.default_rng(seed).random(5000)
     passing = cs.calibrate_scores(raw) >= threshold
     assert np.all(raw[passing] >= cut)
+
+
+def test_the_method_registry_feeds_fit_auto_and_validation():
+    from calibrators.methods import FIT_METHODS, METHODS, auto_candidates, check_fit_method
+
+    assert FIT_METHODS[0] == "auto" and set(FIT_METHODS[1:]) == set(METHODS)
+    assert set(auto_candidates("score")) | set(auto_candidates("regressor")) <= set(METHODS)
+    assert "identity" not in auto_candidates("regressor")
+    samples = miscalibrated_samples(600, 3)
+    for name, spec in METHODS.items():  # every registered method fits, round-trips and says what it is
+        cs = CalibratorSet(name).fit(samples)
+        again = CalibratorSet.from_json(cs.to_json())
+        assert again.chosen_ == {p: (spec.score.method if p == "score" else name) for p in again.chosen_}
+        reg = again.regressors_["dx"]
+        assert (reg.scale_ != 1.0) == spec.scale and (reg.u_knots_ is not None) == spec.pit_map
+    with pytest.raises(ValueError, match="expected one of auto"):
+        check_fit_method("magic")

@@ -10,6 +10,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
 from calibrators import FIT_METHODS
+from calibrators.methods import AUTO, check_fit_method
 
 from ..deps import Admin, State
 from ..errors import APIError, bad_request
@@ -123,9 +124,10 @@ async def recalibrate(request: Request, state: State, _: Admin) -> dict:
         raise APIError(
             415, "unsupported_media_type", "recalibrate takes multipart/form-data (frames + labels)"
         )
-    method = str(form.get("method") or "auto")
-    if method not in FIT_METHODS:
-        raise bad_request(f"unknown method {method!r}: expected one of {', '.join(FIT_METHODS)}")
+    try:
+        method = check_fit_method(str(form.get("method") or AUTO))
+    except ValueError as exc:
+        raise bad_request(str(exc)) from None
     try:
         holdout = float(form.get("holdout") or 0.5)
         seed = int(form.get("seed") or 0)
