@@ -55,11 +55,13 @@ def _inspect(args: argparse.Namespace) -> int:
     rows = []
     for obj, box, n in zip(objects, boxes, counts, strict=True):
         d = obj.difficulty()
+        dontcare = obj.is_dontcare  # a 2D image region only: its 3D fields are KITTI's -1000 placeholders
         rows.append(
             {
                 "class": obj.type,
-                "box": [round(float(v), 4) for v in box],
-                "points_inside": int(n),
+                "box": None if dontcare else [round(float(v), 4) for v in box],
+                "bbox_2d": [round(float(v), 2) for v in obj.bbox],
+                "points_inside": None if dontcare else int(n),
                 "difficulty": DIFFICULTY_NAMES[d] if d >= 0 else None,
                 "truncated": obj.truncated,
                 "occluded": obj.occluded,
@@ -71,15 +73,18 @@ def _inspect(args: argparse.Namespace) -> int:
     else:
         print(f"frame {report['frame']}: {report['points']} points, {len(rows)} objects")
         for r in rows:
-            print(f"  {r['class']:<11} {r['box']} points={r['points_inside']} difficulty={r['difficulty']}")
+            if r["box"] is None:
+                print(f"  {r['class']:<11} image region {r['bbox_2d']} (ignored in evaluation)")
+            else:
+                print(f"  {r['class']:<11} {r['box']} points={r['points_inside']} difficulty={r['difficulty']}")
     return 0
 
 
 def _frame_source(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kitti-root", type=Path, help="a KITTI object dataset root (else: simulate)")
     p.add_argument("--frame", required=True, help="frame id (KITTI) or index (simulator)")
-    p.add_argument("--profile", default="kitti64")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--profile", default="kitti64", help="simulated world when no --kitti-root (kitti64)")
+    p.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,22 +92,22 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("simulate", help="write a synthetic KITTI-format dataset")
-    p.add_argument("--profile", required=True, choices=["kitti64", "nuscenes32"])
-    p.add_argument("--frames", type=int, required=True)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--profile", required=True, choices=["kitti64", "nuscenes32"], help="sensor and city")
+    p.add_argument("--frames", type=int, required=True, help="frames to write (an interrupted run resumes)")
+    p.add_argument("--seed", type=int, default=0, help="world seed: same seed, same dataset")
+    p.add_argument("--out", type=Path, required=True, help="dataset root (KITTI layout)")
+    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     p.set_defaults(func=_simulate)
 
     p = sub.add_parser("show", help="render a frame in bird's-eye view to a PNG")
     _frame_source(p)
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="PNG to write")
     p.add_argument("--scale", type=float, default=8.0, help="pixels per metre")
     p.set_defaults(func=_show)
 
     p = sub.add_parser("inspect", help="print a frame's objects, boxes, point counts and difficulty")
     _frame_source(p)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=_inspect)
 
     for register in _EXTENSIONS:

@@ -58,3 +58,16 @@ def test_nuscenes_lands_in_kitti_frame(real_data):
 def test_kitti_bin_via_generic_reader(real_data):
     path = real_data / "kitti" / "training" / "velodyne" / "000000.bin"
     np.testing.assert_array_equal(read_points(path), read_kitti_bin(path))
+
+
+def test_inspect_prints_dontcare_regions_without_placeholder_boxes(real_data, capsys):
+    import json
+
+    from calidet.cli import main
+
+    root = real_data / "kitti"
+    assert main(["inspect", "--kitti-root", str(root), "--frame", "000001", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)["objects"]
+    dontcare = [r for r in rows if r["class"] == "DontCare"]
+    assert dontcare and all(r["box"] is None and len(r["bbox_2d"]) == 4 for r in dontcare)
+    assert all(abs(v) < 200 for r in rows if r["box"] for v in r["box"])  # no -1000 placeholders
