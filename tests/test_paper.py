@@ -211,3 +211,17 @@ def test_quick_reproduce_reuses_finished_runs(quick):
         run, done = find_run(TrainConfig.from_yaml(ROOT / "configs" / cfg), runs)
         assert done and str(run) in res["runs"][tag]["checkpoint"]
         assert res["runs"][tag]["obtained"] == "trained"
+
+
+def test_quick_results_are_strict_json_and_the_report_says_what_it_ran(quick):
+    out, _, _, _ = quick
+
+    def refuse(constant):
+        raise AssertionError(f"results.json holds {constant}, which is not JSON")
+
+    res = json.loads((out / "results.json").read_text(), parse_constant=refuse)
+    readme = (out / "README.md").read_text()
+    pct = f"{100 * res['nuscenes_fraction']:g} %"
+    assert f"on {pct} of nuscenes32" in readme and "(the paper: 1 %)" in readme  # quick refits 50 %
+    if "## Beyond the paper: the real KITTI frames" in readme and res.get("real"):
+        assert "Far too few for an ECE to mean anything, so " in readme

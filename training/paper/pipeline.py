@@ -9,6 +9,7 @@ service's ``/v1/recalibrate`` over HTTP.
 from __future__ import annotations
 
 import json
+import math
 import secrets
 import shutil
 import tempfile
@@ -95,6 +96,21 @@ def _ap_table(ap: dict[str, dict[str, float]]) -> dict[str, float]:
     }
 
 
+def _finite(o: Any) -> Any:
+    """``o`` with every non-finite float (and numpy scalar or array element) replaced by None."""
+    if isinstance(o, dict):
+        return {k: _finite(v) for k, v in o.items()}
+    if isinstance(o, list | tuple):
+        return [_finite(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _finite(o.tolist())
+    if isinstance(o, np.generic):
+        o = o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
 def _json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
@@ -170,7 +186,11 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
         raise ValueError(
             "the baseline config needs calib_weight 0 and the calibration-loss config calib_weight > 0"
         )
-    res: dict[str, Any] = {"mode": "quick" if opts.quick else "full", "runs": {}}
+    res: dict[str, Any] = {
+        "mode": "quick" if opts.quick else "full",
+        "runs": {},
+        "nuscenes_fraction": opts.fraction,
+    }
 
     # -- runs and bundles --------------------------------------------------------------------------
     ckpts = {}
@@ -374,7 +394,10 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
     else:
         res["real"] = res["real_refit"] = None
     res["seconds"] = {"total": sw.total, **sw.stages}
-    (out / "results.json").write_text(json.dumps(res, indent=1, default=_json_default))
+    # strict JSON: a NaN or infinity (an empty bin, an undefined ECE) is written as null
+    (out / "results.json").write_text(
+        json.dumps(_finite(res), indent=1, default=_json_default, allow_nan=False)
+    )
     write_readme(res, out / "README.md")
     log(f"reproduce ({res['mode']}) took {sw.total:.0f} s; report in {out / 'README.md'}")
     return res

@@ -121,6 +121,8 @@ def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
         )
     rows = list(t3)
     unc = t3[rows[0]]["avg"]
+    frac = res.get("nuscenes_fraction", 0.01)
+    pct = f"{100 * frac:g} %" + ("" if frac == 0.01 else " (the paper: 1 %)")
     kit = [r for r in rows if "kitti64" in r and "version 0" not in r]
     nus = [r for r in rows if "nuscenes32" in r]
     out.append(
@@ -132,7 +134,7 @@ def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
     )
     out.append(
         (
-            "Table III: refitting on 1 % of nuscenes32 does better than the kitti64 calibrators",
+            f"Table III: refitting on {pct} of nuscenes32 does better than the kitti64 calibrators",
             ", ".join(f"{t3[r]['avg']:.3f}" for r in nus)
             + " vs "
             + ", ".join(f"{t3[r]['avg']:.3f}" for r in kit),
@@ -143,7 +145,7 @@ def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
     nts = next(r for r in nus if r.startswith("Temp."))
     out.append(
         (
-            "Table III: on 1 % of nuscenes32, isotonic beats temperature scaling",
+            f"Table III: on {pct} of nuscenes32, isotonic beats temperature scaling",
             f"{t3[nir]['avg']:.3f} vs {t3[nts]['avg']:.3f}",
             t3[nir]["avg"] < t3[nts]["avg"],
         )
@@ -373,13 +375,15 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
     real = res.get("real")
     L += ["## Beyond the paper: the real KITTI frames", ""]
     if real:
+        summary = (
+            f"{real['frames']} labelled frames from `{real['root']}`: {real['gt_cars']} cars, "
+            f"{real['detections_scored']} scored detections ({real['detections_correct']} correct at IoU 0.7), "
+            f"{real['matched_cars']} matched at IoU 0.5. BEV AP easy / moderate / hard: "
+            f"{_f(real['ap_bev']['easy'], 1)} / {_f(real['ap_bev']['moderate'], 1)} / {_f(real['ap_bev']['hard'], 1)}. "
+            "Far too few for an ECE to mean anything, so "
+        )
         L += [
-            f"{real['frames']} labelled frames from `{real['root']}`: {real['gt_cars']} cars, {real['detections_scored']} scored detections "
-            f"({real['detections_correct']} correct at IoU 0.7), {real['matched_cars']} matched at IoU 0.5. BEV AP easy / moderate / hard: "
-            f"{_f(real['ap_bev']['easy'], 1)} / {_f(real['ap_bev']['moderate'], 1)} / {_f(real['ap_bev']['hard'], 1)}. Far too few for an ECE "
-            "to mean anything, so per matched car:"
-            if real["cars"]
-            else "to mean anything; no car was matched.",
+            summary + ("per matched car:" if real["cars"] else "nothing per car either: no car was matched."),
             "",
         ]
         if real["cars"]:
