@@ -66,15 +66,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="fit or evaluate a calibrator set on a samples file")
     s = p.add_subparsers(dest="calibrate_command", required=True)
     f = s.add_parser("fit", help="fit a calibrator set (JSON) from a samples .npz")
-    f.add_argument("--samples", type=Path, required=True)
-    f.add_argument("--out", type=Path, required=True)
-    f.add_argument("--method", choices=FIT_METHODS, default="auto")
-    f.add_argument("--min-isotonic", type=int, default=200)
-    f.add_argument("--model-sha256", default=None)
+    f.add_argument(
+        "--samples", type=Path, required=True, help="calibration samples (.npz, calidet export --samples)"
+    )
+    f.add_argument("--out", type=Path, required=True, help="calibrators JSON to write")
+    f.add_argument(
+        "--method", choices=FIT_METHODS, default="auto", help="auto: per variable by cross-validated ECE"
+    )
+    f.add_argument(
+        "--min-isotonic", type=int, default=200, help="auto keeps to temperature below this many samples"
+    )
+    f.add_argument("--model-sha256", default=None, help="bind the calibrators to this ONNX model")
     f.set_defaults(func=_fit)
     e = s.add_parser("evaluate", help="evaluate a calibrator set on another samples file")
-    e.add_argument("--calibrators", type=Path, required=True)
-    e.add_argument("--samples", type=Path, required=True)
+    e.add_argument("--calibrators", type=Path, required=True, help="calibrators JSON to evaluate")
+    e.add_argument("--samples", type=Path, required=True, help="held-out samples (.npz)")
     e.add_argument("--out", type=Path, help="write the full report JSON here")
     e.add_argument("--plot", type=Path, help="write a reliability diagram PNG here")
     e.set_defaults(func=_evaluate)

@@ -151,17 +151,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "quantize", help="an int8 copy of a bundle, calibrators refitted through it (no torch)"
     )
-    p.add_argument("--bundle", type=Path, required=True)
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--bundle", type=Path, required=True, help="the fp32 bundle")
+    p.add_argument("--out", type=Path, required=True, help="the int8 bundle to write")
     p.add_argument("--data", type=Path, required=True, help="train frames set the ranges, recal refits")
-    p.add_argument("--range-frames", type=int, default=32)
+    p.add_argument("--range-frames", type=int, default=32, help="train frames that set the activation ranges")
     p.add_argument("--limit", type=int, default=None, help="use only the first N recal frames")
     p.set_defaults(func=_quantize)
 
     p = sub.add_parser(
         "reproduce", help="the paper's tables and figures on the synthetic domains (reports/paper)"
     )
-    p.add_argument("--out", type=Path, default=Path("reports/paper"))
+    p.add_argument("--out", type=Path, default=Path("reports/paper"), help="report directory")
     p.add_argument("--quick", action="store_true", help="smoke test: tiny configs on a few simulated frames")
     p.add_argument(
         "--baseline", type=Path, default=None, help="config of the baseline (default configs/default.yaml)"
@@ -179,7 +179,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_reproduce)
 
     p = sub.add_parser("modelcard", help="write a bundle's README.md from its manifest and evaluate reports")
-    p.add_argument("--bundle", type=Path, required=True)
+    p.add_argument("--bundle", type=Path, required=True, help="the bundle whose README.md is written")
     p.add_argument("--report", action="append", default=[], help="NAME=path/to/metrics.json (repeatable)")
     p.add_argument("--command", action="append", default=[], help="a command that made a figure (repeatable)")
     p.add_argument("--note", action="append", default=[], help="a line for the training section (repeatable)")
@@ -191,13 +191,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=[],
         help="NAME=real_metrics.json,sim_metrics.json: a row of the recipe table (repeatable)",
     )
-    p.add_argument("--calibration-note", default="calibrators fitted on the kitti64 recal split")
+    p.add_argument(
+        "--calibration-note",
+        default="calibrators fitted on the kitti64 recal split",
+        help="what data fitted the shipped calibrators",
+    )
     p.set_defaults(func=_modelcard)
 
     p = sub.add_parser("train", help="train PIXOR with variance heads (runs under torchrun too)")
-    p.add_argument("--config", type=Path, required=True)
+    p.add_argument("--config", type=Path, required=True, help="training config (configs/*.yaml)")
     p.add_argument("--data", type=Path, required=True, help="KITTI-format dataset root")
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="run directory (checkpoints, history)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument(
         "--init",
@@ -208,18 +212,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--mix-data", type=Path, default=None, help="dataset mixed into each epoch (config mix_data)"
     )
-    p.add_argument("--epochs-plain", type=int, default=None)
-    p.add_argument("--epochs-attenuated", type=int, default=None)
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--epochs-plain", type=int, default=None, help="override the config's phase-1 epochs")
+    p.add_argument("--epochs-attenuated", type=int, default=None, help="override the phase-2 epochs")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_train)
 
     p = sub.add_parser("export", help="export a checkpoint to a model bundle (ONNX + manifest + calibrators)")
-    p.add_argument("--checkpoint", type=Path, required=True)
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--checkpoint", type=Path, required=True, help="a training checkpoint (last.pt)")
+    p.add_argument("--out", type=Path, required=True, help="bundle directory to write")
     p.add_argument("--data", type=Path, help="dataset whose recal split fits the calibrators")
-    p.add_argument("--recal-split", default=None)
-    p.add_argument("--method", default="auto")
-    p.add_argument("--name", default=None)
+    p.add_argument("--recal-split", default=None, help="split of --data whose samples fit the calibrators")
+    p.add_argument("--method", default="auto", help="calibration method (see calidet calibrate fit)")
+    p.add_argument("--name", default=None, help="bundle name (default: the config's)")
     p.add_argument("--limit", type=int, default=None, help="use only the first N recal frames")
     p.add_argument(
         "--samples", type=Path, default=None, help="fit the calibrators on these samples (.npz) instead"
@@ -236,20 +240,22 @@ def register(sub: argparse._SubParsersAction) -> None:
         "adapt",
         help="fine-tune on real KITTI frames: 2-fold cross-fitted AP and calibration, then on all frames",
     )
-    p.add_argument("--config", type=Path, default=Path("configs/finetune-real.yaml"))
+    p.add_argument(
+        "--config", type=Path, default=Path("configs/finetune-real.yaml"), help="the fine-tuning config"
+    )
     p.add_argument("--init", type=Path, required=True, help="the simulation-pretrained checkpoint")
     p.add_argument("--real", type=Path, required=True, help="KITTI root with ImageSets/dev.txt")
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="adaptation directory (folds, all, adapt.json)")
     p.add_argument("--mix-data", type=Path, default=None, help="simulated frames mixed into each epoch")
-    p.add_argument("--method", default="auto")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--method", default="auto", help="calibration method of the cross-fit")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(func=_adapt)
 
     p = sub.add_parser("evaluate", help="BEV AP and calibration of a bundle on a split (onnxruntime)")
-    p.add_argument("--bundle", type=Path, required=True)
-    p.add_argument("--data", type=Path, required=True)
-    p.add_argument("--split", default="eval")
-    p.add_argument("--out", type=Path, default=None)
-    p.add_argument("--limit", type=int, default=None)
+    p.add_argument("--bundle", type=Path, required=True, help="model bundle")
+    p.add_argument("--data", type=Path, required=True, help="a KITTI-format dataset root")
+    p.add_argument("--split", default="eval", help="ImageSets split (e.g. eval, dev)")
+    p.add_argument("--out", type=Path, default=None, help="report directory (metrics.json, results/)")
+    p.add_argument("--limit", type=int, default=None, help="only the first N frames")
     p.add_argument("--calibrators", type=Path, default=None, help="another calibrators.json for this model")
     p.set_defaults(func=_evaluate)

@@ -529,6 +529,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("realism", help="measure simulated datasets against real KITTI scans, side by side")
     p.add_argument("--sim", action="append", required=True, metavar="[LABEL=]DIR", help="repeatable")
     p.add_argument("--real", required=True, help="a real KITTI object root (split dev if listed)")
-    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="report directory (README, JSON, figures)")
     p.add_argument("--frames", type=int, default=200, help="sim frames per dataset (default 200)")
     p.set_defaults(func=_run)
