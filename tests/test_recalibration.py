@@ -228,7 +228,8 @@ def test_bad_labels_refused_and_state_untouched(default_bundle, tmp_path, nus_fr
                 "finite",
             ),
             ({}, "send labels"),
-            ({"labels": labels, "method": "magic"}, "unknown calibration method"),
+            ({"labels": labels, "method": "magic"}, "method"),
+            ({"labels": labels, "force": "perhaps"}, "force"),
             ({"labels": labels, "holdout": "1.5"}, "holdout"),
         ]
         for form, needle in cases:

@@ -15,6 +15,7 @@ import pytest
 from detector.pointio import write_pcd
 from detector.sim.generate import simulate_frame
 from service.launch import ServiceProcess
+from service.schemas import DetectResponse
 
 TOKEN = "test-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -57,6 +58,7 @@ def test_detect_simulated_frame(service, frame, default_bundle):
     assert set(timing) == {"parse", "pipeline", "serialize"} and all(float(v) >= 0 for v in timing.values())
     dets = fr["detections"]
     assert len(dets) >= 3
+    DetectResponse.model_validate(body)  # the body the OpenAPI document describes
     cars = frame.boxes[[o.type == "Car" for o in frame.labels]]
     near = [d for d in dets if np.min(np.hypot(cars[:, 0] - d["box"]["x"], cars[:, 1] - d["box"]["y"])) < 1.0]
     assert len(near) >= 0.7 * len(dets)  # confident detections sit on cars

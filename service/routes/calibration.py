@@ -6,16 +6,21 @@ from typing import Annotated
 
 from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import Response
+from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
-
-from calibrators import FIT_METHODS
-from calibrators.methods import AUTO, check_fit_method
 
 from ..deps import Admin, State
 from ..errors import APIError, bad_request
 from ..parsing import labels_from_json, labels_from_kitti, read_frames
 from ..plotting import PlotCache
+from ..schemas import (
+    ActivateResponse,
+    CalibrationResponse,
+    RecalibrateForm,
+    RecalibrateResponse,
+    VersionsResponse,
+)
 from ..store import MAX_VERSION
 
 router = APIRouter(tags=["calibration"])
@@ -47,10 +52,7 @@ _RECAL_DOC = {
                             "items": {"type": "string", "format": "binary"},
                             "description": "KITTI calib files, one per frame (with label_2)",
                         },
-                        "method": {"type": "string", "enum": list(FIT_METHODS)},
-                        "holdout": {"type": "number"},
-                        "force": {"type": "boolean"},
-                        "seed": {"type": "integer"},
+                        **RecalibrateForm.model_json_schema()["properties"],
                     },
                 }
             }
@@ -60,7 +62,27 @@ _RECAL_DOC = {
 }
 
 
-@router.get("/v1/calibration", summary="the active calibration version, its metrics and lineage")
+def _form(form) -> RecalibrateForm:
+    """The form's option fields, validated by :class:`RecalibrateForm` (400 naming the field)."""
+    given = {k: form.get(k) for k in RecalibrateForm.model_fields if form.get(k) not in (None, "")}
+    if any(not isinstance(v, str) for v in given.values()):
+        raise bad_request(
+            f"form fields {', '.join(RecalibrateForm.model_fields)} must be plain values, not files"
+        )
+    try:
+        return RecalibrateForm.model_validate(given)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(map(str, e['loc']))}: {e['msg']} (got {e.get('input')!r})" for e in exc.errors()
+        )
+        raise bad_request(f"invalid form field {problems}") from None
+
+
+@router.get(
+    "/v1/calibration",
+    summary="the active calibration version, its metrics and lineage",
+    response_model=CalibrationResponse,
+)
 async def active(state: State) -> dict:
     cur = state.store.active()
     lineage = await run_in_threadpool(state.store.lineage, cur.version)  # cached after the first call
@@ -75,7 +97,9 @@ async def active(state: State) -> dict:
     }
 
 
-@router.get("/v1/calibration/versions", summary="every stored calibration version")
+@router.get(
+    "/v1/calibration/versions", summary="every stored calibration version", response_model=VersionsResponse
+)
 async def versions(state: State) -> dict:
     return {
         "active": state.store.active().version,
@@ -92,7 +116,11 @@ async def calibrators_document(version: Annotated[int, Path(ge=0, le=MAX_VERSION
     return got.calibrators.to_dict()
 
 
-@router.post("/v1/calibration/activate/{version}", summary="activate a stored version (rollback); admin")
+@router.post(
+    "/v1/calibration/activate/{version}",
+    summary="activate a stored version (rollback); admin",
+    response_model=ActivateResponse,
+)
 async def activate(version: Annotated[int, Path(ge=0, le=MAX_VERSION)], state: State, _: Admin) -> dict:
     got = await run_in_threadpool(state.store.activate, version, f"activated by admin (version {version})")
     state.metrics.calibration_version.set(got.version)
@@ -116,6 +144,7 @@ async def plot(state: State, version: Annotated[int | None, Query(ge=0, le=MAX_V
     "/v1/recalibrate",
     summary="refit the calibrators on a labelled batch from a new domain; admin",
     openapi_extra=_RECAL_DOC,
+    response_model=RecalibrateResponse,
 )
 async def recalibrate(request: Request, state: State, _: Admin) -> dict:
     s = state.settings
@@ -124,18 +153,7 @@ async def recalibrate(request: Request, state: State, _: Admin) -> dict:
         raise APIError(
             415, "unsupported_media_type", "recalibrate takes multipart/form-data (frames + labels)"
         )
-    try:
-        method = check_fit_method(str(form.get("method") or AUTO))
-    except ValueError as exc:
-        raise bad_request(str(exc)) from None
-    try:
-        holdout = float(form.get("holdout") or 0.5)
-        seed = int(form.get("seed") or 0)
-    except (TypeError, ValueError):
-        raise bad_request("holdout must be a number and seed an integer") from None
-    if not 0.0 <= holdout < 1.0:
-        raise bad_request("holdout must lie in [0, 1)")
-    force = str(form.get("force") or "false").lower() in ("1", "true", "yes")
+    opts = _form(form)
 
     async def text(item) -> str:
         raw = await item.read() if isinstance(item, UploadFile) else str(item).encode()
@@ -157,7 +175,7 @@ async def recalibrate(request: Request, state: State, _: Admin) -> dict:
     async with state.limiter.slot():
         try:
             result = await run_in_threadpool(
-                state.engine.recalibrate, clouds, labels, method, holdout, force, seed
+                state.engine.recalibrate, clouds, labels, opts.method, opts.holdout, opts.force, opts.seed
             )
         except ValueError as exc:
             raise APIError(422, "recalibration_failed", str(exc)) from None

@@ -1,0 +1,160 @@
+"""The service's answers and the recalibrate form as pydantic models: one source for validation, the
+OpenAPI document and the README's field names.
+
+``/v1/detect`` keeps its own serialisation (plain floats, ``json.dumps``: 10x cheaper than validating every
+detection); its model documents that body in OpenAPI and a test checks real answers against it.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from calibrators.methods import AUTO, FIT_METHODS
+
+from .store import MAX_VERSION
+
+FitMethod = Literal[FIT_METHODS]  # type: ignore[valid-type]  (the registry's names, auto first)
+
+
+# -- /v1/detect -------------------------------------------------------------------------------------
+class Box(BaseModel):
+    x: float
+    y: float
+    z: float
+    l: float  # noqa: E741 (a box's length)
+    w: float
+    h: float
+    yaw: float
+
+
+class Pixel(BaseModel):
+    x: float
+    y: float
+
+
+class Regressor(BaseModel):
+    mean: float = Field(description="encoding-space mean")
+    variance_raw: float
+    variance_calibrated: float
+    distribution: Literal["gaussian", "non-gaussian (isotonic)"]
+
+
+class Detection(BaseModel):
+    model_config = ConfigDict(populate_by_name=True)
+
+    class_: Literal["Car"] = Field(alias="class")
+    score: float = Field(description="calibrated probability that the box is a correct detection")
+    raw_score: float
+    box: Box = Field(description="LiDAR frame, metres and radians")
+    pixel: Pixel = Field(description="the output cell that predicted the box")
+    encoding: dict[str, Regressor] = Field(description="cos_yaw, sin_yaw, dx, dy, log_w, log_l")
+    intervals: dict[str, dict[str, list[float | None]]] = Field(
+        description="level -> x, y, l, w, yaw -> [lower, upper] in metric units"
+    )
+
+
+class FrameTiming(BaseModel):
+    bev: float | None
+    inference: float | None
+    decode_nms: float | None
+    calibration: float | None
+
+
+class Frame(BaseModel):
+    name: str
+    points: int
+    points_in_range: int
+    detections: list[Detection]
+    timing_ms: FrameTiming
+
+
+class ModelRef(BaseModel):
+    name: str
+    sha256: str
+
+
+class DetectResponse(BaseModel):
+    model: ModelRef
+    calibration_version: int
+    calibrated: bool
+    frames: list[Frame]
+    levels: list[float]
+    score_threshold: float
+    timing_ms: dict[str, float]
+
+
+# -- calibration --------------------------------------------------------------------------------------
+class VariableJudgement(BaseModel):
+    ece_current: float | None
+    ece_new: float | None
+    taken: Literal["new", "current"]
+
+
+class RecalibrateForm(BaseModel):
+    """The non-file fields of ``POST /v1/recalibrate`` (files: ``frames``, and ``labels`` or
+    ``label_2`` + ``calib``)."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    method: FitMethod = Field(AUTO, description="auto: per variable by cross-validated ECE")
+    holdout: float = Field(0.5, ge=0.0, lt=1.0, description="fraction of frames held out to judge the refit")
+    force: bool = Field(False, description="store and activate the refit whole, whatever the hold-out says")
+    seed: int = Field(0, ge=0, le=2**32 - 1, description="seed of the fit / hold-out split")
+
+
+class RecalibrateResponse(BaseModel):
+    frames: int
+    version: int
+    parent: int
+    activated: bool
+    reason: str
+    method: FitMethod
+    decision: Literal["new", "mixed", "kept_current", "no_holdout", "forced"]
+    stored: Literal["refit", "combined"]
+    per_variable: dict[str, VariableJudgement]
+    ece_before: dict[str, float | None] | None
+    ece_refit: dict[str, float | None] | None
+    ece_after: dict[str, float | None] | None
+    holdout_frames: int
+    fit_frames: int
+    n_fit: dict[str, int]
+    n_holdout: dict[str, int]
+    chosen: dict[str, str]
+    curves: dict[str, Any] | None = Field(description="hold-out reliability curves before and after")
+    seconds: float
+
+
+class CalibrationResponse(BaseModel):
+    model_config = ConfigDict(extra="allow")  # the version's record: evaluation, reason, pointer, ...
+
+    version: int = Field(ge=0, le=MAX_VERSION)
+    parent: int | None
+    created_at: str | None
+    source: str
+    method: str
+    chosen: dict[str, str]
+    n_samples: dict[str, int]
+    fit_metrics: dict[str, Any]
+    lineage: list[int] = Field(description="the parents of this version, nearest first")
+    read_only: str | None = Field(description="why the store cannot take writes now; null when it can")
+
+
+class VersionEntry(BaseModel):
+    model_config = ConfigDict(extra="allow")
+
+    version: int
+    active: bool
+    valid: bool
+    problem: str | None = None
+
+
+class VersionsResponse(BaseModel):
+    active: int
+    versions: list[VersionEntry]
+
+
+class ActivateResponse(BaseModel):
+    version: int
+    activated: Literal[True]
