@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataFormatError
+from .errors import DataFormatError, PointLimitExceeded
 
 FORMATS = ("kitti", "nuscenes", "xyz", "pcd", "npy")
 _FLOATS_PER_POINT = {"kitti": 4, "nuscenes": 5, "xyz": 3}
@@ -26,8 +26,15 @@ def _finish(points: np.ndarray, where: str) -> np.ndarray:
     return np.ascontiguousarray(points, dtype=np.float32)
 
 
-def parse_raw(data: bytes, fmt: str, where: str = "body") -> np.ndarray:
-    """Raw little-endian float32 rows: ``kitti`` (x y z r), ``nuscenes`` (x y z i ring), ``xyz``."""
+def _check_limit(count: int, where: str, max_points: int | None) -> None:
+    if max_points is not None and count > max_points:
+        raise PointLimitExceeded(where, count, max_points)
+
+
+def parse_raw(data: bytes, fmt: str, where: str = "body", max_points: int | None = None) -> np.ndarray:
+    """Raw little-endian float32 rows: ``kitti`` (x y z r), ``nuscenes`` (x y z i ring), ``xyz``.
+
+    ``max_points``: refuse (:class:`PointLimitExceeded`) a body of more points, before decoding it."""
     if fmt not in _FLOATS_PER_POINT:
         raise DataFormatError(f"{where}: unknown raw format {fmt!r} (expected one of kitti, nuscenes, xyz)")
     k = _FLOATS_PER_POINT[fmt]
@@ -37,6 +44,7 @@ def parse_raw(data: bytes, fmt: str, where: str = "body") -> np.ndarray:
         raise DataFormatError(
             f"{where}: {len(data)} bytes is not a multiple of {4 * k} ({k} float32 per point for {fmt!r})"
         )
+    _check_limit(len(data) // (4 * k), where, max_points)
     arr = np.frombuffer(data, dtype="<f4").reshape(-1, k)
     if fmt == "kitti":
         pts = arr
@@ -67,10 +75,15 @@ def read_nuscenes_bin(path: str | Path) -> np.ndarray:
     return parse_raw(path.read_bytes(), "nuscenes", str(path))
 
 
-def parse_npy(data: bytes, where: str = "npy") -> np.ndarray:
-    """A ``.npy`` array of shape (N, 3) or (N, 4); object arrays are refused (no pickle)."""
+def parse_npy(data: bytes, where: str = "npy", max_points: int | None = None) -> np.ndarray:
+    """A ``.npy`` array of shape (N, 3) or (N, 4); object arrays are refused (no pickle).
+    ``max_points`` is checked against the shape in the header, before the array is read."""
     if len(data) == 0:
         raise DataFormatError(f"{where}: the file is empty")
+    if max_points is not None:
+        shape = _npy_shape(data)
+        if shape is not None and len(shape) >= 1:
+            _check_limit(int(shape[0]), where, max_points)
     try:
         arr = np.load(io.BytesIO(data), allow_pickle=False)
     except ValueError as exc:
@@ -87,6 +100,20 @@ def parse_npy(data: bytes, where: str = "npy") -> np.ndarray:
     return _finish(arr, where)
 
 
+def _npy_shape(data: bytes) -> tuple[int, ...] | None:
+    """The shape an .npy header declares, or None when the header cannot be read (np.load will say why)."""
+    f = io.BytesIO(data)
+    try:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            shape, _, _ = np.lib.format.read_array_header_1_0(f)
+        else:
+            shape, _, _ = np.lib.format.read_array_header_2_0(f)
+    except Exception:  # noqa: BLE001 - numpy raises several types on garbage
+        return None
+    return tuple(shape)
+
+
 _PCD_TYPES = {
     ("F", 4): "<f4",
     ("F", 8): "<f8",
@@ -99,8 +126,13 @@ _PCD_TYPES = {
 }
 
 
-def parse_pcd(data: bytes, where: str = "pcd") -> np.ndarray:
-    """PCD v0.7, ``ascii`` or ``binary`` data; fields x y z and intensity when present."""
+def parse_pcd(data: bytes, where: str = "pcd", max_points: int | None = None) -> np.ndarray:
+    """PCD v0.7, ``ascii`` or ``binary`` data; fields x y z and intensity when present.
+
+    ``max_points``: a file whose header (POINTS, WIDTH x HEIGHT) or ascii data (its number of lines,
+    counted before parsing) says more points is refused with :class:`PointLimitExceeded`. Ascii data is
+    parsed a piece at a time, so a large file never holds the interpreter for long nor doubles in memory
+    as one string."""
     if len(data) == 0:
         raise DataFormatError(f"{where}: the file is empty")
     header: dict[str, list[str]] = {}
@@ -144,6 +176,15 @@ def parse_pcd(data: bytes, where: str = "pcd") -> np.ndarray:
         raise DataFormatError(f"{where}: POINTS and SIZE must be integers") from None
     if n < 0:
         raise DataFormatError(f"{where}: negative POINTS")
+    if "WIDTH" in header and "HEIGHT" in header:
+        try:
+            wh = int(header["WIDTH"][0]) * int(header["HEIGHT"][0])
+        except (ValueError, IndexError):
+            raise DataFormatError(f"{where}: WIDTH and HEIGHT must be integers") from None
+        _check_limit(wh, where, max_points)
+        if wh != n:
+            raise DataFormatError(f"{where}: WIDTH x HEIGHT is {wh}, POINTS says {n}")
+    _check_limit(n, where, max_points)
     dtypes = []
     for name, t, s in zip(fields, header["TYPE"], sizes, strict=True):
         key = (t.upper(), s)
@@ -161,19 +202,7 @@ def parse_pcd(data: bytes, where: str = "pcd") -> np.ndarray:
         rec = np.frombuffer(body[: n * dt.itemsize], dtype=dt)
         cols = {name: rec[name].astype(np.float32) for name in fields}
     elif mode == "ascii":
-        try:
-            text = body.decode("ascii")
-            table = (
-                np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2)
-                if text.strip()
-                else np.zeros((0, len(fields)))
-            )
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise DataFormatError(f"{where}: ascii data is not numeric ({exc})") from None
-        if table.shape != (n, len(fields)) and not (n == 0 and table.size == 0):
-            raise DataFormatError(
-                f"{where}: ascii data has shape {table.shape}, header promises ({n}, {len(fields)})"
-            )
+        table = _parse_ascii(body, n, len(fields), where, max_points)
         cols = {name: table[:, i].astype(np.float32) for i, name in enumerate(fields)}
     else:
         raise DataFormatError(f"{where}: DATA must be ascii or binary, got {mode!r}")
@@ -183,6 +212,47 @@ def parse_pcd(data: bytes, where: str = "pcd") -> np.ndarray:
         inten = inten / 255.0
     pts = np.column_stack([cols["x"], cols["y"], cols["z"], inten]).astype(np.float32)
     return _finish(pts, where)
+
+
+_ASCII_PIECE = 1 << 20  # bytes of ascii rows handed to numpy at once
+_ASCII_MAX_LINE = 1 << 16  # no row of numbers is longer
+
+
+def _parse_ascii(body: bytes, n: int, n_fields: int, where: str, max_points: int | None) -> np.ndarray:
+    """The ``(n, n_fields)`` table of ascii PCD data: lines counted first (against ``max_points``), then
+    parsed in pieces of about 1 MiB at line boundaries, stopping at the first row past ``n``."""
+    end = len(body.rstrip())
+    if max_points is not None and end:
+        lines = body.count(b"\n", 0, end) + 1
+        if lines > max_points:
+            raise PointLimitExceeded(where, f"{lines} lines of ascii data, so up to {lines}", max_points)
+    pieces, got, start = [], 0, 0
+    while start < end:
+        cut = min(start + _ASCII_PIECE, end)
+        stop = body.find(b"\n", cut, end) if cut < end else end
+        stop = end if stop < 0 else stop
+        if stop - cut > _ASCII_MAX_LINE:
+            raise DataFormatError(f"{where}: ascii data has a line longer than {_ASCII_MAX_LINE} bytes")
+        piece, start = body[start:stop], stop + 1
+        try:
+            text = piece.decode("ascii")
+            table = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2) if text.strip() else None
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise DataFormatError(f"{where}: ascii data is not numeric ({exc})") from None
+        if table is None or table.size == 0:
+            continue
+        got += len(table)
+        if table.shape[1] != n_fields or got > n:
+            raise DataFormatError(
+                f"{where}: ascii data has shape ({'more than ' if got > n else ''}{got}, {table.shape[1]}), "
+                f"header promises ({n}, {n_fields})"
+            )
+        pieces.append(table)
+    if got != n:
+        raise DataFormatError(
+            f"{where}: ascii data has shape ({got}, {n_fields}), header promises ({n}, {n_fields})"
+        )
+    return np.concatenate(pieces) if pieces else np.zeros((0, n_fields))
 
 
 def write_pcd(path: str | Path, points: np.ndarray, binary: bool = True) -> None:
@@ -207,15 +277,16 @@ def read_points(path: str | Path) -> np.ndarray:
     return parse_points_file(path.read_bytes(), path.name)
 
 
-def parse_points_file(data: bytes, filename: str) -> np.ndarray:
-    """Parse an uploaded point file by its name: ``.pcd.bin``, ``.bin``, ``.pcd``, ``.npy``."""
+def parse_points_file(data: bytes, filename: str, max_points: int | None = None) -> np.ndarray:
+    """Parse an uploaded point file by its name: ``.pcd.bin``, ``.bin``, ``.pcd``, ``.npy``; refuse one
+    of more than ``max_points`` points (:class:`PointLimitExceeded`) before decoding it."""
     name = filename.lower()
     if name.endswith(".pcd.bin"):
-        return parse_raw(data, "nuscenes", filename)
+        return parse_raw(data, "nuscenes", filename, max_points)
     if name.endswith(".bin"):
-        return parse_raw(data, "kitti", filename)
+        return parse_raw(data, "kitti", filename, max_points)
     if name.endswith(".pcd"):
-        return parse_pcd(data, filename)
+        return parse_pcd(data, filename, max_points)
     if name.endswith(".npy"):
-        return parse_npy(data, filename)
+        return parse_npy(data, filename, max_points)
     raise DataFormatError(f"{filename}: unknown point file type (expected .bin, .pcd.bin, .pcd or .npy)")
