@@ -6,7 +6,8 @@ import os
 
 from fastapi import APIRouter, Request
 from fastapi.responses import JSONResponse, Response
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST
+from starlette.concurrency import run_in_threadpool
 
 from ..deps import State
 
@@ -31,11 +32,17 @@ async def readyz(request: Request):
     }
 
 
-@router.get("/metrics", summary="Prometheus metrics of this worker", response_class=Response)
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics of the service: every worker's, whichever answers (calidet serve)",
+    response_class=Response,
+)
 async def metrics(state: State) -> Response:
     state.metrics.calibration_version.set(state.store.active().version)
-    state.metrics.inflight.set(state.limiter.inflight)
-    return Response(generate_latest(state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+    if state.limiter.gauge is None:  # a limiter that does not keep the gauge itself: this worker's now
+        state.metrics.inflight.set(state.limiter.inflight)
+    body = await run_in_threadpool(state.metrics.exposition)  # reads the workers' files
+    return Response(body, media_type=CONTENT_TYPE_LATEST)
 
 
 @router.get("/v1/model", summary="the bundle manifest (geometry, normalisation, checksums, training metrics)")
