@@ -7,7 +7,27 @@ import os
 from pathlib import Path
 
 
+def _metrics_dir() -> str:
+    """A fresh prometheus_client multiprocess directory for this server start, set before any worker
+    (or this process, with one worker) imports prometheus_client: the workers' counters add up in
+    /metrics. An operator's PROMETHEUS_MULTIPROC_DIR is used, emptied of a previous run's files."""
+    import tempfile
+
+    given = os.environ.get("PROMETHEUS_MULTIPROC_DIR")
+    if given:
+        path = Path(given)
+        path.mkdir(parents=True, exist_ok=True)
+        for f in path.glob("*.db"):
+            f.unlink()
+    else:
+        path = Path(tempfile.mkdtemp(prefix="calidet-metrics-"))
+    os.environ["PROMETHEUS_MULTIPROC_DIR"] = str(path)
+    return "" if given else str(path)
+
+
 def _serve(args: argparse.Namespace) -> int:
+    import shutil
+
     import uvicorn
 
     if args.bundle:
@@ -21,15 +41,25 @@ def _serve(args: argparse.Namespace) -> int:
     from .settings import Settings
 
     settings = Settings()  # fail fast on bad settings, before workers start
-    uvicorn.run(
-        "service.app:app_from_env",
-        factory=True,
-        host=args.host,
-        port=args.port,
-        workers=settings.workers,
-        log_level=args.log_level,
-        timeout_graceful_shutdown=10,
-    )
+    own_dir = _metrics_dir()
+    try:
+        uvicorn.run(
+            "service.app:app_from_env",
+            factory=True,
+            host=args.host,
+            port=args.port,
+            workers=settings.workers,
+            log_level=args.log_level,
+            # h11 with a request-head deadline (service/protocol.py) and a head size limit; httptools
+            # has neither, so a slow or endless head would hold a connection
+            http="service.protocol:GuardedH11Protocol",
+            h11_max_incomplete_event_size=settings.max_header_kb * 1024,
+            timeout_keep_alive=settings.keep_alive_s,
+            timeout_graceful_shutdown=settings.graceful_shutdown_s,
+        )
+    finally:
+        if own_dir:
+            shutil.rmtree(own_dir, ignore_errors=True)
     return 0
 
 

@@ -48,6 +48,7 @@ class ServiceProcess:
             **{f"CALIDET_{k.upper()}": v for k, v in env.items()},
         }
         self.env.pop("CALIDET_ADMIN_TOKEN", None)
+        self.env.pop("PROMETHEUS_MULTIPROC_DIR", None)  # calidet serve makes a fresh one per start
         if token:
             self.env["CALIDET_ADMIN_TOKEN"] = token
         self.workers = workers

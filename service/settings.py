@@ -31,6 +31,40 @@ class Settings(BaseSettings):
         0.25, gt=0, description="how often workers look for a new active version"
     )
     default_score_threshold: float = Field(0.1, ge=0, le=1)
+    # Hostile clients: a request holds an admission slot only once its body is complete; these bound what
+    # a connection may cost before that (time, header bytes) and how long a shutdown waits for requests.
+    body_timeout_s: float = Field(
+        30.0,
+        gt=0,
+        description="a request body must be complete this many seconds after its headers (plus the time "
+        "its bytes take at body_min_rate_kbps); else 408 and the connection is closed",
+    )
+    body_min_rate_kbps: float = Field(
+        64.0,
+        gt=0,
+        description="each KiB received extends the body deadline by 1 / this many seconds: a client "
+        "sending at least this rate is never cut, a trickle is cut after body_timeout_s",
+    )
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        description="a connection must deliver a request's complete headers this many seconds after it "
+        "opens (or after the first byte of a keep-alive request); else 408 and the connection is closed",
+    )
+    keep_alive_s: int = Field(5, ge=1, description="idle keep-alive connections are closed after this")
+    max_header_kb: int = Field(
+        16, ge=1, le=1024, description="request line + headers limit in KiB (431 above)"
+    )
+    max_labels_mb: float = Field(
+        4.0,
+        gt=0,
+        description="labels of a /v1/recalibrate request, JSON or label_2 + calib files (413 above)",
+    )
+    graceful_shutdown_s: float = Field(
+        30.0,
+        ge=0,
+        description="on SIGTERM, requests in flight get this many seconds to finish before they are cut",
+    )
 
     @property
     def onnx_threads(self) -> int:
@@ -39,3 +73,11 @@ class Settings(BaseSettings):
     @property
     def max_body_bytes(self) -> int:
         return int(self.max_body_mb * 1024 * 1024)
+
+    @property
+    def max_labels_bytes(self) -> int:
+        return int(self.max_labels_mb * 1024 * 1024)
+
+    @property
+    def body_min_rate_bytes(self) -> float:
+        return self.body_min_rate_kbps * 1024
