@@ -1,24 +1,35 @@
-"""Request bodies -> point clouds and labels, every problem a 4xx naming it."""
+"""Request bodies -> point clouds and labels, every problem a 4xx naming it.
+
+A request is read in two steps: :func:`receive_frames` waits for the complete body (nothing else; the
+detect route admits a request only after it), then :func:`parse_frames` parses it in a worker thread,
+checking the point limit before each frame is decoded. Labels are size-checked before they are read and
+parsed off the event loop (:func:`read_labels`)."""
 
 from __future__ import annotations
 
-import json
 import math
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import pydantic_core
 from fastapi import Request
 from pydantic import BaseModel, Field, ValidationError, field_validator
-from starlette.datastructures import UploadFile
+from starlette.concurrency import run_in_threadpool
+from starlette.datastructures import FormData, UploadFile
+from starlette.requests import ClientDisconnect
 
 from calibrators.regression import interval_quantiles
-from detector.errors import DataFormatError
+from detector.errors import DataFormatError, PointLimitExceeded
 from detector.kitti import camera_to_lidar_boxes, parse_calib, parse_labels
 from detector.pointio import parse_points_file, parse_raw
 
+from .body_limit import BodyError
 from .errors import APIError, bad_request
+from .settings import Settings
 
 RAW_FORMATS = ("kitti", "nuscenes", "xyz")
+DEFAULT_MAX_LABELS_BYTES = int(Settings.model_fields["max_labels_mb"].default * 1024 * 1024)
 
 
 def _check_cloud(points: np.ndarray, where: str, max_points: int) -> np.ndarray:
@@ -27,24 +38,35 @@ def _check_cloud(points: np.ndarray, where: str, max_points: int) -> np.ndarray:
     return points
 
 
-async def read_frames(
-    request: Request, fmt: str | None, max_points: int, max_frames: int, field: str | None = None
-) -> tuple[list[str], list[np.ndarray], Any]:
-    """Frames of a detect or recalibrate request, plus the parsed form (multipart) or None."""
+@dataclass
+class ReceivedFrames:
+    """A request body that has arrived whole: the raw body, or the multipart form and its point files."""
+
+    fmt: str | None
+    body: bytes | None = None
+    uploads: list[UploadFile] = field(default_factory=list)
+    form: FormData | None = None
+
+
+async def receive_frames(
+    request: Request, fmt: str | None, max_frames: int, field: str | None = None
+) -> ReceivedFrames:
+    """Wait for the whole body of a detect or recalibrate request and check its shape (content type,
+    format, frame count); no point is parsed here."""
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if ctype in ("application/octet-stream", "application/x-binary"):
         if fmt is not None and fmt not in RAW_FORMATS:
             raise bad_request(f"unknown format {fmt!r}: expected one of {', '.join(RAW_FORMATS)}")
-        body = await request.body()
-        pts = parse_raw(body, fmt or "kitti", "body")
-        return ["body"], [_check_cloud(pts, "body", max_points)], None
+        return ReceivedFrames(fmt or "kitti", body=await request.body())
     if ctype == "multipart/form-data":
         try:
             form = await request.form(max_files=max_frames * 3 + 4, max_fields=64)
+        except (BodyError, ClientDisconnect):
+            raise  # 413 / 408 (service.body_limit), a client gone: not a malformed body
         except Exception as exc:  # noqa: BLE001 - starlette raises several kinds on broken multipart
             raise bad_request(f"malformed multipart body ({exc})") from None
         uploads = [
-            (k, v)
+            v
             for k, v in form.multi_items()
             if isinstance(v, UploadFile) and (k == field if field else k in ("file", "files", "frames"))
         ]
@@ -52,19 +74,7 @@ async def read_frames(
             raise bad_request("multipart body holds no point file (use the field 'file', one per frame)")
         if len(uploads) > max_frames:
             raise APIError(413, "too_many_frames", f"{len(uploads)} frames, the limit is {max_frames}")
-        names, clouds = [], []
-        for _, up in uploads:
-            data = await up.read()
-            name = up.filename or "upload"
-            if fmt is not None and not any(name.lower().endswith(e) for e in (".bin", ".pcd", ".npy")):
-                if fmt not in RAW_FORMATS:
-                    raise bad_request(f"unknown format {fmt!r}: expected one of {', '.join(RAW_FORMATS)}")
-                pts = parse_raw(data, fmt, name)
-            else:
-                pts = parse_points_file(data, name)
-            names.append(name)
-            clouds.append(_check_cloud(pts, name, max_points))
-        return names, clouds, form
+        return ReceivedFrames(fmt, uploads=uploads, form=form)
     if not ctype:
         raise APIError(
             415,
@@ -76,6 +86,43 @@ async def read_frames(
         "unsupported_media_type",
         f"Content-Type {ctype!r} is not accepted: send application/octet-stream or multipart/form-data",
     )
+
+
+def parse_frames(got: ReceivedFrames, max_points: int) -> tuple[list[str], list[np.ndarray]]:
+    """The point clouds of a received body (blocking: run it in a worker thread). Each frame is read and
+    decoded one at a time, and refused with 413 as soon as its header or size says more than
+    ``max_points`` points."""
+    try:
+        if got.body is not None:
+            pts = parse_raw(got.body, got.fmt or "kitti", "body", max_points)
+            return ["body"], [_check_cloud(pts, "body", max_points)]
+        names, clouds = [], []
+        for up in got.uploads:
+            up.file.seek(0)
+            data = up.file.read()
+            name = up.filename or "upload"
+            if got.fmt is not None and not any(name.lower().endswith(e) for e in (".bin", ".pcd", ".npy")):
+                if got.fmt not in RAW_FORMATS:
+                    raise bad_request(f"unknown format {got.fmt!r}: expected one of {', '.join(RAW_FORMATS)}")
+                pts = parse_raw(data, got.fmt, name, max_points)
+            else:
+                pts = parse_points_file(data, name, max_points)
+            del data
+            names.append(name)
+            clouds.append(_check_cloud(pts, name, max_points))
+        return names, clouds
+    except PointLimitExceeded as exc:
+        raise APIError(413, "too_many_points", str(exc)) from None
+
+
+async def read_frames(
+    request: Request, fmt: str | None, max_points: int, max_frames: int, field: str | None = None
+) -> tuple[list[str], list[np.ndarray], Any]:
+    """Frames of a detect or recalibrate request, plus the parsed form (multipart) or None: the whole
+    body first, then the points, parsed in a worker thread."""
+    got = await receive_frames(request, fmt, max_frames, field)
+    names, clouds = await run_in_threadpool(parse_frames, got, max_points)
+    return names, clouds, got.form
 
 
 def parse_levels(levels: str | None) -> tuple[float, ...]:
@@ -119,21 +166,38 @@ class LabelsDocument(BaseModel):
     frames: list[FrameLabels]
 
 
-def labels_from_json(text: str, n_frames: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def _labels_too_large(size: int, max_bytes: int) -> APIError:
+    return APIError(
+        413, "labels_too_large", f"labels of {size} bytes, the limit is {max_bytes} (CALIDET_MAX_LABELS_MB)"
+    )
+
+
+def labels_from_json(
+    text: str, n_frames: int, max_bytes: int = DEFAULT_MAX_LABELS_BYTES
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """JSON labels ``{"frames": [{"boxes": [{"class": "Car", "box": [...]}]}]}`` -> (boxes, ignore) per frame.
 
-    Cars count, Vans are ignored (neither true nor false positives), other classes are dropped."""
+    Cars count, Vans are ignored (neither true nor false positives), other classes are dropped. A document
+    over ``max_bytes`` is refused before parsing (413); the parser (pydantic's, in Rust) refuses nesting
+    deeper than a few hundred levels; the frame count is compared before the frames are validated, so a
+    document of millions of frames costs one parse, not millions of models."""
+    if len(text) > max_bytes:
+        raise _labels_too_large(len(text), max_bytes)
     try:
-        doc = LabelsDocument.model_validate(json.loads(text))
-    except json.JSONDecodeError as exc:
-        raise APIError(422, "invalid_labels", f"labels are not valid JSON ({exc})") from None
+        raw = pydantic_core.from_json(text)
+    except ValueError as exc:
+        why = "nest too deeply" if "recursion limit" in str(exc) else "are not valid JSON"
+        raise APIError(422, "invalid_labels", f"labels {why} ({exc})") from None
+    frames = raw.get("frames") if isinstance(raw, dict) else None
+    if isinstance(frames, list) and len(frames) != n_frames:
+        raise APIError(
+            422, "labels_mismatch", f"labels describe {len(frames)} frames but {n_frames} were sent"
+        )
+    try:
+        doc = LabelsDocument.model_validate(raw)
     except ValidationError as exc:
         msgs = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()[:5])
         raise APIError(422, "invalid_labels", f"labels do not match the schema: {msgs}") from None
-    if len(doc.frames) != n_frames:
-        raise APIError(
-            422, "labels_mismatch", f"labels describe {len(doc.frames)} frames but {n_frames} were sent"
-        )
     out = []
     for fr in doc.frames:
         keep = [b for b in fr.boxes if b.cls in ("Car", "Van")]
@@ -143,7 +207,7 @@ def labels_from_json(text: str, n_frames: int) -> list[tuple[np.ndarray, np.ndar
 
 
 def labels_from_kitti(
-    labels: list[str], calibs: list[str], n_frames: int
+    labels: list[str], calibs: list[str], n_frames: int, max_bytes: int = DEFAULT_MAX_LABELS_BYTES
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     if len(labels) != n_frames or len(calibs) != n_frames:
         raise APIError(
@@ -151,6 +215,9 @@ def labels_from_kitti(
             "labels_mismatch",
             f"{n_frames} frames need as many label_2 and calib files; got {len(labels)} and {len(calibs)}",
         )
+    size = sum(len(t) for t in labels) + sum(len(t) for t in calibs)
+    if size > max_bytes:
+        raise _labels_too_large(size, max_bytes)
     out = []
     for i, (lt, ct) in enumerate(zip(labels, calibs, strict=True)):
         try:
@@ -162,3 +229,40 @@ def labels_from_kitti(
         keep = [k for k, o in enumerate(objs) if o.type in ("Car", "Van")]
         out.append((boxes[keep].reshape(-1, 7), np.array([objs[k].type == "Van" for k in keep], dtype=bool)))
     return out
+
+
+def _part_texts(items: list[Any], max_bytes: int) -> list[str]:
+    """The text of form parts (uploads or fields), their sizes checked against ``max_bytes`` together
+    before any is read (blocking: run it in a worker thread)."""
+    size = sum(it.size or 0 if isinstance(it, UploadFile) else len(str(it)) for it in items)
+    if size > max_bytes:
+        raise _labels_too_large(size, max_bytes)
+    out = []
+    for it in items:
+        if isinstance(it, UploadFile):
+            it.file.seek(0)
+            raw = it.file.read(max_bytes + 1)
+        else:
+            raw = str(it).encode()
+        try:
+            out.append(raw.decode("utf-8"))
+        except UnicodeDecodeError:
+            raise APIError(422, "invalid_labels", "label files must be UTF-8 text") from None
+    return out
+
+
+def _labels_of_form(form: FormData, n_frames: int, max_bytes: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    if form.get("labels") is not None:
+        (text,) = _part_texts([form.get("labels")], max_bytes)
+        return labels_from_json(text, n_frames, max_bytes)
+    if form.getlist("label_2"):
+        label_2, calib = form.getlist("label_2"), form.getlist("calib")
+        texts = _part_texts([*label_2, *calib], max_bytes)
+        return labels_from_kitti(texts[: len(label_2)], texts[len(label_2) :], n_frames, max_bytes)
+    raise APIError(422, "invalid_labels", "send labels (JSON) or label_2 + calib files with the frames")
+
+
+async def read_labels(form: FormData, n_frames: int, max_bytes: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The labels of a /v1/recalibrate form, JSON ``labels`` or KITTI ``label_2`` + ``calib`` files:
+    sizes checked before the parts are read (413 over ``max_bytes``), read and parsed in a worker thread."""
+    return await run_in_threadpool(_labels_of_form, form, n_frames, max_bytes)

@@ -11,7 +11,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from ..deps import State
-from ..parsing import parse_levels, read_frames
+from ..parsing import parse_frames, parse_levels, receive_frames
 
 router = APIRouter(tags=["detect"])
 
@@ -62,16 +62,17 @@ async def detect(
 ) -> Response:
     lv = parse_levels(levels)
     thr = state.settings.default_score_threshold if score_threshold is None else score_threshold
-    async with state.limiter.admit():
+    # The whole body first, holding no slot (a slow sender is the body deadline's business, not the
+    # limiter's); then admission; parsing and inference in worker threads, max_concurrency at a time.
+    received = await receive_frames(request, format, state.settings.max_frames)
+    async with state.limiter.admit(), state.limiter.compute():
         t0 = time.perf_counter()
-        names, clouds, _ = await read_frames(
-            request, format, state.settings.max_points, state.settings.max_frames
-        )
+        names, clouds = await run_in_threadpool(parse_frames, received, state.settings.max_points)
+        del received
         parse_ms = (time.perf_counter() - t0) * 1e3
-        async with state.limiter.compute():
-            t1 = time.perf_counter()
-            result = await run_in_threadpool(state.engine.detect, clouds, thr, lv, calibrated)
-            work_ms = (time.perf_counter() - t1) * 1e3
+        t1 = time.perf_counter()
+        result = await run_in_threadpool(state.engine.detect, clouds, thr, lv, calibrated)
+        work_ms = (time.perf_counter() - t1) * 1e3
     t2 = time.perf_counter()
     for name, frame in zip(names, result["frames"], strict=True):
         frame["name"] = name
