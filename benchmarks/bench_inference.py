@@ -106,7 +106,7 @@ def variant_bundle(src: Path, dst: Path, onnx_file: Path) -> Path:
 
 def quality(bundle_dir: Path, data: Path, frames: int) -> dict:
     from detector.evaluation import kitti_bev_ap
-    from training.evaluate import collect
+    from evaluation.evaluate import collect
 
     b = load_bundle(bundle_dir)
     got = collect(b, data, "eval", limit=frames, threads=2, progress=False)
@@ -196,7 +196,7 @@ def main() -> None:
         except Exception as exc:  # noqa: BLE001 - report and go on
             print(f"fp16 conversion failed: {exc}")
         try:
-            from training.quantize import quantize_onnx
+            from evaluation.quantize import quantize_onnx
 
             frames = (simulate_frame("kitti64", 123, i).scan.points for i in range(16))
             quantize_onnx(

@@ -16,8 +16,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from training.paper.pipeline import real_refit_over_http  # noqa: E402
-from training.paper.report import real_refit_section  # noqa: E402
+from reproduce.pipeline import real_refit_over_http  # noqa: E402
+from reproduce.report import real_refit_section  # noqa: E402
 
 
 def main() -> int:

@@ -76,7 +76,9 @@ def _inspect(args: argparse.Namespace) -> int:
             if r["box"] is None:
                 print(f"  {r['class']:<11} image region {r['bbox_2d']} (ignored in evaluation)")
             else:
-                print(f"  {r['class']:<11} {r['box']} points={r['points_inside']} difficulty={r['difficulty']}")
+                print(
+                    f"  {r['class']:<11} {r['box']} points={r['points_inside']} difficulty={r['difficulty']}"
+                )
     return 0
 
 
@@ -127,6 +129,18 @@ def _register_training(sub: argparse._SubParsersAction) -> None:
     register(sub)
 
 
+def _register_evaluation(sub: argparse._SubParsersAction) -> None:
+    from evaluation.cli import register
+
+    register(sub)
+
+
+def _register_reproduce(sub: argparse._SubParsersAction) -> None:
+    from reproduce.cli import register
+
+    register(sub)
+
+
 def _register_serve(sub: argparse._SubParsersAction) -> None:
     from service.cli import register
 
@@ -143,6 +157,8 @@ def _register_realism(sub: argparse._SubParsersAction) -> None:
 _EXTENSIONS: list[Callable[[argparse._SubParsersAction], None]] = [
     _register_calibrate,
     _register_training,
+    _register_evaluation,
+    _register_reproduce,
     _register_serve,
     _register_realism,
 ]

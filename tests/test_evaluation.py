@@ -331,7 +331,7 @@ def test_decomposed_evaluation_equals_the_plain_devkit_loop(seed):
 
 
 def test_results_files_round_trip(tmp_path):
-    from training.evaluate import write_results
+    from evaluation.evaluate import write_results
 
     calib = synthetic_calib()
     det = np.concatenate([NEAR, [[-10, 0, -1, 4, 1.7, 1.5, 1.0]]])

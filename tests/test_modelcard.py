@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 
-from training.modelcard import write_model_card
+from evaluation.modelcard import write_model_card
 
 from .conftest import ROOT
 
@@ -60,7 +60,7 @@ def test_model_card_from_manifest_reports_and_adapt(tmp_path):
     assert "## Real KITTI: out-of-fold (cross-fitted) figures" in text
     assert "| fit_fold0 -> other half | 40 / 12 | 0.200 -> 0.040 | 0.93, 0.95, 0.97, 0.91 |" in text
     assert "too few samples: fit 1/0" in text
-    from training.modelcard import INPUT_CHANNEL
+    from evaluation.modelcard import INPUT_CHANNEL
 
     g = json.loads((bundle / "manifest.json").read_text())["geometry"]
     assert "fitted on the test's samples:" in text

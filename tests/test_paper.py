@@ -1,4 +1,4 @@
-"""training/paper: the measurements behind ``calidet reproduce`` on known inputs, and the quick mode of
+"""reproduce/: the measurements behind ``calidet reproduce`` on known inputs, and the quick mode of
 the command itself end to end (simulate, train two tiny runs, export, detect, refit over HTTP, report)."""
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ pytest.importorskip("torch")
 from calibrators import CalibrationSamples, CalibratorSet  # noqa: E402
 from calibrators.metrics import interval_coverage  # noqa: E402
 from calibrators.synthetic import miscalibrated_samples  # noqa: E402
+from reproduce import experiments as ex  # noqa: E402
+from reproduce.runs import config_key, find_run, same_schedule  # noqa: E402
 from training.config import TrainConfig  # noqa: E402
-from training.paper import experiments as ex  # noqa: E402
-from training.paper.runs import config_key, find_run, same_schedule  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

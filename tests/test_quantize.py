@@ -15,7 +15,7 @@ from detector.bev import encode_bev  # noqa: E402
 from detector.bundle import load_bundle  # noqa: E402
 from detector.kitti import KittiDataset  # noqa: E402
 from detector.runtime import DetectorRuntime  # noqa: E402
-from training.quantize import quantize_bundle  # noqa: E402
+from evaluation.quantize import quantize_bundle  # noqa: E402
 
 
 def test_int8_bundle(default_bundle, sim_kitti, tmp_path):

@@ -21,9 +21,9 @@ from calibrators import CalibrationSamples, CalibratorSet
 from detector.bundle import load_bundle
 from detector.evaluation import kitti_official
 from detector.kitti import KittiDataset
+from evaluation.evaluate import collect
 
 from .config import TrainConfig
-from .evaluate import collect
 from .export import export_bundle
 from .train import train
 

@@ -102,7 +102,7 @@ def export_bundle(
     write_manifest(out, manifest)
     bundle = load_bundle(out)
     if samples is not None or data_root:
-        from .evaluate import collect
+        from evaluation.evaluate import collect
 
         fit = (
             CalibrationSamples.load(samples)

@@ -26,9 +26,9 @@ from calibrators.plots import reliability_png
 from detector.bundle import CALIBRATORS_NAME, load_bundle
 from detector.evaluation import kitti_bev_ap
 from detector.kitti import KittiDataset
+from evaluation.evaluate import collect
+from training.config import TrainConfig
 
-from ..config import TrainConfig
-from ..evaluate import collect
 from . import experiments as ex
 from . import figures
 from .report import write_readme

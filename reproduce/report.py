@@ -430,7 +430,7 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
 
 
 def real_refit_section(rr: dict[str, Any] | None) -> list[str]:
-    """Markdown for :func:`training.paper.pipeline.real_refit_over_http`."""
+    """Markdown for :func:`reproduce.pipeline.real_refit_over_http`."""
     if not rr:
         return []
     L = [

@@ -7,7 +7,7 @@ import hashlib
 import json
 from pathlib import Path
 
-from ..config import TrainConfig
+from training.config import TrainConfig
 
 CHECKPOINT = "last.pt"
 # Fields that do not change what a run learns (its label, data-loader processes, torch threads) or that
@@ -56,7 +56,7 @@ def find_run(cfg: TrainConfig, runs_dir: Path) -> tuple[Path | None, bool]:
 
 def ensure_run(cfg: TrainConfig, data_root: Path, runs_dir: Path, log=print) -> tuple[Path, str]:
     """A finished checkpoint for ``cfg``: reused, resumed or trained. Returns (path, what happened)."""
-    from ..train import train
+    from training.train import train
 
     run, done = find_run(cfg, runs_dir)
     if done:
@@ -71,7 +71,7 @@ def ensure_run(cfg: TrainConfig, data_root: Path, runs_dir: Path, log=print) -> 
 def ensure_bundle(checkpoint: Path, out: Path) -> Path:
     """The checkpoint exported to ``out`` (ONNX + manifest, identity calibrators); re-exported only
     when the checkpoint is newer than the bundle."""
-    from ..export import export_bundle
+    from training.export import export_bundle
 
     manifest = out / "manifest.json"
     if not manifest.is_file() or manifest.stat().st_mtime < checkpoint.stat().st_mtime:

@@ -1,0 +1,89 @@
+"""``calidet evaluate | modelcard | quantize``: torch-free tools over a model bundle."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate_bundle, summary_line
+
+    report = evaluate_bundle(args.bundle, args.data, args.split, args.out, args.limit, args.calibrators)
+    print(json.dumps(summary_line(report), indent=1, default=float))
+    return 0
+
+
+def _modelcard(args: argparse.Namespace) -> int:
+    from .modelcard import write_model_card
+
+    reports = dict(item.split("=", 1) for item in args.report)
+    commands = {str(i): c for i, c in enumerate(args.command or [])}
+    stages = {}
+    for item in args.stage:
+        name, paths = item.split("=", 1)
+        real, sim = paths.split(",", 1)
+        stages[name] = (real, sim)
+    print(
+        write_model_card(
+            args.bundle,
+            reports,
+            commands,
+            args.note,
+            pretrain_history=args.pretrain_history,
+            adapt_report=args.adapt,
+            stages=stages,
+            calibration_note=args.calibration_note,
+        )
+    )
+    return 0
+
+
+def _quantize(args: argparse.Namespace) -> int:
+    from .quantize import quantize_bundle
+
+    info = quantize_bundle(args.bundle, args.out, args.data, range_frames=args.range_frames, limit=args.limit)
+    print(json.dumps(info, indent=1, default=float))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="BEV AP and calibration of a bundle on a split (onnxruntime)")
+    p.add_argument("--bundle", type=Path, required=True, help="model bundle")
+    p.add_argument("--data", type=Path, required=True, help="a KITTI-format dataset root")
+    p.add_argument("--split", default="eval", help="ImageSets split (e.g. eval, dev)")
+    p.add_argument("--out", type=Path, default=None, help="report directory (metrics.json, results/)")
+    p.add_argument("--limit", type=int, default=None, help="only the first N frames")
+    p.add_argument("--calibrators", type=Path, default=None, help="another calibrators.json for this model")
+    p.set_defaults(func=_evaluate)
+
+    p = sub.add_parser("modelcard", help="write a bundle's README.md from its manifest and evaluate reports")
+    p.add_argument("--bundle", type=Path, required=True, help="the bundle whose README.md is written")
+    p.add_argument("--report", action="append", default=[], help="NAME=path/to/metrics.json (repeatable)")
+    p.add_argument("--command", action="append", default=[], help="a command that made a figure (repeatable)")
+    p.add_argument("--note", action="append", default=[], help="a line for the training section (repeatable)")
+    p.add_argument("--pretrain-history", type=Path, default=None, help="history.json of the pre-training run")
+    p.add_argument("--adapt", type=Path, default=None, help="adapt.json of calidet adapt (real frames)")
+    p.add_argument(
+        "--stage",
+        action="append",
+        default=[],
+        help="NAME=real_metrics.json,sim_metrics.json: a row of the recipe table (repeatable)",
+    )
+    p.add_argument(
+        "--calibration-note",
+        default="calibrators fitted on the kitti64 recal split",
+        help="what data fitted the shipped calibrators",
+    )
+    p.set_defaults(func=_modelcard)
+
+    p = sub.add_parser(
+        "quantize", help="an int8 copy of a bundle, calibrators refitted through it (no torch)"
+    )
+    p.add_argument("--bundle", type=Path, required=True, help="the fp32 bundle")
+    p.add_argument("--out", type=Path, required=True, help="the int8 bundle to write")
+    p.add_argument("--data", type=Path, required=True, help="train frames set the ranges, recal refits")
+    p.add_argument("--range-frames", type=int, default=32, help="train frames that set the activation ranges")
+    p.add_argument("--limit", type=int, default=None, help="use only the first N recal frames")
+    p.set_defaults(func=_quantize)
