@@ -99,8 +99,7 @@ def decode_output(
     if len(cand) == 0:
         return Detections()
     ix, iy = np.unravel_index(cand, geom.output_shape)
-    r = geom.output_resolution
-    pix = np.column_stack([geom.x_min + (ix + 0.5) * r, geom.y_min + (iy + 0.5) * r])
+    pix = geom.pixel_centres(ix, iy)
     mu, sd = np.asarray(norm.mean), np.asarray(norm.std)
     reg_c = np.asarray(reg, dtype=np.float64).reshape(N_REG, -1)[:, cand].T
     lv_c = np.asarray(logvar, dtype=np.float64).reshape(N_REG, -1)[:, cand].T

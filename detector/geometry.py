@@ -11,6 +11,8 @@ import math
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+import numpy as np
+
 INTENSITY_CHANNELS = ("reflectance", "density", "none")
 DENSITY_SATURATION = 64  # points per cell at which the density channel reaches 1
 
@@ -88,6 +90,14 @@ class BEVGeometry:
     @property
     def output_resolution(self) -> float:
         return self.resolution * self.downsample
+
+    def pixel_centres(self, ix: np.ndarray, iy: np.ndarray) -> np.ndarray:
+        """Metric BEV centres ``(..., 2)`` of output pixels ``(ix, iy)``: the one definition the targets,
+        the decoder and the camera mask share."""
+        r = self.output_resolution
+        return np.stack(
+            [self.x_min + (np.asarray(ix) + 0.5) * r, self.y_min + (np.asarray(iy) + 0.5) * r], axis=-1
+        )
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

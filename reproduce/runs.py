@@ -7,9 +7,8 @@ import hashlib
 import json
 from pathlib import Path
 
-from training.config import TrainConfig
+from training.config import CHECKPOINT, TrainConfig
 
-CHECKPOINT = "last.pt"
 # Fields that do not change what a run learns (its label, data-loader processes, torch threads) or that
 # training derives from the data itself (decode's box_z / box_h).
 _NOT_KEYED = ("name", "workers", "threads", "decode")

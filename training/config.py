@@ -12,6 +12,8 @@ from detector.geometry import BEVGeometry
 
 from .augment import AugmentConfig
 
+CHECKPOINT = "last.pt"  # a run directory's resumable checkpoint
+
 
 def read_yaml(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
     """A config file as a dict; ``base: other.yaml`` (relative to the file) is read first and overlaid.

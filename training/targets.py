@@ -43,8 +43,8 @@ def pixels_in_boxes(boxes: np.ndarray, geom: BEVGeometry) -> tuple[np.ndarray, n
             continue
         ix, iy = np.meshgrid(np.arange(x0, x1 + 1), np.arange(y0, y1 + 1), indexing="ij")
         ix, iy = ix.ravel(), iy.ravel()
-        dx = geom.x_min + (ix + 0.5) * r - b[0]
-        dy = geom.y_min + (iy + 0.5) * r - b[1]
+        centres = geom.pixel_centres(ix, iy)
+        dx, dy = centres[:, 0] - b[0], centres[:, 1] - b[1]
         c, s = np.cos(b[6]), np.sin(b[6])
         inside = (np.abs(dx * c + dy * s) <= b[3] / 2) & (np.abs(-dx * s + dy * c) <= b[4] / 2)
         out_b.append(np.full(int(inside.sum()), k))
@@ -81,10 +81,7 @@ def split_boxes(
 def output_pixel_centres(geom: BEVGeometry) -> np.ndarray:
     """BEV centres of the output pixels, shape ``(ox, oy, 2)``."""
     ox, oy = geom.output_shape
-    r = geom.output_resolution
-    cx = geom.x_min + (np.arange(ox) + 0.5) * r
-    cy = geom.y_min + (np.arange(oy) + 0.5) * r
-    return np.stack(np.meshgrid(cx, cy, indexing="ij"), axis=-1)
+    return geom.pixel_centres(*np.meshgrid(np.arange(ox), np.arange(oy), indexing="ij"))
 
 
 def camera_fov(
@@ -144,8 +141,7 @@ def build_targets(
     ignore[ix, iy] = True
     k, ix, iy = pixels_in_boxes(positive, geom)
     if len(k):
-        r = geom.output_resolution
-        pix = np.column_stack([geom.x_min + (ix + 0.5) * r, geom.y_min + (iy + 0.5) * r])
+        pix = geom.pixel_centres(ix, iy)
         reg[:, ix, iy] = encode_boxes(positive[k], pix).T.astype(np.float32)
         cls[ix, iy] = 1.0
         ignore[ix, iy] = False

@@ -21,13 +21,11 @@ from detector.decode import Normalisation
 from detector.evaluation import calibration_gt, kitti_bev_ap
 from detector.kitti import KittiDataset
 
-from .config import TrainConfig
+from .config import CHECKPOINT, TrainConfig
 from .data import BEVDataset, RandomFrames, stage_splits, staged_name
 from .losses import detection_loss
 from .model import PIXOR, ModelConfig
 from .predict import torch_detect
-
-CHECKPOINT = "last.pt"
 
 
 def _seed_all(seed: int) -> None:
