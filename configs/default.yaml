@@ -1,8 +1,9 @@
 # The shipped default model (models/default/): PIXOR with variance heads, pre-trained on the synthetic
 # kitti64 world (the HDL-64E-like simulator measured in reports/realism), then fine-tuned on real KITTI
 # frames (configs/finetune-real.yaml). Sized for this 2-core CPU: 0.2 m grid, 70.4 m x 64 m, half width, a
-# shallower backbone than the published (3, 6, 6, 3): ~0.55 s per training frame on one thread (measured), so the 13.5 k
-# frame-iterations below take about 2 h 15 min here (1 torch thread + 1 loader worker).
+# shallower backbone than the published (3, 6, 6, 3): 0.25 s per training frame on one thread on an idle
+# machine, 0.55 s on a busy one (measured), so the 19.5 k frame-iterations below take 1.5 to 3 h here
+# (1 torch thread + 1 loader worker). Validation AP still rose 7 points from epoch 5 to 6, hence 13 epochs.
 # Data: calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 (train: 1500 frames)
 # Input: the last channel is point density, not reflectance: simulated reflectance matches the real
 # histogram only in the aggregate (reports/realism), and a user's sensor may report another scale.
@@ -13,10 +14,10 @@ width: 0.5
 blocks: [2, 3, 3, 2]
 batch_size: 2
 epochs_plain: 3
-epochs_attenuated: 6
+epochs_attenuated: 10
 lr: 0.01
 lr_attenuated: 0.002
-lr_decay_epochs: [9]  # the last epoch at a tenth of the rate
+lr_decay_epochs: [12]  # the last two epochs at a tenth of the rate
 momentum: 0.9
 weight_decay: 0.0001
 calib_weight: 0.0
