@@ -242,10 +242,13 @@ def _parse_ascii(body: bytes, n: int, n_fields: int, where: str, max_points: int
         if table is None or table.size == 0:
             continue
         got += len(table)
-        if table.shape[1] != n_fields or got > n:
+        if table.shape[1] != n_fields:
             raise DataFormatError(
-                f"{where}: ascii data has shape ({'more than ' if got > n else ''}{got}, {table.shape[1]}), "
-                f"header promises ({n}, {n_fields})"
+                f"{where}: ascii data has rows of {table.shape[1]} values, header promises ({n}, {n_fields})"
+            )
+        if got > n:
+            raise DataFormatError(
+                f"{where}: ascii data has more than {n} rows, header promises ({n}, {n_fields})"
             )
         pieces.append(table)
     if got != n:

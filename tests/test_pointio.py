@@ -108,3 +108,44 @@ def test_unknown_extension_and_format():
         parse_points_file(b"1234", "x.las")
     with pytest.raises(DataFormatError, match="unknown raw format"):
         parse_raw(b"\0" * 16, "velodyne")
+
+
+def test_point_limit_is_checked_before_decoding():
+    from detector.errors import PointLimitExceeded
+
+    pts = _cloud()
+    n = len(pts)
+    npy = io.BytesIO()
+    np.save(npy, pts)
+    head = (
+        "VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nCOUNT 1 1 1\nWIDTH {w}\nHEIGHT 1\nPOINTS {n}\n"
+        "DATA {mode}\n"
+    )
+    fine = [
+        (pts.tobytes(), "a.bin"),
+        (npy.getvalue(), "a.npy"),
+        (head.format(w=n, n=n, mode="binary").encode() + pts[:, :3].tobytes(), "a.pcd"),
+    ]
+    for data, name in fine:
+        assert len(parse_points_file(data, name, max_points=n)) == n
+    refused = [
+        *fine,
+        (head.format(w=1, n=1, mode="ascii").encode() + b"0 0 0\n" * n, "a.pcd"),  # its rows, not POINTS
+        (head.format(w=10**9, n=10**9, mode="ascii").encode(), "a.pcd"),  # POINTS, before any row
+    ]
+    for data, name in refused:
+        with pytest.raises(PointLimitExceeded, match=f"the limit is {n - 1}"):
+            parse_points_file(data, name, max_points=n - 1)
+    with pytest.raises(DataFormatError, match="WIDTH x HEIGHT is 4, POINTS says 2"):
+        parse_pcd(head.format(w=4, n=2, mode="ascii").encode() + b"0 0 0\n0 0 0\n")
+
+
+def test_ascii_pcd_parsed_in_pieces_matches_the_whole(tmp_path):
+    pts = np.random.default_rng(3).uniform(-50, 50, (80_000, 4)).astype(np.float32)  # ~3 MiB of text
+    write_pcd(tmp_path / "a.pcd", pts, binary=False)
+    data = (tmp_path / "a.pcd").read_bytes()
+    out = parse_pcd(data, "a.pcd", max_points=80_000)
+    np.testing.assert_allclose(out[:, :3], pts[:, :3], atol=1e-5)
+    fewer = data.replace(b"POINTS 80000", b"POINTS 79999").replace(b"WIDTH 80000", b"WIDTH 79999")
+    with pytest.raises(DataFormatError, match="more than 79999"):
+        parse_pcd(fewer)
