@@ -218,3 +218,12 @@ def test_init_fine_tunes_from_a_checkpoint_on_real_frames(tiny_run, sim_kitti, r
     assert manifest["training"]["initialised_from"][0]["history"] == json.loads(ckpt["history"])
     staged = KittiDataset(tmp_path / "run" / "splits")
     assert staged.frame_ids("dev_m2_") == sorted(KittiDataset(real_data / "kitti").frame_ids("dev"))[-2:]
+
+
+def test_the_architecture_comes_from_the_registry():
+    from training.model import ARCHITECTURES
+
+    cfg = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
+    assert cfg.arch in ARCHITECTURES and type(build_model(cfg)).__name__ == "PIXOR"
+    with pytest.raises(ValueError, match="unknown architecture 'voxelnet'"):
+        build_model(TrainConfig.from_dict({**cfg.to_dict(), "arch": "voxelnet"}))

@@ -42,6 +42,7 @@ def read_yaml(path: str | Path, _seen: tuple[Path, ...] = ()) -> dict:
 class TrainConfig:
     name: str = "default"
     geometry: BEVGeometry = field(default_factory=BEVGeometry)
+    arch: str = "pixor"  # training.model.ARCHITECTURES
     width: float = 0.5
     blocks: tuple[int, int, int, int] = (3, 6, 6, 3)
     train_split: str = "train"

@@ -113,3 +113,19 @@ class PIXOR(nn.Module):
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+def _pixor(in_channels: int, width: float, blocks: tuple[int, int, int, int]) -> nn.Module:
+    return PIXOR(ModelConfig(in_channels=in_channels, width=width, blocks=blocks))
+
+
+# config ``arch`` -> builder(in_channels, width, blocks); a new network is one class plus one line here
+ARCHITECTURES = {"pixor": _pixor}
+
+
+def build_network(arch: str, in_channels: int, width: float, blocks: tuple[int, int, int, int]) -> nn.Module:
+    try:
+        make = ARCHITECTURES[arch]
+    except KeyError:
+        raise ValueError(f"unknown architecture {arch!r} (known: {', '.join(ARCHITECTURES)})") from None
+    return make(in_channels, width, blocks)

@@ -24,7 +24,7 @@ from detector.kitti import KittiDataset
 from .config import CHECKPOINT, TrainConfig
 from .data import BEVDataset, RandomFrames, stage_splits, staged_name
 from .losses import detection_loss
-from .model import PIXOR, ModelConfig
+from .model import PIXOR, build_network
 from .predict import torch_detect
 
 
@@ -35,7 +35,8 @@ def _seed_all(seed: int) -> None:
 
 
 def build_model(cfg: TrainConfig) -> PIXOR:
-    return PIXOR(ModelConfig(in_channels=cfg.geometry.channels, width=cfg.width, blocks=cfg.blocks))
+    """The network ``cfg.arch`` names (training.model.ARCHITECTURES), sized by the config."""
+    return build_network(cfg.arch, cfg.geometry.channels, cfg.width, cfg.blocks)
 
 
 def validate(model: PIXOR, cfg: TrainConfig, data_root: str, norm: Normalisation) -> dict[str, Any]:
