@@ -27,6 +27,8 @@ def _metrics_dir() -> str:
 
 def _serve(args: argparse.Namespace) -> int:
     import shutil
+    import signal
+    import sys
 
     import uvicorn
 
@@ -41,6 +43,8 @@ def _serve(args: argparse.Namespace) -> int:
     from .settings import Settings
 
     settings = Settings()  # fail fast on bad settings, before workers start
+    # uvicorn re-raises the SIGTERM it shut down on once it is done: leave through the finally below
+    signal.signal(signal.SIGTERM, lambda signum, _: sys.exit(128 + signum))
     own_dir = _metrics_dir()
     try:
         uvicorn.run(
