@@ -28,5 +28,5 @@ class AppState:
         bundle = load_bundle(settings.bundle)  # verifies the ONNX sha256
         runtime = DetectorRuntime(bundle, threads=settings.onnx_threads)
         store = open_store(settings, bundle)
-        limiter = ConcurrencyLimiter(settings.max_concurrency, settings.max_queue)
+        limiter = ConcurrencyLimiter(settings.max_concurrency, settings.max_queue, metrics.inflight)
         return cls(settings, bundle, Engine(bundle, runtime, store), store, limiter, metrics)

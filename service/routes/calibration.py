@@ -8,11 +8,10 @@ from fastapi import APIRouter, Path, Query, Request
 from fastapi.responses import Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
-from starlette.datastructures import UploadFile
 
 from ..deps import Admin, State
 from ..errors import APIError, bad_request
-from ..parsing import labels_from_json, labels_from_kitti, read_frames
+from ..parsing import read_frames, read_labels
 from ..plotting import PlotCache
 from ..schemas import (
     ActivateResponse,
@@ -155,23 +154,7 @@ async def recalibrate(request: Request, state: State, _: Admin) -> dict:
         )
     opts = _form(form)
 
-    async def text(item) -> str:
-        raw = await item.read() if isinstance(item, UploadFile) else str(item).encode()
-        try:
-            return raw.decode("utf-8")
-        except UnicodeDecodeError:
-            raise APIError(422, "invalid_labels", "label files must be UTF-8 text") from None
-
-    if form.get("labels") is not None:
-        labels = labels_from_json(await text(form.get("labels")), len(clouds))
-    elif form.getlist("label_2"):
-        labels = labels_from_kitti(
-            [await text(x) for x in form.getlist("label_2")],
-            [await text(x) for x in form.getlist("calib")],
-            len(clouds),
-        )
-    else:
-        raise APIError(422, "invalid_labels", "send labels (JSON) or label_2 + calib files with the frames")
+    labels = await read_labels(form, len(clouds), s.max_labels_bytes)
     async with state.limiter.slot():
         try:
             result = await run_in_threadpool(
