@@ -18,6 +18,7 @@ import numpy as np
 from detector.codec import REGRESSORS
 
 from . import metrics
+from .heading import HeadingCalibrator, heading_errors, heading_geometry
 from .methods import AUTO, AUTO_FALLBACK, auto_candidates, check_fit_method, method
 from .regression import RegressorCalibrator
 from .samples import CalibrationSamples
@@ -93,11 +94,27 @@ class CalibratorSet:
             )
             self.chosen_[name] = meth
             self.regressors_[name] = RegressorCalibrator(meth).fit(m, v, y)
+        self.heading_ = self._fit_heading(samples)
         self.n_samples_ = {"cls": samples.n_cls, "reg": samples.n_reg}
         self.model_sha256_ = model_sha256
         self.created_at_ = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
         self.fit_metrics_ = self.evaluate(samples)["table"]
         return self
+
+    def _fit_heading(self, samples: CalibrationSamples) -> HeadingCalibrator:
+        """The flip probability (calibrated like the score) and conditional yaw widths, on the calibrated
+        (cos, sin) variances; ``identity`` leaves the heading uncalibrated."""
+        if self.method == "identity":
+            return HeadingCalibrator.identity()
+        cal_var = self.calibrated_variance(samples.variance)
+        p_raw = heading_geometry(samples.mean, cal_var)[2]
+        flipped = heading_errors(samples.mean, samples.target)[1].astype(np.float64)
+        flip_method = self._choose(
+            samples.n_reg,
+            lambda meth: _cv_score_ece(p_raw, flipped, meth, self.cv_folds, self.seed),
+            auto_candidates("score"),
+        )
+        return HeadingCalibrator(type(_score_for(flip_method))).fit(samples.mean, cal_var, samples.target)
 
     def _choose(self, n: int, cv, candidates: tuple[str, ...]) -> str:
         if self.method != AUTO:
@@ -117,6 +134,7 @@ class CalibratorSet:
             for n in REGRESSORS
         }
         self.chosen_ = {"score": "identity", **{n: "identity" for n in REGRESSORS}}
+        self.heading_ = HeadingCalibrator.identity()
         self.n_samples_ = {"cls": 0, "reg": 0}
         self.model_sha256_ = model_sha256
         self.created_at_ = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
@@ -151,6 +169,7 @@ class CalibratorSet:
         self.score_ = copy.deepcopy(src["score"].score_)
         self.regressors_ = {n: copy.deepcopy(src[n].regressors_[n]) for n in REGRESSORS}
         self.chosen_ = {p: src[p].chosen_[p] for p in PARTS}
+        self.heading_ = copy.deepcopy(src["cos_yaw"].heading_)  # fitted on that source's yaw variances
         reg_src = new if any(take_new[n] for n in REGRESSORS) else current
         self.n_samples_ = {
             "cls": int(src["score"].n_samples_.get("cls", 0)),
@@ -223,6 +242,29 @@ class CalibratorSet:
             if samples.n_reg
             else {},
             "ece_by_distance": {"cls": bands, **reg_bands},
+            "heading": self.heading_metrics(samples, levels),
+        }
+
+    def heading_metrics(self, samples: CalibrationSamples, levels=(0.68, 0.95)) -> dict[str, Any]:
+        """Flip rate and flip-probability ECE; yaw coverage of the conditional intervals among unflipped
+        matches, and over all matches (a flip counts as a miss)."""
+        if samples.n_reg == 0:
+            return {"n": 0}
+        cal_var = self.calibrated_variance(samples.variance)
+        _, yaw_sd, _ = heading_geometry(samples.mean, cal_var)
+        err, flipped = heading_errors(samples.mean, samples.target)
+        p_flip = self.heading_.flip_probability(samples.mean, cal_var)
+        cover = {f"{lvl:g}": np.abs(err) <= self.heading_.half_width(yaw_sd, lvl) + 1e-12 for lvl in levels}
+        keep = ~flipped
+        return {
+            "n": int(samples.n_reg),
+            "flip_rate": float(flipped.mean()),
+            "flip_probability_mean": float(p_flip.mean()),
+            "flip_ece": metrics.classification_ece(p_flip, flipped),
+            "yaw_coverage": {
+                k: float(v[keep].mean()) if keep.any() else float("nan") for k, v in cover.items()
+            },
+            "yaw_coverage_all": {k: float(v.mean()) for k, v in cover.items()},
         }
 
     # -- serialization ------------------------------------------------------------------------------
@@ -238,6 +280,7 @@ class CalibratorSet:
             "fit_metrics": _finite_or_none(self.fit_metrics_),
             "score": self.score_.to_dict(),
             "regressors": {n: self.regressors_[n].to_dict() for n in REGRESSORS},
+            "heading": self.heading_.to_dict(),
         }
 
     @classmethod
@@ -268,6 +311,10 @@ class CalibratorSet:
         self.score_ = score_calibrator_from_dict(d.get("score"))
         self.regressors_ = {n: RegressorCalibrator.from_dict(regs[n], f"regressor {n}") for n in REGRESSORS}
         self.chosen_ = {"score": self.score_.method, **{n: self.regressors_[n].method for n in REGRESSORS}}
+        # files written before the heading model: raw flip probability, Gaussian yaw intervals
+        self.heading_ = (
+            HeadingCalibrator.from_dict(d["heading"]) if "heading" in d else HeadingCalibrator.identity()
+        )
         ns = d.get("n_samples", {})
         if not isinstance(ns, dict):
             raise CalibratorFormatError("calibrators: n_samples must be an object")

@@ -1,8 +1,9 @@
 """Calibrated quantiles and central intervals, in the encoding space and in metric space.
 
 Metric space: ``x, y`` are the pixel centre plus the ``dx, dy`` intervals; ``l, w`` exponentiate the
-log-space bounds (exact, as exp is monotone); ``yaw`` is ``atan2(sin, cos)`` with a delta-method width
-from the calibrated cos/sin variances (yaw has no closed-form marginal).
+log-space bounds (exact, as exp is monotone); ``yaw`` is ``center +- half_width`` around
+``atan2(sin, cos)``, conditional on the heading not being flipped (``flip_probability``; see
+calibrators.heading): the delta-method sd from the calibrated cos/sin variances times a fitted quantile.
 """
 
 from __future__ import annotations
@@ -11,11 +12,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import ndtri
 
 from detector.codec import REGRESSORS
 
 from .calset import CalibratorSet
+from .heading import heading_geometry
 
 METRIC = ("x", "y", "l", "w", "yaw")
 
@@ -24,14 +25,13 @@ METRIC = ("x", "y", "l", "w", "yaw")
 class Intervals:
     levels: tuple[float, ...]
     encoding: dict[str, dict[float, tuple[np.ndarray, np.ndarray]]]  # regressor -> level -> (lo, hi)
-    metric: dict[str, dict[float, tuple[np.ndarray, np.ndarray]]]  # x y l w yaw -> level -> (lo, hi)
+    # x y l w -> level -> (lo, hi); yaw -> level -> (center - half, center + half), not wrapped
+    metric: dict[str, dict[float, tuple[np.ndarray, np.ndarray]]]
     estimate: dict[str, np.ndarray]  # metric point estimates
     variance: np.ndarray  # (K, 6) calibrated encoding-space variances
     gaussian: dict[str, bool]  # per regressor: is the calibrated distribution Gaussian
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
+    yaw_half: dict[float, np.ndarray]  # level -> half width in radians, <= pi
+    flip_probability: np.ndarray  # (K,) calibrated probability that the heading is off by more than pi/2
 
 
 def compute_intervals(
@@ -52,18 +52,16 @@ def compute_intervals(
         cal = calset.regressors_[name]
         enc[name] = {p: cal.interval(mean[:, k], variance[:, k], p) for p in lv}
     cal_var = calset.calibrated_variance(variance)
-    c, s = mean[:, 0], mean[:, 1]
-    yaw = np.arctan2(s, c)
-    r2 = np.maximum(c * c + s * s, 1e-9)
-    yaw_sd = np.sqrt((c * c * cal_var[:, 1] + s * s * cal_var[:, 0]) / (r2 * r2))
+    yaw, yaw_sd, _ = heading_geometry(mean, cal_var)
+    heading = calset.heading_
+    yaw_half = {p: heading.half_width(yaw_sd, p) for p in lv}
     metric: dict[str, dict[float, tuple[np.ndarray, np.ndarray]]] = {m: {} for m in METRIC}
     for p in lv:
         metric["x"][p] = (pixel_xy[:, 0] + enc["dx"][p][0], pixel_xy[:, 0] + enc["dx"][p][1])
         metric["y"][p] = (pixel_xy[:, 1] + enc["dy"][p][0], pixel_xy[:, 1] + enc["dy"][p][1])
         metric["l"][p] = (np.exp(enc["log_l"][p][0]), np.exp(enc["log_l"][p][1]))
         metric["w"][p] = (np.exp(enc["log_w"][p][0]), np.exp(enc["log_w"][p][1]))
-        half = np.minimum(ndtri((1 + p) / 2) * yaw_sd, np.pi)
-        metric["yaw"][p] = (_wrap(yaw - half), _wrap(yaw + half))
+        metric["yaw"][p] = (yaw - yaw_half[p], yaw + yaw_half[p])
     estimate = {
         "x": pixel_xy[:, 0] + mean[:, 2],
         "y": pixel_xy[:, 1] + mean[:, 3],
@@ -72,4 +70,5 @@ def compute_intervals(
         "yaw": yaw,
     }
     gaussian = {n: calset.regressors_[n].gaussian for n in REGRESSORS}
-    return Intervals(lv, enc, metric, estimate, cal_var, gaussian)
+    flip = heading.flip_probability(mean, cal_var)
+    return Intervals(lv, enc, metric, estimate, cal_var, gaussian, yaw_half, flip)

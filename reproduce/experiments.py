@@ -130,10 +130,11 @@ def metric_coverage(
     out = {}
     for m in METRIC:
         lo, hi = iv.metric[m][level]
-        if m == "yaw":
-            est = iv.estimate["yaw"]
-            half = (hi - est) % (2 * np.pi)
-            inside = np.abs(_wrap(truth["yaw"] - est)) <= half + 1e-9
+        if m == "yaw":  # conditional on the heading: a flipped heading (|error| > pi/2) is a miss here
+            err = np.abs(_wrap(truth["yaw"] - iv.estimate["yaw"]))
+            inside = err <= iv.yaw_half[level] + 1e-9
+            kept = err <= np.pi / 2
+            out["yaw|heading"] = float(inside[kept].mean()) if kept.any() else float("nan")
         else:
             inside = (truth[m] >= lo) & (truth[m] <= hi)
         out[m] = float(inside.mean())

@@ -346,11 +346,13 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
     cov_rows = []
     for dom, sets in res["coverage95"].items():
         for name, c in sets.items():
-            cov_rows.append([dom, name, *(_f(c[m]) for m in ("x", "y", "l", "w", "yaw"))])
-    L += _table(["data", "calibrators", "x", "y", "l", "w", "yaw"], cov_rows)
+            cov_rows.append([dom, name, *(_f(c.get(m)) for m in ("x", "y", "l", "w", "yaw|heading", "yaw"))])
+    L += _table(["data", "calibrators", "x", "y", "l", "w", "yaw (heading right)", "yaw (all)"], cov_rows)
     L += [
         "",
-        "Nominal 0.950. x, y, l, w come from the served intervals exactly; yaw from the delta-method width of the service.",
+        "Nominal 0.950, all from the served intervals. Yaw intervals are conditional on the heading (the service "
+        "gives a calibrated `flip_probability` beside them): 'heading right' counts the cars whose heading is within "
+        "pi/2 of the predicted one, 'all' counts a flipped heading as a miss.",
         "",
         "## Beyond the paper: ECE per distance band",
         "",

@@ -111,9 +111,17 @@ class Engine:
                         }
                         for k, n in enumerate(REGRESSORS)
                     },
+                    "flip_probability": _r(iv.flip_probability[j], 5),
                     "intervals": {
                         f"{p:g}": {
-                            m: [_r(iv.metric[m][p][0][j], 4), _r(iv.metric[m][p][1][j], 4)] for m in iv.metric
+                            **{
+                                m: [_r(iv.metric[m][p][0][j], 4), _r(iv.metric[m][p][1][j], 4)]
+                                for m in ("x", "y", "l", "w")
+                            },
+                            "yaw": {
+                                "center": _r(iv.estimate["yaw"][j], 5),
+                                "half_width": _r(iv.yaw_half[p][j], 5),
+                            },
                         }
                         for p in levels
                     },

@@ -41,6 +41,19 @@ class Regressor(BaseModel):
     distribution: Literal["gaussian", "non-gaussian (isotonic)"]
 
 
+class YawInterval(BaseModel):
+    center: float = Field(description="the predicted heading, radians in [-pi, pi)")
+    half_width: float = Field(ge=0, le=3.1416, description="radians; the interval is center +- half_width")
+
+
+class LevelIntervals(BaseModel):
+    x: list[float | None] = Field(description="[lower, upper], metres")
+    y: list[float | None]
+    l: list[float | None]  # noqa: E741 (a box's length)
+    w: list[float | None]
+    yaw: YawInterval = Field(description="given the heading is right (see flip_probability)")
+
+
 class Detection(BaseModel):
     model_config = ConfigDict(populate_by_name=True)
 
@@ -50,9 +63,10 @@ class Detection(BaseModel):
     box: Box = Field(description="LiDAR frame, metres and radians")
     pixel: Pixel = Field(description="the output cell that predicted the box")
     encoding: dict[str, Regressor] = Field(description="cos_yaw, sin_yaw, dx, dy, log_w, log_l")
-    intervals: dict[str, dict[str, list[float | None]]] = Field(
-        description="level -> x, y, l, w, yaw -> [lower, upper] in metric units"
+    flip_probability: float = Field(
+        ge=0, le=1, description="calibrated probability that the true heading is more than pi/2 from box.yaw"
     )
+    intervals: dict[str, LevelIntervals] = Field(description="level (e.g. '0.95') -> central intervals")
 
 
 class FrameTiming(BaseModel):

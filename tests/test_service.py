@@ -72,6 +72,10 @@ def test_detect_simulated_frame(service, frame, default_bundle):
             assert lo95 <= lo68 <= hi68 <= hi95 and (hi95 - lo95) > (hi68 - lo68)
         for m in ("x", "y"):
             assert d["intervals"]["0.95"][m][0] <= d["box"][m] <= d["intervals"]["0.95"][m][1]
+        y68, y95 = d["intervals"]["0.68"]["yaw"], d["intervals"]["0.95"]["yaw"]
+        assert y68["center"] == y95["center"] == d["box"]["yaw"]  # the interval sits on the chosen heading
+        assert 0 < y68["half_width"] < y95["half_width"] <= math.pi
+        assert 0 <= d["flip_probability"] <= 1
 
 
 def test_detect_real_kitti_frame(service, real_data):
