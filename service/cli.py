@@ -69,19 +69,24 @@ def _serve(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="serve the model over HTTP (FastAPI + onnxruntime, no torch)")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1)")
+    p.add_argument("--port", type=int, default=8000, help="port (8000)")
     p.add_argument(
         "--workers", type=int, default=None, help="worker processes (default CALIDET_WORKERS or 2)"
     )
     p.add_argument(
         "--bundle", type=Path, default=None, help="model bundle (default: CALIDET_BUNDLE or models/default)"
     )
-    p.add_argument("--state-dir", type=Path, default=None)
+    p.add_argument(
+        "--state-dir",
+        type=Path,
+        default=None,
+        help="calibrator store (default CALIDET_STATE_DIR or ~/.local/state/calidet)",
+    )
     p.add_argument(
         "--threads", type=int, default=None, help="onnxruntime threads per worker (default: cores / workers)"
     )
-    p.add_argument("--log-level", default="info")
+    p.add_argument("--log-level", default="info", help="uvicorn log level")
     p.set_defaults(func=_serve)
     register_loadtest(sub)
 
@@ -101,8 +106,8 @@ def _loadtest(args: argparse.Namespace) -> int:
 
 def register_loadtest(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("loadtest", help="N clients POST a frame to a running service for a bounded time")
-    p.add_argument("--url", default="http://127.0.0.1:8000")
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="the running service")
     p.add_argument("--frame", type=Path, required=True, help="a point file (.bin, .pcd.bin, .pcd, .npy)")
-    p.add_argument("--clients", type=int, default=8)
-    p.add_argument("--seconds", type=float, default=30.0)
+    p.add_argument("--clients", type=int, default=8, help="concurrent clients")
+    p.add_argument("--seconds", type=float, default=30.0, help="how long to send")
     p.set_defaults(func=_loadtest)

@@ -11,11 +11,20 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 DEFAULT_BUNDLE = Path(__file__).resolve().parents[1] / "models" / "default"
 
 
+def default_state_dir() -> Path:
+    """``$XDG_STATE_HOME/calidet`` (``~/.local/state/calidet``): the same place wherever the server starts."""
+    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    return Path(base) / "calidet"
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CALIDET_", extra="ignore")
 
     bundle: Path = Field(DEFAULT_BUNDLE, description="model bundle directory")
-    state_dir: Path = Field(Path("state"), description="calibrator versions and the active pointer")
+    state_dir: Path = Field(
+        default_factory=default_state_dir,
+        description="calibrator versions and the active pointer (default $XDG_STATE_HOME/calidet)",
+    )
     admin_token: str | None = Field(None, description="bearer token of the admin endpoints; unset = refused")
     # Measured on 2 cores (BENCHMARKS.md): 2 workers x 1 thread serve 27-29 req/s from 2 clients on, against
     # 21-22 for 1 x 2; 1 x 2 answers a lone client sooner (38 vs 61 ms p50). Throughput wins the default.
@@ -30,7 +39,12 @@ class Settings(BaseSettings):
     reload_interval_s: float = Field(
         0.25, gt=0, description="how often workers look for a new active version"
     )
-    default_score_threshold: float = Field(0.1, ge=0, le=1)
+    default_score_threshold: float = Field(
+        0.1,
+        ge=0,
+        le=1,
+        description="/v1/detect's score_threshold when a request gives none (calibrated score)",
+    )
     # Hostile clients: a request holds an admission slot only once its body is complete; these bound what
     # a connection may cost before that (time, header bytes) and how long a shutdown waits for requests.
     body_timeout_s: float = Field(

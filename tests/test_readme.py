@@ -53,3 +53,33 @@ def test_the_readme_api_examples_run_verbatim(default_bundle, tmp_path):
     codes = re.findall(r"^HTTP (\d+)$", run.stdout, re.M)
     assert codes == ["200"] * block.count("curl -s"), run.stdout[-3000:]
     assert '"version":1' in run.stdout.replace(" ", "")  # the recalibration stored version 1
+
+
+def test_every_setting_is_documented():
+    from service.settings import Settings
+
+    text = (ROOT / "README.md").read_text()
+    missing = [
+        f"CALIDET_{name.upper()}" for name in Settings.model_fields if f"`CALIDET_{name.upper()}`" not in text
+    ]
+    assert missing == []
+    assert all(f.description for f in Settings.model_fields.values())
+
+
+def test_every_cli_flag_has_help():
+    import argparse
+
+    from calidet.cli import build_parser
+
+    missing = []
+
+    def walk(prefix: str, parser: argparse.ArgumentParser) -> None:
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    walk(f"{prefix} {name}", sub)
+            elif action.dest != "help" and not action.help:
+                missing.append(f"{prefix} {'/'.join(action.option_strings) or action.dest}")
+
+    walk("calidet", build_parser())
+    assert missing == []
