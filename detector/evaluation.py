@@ -500,6 +500,14 @@ def calibration_gt(
     objects: list[KittiObject], boxes: np.ndarray, target: str = "Car"
 ) -> tuple[np.ndarray, np.ndarray]:
     """GT for calibration samples: every ``target`` counts, Vans are ignored (DESIGN.md matching rules)."""
-    keep = [i for i, o in enumerate(objects) if o.type == target or o.type in IGNORED_CLASSES]
-    ign = np.array([objects[i].type != target for i in keep], dtype=bool)
+    return calibration_gt_by_class([o.type for o in objects], boxes, target)
+
+
+def calibration_gt_by_class(
+    classes: list[str], boxes: np.ndarray, target: str = "Car"
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`calibration_gt` for boxes named by class only (the service's JSON labels)."""
+    keep = [i for i, c in enumerate(classes) if c == target or c in IGNORED_CLASSES]
+    ign = np.array([classes[i] != target for i in keep], dtype=bool)
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
     return (boxes[keep] if keep else np.zeros((0, 7))), ign

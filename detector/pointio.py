@@ -11,8 +11,8 @@ import numpy as np
 
 from .errors import DataFormatError, PointLimitExceeded
 
-FORMATS = ("kitti", "nuscenes", "xyz", "pcd", "npy")
 _FLOATS_PER_POINT = {"kitti": 4, "nuscenes": 5, "xyz": 3}
+RAW_FORMATS = tuple(_FLOATS_PER_POINT)  # raw float32 layouts a body may be sent in
 
 
 def _finish(points: np.ndarray, where: str) -> np.ndarray:

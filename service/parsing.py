@@ -21,14 +21,14 @@ from starlette.requests import ClientDisconnect
 
 from calibrators.regression import interval_quantiles
 from detector.errors import DataFormatError, PointLimitExceeded
+from detector.evaluation import calibration_gt, calibration_gt_by_class
 from detector.kitti import camera_to_lidar_boxes, parse_calib, parse_labels
-from detector.pointio import parse_points_file, parse_raw
+from detector.pointio import RAW_FORMATS, parse_points_file, parse_raw
 
 from .body_limit import BodyError
 from .errors import APIError, bad_request
 from .settings import Settings
 
-RAW_FORMATS = ("kitti", "nuscenes", "xyz")
 DEFAULT_MAX_LABELS_BYTES = int(Settings.model_fields["max_labels_mb"].default * 1024 * 1024)
 
 
@@ -200,9 +200,8 @@ def labels_from_json(
         raise APIError(422, "invalid_labels", f"labels do not match the schema: {msgs}") from None
     out = []
     for fr in doc.frames:
-        keep = [b for b in fr.boxes if b.cls in ("Car", "Van")]
-        boxes = np.array([b.box for b in keep], dtype=np.float64).reshape(-1, 7)
-        out.append((boxes, np.array([b.cls == "Van" for b in keep], dtype=bool)))
+        boxes = np.array([b.box for b in fr.boxes], dtype=np.float64).reshape(-1, 7)
+        out.append(calibration_gt_by_class([b.cls for b in fr.boxes], boxes))
     return out
 
 
@@ -225,9 +224,7 @@ def labels_from_kitti(
             calib = parse_calib(ct, f"calib #{i}")
         except DataFormatError as exc:
             raise APIError(422, "invalid_labels", str(exc)) from None
-        boxes = camera_to_lidar_boxes(objs, calib)
-        keep = [k for k, o in enumerate(objs) if o.type in ("Car", "Van")]
-        out.append((boxes[keep].reshape(-1, 7), np.array([objs[k].type == "Van" for k in keep], dtype=bool)))
+        out.append(calibration_gt(objs, camera_to_lidar_boxes(objs, calib)))
     return out
 
 
