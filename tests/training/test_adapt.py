@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 import yaml
 
 from training.adapt import make_folds
 
-from .conftest import ROOT
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_folds_partition_the_sorted_ids_and_never_train_on_their_held_block():

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 from evaluation.modelcard import write_model_card
 
-from .conftest import ROOT
+ROOT = Path(__file__).resolve().parents[2]
+
 
 PREV = ROOT / "reports" / "previous"
 

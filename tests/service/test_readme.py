@@ -13,7 +13,7 @@ import pytest
 
 from service.launch import ServiceProcess
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TOKEN = "readme-token"
 
 

@@ -29,7 +29,7 @@ from training.predict import torch_detect, torch_maps  # noqa: E402
 from training.targets import split_cars  # noqa: E402
 from training.train import build_model, load_checkpoint, load_init, train  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")

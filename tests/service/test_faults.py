@@ -19,7 +19,7 @@ from service.launch import ServiceProcess
 from service.loadgen import run_load
 from service.store import FileStore
 
-from .test_recalibration import AUTH, _recal
+from .helpers import AUTH, recalibrate
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +38,7 @@ def _store(bundle_dir, state) -> FileStore:
 
 
 def _refit(svc: ServiceProcess, frames, method: str = "temperature") -> httpx.Response:
-    return _recal(svc, frames, {"method": method, "force": "true"})
+    return recalibrate(svc, frames, {"method": method, "force": "true"})
 
 
 def _detect(url: str, body: bytes) -> httpx.Response:

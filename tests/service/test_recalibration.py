@@ -20,9 +20,9 @@ from service.engine import VARIABLES, judge
 from service.launch import ServiceProcess
 from service.store import FileStore
 
+from .helpers import AUTH, recal_payload, recalibrate
+
 TABLE_COLUMN_INV = {"cls": "score", **{v: v for v in VARIABLES[1:]}}
-TOKEN = "test-token"
-AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 @pytest.fixture(scope="module")
@@ -30,37 +30,11 @@ def nus_frames():
     return [simulate_frame("nuscenes32", 77, i) for i in range(48)]
 
 
-def _payload(frames, kitti_labels: bool = False):
-    files = [("frames", (f"{i:06d}.bin", f.scan.points.tobytes())) for i, f in enumerate(frames)]
-    if kitti_labels:
-        files += [
-            ("label_2", (f"{i}.txt", "".join(o.to_line() + "\n" for o in f.labels).encode()))
-            for i, f in enumerate(frames)
-        ]
-        files += [("calib", (f"{i}.txt", f.calib.to_text().encode())) for i, f in enumerate(frames)]
-        return files, None
-    labels = {
-        "frames": [
-            {"boxes": [{"class": o.type, "box": b.tolist()} for o, b in zip(f.labels, f.boxes, strict=True)]}
-            for f in frames
-        ]
-    }
-    return files, json.dumps(labels)
-
-
-def _recal(svc, frames, data=None, kitti_labels=False, headers=AUTH):
-    files, labels = _payload(frames, kitti_labels)
-    form = dict(data or {})
-    if labels is not None:
-        form["labels"] = labels
-    return httpx.post(svc.url + "/v1/recalibrate", files=files, data=form, headers=headers, timeout=300)
-
-
 def test_recalibrate_version_rollback_restart(default_bundle, tmp_path, nus_frames):
     state = tmp_path / "state"
     with ServiceProcess(default_bundle, state) as svc:
         assert httpx.get(svc.url + "/v1/calibration").json()["version"] == 0
-        r = _recal(svc, nus_frames[:12], {"method": "temperature", "holdout": "0.25"})
+        r = recalibrate(svc, nus_frames[:12], {"method": "temperature", "holdout": "0.25"})
         assert r.status_code == 200, r.text
         body = r.json()
         assert body["version"] == 1 and body["parent"] == 0 and body["frames"] == 12
@@ -69,7 +43,7 @@ def test_recalibrate_version_rollback_restart(default_bundle, tmp_path, nus_fram
         assert body["activated"] == (body["ece_after"]["avg"] < body["ece_before"]["avg"])
         assert body["activated"] == any(d["taken"] == "new" for d in body["per_variable"].values())
         assert body["decision"] in (("new", "mixed") if body["activated"] else ("kept_current",))
-        r = _recal(svc, nus_frames[12:20], {"method": "auto", "force": "true"}, kitti_labels=True)
+        r = recalibrate(svc, nus_frames[12:20], {"method": "auto", "force": "true"}, kitti_labels=True)
         assert r.status_code == 200, r.text
         assert r.json()["version"] == 2 and r.json()["activated"] and r.json()["reason"] == "forced"
         assert r.json()["decision"] == "forced" and r.json()["ece_before"] is not None
@@ -122,7 +96,7 @@ def test_refit_is_taken_per_variable_and_force_takes_all(default_bundle, tmp_pat
     bad = ("dx", "dy", "log_w", "log_l")
     bundle = load_bundle(default_bundle)
     with ServiceProcess(default_bundle, state) as svc:
-        r = _recal(svc, hold, {"method": "isotonic", "holdout": "0", "force": "true"})
+        r = recalibrate(svc, hold, {"method": "isotonic", "holdout": "0", "force": "true"})
         assert r.status_code == 200 and r.json()["version"] == 1, r.text
         assert all(d["taken"] == "new" and d["ece_new"] is None for d in r.json()["per_variable"].values())
         # a version sharing the state directory, written the way another worker would
@@ -141,7 +115,7 @@ def test_refit_is_taken_per_variable_and_force_takes_all(default_bundle, tmp_pat
         for i, f in enumerate(hold + fit):
             frames[order[i]] = f
         form = {"method": "temperature", "holdout": "0.5", "seed": "0"}
-        r = _recal(svc, frames, form)
+        r = recalibrate(svc, frames, form)
         assert r.status_code == 200, r.text
         body = r.json()
         pv = body["per_variable"]
@@ -163,7 +137,7 @@ def test_refit_is_taken_per_variable_and_force_takes_all(default_bundle, tmp_pat
         assert cur["evaluation"]["decision"] == "mixed" and cur["chosen"]["dx"] == "temperature"
         assert cur["chosen"]["score"] == "isotonic"
 
-        r = _recal(svc, frames, {**form, "force": "true"})  # the same refit, forced
+        r = recalibrate(svc, frames, {**form, "force": "true"})  # the same refit, forced
         assert r.status_code == 200, r.text
         forced = r.json()
         assert forced["version"] == 4 and forced["activated"] and forced["decision"] == "forced"
@@ -179,7 +153,7 @@ def test_refit_is_taken_per_variable_and_force_takes_all(default_bundle, tmp_pat
             assert docs[3]["chosen"][TABLE_COLUMN_INV[var]] == want["chosen"][TABLE_COLUMN_INV[var]]
         assert docs[3]["model_sha256"] == bundle.onnx_sha256
         assert httpx.get(svc.url + "/v1/calibration").json()["version"] == 4
-        r = _recal(svc, hold, {"method": "temperature", "holdout": "0"})  # nothing to judge on
+        r = recalibrate(svc, hold, {"method": "temperature", "holdout": "0"})  # nothing to judge on
         assert r.status_code == 200, r.text
         assert not r.json()["activated"] and r.json()["decision"] == "no_holdout"
         assert all(d["taken"] == "current" for d in r.json()["per_variable"].values())
@@ -190,7 +164,7 @@ def test_one_percent_style_refit_lowers_heldout_ece(default_bundle, tmp_path, nu
     """Small-scale: refit on 4 of 48 nuscenes32 frames over HTTP, evaluate on the other 44."""
     state = tmp_path / "state"
     with ServiceProcess(default_bundle, state) as svc:
-        r = _recal(svc, nus_frames[:4], {"method": "temperature", "holdout": "0", "force": "true"})
+        r = recalibrate(svc, nus_frames[:4], {"method": "temperature", "holdout": "0", "force": "true"})
         assert r.status_code == 200, r.text
         version = r.json()["version"]
     bundle = load_bundle(default_bundle)
@@ -209,7 +183,7 @@ def test_one_percent_style_refit_lowers_heldout_ece(default_bundle, tmp_path, nu
 
 def test_bad_labels_refused_and_state_untouched(default_bundle, tmp_path, nus_frames):
     with ServiceProcess(default_bundle, tmp_path / "state") as svc:
-        files, labels = _payload(nus_frames[:2])
+        files, labels = recal_payload(nus_frames[:2])
         cases = [
             ({"labels": "{not json"}, "not valid JSON"),
             ({"labels": json.dumps({"frames": [{"boxes": []}]})}, "2 were sent"),
@@ -258,7 +232,7 @@ def test_concurrent_recalibrations_are_serialized(default_bundle, tmp_path, nus_
         results = []
 
         def run(frames):
-            results.append(_recal(svc, frames, {"method": "temperature", "force": "true"}))
+            results.append(recalibrate(svc, frames, {"method": "temperature", "force": "true"}))
 
         threads = [threading.Thread(target=run, args=(nus_frames[i * 6 : i * 6 + 6],)) for i in range(2)]
         for t in threads:
@@ -272,7 +246,7 @@ def test_concurrent_recalibrations_are_serialized(default_bundle, tmp_path, nus_
 
 def test_two_workers_agree_after_recalibration(default_bundle, tmp_path, nus_frames):
     with ServiceProcess(default_bundle, tmp_path / "state", workers=2) as svc:
-        r = _recal(svc, nus_frames[:6], {"method": "temperature", "force": "true"})
+        r = recalibrate(svc, nus_frames[:6], {"method": "temperature", "force": "true"})
         assert r.status_code == 200, r.text
         t_done = time.time()
         time.sleep(1.0)

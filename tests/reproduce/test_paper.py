@@ -21,7 +21,7 @@ from reproduce import experiments as ex  # noqa: E402
 from reproduce.runs import config_key, find_run, same_schedule  # noqa: E402
 from training.config import TrainConfig  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _with_pixels(s: CalibrationSamples, rng: np.random.Generator) -> CalibrationSamples:
