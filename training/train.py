@@ -7,7 +7,7 @@ import json
 import os
 import random
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -108,6 +108,128 @@ def _validation_root(cfg: TrainConfig, data_root: str, out: Path) -> tuple[Train
     return replace(cfg, val_split=staged_name(cfg.val_split)), root
 
 
+@dataclass
+class _Start:
+    """Where a run begins: its first epoch, history, normalisation and the runs it was initialised from."""
+
+    epoch: int
+    history: list[dict[str, Any]]
+    norm: Normalisation
+    pretrained: str  # JSON list, newest first
+
+
+def _distributed() -> tuple[int, int, torch.device]:
+    """(world size, rank, device) of this process under torchrun (1, 0, cpu-or-cuda:0 without)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1:
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    device = torch.device(
+        f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
+    )
+    return world, rank, device
+
+
+def _start(
+    cfg: TrainConfig, model, opt, train_ds, out: Path, resume: bool, init, device: torch.device
+) -> _Start:
+    """Resume from ``OUT/last.pt``, else initialise from ``init``, else from the data's statistics."""
+    ckpt_path = out / CHECKPOINT
+    if resume and ckpt_path.is_file():
+        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)  # our own checkpoint
+        model.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        cfg.decode = TrainConfig.from_dict(json.loads(ckpt["config"])).decode
+        return _Start(
+            int(ckpt["epoch"]) + 1,
+            json.loads(ckpt["history"]),
+            Normalisation.from_dict(ckpt["normalisation"]),
+            ckpt.get("pretrained", "[]"),
+        )
+    if init is not None:
+        norm, pretrained = load_init(cfg, init, model)
+        return _Start(0, [], norm, pretrained)
+    norm, box_z, box_h = train_ds.estimate_statistics()
+    if box_z is not None:
+        cfg.decode = replace(cfg.decode, box_z=round(box_z, 3), box_h=round(box_h, 3))
+    return _Start(0, [], norm, "[]")
+
+
+def _loader(cfg: TrainConfig, data: Dataset, world: int, rank: int) -> tuple[DataLoader, Any]:
+    sampler = DistributedSampler(data, world, rank, shuffle=True, seed=cfg.seed) if world > 1 else None
+    loader = DataLoader(
+        data,
+        batch_size=cfg.batch_size,
+        shuffle=sampler is None,
+        sampler=sampler,
+        num_workers=cfg.workers,
+        drop_last=True,
+        persistent_workers=cfg.workers > 0,
+        generator=torch.Generator().manual_seed(cfg.seed),
+    )
+    return loader, sampler
+
+
+def _train_epoch(
+    cfg: TrainConfig, net, model, opt, loader, epoch: int, device: torch.device, show: bool
+) -> dict[str, Any]:
+    """One pass over the loader (warm-up in the first epoch); the epoch's history entry without ``val``."""
+    from tqdm import tqdm
+
+    phase = 1 if epoch < cfg.epochs_plain else 2
+    for g in opt.param_groups:
+        g["lr"] = cfg.learning_rate(epoch)
+    net.train()
+    sums = {"total": 0.0, "cls": 0.0, "reg": 0.0, "calib": 0.0}
+    n = 0
+    bar = tqdm(loader, desc=f"epoch {epoch + 1}/{cfg.total_epochs} phase {phase}", disable=not show)
+    t_epoch = time.time()
+    for step, (bev, cls_t, ignore, reg_t) in enumerate(bar):
+        if epoch == 0 and step < cfg.warmup_iters:  # linear warm-up (to phase 2's rate when it starts)
+            for g in opt.param_groups:
+                g["lr"] = cfg.learning_rate(epoch) * (step + 1) / cfg.warmup_iters
+        bev, cls_t, ignore, reg_t = (t.to(device) for t in (bev, cls_t, ignore, reg_t))
+        score, reg, logvar = net(bev)
+        parts = detection_loss(
+            score, reg, logvar, cls_t, ignore, reg_t, phase, cfg.calib_weight if phase == 2 else 0.0
+        )
+        opt.zero_grad(set_to_none=True)
+        parts.total.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+        for k in sums:
+            sums[k] += float(getattr(parts, k).detach())
+        n += 1
+        bar.set_postfix(
+            loss=f"{sums['total'] / n:.3f}", cls=f"{sums['cls'] / n:.3f}", reg=f"{sums['reg'] / n:.3f}"
+        )
+    return {
+        "epoch": epoch + 1,
+        "phase": phase,
+        "train_loss": {k: v / max(n, 1) for k, v in sums.items()},
+        "epoch_seconds": time.time() - t_epoch,
+        "iterations": n,
+    }
+
+
+def _save(out: Path, cfg: TrainConfig, model, opt, epoch: int, start: _Start) -> None:
+    """The resumable checkpoint (atomically replaced), then history.json."""
+    torch.save(
+        {
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "epoch": epoch,
+            "normalisation": start.norm.to_dict(),
+            "config": json.dumps(cfg.to_dict()),
+            "history": json.dumps(start.history),
+            "pretrained": start.pretrained,
+        },
+        out / f".{CHECKPOINT}.tmp",
+    )
+    os.replace(out / f".{CHECKPOINT}.tmp", out / CHECKPOINT)
+    (out / "history.json").write_text(json.dumps(start.history, indent=1))
+
+
 def train(
     cfg: TrainConfig,
     data_root: str,
@@ -122,14 +244,7 @@ def train(
     optimizer; ``resume`` from ``OUT/last.pt`` takes precedence. ``cfg.mix_data``: each epoch also draws
     ``mix_ratio`` x (training frames) random frames of that dataset's ``mix_split`` (all labelled)."""
     out = Path(out)
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    rank = int(os.environ.get("RANK", "0"))
-    distributed = world > 1
-    if distributed:
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    device = torch.device(
-        f"cuda:{int(os.environ.get('LOCAL_RANK', 0))}" if torch.cuda.is_available() else "cpu"
-    )
+    world, rank, device = _distributed()
     torch.set_num_threads(max(1, cfg.threads // world))
     _seed_all(cfg.seed + rank)
     main_proc = rank == 0
@@ -137,108 +252,30 @@ def train(
         out.mkdir(parents=True, exist_ok=True)
 
     train_ds = _dataset(cfg, data_root, cfg.train_split, cfg.label_fov, cfg.max_frames)
-    mix_ds = None
-    if cfg.mix_data and cfg.mix_ratio > 0:
-        mix_ds = _dataset(cfg, cfg.mix_data, cfg.mix_split, "all", None)
+    mix = cfg.mix_data and cfg.mix_ratio > 0
+    mix_ds = _dataset(cfg, cfg.mix_data, cfg.mix_split, "all", None) if mix else None
     model = build_model(cfg).to(device)
     opt = torch.optim.SGD(model.parameters(), lr=cfg.lr, momentum=cfg.momentum, weight_decay=cfg.weight_decay)
-    start_epoch, history = 0, []
-    pretrained = "[]"  # the runs this one was initialised from, newest first
-    ckpt_path = out / CHECKPOINT
-    if resume and ckpt_path.is_file():
-        ckpt = torch.load(ckpt_path, map_location=device, weights_only=True)  # our own checkpoint
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        norm = Normalisation.from_dict(ckpt["normalisation"])
-        start_epoch, history = int(ckpt["epoch"]) + 1, json.loads(ckpt["history"])
-        cfg.decode = TrainConfig.from_dict(json.loads(ckpt["config"])).decode
-        pretrained = ckpt.get("pretrained", "[]")
-    elif init is not None:
-        norm, pretrained = load_init(cfg, init, model)
-    else:
-        norm, box_z, box_h = train_ds.estimate_statistics()
-        if box_z is not None:
-            cfg.decode = replace(cfg.decode, box_z=round(box_z, 3), box_h=round(box_h, 3))
-    train_ds.norm = norm
+    start = _start(cfg, model, opt, train_ds, out, resume, init, device)
+    train_ds.norm = start.norm
     data: Dataset = train_ds
     if mix_ds is not None:
-        mix_ds.norm = norm
+        mix_ds.norm = start.norm
         data = ConcatDataset([train_ds, RandomFrames(mix_ds, max(1, round(cfg.mix_ratio * len(train_ds))))])
     val_cfg, val_root = _validation_root(cfg, data_root, out) if main_proc else (cfg, data_root)
-    sampler = DistributedSampler(data, world, rank, shuffle=True, seed=cfg.seed) if distributed else None
-    loader = DataLoader(
-        data,
-        batch_size=cfg.batch_size,
-        shuffle=sampler is None,
-        sampler=sampler,
-        num_workers=cfg.workers,
-        drop_last=True,
-        persistent_workers=cfg.workers > 0,
-        generator=torch.Generator().manual_seed(cfg.seed),
-    )
-    net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
-    from tqdm import tqdm
+    loader, sampler = _loader(cfg, data, world, rank)
+    net = torch.nn.parallel.DistributedDataParallel(model) if world > 1 else model
 
     t_start = time.time()
-    for epoch in range(start_epoch, cfg.total_epochs):
-        phase = 1 if epoch < cfg.epochs_plain else 2
-        for g in opt.param_groups:
-            g["lr"] = cfg.learning_rate(epoch)
+    for epoch in range(start.epoch, cfg.total_epochs):
         if sampler is not None:
             sampler.set_epoch(epoch)
-        net.train()
-        sums = {"total": 0.0, "cls": 0.0, "reg": 0.0, "calib": 0.0}
-        n = 0
-        bar = tqdm(
-            loader,
-            desc=f"epoch {epoch + 1}/{cfg.total_epochs} phase {phase}",
-            disable=not (progress and main_proc),
-        )
-        t_epoch = time.time()
-        for step, (bev, cls_t, ignore, reg_t) in enumerate(bar):
-            if epoch == 0 and step < cfg.warmup_iters:  # linear warm-up (to phase 2's rate when it starts)
-                for g in opt.param_groups:
-                    g["lr"] = cfg.learning_rate(epoch) * (step + 1) / cfg.warmup_iters
-            bev, cls_t, ignore, reg_t = (t.to(device) for t in (bev, cls_t, ignore, reg_t))
-            score, reg, logvar = net(bev)
-            parts = detection_loss(
-                score, reg, logvar, cls_t, ignore, reg_t, phase, cfg.calib_weight if phase == 2 else 0.0
-            )
-            opt.zero_grad(set_to_none=True)
-            parts.total.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-            opt.step()
-            for k in sums:
-                sums[k] += float(getattr(parts, k).detach())
-            n += 1
-            bar.set_postfix(
-                loss=f"{sums['total'] / n:.3f}", cls=f"{sums['cls'] / n:.3f}", reg=f"{sums['reg'] / n:.3f}"
-            )
-        entry: dict[str, Any] = {
-            "epoch": epoch + 1,
-            "phase": phase,
-            "train_loss": {k: v / max(n, 1) for k, v in sums.items()},
-            "epoch_seconds": time.time() - t_epoch,
-            "iterations": n,
-        }
+        entry = _train_epoch(cfg, net, model, opt, loader, epoch, device, progress and main_proc)
         if main_proc:
             if cfg.val_frames > 0:
-                entry["val"] = validate(model, val_cfg, val_root, norm)
-            history.append(entry)
-            torch.save(
-                {
-                    "model": model.state_dict(),
-                    "optimizer": opt.state_dict(),
-                    "epoch": epoch,
-                    "normalisation": norm.to_dict(),
-                    "config": json.dumps(cfg.to_dict()),
-                    "history": json.dumps(history),
-                    "pretrained": pretrained,
-                },
-                out / f".{CHECKPOINT}.tmp",
-            )
-            os.replace(out / f".{CHECKPOINT}.tmp", ckpt_path)
-            (out / "history.json").write_text(json.dumps(history, indent=1))
+                entry["val"] = validate(model, val_cfg, val_root, start.norm)
+            start.history.append(entry)
+            _save(out, cfg, model, opt, epoch, start)
             if progress:
                 v = entry.get("val", {})
                 print(
@@ -252,17 +289,17 @@ def train(
                     ),
                     flush=True,
                 )
-        if distributed:
+        if world > 1:
             dist.barrier()
     summary = {
-        "history": history,
+        "history": start.history,
         "train_seconds": time.time() - t_start,
         "world_size": world,
-        "normalisation": norm.to_dict(),
+        "normalisation": start.norm.to_dict(),
     }
     if main_proc:
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    if distributed:
+    if world > 1:
         dist.destroy_process_group()
     return summary
 
