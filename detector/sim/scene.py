@@ -201,27 +201,51 @@ def _bush(scene: Scene, rng: np.random.Generator, x, y) -> None:
 
 
 # -- the scene ------------------------------------------------------------------------------------
+S_MIN, S_MAX = -45.0, 95.0  # along-road extent of a scene, metres (the sensor at 0)
+
+
 def make_scene(prof: SensorProfile, rng: np.random.Generator) -> Scene:
-    """One random street scene around a sensor at the origin, on the road."""
+    """One random street scene around a sensor at the origin, on the road. The steps draw from ``rng`` in
+    a fixed order, so a seed gives the same scene."""
+    ground = _ground(prof, rng)
+    road = _road(prof, rng)
+    scene = Scene(ground, road)
+    place = _placer(scene, rng, road)
+    cross_s = float(rng.uniform(15, 70)) if rng.random() < 0.5 else None  # a cross street, or none
+    cross_half = float(rng.uniform(5, 8))
+    for side in (-1, 1):
+        _roadside(scene, rng, prof, side, cross_s, cross_half, place)
+    _parked_cars(rng, prof, road, place)
+    _traffic(rng, prof, road, place)
+    if cross_s is not None:
+        _cross_traffic(rng, prof, road, cross_s, place)
+    return scene
+
+
+def _ground(prof: SensorProfile, rng: np.random.Generator) -> Ground:
     k = 3
-    ground = Ground(
+    return Ground(
         base=-prof.mount_height + float(rng.normal(0, 0.03)),
         slope=(float(rng.normal(0, 0.004)), float(rng.normal(0, 0.004))),
         amps=rng.uniform(0.02, 0.08, k),
         freqs=rng.normal(0, 0.12, (k, 2)),
         phases=rng.uniform(0, 2 * np.pi, k),
     )
-    road = Road(
+
+
+def _road(prof: SensorProfile, rng: np.random.Generator) -> Road:
+    return Road(
         angle=float(rng.normal(0, 0.12)),
         offset=float(rng.uniform(-2.5, 2.5)),
         half_width=float(rng.uniform(*prof.road_half_width)),
         sidewalk=float(rng.uniform(2.0, 4.0)),
     )
-    scene = Scene(ground, road)
-    s_min, s_max = -45.0, 95.0
-    c, s = np.cos(road.angle), np.sin(road.angle)
 
-    def place(kind, s_pos, t_pos, yaw, r, *args):
+
+def _placer(scene: Scene, rng: np.random.Generator, road: Road):
+    """``place(kind, s, t, yaw, radius, *args)``: an object at road coordinates if its disc is free."""
+
+    def place(kind, s_pos, t_pos, yaw, r, *args) -> bool:
         x, y = road.to_world(s_pos, t_pos)
         x, y = float(x), float(y)
         if not scene.free(x, y, r):
@@ -230,94 +254,92 @@ def make_scene(prof: SensorProfile, rng: np.random.Generator) -> Scene:
         kind(scene, rng, x, y, yaw, *args)
         return True
 
-    # kerbs and sidewalks: long raised slabs on both sides, cut into pieces at a cross street
-    cross_s = float(rng.uniform(15, 70)) if rng.random() < 0.5 else None
-    cross_half = float(rng.uniform(5, 8))
-    for side in (-1, 1):
-        t_mid = side * (road.half_width + road.sidewalk / 2)
-        pieces = (
-            [(s_min, s_max)]
-            if cross_s is None
-            else [(s_min, cross_s - cross_half), (cross_s + cross_half, s_max)]
-        )
-        for a, b in pieces:
-            mid = (a + b) / 2
-            x, y = road.to_world(mid, t_mid)
-            zc = float(ground.height(np.array(x), np.array(y)))
-            scene.add_box(float(x), float(y), zc - 0.6, b - a, road.sidewalk, 0.75, road.angle, 0.3)
-            # buildings or a parking lot behind the sidewalk
-            t_b = side * (road.half_width + road.sidewalk)
-            if rng.random() < 0.3:
-                _parking_lot(scene, rng, prof, road, a, b, side, t_b)
-                continue
-            pos = a
-            while pos < b - 4:
-                length = float(rng.uniform(8, 30))
-                gap = float(rng.uniform(0, 8))
-                e = min(pos + length, b)
-                depth = float(rng.uniform(6, 14))
-                setback = float(rng.uniform(*prof.building_setback))
-                t_c = t_b + side * (setback + depth / 2)
-                bx, by = road.to_world((pos + e) / 2, t_c)
-                z0 = float(ground.height(np.array(bx), np.array(by)))
-                if rng.random() < 0.8:
-                    scene.add_box(
-                        float(bx),
-                        float(by),
-                        z0 - 0.3,
-                        e - pos,
-                        depth,
-                        float(rng.uniform(3.5, 14)),
-                        road.angle,
-                        float(rng.uniform(0.25, 0.6)),
-                    )
-                    scene.reserve(float(bx), float(by), 0.5 * float(np.hypot(e - pos, depth)))
-                else:  # a wall with vegetation behind it
-                    wx, wy = road.to_world((pos + e) / 2, t_b + side * setback)
-                    scene.add_box(
-                        float(wx),
-                        float(wy),
-                        z0 - 0.3,
-                        e - pos,
-                        0.3,
-                        float(rng.uniform(1.0, 2.5)),
-                        road.angle,
-                        0.4,
-                    )
-                    for _ in range(int(rng.integers(1, 4))):
-                        tx, ty = road.to_world(
-                            rng.uniform(pos, e), t_b + side * (setback + rng.uniform(1.5, 6))
-                        )
-                        _tree(scene, rng, float(tx), float(ty))
-                pos = e + gap
-        # poles, trees and bushes on the sidewalk, pedestrians walking there
-        for _ in range(int(rng.integers(3, 9))):
-            sp = float(rng.uniform(s_min, s_max))
-            x, y = road.to_world(sp, side * (road.half_width + 0.4))
-            if scene.free(float(x), float(y), 0.3):
-                z0 = float(ground.height(np.array(x), np.array(y)))
-                scene.add_box(float(x), float(y), z0, 0.18, 0.18, float(rng.uniform(3, 8)), 0.0, 0.6)
-                scene.reserve(float(x), float(y), 0.3)
-        for _ in range(int(rng.integers(*prof.vegetation_per_side))):
-            x, y = road.to_world(
-                float(rng.uniform(s_min, s_max)), side * (road.half_width + road.sidewalk * 0.7)
-            )
-            if scene.free(float(x), float(y), 1.5):
-                scene.reserve(float(x), float(y), 1.5)
-                (_tree if rng.random() < 0.6 else _bush)(scene, rng, float(x), float(y))
-        for _ in range(int(rng.integers(0, 5))):
-            place(
-                _pedestrian,
-                float(rng.uniform(s_min, s_max)),
-                side * (road.half_width + rng.uniform(0.5, road.sidewalk - 0.5)),
-                road.angle + (0 if rng.random() < 0.5 else np.pi) + rng.normal(0, 0.3),
-                0.5,
-            )
+    return place
 
-    # parked cars along the kerbs
+
+def _roadside(scene: Scene, rng, prof: SensorProfile, side: int, cross_s, cross_half: float, place) -> None:
+    """One side of the street: kerb and sidewalk slabs (cut at a cross street), buildings, walls or a
+    parking lot behind them, then poles, vegetation and pedestrians on the sidewalk."""
+    road, ground = scene.road, scene.ground
+    t_mid = side * (road.half_width + road.sidewalk / 2)
+    pieces = (
+        [(S_MIN, S_MAX)]
+        if cross_s is None
+        else [(S_MIN, cross_s - cross_half), (cross_s + cross_half, S_MAX)]
+    )
+    for a, b in pieces:
+        mid = (a + b) / 2
+        x, y = road.to_world(mid, t_mid)
+        zc = float(ground.height(np.array(x), np.array(y)))
+        scene.add_box(float(x), float(y), zc - 0.6, b - a, road.sidewalk, 0.75, road.angle, 0.3)
+        t_b = side * (road.half_width + road.sidewalk)
+        if rng.random() < 0.3:
+            _parking_lot(scene, rng, prof, road, a, b, side, t_b)
+            continue
+        _frontage(scene, rng, prof, side, a, b, t_b)
+    for _ in range(int(rng.integers(3, 9))):  # poles
+        sp = float(rng.uniform(S_MIN, S_MAX))
+        x, y = road.to_world(sp, side * (road.half_width + 0.4))
+        if scene.free(float(x), float(y), 0.3):
+            z0 = float(ground.height(np.array(x), np.array(y)))
+            scene.add_box(float(x), float(y), z0, 0.18, 0.18, float(rng.uniform(3, 8)), 0.0, 0.6)
+            scene.reserve(float(x), float(y), 0.3)
+    for _ in range(int(rng.integers(*prof.vegetation_per_side))):
+        x, y = road.to_world(float(rng.uniform(S_MIN, S_MAX)), side * (road.half_width + road.sidewalk * 0.7))
+        if scene.free(float(x), float(y), 1.5):
+            scene.reserve(float(x), float(y), 1.5)
+            (_tree if rng.random() < 0.6 else _bush)(scene, rng, float(x), float(y))
+    for _ in range(int(rng.integers(0, 5))):
+        place(
+            _pedestrian,
+            float(rng.uniform(S_MIN, S_MAX)),
+            side * (road.half_width + rng.uniform(0.5, road.sidewalk - 0.5)),
+            road.angle + (0 if rng.random() < 0.5 else np.pi) + rng.normal(0, 0.3),
+            0.5,
+        )
+
+
+def _frontage(scene: Scene, rng, prof: SensorProfile, side: int, a: float, b: float, t_b: float) -> None:
+    """Buildings, or walls with vegetation behind them, along one sidewalk piece from ``a`` to ``b``."""
+    road, ground = scene.road, scene.ground
+    pos = a
+    while pos < b - 4:
+        length = float(rng.uniform(8, 30))
+        gap = float(rng.uniform(0, 8))
+        e = min(pos + length, b)
+        depth = float(rng.uniform(6, 14))
+        setback = float(rng.uniform(*prof.building_setback))
+        t_c = t_b + side * (setback + depth / 2)
+        bx, by = road.to_world((pos + e) / 2, t_c)
+        z0 = float(ground.height(np.array(bx), np.array(by)))
+        if rng.random() < 0.8:
+            scene.add_box(
+                float(bx),
+                float(by),
+                z0 - 0.3,
+                e - pos,
+                depth,
+                float(rng.uniform(3.5, 14)),
+                road.angle,
+                float(rng.uniform(0.25, 0.6)),
+            )
+            scene.reserve(float(bx), float(by), 0.5 * float(np.hypot(e - pos, depth)))
+        else:  # a wall with vegetation behind it
+            wx, wy = road.to_world((pos + e) / 2, t_b + side * setback)
+            scene.add_box(
+                float(wx), float(wy), z0 - 0.3, e - pos, 0.3, float(rng.uniform(1.0, 2.5)), road.angle, 0.4
+            )
+            for _ in range(int(rng.integers(1, 4))):
+                tx, ty = road.to_world(rng.uniform(pos, e), t_b + side * (setback + rng.uniform(1.5, 6)))
+                _tree(scene, rng, float(tx), float(ty))
+        pos = e + gap
+
+
+def _parked_cars(rng, prof: SensorProfile, road: Road, place) -> None:
+    """Cars (and some vans) parked along both kerbs."""
     for side in (-1, 1):
-        pos = s_min + float(rng.uniform(0, 6))
-        while pos < s_max:
+        pos = S_MIN + float(rng.uniform(0, 6))
+        while pos < S_MAX:
             if rng.random() < 0.55 * prof.traffic:
                 heading = road.angle + (0.0 if rng.random() < 0.7 else np.pi) + float(rng.normal(0, 0.04))
                 t_pos = side * (road.half_width - 1.1 - rng.uniform(0, 0.3))
@@ -326,12 +348,15 @@ def make_scene(prof: SensorProfile, rng: np.random.Generator) -> Scene:
                 else:
                     place(_car, pos, t_pos, heading, 2.4, prof)
             pos += float(rng.uniform(4.8, 9.0))
-    # moving traffic in the lanes, both directions
+
+
+def _traffic(rng, prof: SensorProfile, road: Road, place) -> None:
+    """Moving traffic in the lanes, both directions: cars, vans, trucks, cyclists."""
     for _ in range(int(rng.poisson(6 * prof.traffic))):
         lane = float(rng.choice([-1, 1]))
         heading = road.angle + (0.0 if lane < 0 else np.pi) + float(rng.normal(0, 0.03))
         t_pos = lane * road.half_width * float(rng.uniform(0.15, 0.5))
-        sp = float(rng.uniform(s_min + 5, s_max))
+        sp = float(rng.uniform(S_MIN + 5, S_MAX))
         u = rng.random()
         if u < 0.08:
             place(_truck, sp, t_pos, heading, 6.5)
@@ -341,14 +366,14 @@ def make_scene(prof: SensorProfile, rng: np.random.Generator) -> Scene:
             place(_cyclist, sp, t_pos, heading, 1.0)
         else:
             place(_car, sp, t_pos, heading, 2.4, prof)
-    # cars on the cross street, turning, any heading
-    if cross_s is not None:
-        for _ in range(int(rng.integers(0, 5))):
-            t_pos = float(rng.choice([-1, 1])) * float(rng.uniform(road.half_width + 3, 40))
-            heading = road.angle + np.pi / 2 * float(rng.choice([-1, 1])) + float(rng.normal(0, 0.3))
-            place(_car, cross_s + float(rng.uniform(-2.5, 2.5)), t_pos, heading, 2.4, prof)
-    del c, s
-    return scene
+
+
+def _cross_traffic(rng, prof: SensorProfile, road: Road, cross_s: float, place) -> None:
+    """Cars on the cross street, turning, any heading."""
+    for _ in range(int(rng.integers(0, 5))):
+        t_pos = float(rng.choice([-1, 1])) * float(rng.uniform(road.half_width + 3, 40))
+        heading = road.angle + np.pi / 2 * float(rng.choice([-1, 1])) + float(rng.normal(0, 0.3))
+        place(_car, cross_s + float(rng.uniform(-2.5, 2.5)), t_pos, heading, 2.4, prof)
 
 
 def _parking_lot(scene, rng, prof, road: Road, a, b, side, t_b) -> None:
