@@ -34,7 +34,7 @@ from . import figures
 from .report import write_readme
 from .runs import config_key, ensure_bundle, ensure_run, same_schedule
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[1]
 QUICK_FRAMES = {"kitti64": 48, "nuscenes32": 40}
 
 
@@ -169,13 +169,62 @@ def _recalibrate_over_http(
     return out
 
 
+# Table III's rows: a stable key (what the report and the claims read), the label shown, the data that
+# fitted the calibrators. ``{pct}`` is the refit fraction.
+TABLE3_ROWS = (
+    ("uncalibrated", "Uncalibrated (Baseline)", "none"),
+    ("ts_kitti64", "Temp. Scaling (kitti64 recal 100%)", "kitti64"),
+    ("ir_kitti64", "Isotonic Regr. (kitti64 recal 100%)", "kitti64"),
+    ("auto_kitti64_v0", "auto (kitti64 recal 100%, service version 0)", "kitti64"),
+    ("ts_nuscenes32", "Temp. Scaling (nuscenes32 {pct}, HTTP)", "nuscenes32"),
+    ("ir_nuscenes32", "Isotonic Regr. (nuscenes32 {pct}, HTTP)", "nuscenes32"),
+    ("auto_nuscenes32", "auto (nuscenes32 {pct}, HTTP)", "nuscenes32"),
+)
+
+
+@dataclass
+class Kitti64:
+    """What the later stages take from the kitti64 stage."""
+
+    bundles: dict[str, Path]  # baseline, calib_loss
+    geom: Any
+    recal_parts: list[CalibrationSamples]  # the baseline's, per frame
+    eval_samples: CalibrationSamples  # the baseline's
+    fitted: dict[str, CalibratorSet]  # Table II's calibrators, by row
+    served: CalibratorSet  # auto on kitti64 recal: what the service starts with
+
+
 def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
-    log = opts.log
+    """Every stage in order; ``results.json`` and ``README.md`` under ``opts.out``."""
     if opts.quick:
         _quick_inputs(opts)
-    sw = Stopwatch(log)
+    sw = Stopwatch(opts.log)
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
+    res: dict[str, Any] = {
+        "mode": "quick" if opts.quick else "full",
+        "nuscenes_fraction": opts.fraction,
+    }
+    res["runs"], bundles = stage_runs(opts, sw)
+    sections, k64 = stage_kitti64(opts, bundles, out, sw)
+    res.update(sections)
+    nus = stage_nuscenes(opts, k64, sw)
+    for key in ("coverage95", "distance_bands"):
+        res[key].update(nus.pop(key))
+    res.update(nus)
+    res.update(stage_real(opts, k64, sw))
+    res["seconds"] = {"total": sw.total, **sw.stages}
+    # strict JSON: a NaN or infinity (an empty bin, an undefined ECE) is written as null
+    (out / "results.json").write_text(
+        json.dumps(_finite(res), indent=1, default=_json_default, allow_nan=False)
+    )
+    write_readme(res, out / "README.md")
+    opts.log(f"reproduce ({res['mode']}) took {sw.total:.0f} s; report in {out / 'README.md'}")
+    return res
+
+
+def _configs(opts: ReproduceOptions) -> tuple[TrainConfig, TrainConfig]:
+    """The baseline and its calibration-loss twin, checked to differ in calib_weight only."""
     base_cfg, calib_cfg = TrainConfig.from_yaml(opts.baseline), TrainConfig.from_yaml(opts.calib)
     diff = same_schedule(base_cfg, calib_cfg)
     if diff:
@@ -186,13 +235,13 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
         raise ValueError(
             "the baseline config needs calib_weight 0 and the calibration-loss config calib_weight > 0"
         )
-    res: dict[str, Any] = {
-        "mode": "quick" if opts.quick else "full",
-        "runs": {},
-        "nuscenes_fraction": opts.fraction,
-    }
+    return base_cfg, calib_cfg
 
-    # -- runs and bundles --------------------------------------------------------------------------
+
+def stage_runs(opts: ReproduceOptions, sw: Stopwatch) -> tuple[dict[str, Any], dict[str, Path]]:
+    """The two runs (reused by config key, resumed or trained) and their ONNX bundles."""
+    base_cfg, calib_cfg = _configs(opts)
+    runs: dict[str, Any] = {}
     ckpts = {}
     for tag, cfg, path in (("baseline", base_cfg, opts.baseline), ("calib_loss", calib_cfg, opts.calib)):
         if not opts.train:
@@ -203,28 +252,27 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
                 raise FileNotFoundError(
                     f"no finished run for {path} (config {config_key(cfg)}) under {opts.runs}"
                 )
-        ckpt, how = ensure_run(cfg, opts.kitti, opts.runs, log=log)
+        ckpt, how = ensure_run(cfg, opts.kitti, opts.runs, log=opts.log)
         ckpts[tag] = ckpt
-        res["runs"][tag] = {
-            "config": str(path),
-            "key": config_key(cfg),
-            "checkpoint": str(ckpt),
-            "obtained": how,
-        }
+        runs[tag] = {"config": str(path), "key": config_key(cfg), "checkpoint": str(ckpt), "obtained": how}
     sw.lap("runs")
     bundles = {t: ensure_bundle(c, c.parent / "bundle") for t, c in ckpts.items()}
     for t, b in bundles.items():
-        bd = load_bundle(b)
-        hist = bd.manifest["training"]["history"]
-        res["runs"][t].update(
-            onnx_sha256=bd.onnx_sha256,
-            epochs=len(hist),
-            train_seconds=round(sum(h.get("epoch_seconds", 0.0) for h in hist), 1),
-            calib_weight=bd.manifest["training"]["config"]["calib_weight"],
+        hist = load_bundle(b).manifest["training"]
+        runs[t].update(
+            onnx_sha256=load_bundle(b).onnx_sha256,
+            epochs=len(hist["history"]),
+            train_seconds=round(sum(h.get("epoch_seconds", 0.0) for h in hist["history"]), 1),
+            calib_weight=hist["config"]["calib_weight"],
         )
     sw.lap("bundles")
+    return runs, bundles
 
-    # -- detections on kitti64 recal / eval ----------------------------------------------------------
+
+def stage_kitti64(
+    opts: ReproduceOptions, bundles: dict[str, Path], out: Path, sw: Stopwatch
+) -> tuple[dict[str, Any], Kitti64]:
+    """Tables I and II, Figs. 3, 4, 6 and 7, coverage and distance bands on kitti64."""
     got = {}
     for tag, b in bundles.items():
         bd = load_bundle(b)
@@ -233,30 +281,55 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
     sw.lap("kitti64 detections")
     geom = load_bundle(bundles["baseline"]).geometry
     s = {k: v["samples"] for k, v in got.items()}
-    res["data"] = {
-        "kitti64": str(opts.kitti),
-        "nuscenes32": str(opts.nuscenes),
-        "kitti64_frames": {sp: got["baseline", sp]["frames"] for sp in ("recal", "eval")},
-        "kitti64_samples": {
-            sp: {"scored": s["baseline", sp].n_cls, "matched": s["baseline", sp].n_reg}
-            for sp in ("recal", "eval")
+    sec: dict[str, Any] = {
+        "data": {
+            "kitti64": str(opts.kitti),
+            "nuscenes32": str(opts.nuscenes),
+            "kitti64_frames": {sp: got["baseline", sp]["frames"] for sp in ("recal", "eval")},
+            "kitti64_samples": {
+                sp: {"scored": s["baseline", sp].n_cls, "matched": s["baseline", sp].n_reg}
+                for sp in ("recal", "eval")
+            },
+        },
+        # Table I: AP on the whole val split (recal + eval): calibrators do not move boxes.
+        "table1": {
+            tag: _ap_table(kitti_bev_ap(got[tag, "recal"]["results"] + got[tag, "eval"]["results"], geom))
+            for tag in bundles
         },
     }
-
-    # Table I: AP on the whole val split (recal + eval): calibrators do not move boxes.
-    res["table1"] = {
-        tag: _ap_table(kitti_bev_ap(got[tag, "recal"]["results"] + got[tag, "eval"]["results"], geom))
-        for tag in bundles
-    }
-    # Table II and the calibrators fitted on kitti64 recal.
     rows, fitted = ex.table2(
         s["baseline", "recal"], s["baseline", "eval"], s["calib_loss", "recal"], s["calib_loss", "eval"]
     )
-    res["table2"] = rows
-    res["table2_chosen"] = fitted["auto (ours, served)"].chosen_
-    ident = CalibratorSet.identity()
-    # Fig. 3: the uncalibrated detector on kitti64 eval (and, beside it, after the served calibrators).
+    served = fitted["auto (ours, served)"]
+    sec["table2"], sec["table2_chosen"] = rows, served.chosen_
     be = s["baseline", "eval"]
+    _fig3(be, served, out)
+    sec["fig4"] = _fig4(bundles, out)
+    sw.lap("tables I, II, figs 3, 4")
+    sec["fig6"] = ex.recal_size_study(got["baseline", "recal"]["parts"], be, seeds=opts.seeds)
+    figures.fig6_sizes(sec["fig6"], out / "fig6_recal_size.png")
+    sw.lap("fig 6")
+    sec["fig7"] = _fig7(be, out)
+    ident = CalibratorSet.identity()
+    sec["coverage95"] = {
+        "kitti64 eval": {
+            "uncalibrated": ex.metric_coverage(be, ident),
+            "auto (kitti64 recal)": ex.metric_coverage(be, served),
+        }
+    }
+    sec["distance_bands"] = {
+        "kitti64 eval": {
+            "uncalibrated": ex.distance_bands(ident, be),
+            "auto (kitti64 recal)": ex.distance_bands(served, be),
+        }
+    }
+    sw.lap("fig 7, coverage, bands")
+    return sec, Kitti64(bundles, geom, got["baseline", "recal"]["parts"], be, fitted, served)
+
+
+def _fig3(be: CalibrationSamples, served: CalibratorSet, out: Path) -> None:
+    """The uncalibrated detector on kitti64 eval, and beside it after the served calibrators."""
+    ident = CalibratorSet.identity()
     reliability_png(
         be.scores,
         be.correct,
@@ -264,7 +337,6 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
         "Fig. 3: uncalibrated, kitti64 eval",
         out / "fig3_uncalibrated.png",
     )
-    served = fitted["auto (ours, served)"]
     reliability_png(
         served.calibrate_scores(be.scores),
         be.correct,
@@ -272,13 +344,16 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
         "after calibrators fitted on kitti64 recal (auto)",
         out / "fig3_calibrated.png",
     )
-    # Fig. 4: the val curves logged during training.
+
+
+def _fig4(bundles: dict[str, Path], out: Path) -> dict[str, list[dict[str, Any]]]:
+    """The validation curves logged during training."""
     histories = {
         "baseline": load_bundle(bundles["baseline"]).manifest["training"]["history"],
         "calib. loss": load_bundle(bundles["calib_loss"]).manifest["training"]["history"],
     }
     figures.fig4_training(histories, out / "fig4_training.png")
-    res["fig4"] = {
+    return {
         name: [
             {
                 "epoch": h["epoch"],
@@ -293,37 +368,19 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
         ]
         for name, hist in histories.items()
     }
-    sw.lap("tables I, II, figs 3, 4")
-    # Fig. 6
-    study = ex.recal_size_study(got["baseline", "recal"]["parts"], be, seeds=opts.seeds)
-    res["fig6"] = study
-    figures.fig6_sizes(study, out / "fig6_recal_size.png")
-    sw.lap("fig 6")
-    # Fig. 7
+
+
+def _fig7(be: CalibrationSamples, out: Path) -> dict[str, Any]:
     mask = ex.straight_ahead(be)
     corr = ex.error_correlation(be, mask)
     corr_all = ex.error_correlation(be)
     figures.fig7_correlation(corr, out / "fig7_error_correlation.png")
-    res["fig7"] = {
-        "straight_ahead": {k: corr[k] for k in ("n", "pearson_long_length", "pearson_lat_length")},
-        "all_matched": {k: corr_all[k] for k in ("n", "pearson_long_length", "pearson_lat_length")},
-    }
-    # Coverage and distance bands on kitti64 eval.
-    res["coverage95"] = {
-        "kitti64 eval": {
-            "uncalibrated": ex.metric_coverage(be, ident),
-            "auto (kitti64 recal)": ex.metric_coverage(be, served),
-        }
-    }
-    res["distance_bands"] = {
-        "kitti64 eval": {
-            "uncalibrated": ex.distance_bands(ident, be),
-            "auto (kitti64 recal)": ex.distance_bands(served, be),
-        }
-    }
-    sw.lap("fig 7, coverage, bands")
+    keys = ("n", "pearson_long_length", "pearson_lat_length")
+    return {"straight_ahead": {k: corr[k] for k in keys}, "all_matched": {k: corr_all[k] for k in keys}}
 
-    # -- Table III: nuscenes32 ----------------------------------------------------------------------
+
+def stage_nuscenes(opts: ReproduceOptions, k64: Kitti64, sw: Stopwatch) -> dict[str, Any]:
+    """Table III: refits on a fraction of nuscenes32 through the running service, the rest to judge."""
     nds = KittiDataset(opts.nuscenes)
     ids = nds.frame_ids("trainval")
     order = np.random.default_rng(opts.seed).permutation(len(ids))
@@ -331,14 +388,14 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
     fit_ids, rest_ids = sorted(ids[i] for i in order[:k]), sorted(ids[i] for i in order[k:])
     with tempfile.TemporaryDirectory() as tmp:
         served_dir = _served_bundle(
-            bundles["baseline"], CalibratorSet.from_dict(served.to_dict()), Path(tmp) / "bundle"
+            k64.bundles["baseline"], CalibratorSet.from_dict(k64.served.to_dict()), Path(tmp) / "bundle"
         )
         http = _recalibrate_over_http(
             served_dir, opts.nuscenes, fit_ids, ("temperature", "isotonic", "auto"), opts.threads
         )
     sw.lap("recalibration over HTTP")
     nus = collect(
-        load_bundle(bundles["baseline"]),
+        load_bundle(k64.bundles["baseline"]),
         opts.nuscenes,
         None,
         threads=opts.threads,
@@ -348,59 +405,66 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
     ns = nus["samples"]
     sw.lap("nuscenes32 detections")
     m = http["methods"]
-    t3 = {
-        "Uncalibrated (Baseline)": ident,
-        "Temp. Scaling (kitti64 recal 100%)": fitted["Temp. Scaling"],
-        "Isotonic Regr. (kitti64 recal 100%)": fitted["Isotonic Regr."],
-        "auto (kitti64 recal 100%, service version 0)": http["version0"],
-        f"Temp. Scaling (nuscenes32 {100 * opts.fraction:g}%, HTTP)": m["temperature"]["calset"],
-        f"Isotonic Regr. (nuscenes32 {100 * opts.fraction:g}%, HTTP)": m["isotonic"]["calset"],
-        f"auto (nuscenes32 {100 * opts.fraction:g}%, HTTP)": m["auto"]["calset"],
+    calsets = {
+        "uncalibrated": CalibratorSet.identity(),
+        "ts_kitti64": k64.fitted["Temp. Scaling"],
+        "ir_kitti64": k64.fitted["Isotonic Regr."],
+        "auto_kitti64_v0": http["version0"],
+        "ts_nuscenes32": m["temperature"]["calset"],
+        "ir_nuscenes32": m["isotonic"]["calset"],
+        "auto_nuscenes32": m["auto"]["calset"],
     }
-    res["table3"] = {name: ex.ece_row(cs, ns) for name, cs in t3.items()}
-    res["table3_info"] = {
-        "fit_frames": len(fit_ids),
-        "eval_frames": len(rest_ids),
-        "eval_samples": {"scored": ns.n_cls, "matched": ns.n_reg},
-        "recalibrate": {meth: {k2: v for k2, v in d.items() if k2 != "calset"} for meth, d in m.items()},
-        "auto_chosen": m["auto"]["calset"].chosen_,
-        "version0_matches_kitti_fit": http["version0"].to_dict()["regressors"]
-        == served.to_dict()["regressors"],
-        "ap_bev": _ap_table(kitti_bev_ap(nus["results"], geom)),
+    pct = f"{100 * opts.fraction:g}%"
+    sec: dict[str, Any] = {
+        "table3": {
+            key: {"label": label.format(pct=pct), "fitted_on": fitted_on, **ex.ece_row(calsets[key], ns)}
+            for key, label, fitted_on in TABLE3_ROWS
+        },
+        "table3_info": {
+            "fit_frames": len(fit_ids),
+            "eval_frames": len(rest_ids),
+            "eval_samples": {"scored": ns.n_cls, "matched": ns.n_reg},
+            "recalibrate": {meth: {k2: v for k2, v in d.items() if k2 != "calset"} for meth, d in m.items()},
+            "auto_chosen": m["auto"]["calset"].chosen_,
+            "version0_matches_kitti_fit": http["version0"].to_dict()["regressors"]
+            == k64.served.to_dict()["regressors"],
+            "ap_bev": _ap_table(kitti_bev_ap(nus["results"], k64.geom)),
+        },
     }
-    nus_auto = m["auto"]["calset"]
-    res["coverage95"]["nuscenes32 rest"] = {
-        "uncalibrated": ex.metric_coverage(ns, ident),
-        "auto (kitti64 recal)": ex.metric_coverage(ns, served),
-        f"auto (nuscenes32 {100 * opts.fraction:g}%)": ex.metric_coverage(ns, nus_auto),
+    ident, nus_auto = calsets["uncalibrated"], calsets["auto_nuscenes32"]
+    sec["coverage95"] = {
+        "nuscenes32 rest": {
+            "uncalibrated": ex.metric_coverage(ns, ident),
+            "auto (kitti64 recal)": ex.metric_coverage(ns, k64.served),
+            f"auto (nuscenes32 {pct})": ex.metric_coverage(ns, nus_auto),
+        }
     }
-    res["distance_bands"]["nuscenes32 rest"] = {
-        "uncalibrated": ex.distance_bands(ident, ns),
-        "auto (kitti64 recal)": ex.distance_bands(served, ns),
-        f"auto (nuscenes32 {100 * opts.fraction:g}%)": ex.distance_bands(nus_auto, ns),
+    sec["distance_bands"] = {
+        "nuscenes32 rest": {
+            "uncalibrated": ex.distance_bands(ident, ns),
+            "auto (kitti64 recal)": ex.distance_bands(k64.served, ns),
+            f"auto (nuscenes32 {pct})": ex.distance_bands(nus_auto, ns),
+        }
     }
     sw.lap("table III")
+    return sec
 
-    # -- the real KITTI frames ------------------------------------------------------------------------
-    if opts.real is not None and (Path(opts.real) / "velodyne").is_dir():
-        res["real"] = _real_frames(load_bundle(bundles["baseline"]), Path(opts.real), served, opts.threads)
-        sw.lap("real frames")
-        with tempfile.TemporaryDirectory() as tmp:
-            served_dir = _served_bundle(
-                bundles["baseline"], CalibratorSet.from_dict(served.to_dict()), Path(tmp) / "bundle"
-            )
-            res["real_refit"] = real_refit_over_http(served_dir, Path(opts.real), opts.threads)
-        sw.lap("real frames refit over HTTP")
-    else:
-        res["real"] = res["real_refit"] = None
-    res["seconds"] = {"total": sw.total, **sw.stages}
-    # strict JSON: a NaN or infinity (an empty bin, an undefined ECE) is written as null
-    (out / "results.json").write_text(
-        json.dumps(_finite(res), indent=1, default=_json_default, allow_nan=False)
-    )
-    write_readme(res, out / "README.md")
-    log(f"reproduce ({res['mode']}) took {sw.total:.0f} s; report in {out / 'README.md'}")
-    return res
+
+def stage_real(opts: ReproduceOptions, k64: Kitti64, sw: Stopwatch) -> dict[str, Any]:
+    """The real KITTI frames: the served calibrators on them, then a refit on half over HTTP."""
+    if opts.real is None or not (Path(opts.real) / "velodyne").is_dir():
+        return {"real": None, "real_refit": None}
+    sec = {
+        "real": _real_frames(load_bundle(k64.bundles["baseline"]), Path(opts.real), k64.served, opts.threads)
+    }
+    sw.lap("real frames")
+    with tempfile.TemporaryDirectory() as tmp:
+        served_dir = _served_bundle(
+            k64.bundles["baseline"], CalibratorSet.from_dict(k64.served.to_dict()), Path(tmp) / "bundle"
+        )
+        sec["real_refit"] = real_refit_over_http(served_dir, Path(opts.real), opts.threads)
+    sw.lap("real frames refit over HTTP")
+    return sec
 
 
 def real_refit_over_http(

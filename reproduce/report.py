@@ -25,12 +25,12 @@ PAPER_TABLE2 = {
     "Calib. Loss + Temp. Scaling": (0.048, 0.067, 0.016, 0.021, 0.018, 0.018, 0.060, 0.035),
     "Calib. Loss + Isotonic Regr.": (0.004, 0.005, 0.004, 0.007, 0.007, 0.004, 0.003, 0.005),
 }
-PAPER_TABLE3 = {  # our row-name prefix -> the paper's avg. ECE on nuScenes
-    "Uncalibrated": 0.218,
-    "Temp. Scaling (kitti64": 0.126,
-    "Isotonic Regr. (kitti64": 0.120,
-    "Temp. Scaling (nuscenes32": 0.078,
-    "Isotonic Regr. (nuscenes32": 0.030,
+PAPER_TABLE3 = {  # our Table III row key -> the paper's avg. ECE on nuScenes
+    "uncalibrated": 0.218,
+    "ts_kitti64": 0.126,
+    "ir_kitti64": 0.120,
+    "ts_nuscenes32": 0.078,
+    "ir_nuscenes32": 0.030,
 }
 PAPER_PCC = 0.62
 READING = Path(__file__).with_name("reading.md")
@@ -119,12 +119,11 @@ def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
                 ir04 > ts04,
             )
         )
-    rows = list(t3)
-    unc = t3[rows[0]]["avg"]
+    unc = t3["uncalibrated"]["avg"]
     frac = res.get("nuscenes_fraction", 0.01)
     pct = f"{100 * frac:g} %" + ("" if frac == 0.01 else " (the paper: 1 %)")
-    kit = [r for r in rows if "kitti64" in r and "version 0" not in r]
-    nus = [r for r in rows if "nuscenes32" in r]
+    kit = ["ts_kitti64", "ir_kitti64"]
+    nus = ["ts_nuscenes32", "ir_nuscenes32", "auto_nuscenes32"]
     out.append(
         (
             "Table III: calibrators fitted on kitti64 still lower ECE on nuscenes32",
@@ -141,8 +140,7 @@ def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
             max(t3[r]["avg"] for r in nus[:2]) < min(t3[r]["avg"] for r in kit),
         )
     )
-    nir = next(r for r in nus if r.startswith("Isotonic"))
-    nts = next(r for r in nus if r.startswith("Temp."))
+    nir, nts = "ir_nuscenes32", "ts_nuscenes32"
     out.append(
         (
             f"Table III: on {pct} of nuscenes32, isotonic beats temperature scaling",
@@ -177,7 +175,7 @@ def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
     return out
 
 
-def write_readme(res: dict[str, Any], path: Path) -> None:
+def _header(res: dict[str, Any], path: Path) -> list[str]:
     L: list[str] = []
     quick = res["mode"] == "quick"
     L += [
@@ -195,6 +193,12 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
             "only show that every stage runs, not what the method achieves.",
             "",
         ]
+    return L
+
+
+def _runs(res: dict[str, Any]) -> list[str]:
+    """The runs and the kitti64 data they were judged on."""
+    L: list[str] = []
     L += ["## Runs", ""]
     L += _table(
         ["model", "config", "key", "obtained", "epochs", "training time", "calib. loss weight"],
@@ -217,16 +221,26 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
         f"kitti64 val = recal ({d['kitti64_frames']['recal']} frames, {d['kitti64_samples']['recal']['scored']} scored "
         f"detections, {d['kitti64_samples']['recal']['matched']} matched boxes) + eval ({d['kitti64_frames']['eval']} frames, "
         f"{d['kitti64_samples']['eval']['scored']} / {d['kitti64_samples']['eval']['matched']}), the paper's 50:50 split of val.",
-        "",
-        "## Table I: BEV AP (Car, IoU 0.7, R40) on kitti64 val",
-        "",
     ]
+    return L
+
+
+def _table1(res: dict[str, Any]) -> list[str]:
+    """Table I: BEV AP of both runs beside the paper's."""
+    L: list[str] = []
+    L += ["", "## Table I: BEV AP (Car, IoU 0.7, R40) on kitti64 val", ""]
     rows = [[name, *(_f(v, 2) for v in vals), "paper"] for name, vals in PAPER_TABLE1.items()]
     rows += [
         [f"**{t}** (ours)", *(_f(res["table1"][t][k], 2) for k in ("easy", "moderate", "hard")), "ours"]
         for t in res["table1"]
     ]
     L += _table(["network", "easy", "moderate", "hard", "source"], rows)
+    return L
+
+
+def _fig3(res: dict[str, Any]) -> list[str]:
+    """Fig. 3: reliability before and after the served calibrators."""
+    L: list[str] = []
     L += [
         "",
         "## Fig. 3: calibration plots of the uncalibrated detector (kitti64 eval)",
@@ -238,6 +252,12 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
         "![fig3b](fig3_calibrated.png)",
         "",
     ]
+    return L
+
+
+def _fig4(res: dict[str, Any]) -> list[str]:
+    """Fig. 4: validation ECE and L2 over training."""
+    L: list[str] = []
     L += [
         "## Fig. 4: ECE and L2 of dy on val after loss attenuation starts",
         "",
@@ -260,6 +280,12 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
                 ]
             )
     L += _table(["run", "epoch", "phase", "ECE dy", "ECE dx", "ECE avg", "L2 dy", "AP mod."], f4rows)
+    return L
+
+
+def _table2(res: dict[str, Any]) -> list[str]:
+    """Table II: ECE per variable, ours and the paper's."""
+    L: list[str] = []
     L += ["", "## Table II: ECE on kitti64 eval, recalibrated on kitti64 recal", "", "Ours:", ""]
     L += _table(
         ["method", *TABLE_COLUMNS],
@@ -273,6 +299,12 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
         "",
     ]
     L += _table(["method", *TABLE_COLUMNS], [[n, *(_f(v) for v in vals)] for n, vals in PAPER_TABLE2.items()])
+    return L
+
+
+def _fig6(res: dict[str, Any]) -> list[str]:
+    """Fig. 6: ECE against the recalibration set size."""
+    L: list[str] = []
     st = res["fig6"]
     L += [
         "",
@@ -306,6 +338,12 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
         ],
         f6rows,
     )
+    return L
+
+
+def _table3(res: dict[str, Any]) -> list[str]:
+    """Table III: domain shift to nuscenes32, rows by key."""
+    L: list[str] = []
     info = res["table3_info"]
     times = ", ".join(f"{m} {d['seconds']:.1f} s" for m, d in info["recalibrate"].items())
     L += [
@@ -319,15 +357,22 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
         "",
     ]
     t3rows = []
-    for name, r in res["table3"].items():
-        paper = next((v for k, v in PAPER_TABLE3.items() if name.startswith(k)), None)
-        t3rows.append([name, _f(r["avg"]), _f(paper), *(_f(r[c]) for c in TABLE_COLUMNS[:-1])])
+    for key, r in res["table3"].items():
+        t3rows.append(
+            [r["label"], _f(r["avg"]), _f(PAPER_TABLE3.get(key)), *(_f(r[c]) for c in TABLE_COLUMNS[:-1])]
+        )
     L += _table(["method", "avg ECE", "paper", *TABLE_COLUMNS[:-1]], t3rows)
     L += [
         "",
         f"Version 0 downloaded from the service equals the kitti64 fit: {info['version0_matches_kitti_fit']}. `auto` on nuscenes32 chose: {', '.join(f'{k} {v}' for k, v in info['auto_chosen'].items())}.",
         "",
     ]
+    return L
+
+
+def _fig7(res: dict[str, Any]) -> list[str]:
+    """Fig. 7: longitudinal against length errors."""
+    L: list[str] = []
     f7 = res["fig7"]
     L += [
         "## Fig. 7: longitudinal against length errors, cars straight ahead (kitti64 eval)",
@@ -339,10 +384,14 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
         f"(paper: {PAPER_PCC}); {_f(f7['all_matched']['pearson_long_length'], 2)} over all {f7['all_matched']['n']} matched cars. "
         f"Lateral dy against length: {_f(f7['straight_ahead']['pearson_lat_length'], 2)}. The paper's 'dy (longitudinal)' is "
         "its camera-frame depth; our LiDAR frame has x forward, so the same quantity is our `dx`.",
-        "",
-        "## Beyond the paper: 95 % interval coverage in metric space",
-        "",
     ]
+    return L
+
+
+def _coverage(res: dict[str, Any]) -> list[str]:
+    """95 % coverage in metric space."""
+    L: list[str] = []
+    L += ["", "## Beyond the paper: 95 % interval coverage in metric space", ""]
     cov_rows = []
     for dom, sets in res["coverage95"].items():
         for name, c in sets.items():
@@ -353,10 +402,14 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
         "Nominal 0.950, all from the served intervals. Yaw intervals are conditional on the heading (the service "
         "gives a calibrated `flip_probability` beside them): 'heading right' counts the cars whose heading is within "
         "pi/2 of the predicted one, 'all' counts a flipped heading as a miss.",
-        "",
-        "## Beyond the paper: ECE per distance band",
-        "",
     ]
+    return L
+
+
+def _bands(res: dict[str, Any]) -> list[str]:
+    """ECE per distance band."""
+    L: list[str] = []
+    L += ["", "## Beyond the paper: ECE per distance band", ""]
     band_rows = []
     for dom, sets in res["distance_bands"].items():
         for name, b in sets.items():
@@ -374,6 +427,12 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
     first = next(iter(next(iter(res["distance_bands"].values())).values()))
     L += _table(["data", "calibrators", *list(first["cls"])], band_rows)
     L += ["", "Each cell: score ECE / mean regressor ECE in that band.", ""]
+    return L
+
+
+def _real(res: dict[str, Any]) -> list[str]:
+    """The real KITTI frames and their refit."""
+    L: list[str] = []
     real = res.get("real")
     L += ["## Beyond the paper: the real KITTI frames", ""]
     if real:
@@ -424,10 +483,28 @@ def write_readme(res: dict[str, Any], path: Path) -> None:
     else:
         L += ["The real frames were not found (../shared/data/real); skipped."]
     L += real_refit_section(res.get("real_refit"))
+    return L
+
+
+def _claims(res: dict[str, Any]) -> list[str]:
+    """The paper's claims against ours, then the reading notes (full runs)."""
+    L: list[str] = []
+    quick = res["mode"] == "quick"
     L += ["", "## The paper's claims against ours", ""]
     L += _table(["claim", "ours", "agrees"], [[c, o, "yes" if ok else "**no**"] for c, o, ok in claims(res)])
     if not quick and READING.is_file():
         L += ["", READING.read_text().strip()]
+    return L
+
+
+_SECTIONS = (_runs, _table1, _fig3, _fig4, _table2, _fig6, _table3, _fig7, _coverage, _bands, _real, _claims)
+
+
+def write_readme(res: dict[str, Any], path: Path) -> None:
+    """The report: a header, then one renderer per section, each reading its named keys of ``res``."""
+    L = _header(res, path)
+    for section in _SECTIONS:
+        L += section(res)
     path.write_text("\n".join(L) + "\n")
 
 

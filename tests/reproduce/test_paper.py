@@ -201,8 +201,8 @@ def test_quick_reproduce_refits_through_the_service(quick):
     assert info["fit_frames"] + info["eval_frames"] == 40
     t3 = res["table3"]
     assert len(t3) == 7
-    refit = next(r for r in t3 if r.startswith("Isotonic Regr. (nuscenes32"))
-    assert t3[refit]["cls"] < t3["Uncalibrated (Baseline)"]["cls"]
+    assert t3["ir_nuscenes32"]["label"].startswith("Isotonic Regr. (nuscenes32")
+    assert t3["ir_nuscenes32"]["cls"] < t3["uncalibrated"]["cls"]
 
 
 def test_quick_reproduce_reuses_finished_runs(quick):
