@@ -5,11 +5,18 @@ in the KITTI LiDAR frame, and raises :class:`DataFormatError` naming what is wro
 from __future__ import annotations
 
 import io
+import struct
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .errors import DataFormatError, PointLimitExceeded
+
+if TYPE_CHECKING:
+    from pypcd4 import MetaData
 
 _FLOATS_PER_POINT = {"kitti": 4, "nuscenes": 5, "xyz": 3}
 RAW_FORMATS = tuple(_FLOATS_PER_POINT)  # raw float32 layouts a body may be sent in
@@ -114,28 +121,19 @@ def _npy_shape(data: bytes) -> tuple[int, ...] | None:
     return tuple(shape)
 
 
-_PCD_TYPES = {
-    ("F", 4): "<f4",
-    ("F", 8): "<f8",
-    ("U", 1): "u1",
-    ("U", 2): "<u2",
-    ("U", 4): "<u4",
-    ("I", 1): "i1",
-    ("I", 2): "<i2",
-    ("I", 4): "<i4",
-}
+def _pcd():  # noqa: ANN202 - the pypcd4 module, imported when a PCD is first read (the serve extra)
+    import pypcd4.pypcd4
+
+    return pypcd4.pypcd4
 
 
-def parse_pcd(data: bytes, where: str = "pcd", max_points: int | None = None) -> np.ndarray:
-    """PCD v0.7, ``ascii`` or ``binary`` data; fields x y z and intensity when present.
+_PCD_HEADER_LINES = 10  # pypcd4 reads the header from the first ten lines that are not comments
+_PCD_INTENSITY = ("intensity", "reflectance", "i")
 
-    ``max_points``: a file whose header (POINTS, WIDTH x HEIGHT) or ascii data (its number of lines,
-    counted before parsing) says more points is refused with :class:`PointLimitExceeded`. Ascii data is
-    parsed a piece at a time, so a large file never holds the interpreter for long nor doubles in memory
-    as one string."""
-    if len(data) == 0:
-        raise DataFormatError(f"{where}: the file is empty")
-    header: dict[str, list[str]] = {}
+
+def _pcd_header(data: bytes, where: str) -> tuple[list[str], int]:
+    """The header lines (comments left out) up to DATA, and the offset of the data after it."""
+    lines: list[str] = []
     offset = 0
     while True:
         end = data.find(b"\n", offset)
@@ -148,130 +146,284 @@ def parse_pcd(data: bytes, where: str = "pcd", max_points: int | None = None) ->
         offset = end + 1
         if not line or line.startswith("#"):
             continue
-        key, *vals = line.split()
-        header[key.upper()] = vals
-        if key.upper() == "DATA":
-            break
-        if len(header) > 20:
-            raise DataFormatError(f"{where}: header has no DATA line")
-    for key in ("FIELDS", "SIZE", "TYPE", "POINTS"):
-        if key not in header:
-            raise DataFormatError(f"{where}: header misses {key}")
-    fields = header["FIELDS"]
-    count = header.get("COUNT", ["1"] * len(fields))
-    if not (len(header["SIZE"]) == len(header["TYPE"]) == len(count) == len(fields)):
-        raise DataFormatError(f"{where}: FIELDS, SIZE, TYPE and COUNT disagree in length")
-    if len(set(fields)) != len(fields):
-        dup = sorted({f for f in fields if fields.count(f) > 1})
-        raise DataFormatError(f"{where}: FIELDS names {', '.join(dup)} more than once")
-    if any(c != "1" for c in count):
-        raise DataFormatError(f"{where}: fields with COUNT > 1 are not supported")
-    for name in ("x", "y", "z"):
-        if name not in fields:
-            raise DataFormatError(f"{where}: FIELDS has no {name!r}")
-    try:
-        n = int(header["POINTS"][0])
-        sizes = [int(s) for s in header["SIZE"]]
-    except (ValueError, IndexError):
-        raise DataFormatError(f"{where}: POINTS and SIZE must be integers") from None
-    if n < 0:
-        raise DataFormatError(f"{where}: negative POINTS")
-    if "WIDTH" in header and "HEIGHT" in header:
-        try:
-            wh = int(header["WIDTH"][0]) * int(header["HEIGHT"][0])
-        except (ValueError, IndexError):
-            raise DataFormatError(f"{where}: WIDTH and HEIGHT must be integers") from None
-        _check_limit(wh, where, max_points)
-        if wh != n:
-            raise DataFormatError(f"{where}: WIDTH x HEIGHT is {wh}, POINTS says {n}")
-    _check_limit(n, where, max_points)
-    dtypes = []
-    for name, t, s in zip(fields, header["TYPE"], sizes, strict=True):
-        key = (t.upper(), s)
-        if key not in _PCD_TYPES:
-            raise DataFormatError(f"{where}: unsupported field type {t}{s} for {name!r}")
-        dtypes.append((name, _PCD_TYPES[key]))
-    mode = (header["DATA"] or [""])[0].lower()
-    body = data[offset:]
-    if mode == "binary":
-        dt = np.dtype(dtypes)
-        if len(body) < n * dt.itemsize:
+        lines.append(line)
+        if line.startswith("DATA"):  # as pypcd4 ends the header
+            return lines, offset
+        if len(lines) >= _PCD_HEADER_LINES:
             raise DataFormatError(
-                f"{where}: binary data holds {len(body)} bytes, header promises {n * dt.itemsize}"
+                f"{where}: header has no DATA line within its first {_PCD_HEADER_LINES} lines"
             )
-        rec = np.frombuffer(body[: n * dt.itemsize], dtype=dt)
-        cols = {name: rec[name].astype(np.float32) for name in fields}
-    elif mode == "ascii":
-        table = _parse_ascii(body, n, len(fields), where, max_points)
-        cols = {name: table[:, i].astype(np.float32) for i, name in enumerate(fields)}
-    else:
-        raise DataFormatError(f"{where}: DATA must be ascii or binary, got {mode!r}")
-    inten_name = next((f for f in ("intensity", "reflectance", "i") if f in fields), None)
-    inten = cols[inten_name] if inten_name else np.zeros(n, np.float32)
-    if inten_name and len(inten) and float(np.nanmax(inten)) > 1.0:
-        inten = inten / 255.0
-    pts = np.column_stack([cols["x"], cols["y"], cols["z"], inten]).astype(np.float32)
-    return _finish(pts, where)
+
+
+def _pcd_metadata(lines: list[str], where: str) -> tuple[MetaData, bool]:
+    """pypcd4's header model, with COUNT (all 1), WIDTH (= POINTS) and HEIGHT (1) filled in when absent
+    as PCL does (and whether it was), every problem a :class:`DataFormatError`."""
+    keys = {ln.split()[0].upper(): ln.split()[1:] for ln in lines}
+    for key in ("FIELDS", "SIZE", "TYPE", "POINTS"):
+        if key not in keys:
+            raise DataFormatError(f"{where}: header misses {key}")
+    fields = keys["FIELDS"]
+    extra = []
+    if "COUNT" not in keys:
+        extra.append("COUNT " + " ".join(["1"] * len(fields)))
+    if "WIDTH" not in keys:
+        extra.append("WIDTH " + " ".join(keys["POINTS"][:1]))
+    if not (len(keys["SIZE"]) == len(keys["TYPE"]) == len(keys.get("COUNT", fields)) == len(fields)):
+        raise DataFormatError(f"{where}: FIELDS, SIZE, TYPE and COUNT disagree in length")
+    named = [f for f in fields if f != "_"]  # "_" pads a record, as often as it likes
+    if len(set(named)) != len(named):
+        dup = sorted({f for f in named if named.count(f) > 1})
+        raise DataFormatError(f"{where}: FIELDS names {', '.join(dup)} more than once")
+    mode = (keys["DATA"] or [""])[0]
+    lib = _pcd()
+    if mode not in {e.value for e in lib.Encoding}:
+        raise DataFormatError(f"{where}: DATA must be ascii or binary (or binary_compressed), got {mode!r}")
+    try:
+        meta = lib.MetaData.parse_header([*lines[:-1], *extra, lines[-1]])
+    except (ValueError, IndexError) as exc:  # pydantic's ValidationError is a ValueError
+        if not hasattr(exc, "errors"):
+            raise DataFormatError(
+                f"{where}: POINTS, WIDTH, HEIGHT, SIZE and COUNT must be integers"
+            ) from None
+        why = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()[:3])
+        raise DataFormatError(f"{where}: invalid PCD header ({why})") from None
+    for name in ("x", "y", "z"):
+        if name not in meta.fields:
+            raise DataFormatError(f"{where}: FIELDS has no {name!r}")
+    return meta, bool(extra)
+
+
+def parse_pcd(
+    data: bytes, where: str = "pcd", max_points: int | None = None, max_bytes: int | None = None
+) -> np.ndarray:
+    """PCD v0.7, ``ascii``, ``binary`` or ``binary_compressed`` (PCL's LZF) data, read with pypcd4;
+    fields x y z and intensity (or reflectance, i) when present, other fields ignored.
+
+    Limits hold before anything is decoded: a header whose POINTS or WIDTH x HEIGHT is over
+    ``max_points`` (or ascii data of more lines) is refused with :class:`PointLimitExceeded`, and so is
+    compressed data that would decode to more than ``max_bytes`` (the body limit: a compressed file may
+    not expand past what could be sent plain). Ascii rows are parsed a piece at a time with the header's
+    record type, so a large file never holds the interpreter for long, and rows past POINTS stop it."""
+    if len(data) == 0:
+        raise DataFormatError(f"{where}: the file is empty")
+    lines, offset = _pcd_header(data, where)
+    meta, completed = _pcd_metadata(lines, where)
+    n = meta.points
+    _check_limit(meta.width * meta.height, where, max_points)
+    if meta.width * meta.height != n:
+        raise DataFormatError(f"{where}: WIDTH x HEIGHT is {meta.width * meta.height}, POINTS says {n}")
+    _check_limit(n, where, max_points)
+    try:
+        dtype = meta.build_dtype()
+    except KeyError:
+        bad = next(
+            f"{t}{s} for {f!r}"
+            for f, t, s in zip(meta.fields, meta.type, meta.size, strict=True)
+            if (t, s) not in _pcd().PCD_TYPE_TO_NUMPY_TYPE
+        )
+        raise DataFormatError(f"{where}: unsupported field type {bad}") from None
+    inten = next((f for f in _PCD_INTENSITY if f in meta.fields), None)
+    for name in ("x", "y", "z", inten):
+        if name is not None and meta.count[meta.fields.index(name)] != 1:
+            raise DataFormatError(
+                f"{where}: field {name!r} has COUNT {meta.count[meta.fields.index(name)]}, not 1"
+            )
+    body = memoryview(data)[offset:]
+    mode = meta.data.value
+    if mode == "ascii":
+        rec = _parse_ascii(body, n, dtype, where, max_points)
+    elif mode == "binary":
+        if len(body) < n * dtype.itemsize:
+            raise DataFormatError(
+                f"{where}: binary data holds {len(body)} bytes, header promises {n * dtype.itemsize}"
+            )
+        rec = _pypcd4_data(meta, data, offset, completed, where)
+    elif mode in ("binary_compressed", "binaryscompressed"):
+        if len(body) < 8:
+            raise DataFormatError(f"{where}: binary_compressed data misses its sizes")
+        packed, unpacked = struct.unpack("<II", body[:8])
+        if unpacked != n * dtype.itemsize:
+            raise DataFormatError(
+                f"{where}: binary_compressed data decompresses to {unpacked} bytes, header promises "
+                f"{n * dtype.itemsize}"
+            )
+        if packed > len(body) - 8:
+            raise DataFormatError(
+                f"{where}: binary_compressed data holds {len(body) - 8} bytes, says {packed}"
+            )
+        if max_bytes is not None and unpacked > max_bytes:
+            raise PointLimitExceeded(
+                f"{where} ({dtype.itemsize}-byte points, at most {max_bytes} bytes decompressed)",
+                n,
+                max_bytes // dtype.itemsize,
+            )
+        rec = _pypcd4_data(meta, data, offset, completed, where)
+    else:  # pragma: no cover - pypcd4's Encoding admits no other value
+        raise DataFormatError(f"{where}: DATA must be ascii or binary (or binary_compressed)")
+    cols = [rec[name].astype(np.float32) for name in ("x", "y", "z")]
+    value = rec[inten].astype(np.float32) if inten else np.zeros(n, np.float32)
+    if inten and len(value) and float(np.nanmax(value)) > 1.0:
+        value = value / 255.0
+    return _finish(np.column_stack([*cols, value]).astype(np.float32), where)
+
+
+def _pypcd4_data(meta: MetaData, data: bytes, offset: int, completed: bool, where: str) -> np.ndarray:
+    """The structured records of a binary or binary_compressed PCD (its sizes checked already), decoded
+    by pypcd4; a header we completed (no COUNT or WIDTH) is handed over as pypcd4 writes it."""
+    doc = meta.compose_header().encode() + data[offset:] if completed else data
+    try:
+        return _pcd().PointCloud.from_fileobj(io.BytesIO(doc)).pc_data  # type: ignore[arg-type]
+    except (ValueError, TypeError, RuntimeError, struct.error) as exc:
+        raise DataFormatError(f"{where}: the PCD data cannot be decoded ({exc})") from None
 
 
 _ASCII_PIECE = 1 << 20  # bytes of ascii rows handed to numpy at once
 _ASCII_MAX_LINE = 1 << 16  # no row of numbers is longer
 
 
-def _parse_ascii(body: bytes, n: int, n_fields: int, where: str, max_points: int | None) -> np.ndarray:
-    """The ``(n, n_fields)`` table of ascii PCD data: lines counted first (against ``max_points``), then
-    parsed in pieces of about 1 MiB at line boundaries, stopping at the first row past ``n``."""
-    end = len(body.rstrip())
+def _parse_ascii(body: memoryview, n: int, dtype: np.dtype, where: str, max_points: int | None) -> np.ndarray:
+    """The ``n`` records of ascii PCD data (the header's record type, as pypcd4 reads it): lines counted
+    first (against ``max_points``), then parsed in pieces of about 1 MiB at line boundaries, stopping at
+    the first row past ``n``."""
+    raw = bytes(body)
+    end = len(raw.rstrip())
     if max_points is not None and end:
-        lines = body.count(b"\n", 0, end) + 1
+        lines = raw.count(b"\n", 0, end) + 1
         if lines > max_points:
             raise PointLimitExceeded(where, f"{lines} lines of ascii data, so up to {lines}", max_points)
     pieces, got, start = [], 0, 0
     while start < end:
         cut = min(start + _ASCII_PIECE, end)
-        stop = body.find(b"\n", cut, end) if cut < end else end
+        stop = raw.find(b"\n", cut, end) if cut < end else end
         stop = end if stop < 0 else stop
         if stop - cut > _ASCII_MAX_LINE:
             raise DataFormatError(f"{where}: ascii data has a line longer than {_ASCII_MAX_LINE} bytes")
-        piece, start = body[start:stop], stop + 1
+        piece, start = raw[start:stop], stop + 1
         try:
             text = piece.decode("ascii")
-            table = np.loadtxt(io.StringIO(text), dtype=np.float64, ndmin=2) if text.strip() else None
+            table = np.loadtxt(io.StringIO(text), dtype=dtype, ndmin=1) if text.strip() else None
         except (ValueError, UnicodeDecodeError) as exc:
-            raise DataFormatError(f"{where}: ascii data is not numeric ({exc})") from None
+            raise DataFormatError(
+                f"{where}: ascii data does not match the header's {len(dtype.names or ())} values per row ({exc})"
+            ) from None
         if table is None or table.size == 0:
             continue
         got += len(table)
-        if table.shape[1] != n_fields:
-            raise DataFormatError(
-                f"{where}: ascii data has rows of {table.shape[1]} values, header promises ({n}, {n_fields})"
-            )
         if got > n:
-            raise DataFormatError(
-                f"{where}: ascii data has more than {n} rows, header promises ({n}, {n_fields})"
-            )
+            raise DataFormatError(f"{where}: ascii data has more than {n} rows, header promises {n}")
         pieces.append(table)
     if got != n:
+        raise DataFormatError(f"{where}: ascii data has {got} rows, header promises {n}")
+    return np.concatenate(pieces) if pieces else np.zeros(0, dtype)
+
+
+def write_pcd(path: str | Path, points: np.ndarray, binary: bool = True, compressed: bool = False) -> None:
+    """Write x y z intensity as PCD v0.7 with pypcd4: ``binary`` (default), ``binary_compressed`` with
+    ``compressed``, else ``ascii`` (for tests and tooling)."""
+    pts = np.asarray(points[:, :4], dtype=np.float32)
+    lib = _pcd()
+    pc = lib.PointCloud.from_points(pts, ("x", "y", "z", "intensity"), (np.float32,) * 4)
+    encoding = lib.Encoding("binary_compressed" if compressed else "binary" if binary else "ascii")
+    with open(path, "wb") as fp:
+        pc.save(fp, encoding=encoding)
+
+
+# sensor_msgs/PointField datatypes
+POINTFIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+
+
+@dataclass(frozen=True)
+class PointField:
+    """One field of a ROS ``sensor_msgs/PointField``: where a value lies in each point's record."""
+
+    name: str
+    offset: int
+    datatype: int
+    count: int = 1
+
+
+def _point_field(f: Any) -> PointField:
+    get = f.get if isinstance(f, dict) else lambda k, d=None: getattr(f, k, d)
+    return PointField(str(get("name")), int(get("offset")), int(get("datatype")), int(get("count", 1)))
+
+
+def parse_pointcloud2(
+    fields: Sequence[Any],
+    data: bytes | memoryview | np.ndarray,
+    width: int,
+    height: int,
+    point_step: int,
+    row_step: int,
+    is_bigendian: bool = False,
+    where: str = "pointcloud2",
+    max_points: int | None = None,
+) -> np.ndarray:
+    """A ROS ``sensor_msgs/PointCloud2`` (its fields, layout and data bytes) -> ``(N, 4)`` x y z
+    intensity. Fields in any order and at any offsets, float32 or float64 (or integer) coordinates,
+    intensity (or ``i``, ``reflectance``; 0-255 scaled to 0-1) when present, else 0. Points holding a
+    non-finite coordinate (the "no return" points of organised clouds) are dropped. ``fields`` are
+    :class:`PointField`, dicts or message objects with ``name offset datatype count``.
+
+    ``max_points`` is checked against width x height before the data is read."""
+    try:
+        fs = [_point_field(f) for f in fields]
+    except (TypeError, ValueError):
+        raise DataFormatError(f"{where}: each field needs name, offset, datatype (and count)") from None
+    if min(width, height) < 0 or point_step <= 0 or row_step < 0:
         raise DataFormatError(
-            f"{where}: ascii data has shape ({got}, {n_fields}), header promises ({n}, {n_fields})"
+            f"{where}: width, height and row_step must be >= 0 and point_step > 0 "
+            f"(got {width}, {height}, {row_step}, {point_step})"
         )
-    return np.concatenate(pieces) if pieces else np.zeros((0, n_fields))
-
-
-def write_pcd(path: str | Path, points: np.ndarray, binary: bool = True) -> None:
-    """Write x y z intensity as PCD v0.7 (for tests and tooling)."""
-    n = len(points)
-    head = (
-        "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\n"
-        f"SIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 1\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
-        f"POINTS {n}\nDATA {'binary' if binary else 'ascii'}\n"
+    _check_limit(width * height, where, max_points)
+    if width * height == 0:
+        raise DataFormatError(f"{where}: the point cloud is empty")
+    by_name = {f.name: f for f in fs}
+    if len(by_name) != len(fs):
+        raise DataFormatError(f"{where}: a field name appears more than once")
+    for name in ("x", "y", "z"):
+        if name not in by_name:
+            raise DataFormatError(f"{where}: no field {name!r} (fields: {', '.join(by_name) or 'none'})")
+    inten = next((n for n in ("intensity", "i", "reflectance") if n in by_name), None)
+    order = ">" if is_bigendian else "<"
+    names, formats, offsets = [], [], []
+    for name in ("x", "y", "z", inten):
+        if name is None:
+            continue
+        f = by_name[name]
+        if f.datatype not in POINTFIELD_TYPES:
+            raise DataFormatError(f"{where}: field {name!r} has datatype {f.datatype} (expected 1 to 8)")
+        dt = np.dtype(order + POINTFIELD_TYPES[f.datatype])
+        if f.count != 1:
+            raise DataFormatError(f"{where}: field {name!r} has count {f.count}, not 1")
+        if f.offset < 0 or f.offset + dt.itemsize > point_step:
+            raise DataFormatError(
+                f"{where}: field {name!r} at offset {f.offset} ({dt.itemsize} bytes) lies outside the "
+                f"{point_step}-byte point"
+            )
+        names.append(name)
+        formats.append(dt)
+        offsets.append(f.offset)
+    if row_step < width * point_step:
+        raise DataFormatError(
+            f"{where}: row_step {row_step} is less than width x point_step ({width * point_step})"
+        )
+    buf = (
+        np.frombuffer(data, np.uint8) if not isinstance(data, np.ndarray) else data.reshape(-1).view(np.uint8)
     )
-    pts = np.asarray(points[:, :4], dtype="<f4")
-    if binary:
-        payload = pts.tobytes()
-    else:
-        payload = "".join(" ".join(f"{v:.6f}" for v in row) + "\n" for row in pts).encode()
-    Path(path).write_bytes(head.encode() + payload)
+    if len(buf) < row_step * (height - 1) + width * point_step:
+        raise DataFormatError(
+            f"{where}: data holds {len(buf)} bytes, {height} rows of {width} points (row_step {row_step}, "
+            f"point_step {point_step}) need {row_step * (height - 1) + width * point_step}"
+        )
+    record = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    rec = np.ndarray((height, width), record, buffer=buf, strides=(row_step, point_step)).reshape(-1)
+    cols = [rec[n].astype(np.float32) for n in ("x", "y", "z")]
+    value = rec[inten].astype(np.float32) if inten else np.zeros(len(rec), np.float32)
+    pts = np.column_stack([*cols, value])
+    pts = pts[np.isfinite(pts[:, :3]).all(axis=1)]
+    if inten and len(pts) and float(np.nanmax(pts[:, 3])) > 1.0:
+        pts[:, 3] /= 255.0
+    return _finish(pts, where)
 
 
 def read_points(path: str | Path) -> np.ndarray:
@@ -280,16 +432,19 @@ def read_points(path: str | Path) -> np.ndarray:
     return parse_points_file(path.read_bytes(), path.name)
 
 
-def parse_points_file(data: bytes, filename: str, max_points: int | None = None) -> np.ndarray:
+def parse_points_file(
+    data: bytes, filename: str, max_points: int | None = None, max_bytes: int | None = None
+) -> np.ndarray:
     """Parse an uploaded point file by its name: ``.pcd.bin``, ``.bin``, ``.pcd``, ``.npy``; refuse one
-    of more than ``max_points`` points (:class:`PointLimitExceeded`) before decoding it."""
+    of more than ``max_points`` points, or compressed PCD data decoding to more than ``max_bytes``
+    (:class:`PointLimitExceeded`), before decoding it."""
     name = filename.lower()
     if name.endswith(".pcd.bin"):
         return parse_raw(data, "nuscenes", filename, max_points)
     if name.endswith(".bin"):
         return parse_raw(data, "kitti", filename, max_points)
     if name.endswith(".pcd"):
-        return parse_pcd(data, filename, max_points)
+        return parse_pcd(data, filename, max_points, max_bytes)
     if name.endswith(".npy"):
         return parse_npy(data, filename, max_points)
     raise DataFormatError(f"{filename}: unknown point file type (expected .bin, .pcd.bin, .pcd or .npy)")
