@@ -7,6 +7,8 @@ parsed off the event loop (:func:`read_labels`)."""
 
 from __future__ import annotations
 
+import base64
+import binascii
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,10 +25,11 @@ from calibrators.regression import interval_quantiles
 from detector.errors import DataFormatError, PointLimitExceeded
 from detector.evaluation import calibration_gt, calibration_gt_by_class
 from detector.kitti import camera_to_lidar_boxes, parse_calib, parse_labels
-from detector.pointio import RAW_FORMATS, parse_points_file, parse_raw
+from detector.pointio import RAW_FORMATS, parse_pointcloud2, parse_points_file, parse_raw
 
 from .body_limit import BodyError
 from .errors import APIError, bad_request
+from .schemas import PointCloud2Body
 from .settings import Settings
 
 DEFAULT_MAX_LABELS_BYTES = int(Settings.model_fields["max_labels_mb"].default * 1024 * 1024)
@@ -46,6 +49,7 @@ class ReceivedFrames:
     body: bytes | None = None
     uploads: list[UploadFile] = field(default_factory=list)
     form: FormData | None = None
+    max_bytes: int | None = None  # what a compressed frame may decode to (the body limit)
 
 
 async def receive_frames(
@@ -54,10 +58,20 @@ async def receive_frames(
     """Wait for the whole body of a detect or recalibrate request and check its shape (content type,
     format, frame count); no point is parsed here."""
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    settings = getattr(request.app.state, "settings", None)
+    max_bytes = settings.max_body_bytes if settings is not None else None
+    if fmt == POINTCLOUD2 or ctype == "application/json":
+        if fmt != POINTCLOUD2 or ctype != "application/json":
+            raise APIError(
+                415,
+                "unsupported_media_type",
+                "a PointCloud2 body is JSON: send ?format=pointcloud2 with Content-Type application/json",
+            )
+        return ReceivedFrames(fmt, body=await request.body(), max_bytes=max_bytes)
     if ctype in ("application/octet-stream", "application/x-binary"):
         if fmt is not None and fmt not in RAW_FORMATS:
             raise bad_request(f"unknown format {fmt!r}: expected one of {', '.join(RAW_FORMATS)}")
-        return ReceivedFrames(fmt or "kitti", body=await request.body())
+        return ReceivedFrames(fmt or "kitti", body=await request.body(), max_bytes=max_bytes)
     if ctype == "multipart/form-data":
         try:
             form = await request.form(max_files=max_frames * 3 + 4, max_fields=64)
@@ -74,7 +88,7 @@ async def receive_frames(
             raise bad_request("multipart body holds no point file (use the field 'file', one per frame)")
         if len(uploads) > max_frames:
             raise APIError(413, "too_many_frames", f"{len(uploads)} frames, the limit is {max_frames}")
-        return ReceivedFrames(fmt, uploads=uploads, form=form)
+        return ReceivedFrames(fmt, uploads=uploads, form=form, max_bytes=max_bytes)
     if not ctype:
         raise APIError(
             415,
@@ -88,11 +102,49 @@ async def receive_frames(
     )
 
 
+POINTCLOUD2 = "pointcloud2"
+
+
+def parse_pointcloud2_json(body: bytes, where: str, max_points: int) -> np.ndarray:
+    """A :class:`~service.schemas.PointCloud2Body` (rosbridge's JSON of a sensor_msgs/PointCloud2, data
+    in base64) -> points; width x height is checked against ``max_points`` before the data is decoded."""
+    try:
+        msg = PointCloud2Body.model_validate_json(body)
+    except ValidationError as exc:
+        msgs = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc']) or 'body'}: {e['msg']}" for e in exc.errors()[:5]
+        )
+        raise APIError(422, "invalid_point_cloud", f"{where}: not a PointCloud2 envelope ({msgs})") from None
+    if msg.width * msg.height > max_points:
+        raise PointLimitExceeded(where, msg.width * msg.height, max_points)
+    if isinstance(msg.data, str):
+        try:
+            data = base64.b64decode(msg.data, validate=True)
+        except binascii.Error as exc:
+            raise APIError(422, "invalid_point_cloud", f"{where}: data is not base64 ({exc})") from None
+    else:
+        data = np.asarray(msg.data, dtype=np.uint8).tobytes()
+    return parse_pointcloud2(
+        msg.fields,
+        data,
+        msg.width,
+        msg.height,
+        msg.point_step,
+        msg.row_step,
+        msg.is_bigendian,
+        where,
+        max_points,
+    )
+
+
 def parse_frames(got: ReceivedFrames, max_points: int) -> tuple[list[str], list[np.ndarray]]:
     """The point clouds of a received body (blocking: run it in a worker thread). Each frame is read and
     decoded one at a time, and refused with 413 as soon as its header or size says more than
     ``max_points`` points."""
     try:
+        if got.body is not None and got.fmt == POINTCLOUD2:
+            pts = parse_pointcloud2_json(got.body, "body", max_points)
+            return ["body"], [_check_cloud(pts, "body", max_points)]
         if got.body is not None:
             pts = parse_raw(got.body, got.fmt or "kitti", "body", max_points)
             return ["body"], [_check_cloud(pts, "body", max_points)]
@@ -106,7 +158,7 @@ def parse_frames(got: ReceivedFrames, max_points: int) -> tuple[list[str], list[
                     raise bad_request(f"unknown format {got.fmt!r}: expected one of {', '.join(RAW_FORMATS)}")
                 pts = parse_raw(data, got.fmt, name, max_points)
             else:
-                pts = parse_points_file(data, name, max_points)
+                pts = parse_points_file(data, name, max_points, got.max_bytes)
             del data
             names.append(name)
             clouds.append(_check_cloud(pts, name, max_points))

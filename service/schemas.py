@@ -7,7 +7,7 @@ detection); its model documents that body in OpenAPI and a test checks real answ
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -97,6 +97,33 @@ class DetectResponse(BaseModel):
     levels: list[float]
     score_threshold: float
     timing_ms: dict[str, float]
+
+
+# -- ?format=pointcloud2 ----------------------------------------------------------------------------
+class PointFieldBody(BaseModel):
+    name: str = Field(max_length=64)
+    offset: int = Field(ge=0, description="byte offset of the value in each point")
+    datatype: int = Field(
+        ge=1, le=8, description="1 INT8, 2 UINT8, 3 INT16, 4 UINT16, 5 INT32, 6 UINT32, 7 FLOAT32, 8 FLOAT64"
+    )
+    count: int = Field(1, ge=1)
+
+
+class PointCloud2Body(BaseModel):
+    """A ROS ``sensor_msgs/PointCloud2`` as JSON, the way rosbridge writes it: the layout fields of the
+    message and ``data`` in base64 (or a list of byte values). ``header`` is accepted and not used."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    header: dict[str, Any] | None = None
+    height: int = Field(1, ge=0)
+    width: int = Field(ge=0)
+    fields: list[PointFieldBody] = Field(max_length=64)
+    is_bigendian: bool = False
+    point_step: int = Field(ge=1, le=1 << 16)
+    row_step: int = Field(ge=0)
+    data: str | list[Annotated[int, Field(ge=0, le=255)]] = Field(description="the point records, base64")
+    is_dense: bool | None = None
 
 
 # -- calibration --------------------------------------------------------------------------------------

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import time
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse, Response
@@ -12,8 +12,27 @@ from starlette.concurrency import run_in_threadpool
 
 from ..deps import State
 from ..parsing import parse_frames, parse_levels, receive_frames
+from ..schemas import PointCloud2Body
 
 router = APIRouter(tags=["detect"])
+
+
+def _inline(schema: dict[str, Any]) -> dict[str, Any]:
+    """A JSON schema with its ``$defs`` references replaced by the definitions (OpenAPI has no $defs)."""
+    defs = schema.pop("$defs", {})
+
+    def walk(node: Any) -> Any:
+        if isinstance(node, dict):
+            ref = node.get("$ref", "")
+            if ref.startswith("#/$defs/"):
+                return walk(defs[ref.removeprefix("#/$defs/")])
+            return {k: walk(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [walk(v) for v in node]
+        return node
+
+    return walk(schema)
+
 
 _BODY_DOC = {
     "requestBody": {
@@ -21,6 +40,22 @@ _BODY_DOC = {
             "application/octet-stream": {
                 "schema": {"type": "string", "format": "binary"},
                 "example": "raw little-endian float32 rows",
+            },
+            "application/json": {
+                "schema": _inline(PointCloud2Body.model_json_schema()),
+                "example": {
+                    "height": 1,
+                    "width": 1,
+                    "fields": [
+                        {"name": "x", "offset": 0, "datatype": 7, "count": 1},
+                        {"name": "y", "offset": 4, "datatype": 7, "count": 1},
+                        {"name": "z", "offset": 8, "datatype": 7, "count": 1},
+                    ],
+                    "is_bigendian": False,
+                    "point_step": 12,
+                    "row_step": 12,
+                    "data": "AAAgQQAAAAAAAIC/",
+                },
             },
             "multipart/form-data": {
                 "schema": {
@@ -50,7 +85,11 @@ async def detect(
     request: Request,
     state: State,
     format: Annotated[
-        str | None, Query(description="raw body layout: kitti (x y z r), nuscenes (x y z i ring), xyz")
+        str | None,
+        Query(
+            description="raw body layout: kitti (x y z r), nuscenes (x y z i ring), xyz; or pointcloud2 for "
+            "a JSON sensor_msgs/PointCloud2 (application/json)"
+        ),
     ] = None,
     score_threshold: Annotated[
         float | None, Query(ge=0.0, le=1.0, description="minimum (calibrated) score")

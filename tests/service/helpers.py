@@ -35,3 +35,76 @@ def recalibrate(svc, frames, data=None, kitti_labels=False, headers=AUTH):
     if labels is not None:
         form["labels"] = labels
     return httpx.post(svc.url + "/v1/recalibrate", files=files, data=form, headers=headers, timeout=300)
+
+
+# -- ROS sensor_msgs/PointCloud2 records built by hand (the layouts drivers write) ---------------------------
+FLOAT32, FLOAT64, UINT16 = 7, 8, 4
+
+
+def pointcloud2_record(points, layout: str = "velodyne") -> tuple[list[dict], bytes, int, bool]:
+    """(fields, data, point_step, is_bigendian) of a PointCloud2 holding ``points`` (N, 4) as ``layout``:
+    velodyne (x y z, 4 pad bytes, intensity, ring u16, 32-byte points), reversed64 (intensity first, then
+    z y x as float64), xyz (no intensity), bigendian (x y z intensity float32, big-endian)."""
+    import numpy as np
+
+    n = len(points)
+    if layout == "velodyne":
+        dt = np.dtype(
+            {"names": ["x", "y", "z", "intensity", "ring"], "formats": ["<f4"] * 4 + ["<u2"], "offsets": [0, 4, 8, 16, 20], "itemsize": 32}
+        )  # fmt: skip
+        fields = [
+            {"name": "x", "offset": 0, "datatype": FLOAT32, "count": 1},
+            {"name": "y", "offset": 4, "datatype": FLOAT32, "count": 1},
+            {"name": "z", "offset": 8, "datatype": FLOAT32, "count": 1},
+            {"name": "intensity", "offset": 16, "datatype": FLOAT32, "count": 1},
+            {"name": "ring", "offset": 20, "datatype": UINT16, "count": 1},
+        ]
+        cols = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2], "intensity": points[:, 3], "ring": 7}
+        big = False
+    elif layout == "reversed64":
+        dt = np.dtype([("intensity", "<f4"), ("z", "<f8"), ("y", "<f8"), ("x", "<f8")])
+        fields = [
+            {"name": "intensity", "offset": 0, "datatype": FLOAT32, "count": 1},
+            {"name": "z", "offset": 4, "datatype": FLOAT64, "count": 1},
+            {"name": "y", "offset": 12, "datatype": FLOAT64, "count": 1},
+            {"name": "x", "offset": 20, "datatype": FLOAT64, "count": 1},
+        ]
+        cols = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2], "intensity": points[:, 3]}
+        big = False
+    elif layout == "xyz":
+        dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4")])
+        fields = [{"name": c, "offset": 4 * i, "datatype": FLOAT32, "count": 1} for i, c in enumerate("xyz")]
+        cols = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2]}
+        big = False
+    elif layout == "bigendian":
+        dt = np.dtype([("x", ">f4"), ("y", ">f4"), ("z", ">f4"), ("intensity", ">f4")])
+        fields = [
+            {"name": c, "offset": 4 * i, "datatype": FLOAT32, "count": 1}
+            for i, c in enumerate(["x", "y", "z", "intensity"])
+        ]
+        cols = {"x": points[:, 0], "y": points[:, 1], "z": points[:, 2], "intensity": points[:, 3]}
+        big = True
+    else:
+        raise ValueError(layout)
+    rec = np.zeros(n, dt)
+    for name, values in cols.items():
+        rec[name] = values
+    return fields, rec.tobytes(), dt.itemsize, big
+
+
+def pointcloud2_json(points, layout: str = "velodyne", frame_id: str = "velodyne") -> dict:
+    """The rosbridge JSON of a PointCloud2 (``?format=pointcloud2``): layout fields, data in base64."""
+    import base64
+
+    fields, data, step, big = pointcloud2_record(points, layout)
+    return {
+        "header": {"stamp": {"sec": 1, "nanosec": 500}, "frame_id": frame_id},
+        "height": 1,
+        "width": len(points),
+        "fields": fields,
+        "is_bigendian": big,
+        "point_step": step,
+        "row_step": step * len(points),
+        "data": base64.b64encode(data).decode(),
+        "is_dense": True,
+    }
