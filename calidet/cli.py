@@ -153,6 +153,12 @@ def _register_realism(sub: argparse._SubParsersAction) -> None:
     register(sub)
 
 
+def _register_detect(sub: argparse._SubParsersAction) -> None:
+    from .bag import register
+
+    register(sub)
+
+
 # Each stage adds its subcommands; none imports torch or the service stack at parse time.
 _EXTENSIONS: list[Callable[[argparse._SubParsersAction], None]] = [
     _register_calibrate,
@@ -161,6 +167,7 @@ _EXTENSIONS: list[Callable[[argparse._SubParsersAction], None]] = [
     _register_reproduce,
     _register_serve,
     _register_realism,
+    _register_detect,
 ]
 
 
