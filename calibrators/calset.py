@@ -18,8 +18,9 @@ import numpy as np
 from detector.codec import REGRESSORS
 
 from . import metrics
+from .conformal import ConformalRegressorCalibrator
 from .heading import HeadingCalibrator, heading_errors, heading_geometry
-from .methods import AUTO, AUTO_FALLBACK, auto_candidates, check_fit_method, method
+from .methods import AUTO, AUTO_FALLBACK, METHODS, auto_candidates, check_fit_method, method
 from .regression import RegressorCalibrator
 from .samples import CalibrationSamples
 from .score import score_calibrator_from_dict
@@ -36,6 +37,20 @@ def _score_for(name: str):
     return method(name).score_calibrator()
 
 
+Regressor = RegressorCalibrator | ConformalRegressorCalibrator
+_REGRESSOR_KINDS = {"location-scale": RegressorCalibrator, "conformal": ConformalRegressorCalibrator}
+
+
+def _regressor_for(name: str) -> Regressor:
+    return _REGRESSOR_KINDS[method(name).kind](name)
+
+
+def regressor_from_dict(d: Any, name: str) -> Regressor:
+    """A stored regressor calibrator, by its method's kind."""
+    known = isinstance(d, dict) and isinstance(d.get("method"), str) and d["method"] in METHODS
+    return _REGRESSOR_KINDS[METHODS[d["method"]].kind if known else "location-scale"].from_dict(d, name)
+
+
 def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
     return np.array_split(np.random.default_rng(seed).permutation(n), k)
 
@@ -49,12 +64,12 @@ def _cv_score_ece(s, c, method: str, k: int, seed: int) -> float:
     return float(np.sum(errs) / len(s))
 
 
-def _cv_reg_ece(m, v, y, method: str, k: int, seed: int) -> float:
+def _cv_reg_ece(m, v, y, d, method: str, k: int, seed: int) -> float:
     errs = []
     for hold in _folds(len(m), k, seed):
         fit = np.setdiff1d(np.arange(len(m)), hold)
-        cal = RegressorCalibrator(method).fit(m[fit], v[fit], y[fit])
-        errs.append(metrics.pit_ece(cal.cdf(m[hold], v[hold], y[hold])) * len(hold))
+        cal = _regressor_for(method).fit(m[fit], v[fit], y[fit], d[fit])
+        errs.append(metrics.pit_ece(cal.cdf(m[hold], v[hold], y[hold], d[hold])) * len(hold))
     return float(np.sum(errs) / len(m))
 
 
@@ -84,16 +99,17 @@ class CalibratorSet:
             auto_candidates("score"),
         )
         self.score_ = _score_for(self.chosen_["score"]).fit(s, c)
-        self.regressors_: dict[str, RegressorCalibrator] = {}
+        self.regressors_: dict[str, Regressor] = {}
+        d = samples.reg_distance
         for k, name in enumerate(REGRESSORS):
             m, v, y = samples.mean[:, k], samples.variance[:, k], samples.target[:, k]
             meth = self._choose(
                 samples.n_reg,
-                lambda meth, m=m, v=v, y=y: _cv_reg_ece(m, v, y, meth, self.cv_folds, self.seed),
+                lambda meth, m=m, v=v, y=y: _cv_reg_ece(m, v, y, d, meth, self.cv_folds, self.seed),
                 auto_candidates("regressor"),
             )
             self.chosen_[name] = meth
-            self.regressors_[name] = RegressorCalibrator(meth).fit(m, v, y)
+            self.regressors_[name] = _regressor_for(meth).fit(m, v, y, d)
         self.heading_ = self._fit_heading(samples)
         self.n_samples_ = {"cls": samples.n_cls, "reg": samples.n_reg}
         self.model_sha256_ = model_sha256
@@ -106,7 +122,7 @@ class CalibratorSet:
         (cos, sin) variances; ``identity`` leaves the heading uncalibrated."""
         if self.method == "identity":
             return HeadingCalibrator.identity()
-        cal_var = self.calibrated_variance(samples.variance)
+        cal_var = self.calibrated_variance(samples.variance, samples.reg_distance)
         p_raw = heading_geometry(samples.mean, cal_var)[2]
         flipped = heading_errors(samples.mean, samples.target)[1].astype(np.float64)
         flip_method = self._choose(
@@ -201,26 +217,34 @@ class CalibratorSet:
             return 1.0
         return float(grid[max(reach[0] - 1, 0)])
 
-    def pit(self, mean: np.ndarray, variance: np.ndarray, target: np.ndarray) -> np.ndarray:
-        """Calibrated PIT values, (N, 6)."""
+    def pit(
+        self, mean: np.ndarray, variance: np.ndarray, target: np.ndarray, distance: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Calibrated PIT values, (N, 6); ``distance`` (m) picks the band of a conformal calibrator."""
         return np.column_stack(
             [
-                self.regressors_[n].cdf(mean[:, k], variance[:, k], target[:, k])
+                self.regressors_[n].cdf(mean[:, k], variance[:, k], target[:, k], distance)
                 for k, n in enumerate(REGRESSORS)
             ]
         ).reshape(-1, len(REGRESSORS))
 
-    def calibrated_variance(self, variance: np.ndarray) -> np.ndarray:
+    def calibrated_variance(self, variance: np.ndarray, distance: np.ndarray | None = None) -> np.ndarray:
         return np.column_stack(
-            [self.regressors_[n].calibrated_variance(variance[:, k]) for k, n in enumerate(REGRESSORS)]
+            [
+                self.regressors_[n].calibrated_variance(variance[:, k], distance)
+                for k, n in enumerate(REGRESSORS)
+            ]
         ).reshape(-1, len(REGRESSORS))
 
     def evaluate(self, samples: CalibrationSamples, levels=(0.68, 0.95)) -> dict[str, Any]:
         """Table II row, NLL (Gaussian part only), coverage, sharpness and ECE per distance band."""
         scores = self.calibrate_scores(samples.scores) if samples.n_cls else samples.scores
-        pit = self.pit(samples.mean, samples.variance, samples.target) if samples.n_reg else np.zeros((0, 6))
+        d = samples.reg_distance
+        pit = (
+            self.pit(samples.mean, samples.variance, samples.target, d) if samples.n_reg else np.zeros((0, 6))
+        )
         table = metrics.calibration_table(scores, samples.correct, pit, REGRESSORS)
-        cal_var = self.calibrated_variance(samples.variance) if samples.n_reg else samples.variance
+        cal_var = self.calibrated_variance(samples.variance, d) if samples.n_reg else samples.variance
         coverage = {
             f"{lvl:g}": {n: metrics.interval_coverage(pit[:, k], lvl) for k, n in enumerate(REGRESSORS)}
             for lvl in levels
@@ -228,6 +252,15 @@ class CalibratorSet:
         bands = metrics.ece_by_distance(
             (scores, samples.correct), samples.cls_distance, metrics.classification_ece
         )
+        coverage_bands = {
+            f"{lvl:g}": {
+                n: metrics.ece_by_distance(
+                    (pit[:, k],), d, lambda u, lvl=lvl: metrics.interval_coverage(u, lvl)
+                )
+                for k, n in enumerate(REGRESSORS)
+            }
+            for lvl in levels
+        }
         reg_bands = {
             n: metrics.ece_by_distance((pit[:, k],), samples.reg_distance, metrics.pit_ece)
             for k, n in enumerate(REGRESSORS)
@@ -238,6 +271,7 @@ class CalibratorSet:
             "n_reg": samples.n_reg,
             "mce_cls": metrics.classification_mce(scores, samples.correct),
             "coverage": coverage,
+            "coverage_by_distance": coverage_bands,
             "sharpness": {n: metrics.sharpness(cal_var[:, k]) for k, n in enumerate(REGRESSORS)}
             if samples.n_reg
             else {},
@@ -250,7 +284,7 @@ class CalibratorSet:
         matches, and over all matches (a flip counts as a miss)."""
         if samples.n_reg == 0:
             return {"n": 0}
-        cal_var = self.calibrated_variance(samples.variance)
+        cal_var = self.calibrated_variance(samples.variance, samples.reg_distance)
         _, yaw_sd, _ = heading_geometry(samples.mean, cal_var)
         err, flipped = heading_errors(samples.mean, samples.target)
         p_flip = self.heading_.flip_probability(samples.mean, cal_var)
@@ -309,7 +343,7 @@ class CalibratorSet:
             raise CalibratorFormatError(f"calibrators: {exc}") from None
         self = cls(fit_method)
         self.score_ = score_calibrator_from_dict(d.get("score"))
-        self.regressors_ = {n: RegressorCalibrator.from_dict(regs[n], f"regressor {n}") for n in REGRESSORS}
+        self.regressors_ = {n: regressor_from_dict(regs[n], f"regressor {n}") for n in REGRESSORS}
         self.chosen_ = {"score": self.score_.method, **{n: self.regressors_[n].method for n in REGRESSORS}}
         # files written before the heading model: raw flip probability, Gaussian yaw intervals
         self.heading_ = (

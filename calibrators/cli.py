@@ -45,7 +45,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         reliability_png(
             cs.calibrate_scores(samples.scores),
             samples.correct,
-            cs.pit(samples.mean, samples.variance, samples.target),
+            cs.pit(samples.mean, samples.variance, samples.target, samples.reg_distance),
             "calibrated",
             args.plot,
         )

@@ -133,13 +133,15 @@ class HeadingCalibrator:
         )
         self.z_quantiles_ = None
         if "z_quantiles" in d:
-            levels, q = d.get("z_levels"), d.get("z_quantiles")
-            if not isinstance(levels, list) or not np.allclose(np.asarray(levels, float), GRID):
-                raise CalibratorFormatError("heading: z_levels must be the 199 levels k / 200")
             try:
-                arr = np.asarray(q, dtype=np.float64)
+                levels = np.asarray(d.get("z_levels"), dtype=np.float64)
+                arr = np.asarray(d.get("z_quantiles"), dtype=np.float64)
             except (TypeError, ValueError):
-                raise CalibratorFormatError("heading: z_quantiles must be numbers") from None
+                raise CalibratorFormatError(
+                    "heading: z_levels and z_quantiles must be lists of numbers"
+                ) from None
+            if levels.shape != GRID.shape or not np.allclose(levels, GRID):
+                raise CalibratorFormatError("heading: z_levels must be the 199 levels k / 200")
             if (
                 arr.shape != GRID.shape
                 or not np.all(np.isfinite(arr))

@@ -47,11 +47,13 @@ def compute_intervals(
     lv = tuple(float(p) for p in levels)
     if any(not 0 < p < 1 for p in lv):
         raise ValueError("interval levels must lie strictly between 0 and 1")
+    # the box centre's range: which band a conformal calibrator draws its quantiles from
+    distance = np.hypot(pixel_xy[:, 0] + mean[:, 2], pixel_xy[:, 1] + mean[:, 3])
     enc: dict[str, dict[float, tuple[np.ndarray, np.ndarray]]] = {}
     for k, name in enumerate(REGRESSORS):
         cal = calset.regressors_[name]
-        enc[name] = {p: cal.interval(mean[:, k], variance[:, k], p) for p in lv}
-    cal_var = calset.calibrated_variance(variance)
+        enc[name] = {p: cal.interval(mean[:, k], variance[:, k], p, distance) for p in lv}
+    cal_var = calset.calibrated_variance(variance, distance)
     yaw, yaw_sd, _ = heading_geometry(mean, cal_var)
     heading = calset.heading_
     yaw_half = {p: heading.half_width(yaw_sd, p) for p in lv}

@@ -2,8 +2,8 @@
 the service's and the CLI's accepted values and the OpenAPI enum all read this registry.
 
 A method is a location-scale map on each regressor's standardised residual (an optional temperature and
-an optional isotonic map on the PIT value) together with the score calibrator it fits. A new method of
-that family is one line in :data:`METHODS`.
+an optional isotonic map on the PIT value), or a conformal table per distance band, together with the
+score calibrator it fits. A new method of either kind is one line in :data:`METHODS`.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ class Method:
     auto_score: bool  # ``auto`` may choose it for the score
     auto_regressor: bool  # ``auto`` may choose it for a regressor
     summary: str
+    kind: str = "location-scale"  # or "conformal": per-band quantiles (calibrators.conformal)
 
     def score_calibrator(self) -> ScoreCalibrator:
         return self.score()
@@ -44,6 +45,10 @@ METHODS: dict[str, Method] = {
             False,
             True,
             "temperature, then isotonic",
+        ),
+        # split conformal on normalised residuals, Mondrian by distance band; the score part is isotonic
+        Method(
+            "conformal", IsotonicScoreCalibrator, False, False, False, False, "split conformal", "conformal"
         ),
     )
 }

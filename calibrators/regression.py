@@ -69,8 +69,13 @@ class RegressorCalibrator:
         self.method = method
 
     # -- fitting ------------------------------------------------------------------------------------
-    def fit(self, mean, variance, target) -> RegressorCalibrator:
+    def fit(self, mean, variance, target, distance=None) -> RegressorCalibrator:
+        """``distance`` is accepted for the common interface and unused: the map is the same everywhere."""
         spec = method(self.method)
+        if spec.kind != "location-scale":
+            raise ValueError(
+                f"method {self.method!r} is not a location-scale map (see calibrators.conformal)"
+            )
         m, v, y = _arrays(mean, variance, target)
         if len(m) < 2:
             raise ValueError("regression calibration needs at least 2 samples")
@@ -125,12 +130,12 @@ class RegressorCalibrator:
         u = a + (p - g0) / (g1 - g0) * (b - a)
         return np.where(g[j] == p, 0.5 * (u_lo[j] + u_hi[j]), u)
 
-    def cdf(self, mean, variance, target) -> np.ndarray:
+    def cdf(self, mean, variance, target, distance=None) -> np.ndarray:
         """Calibrated PIT values ``F'(y)``."""
         m, v, y = _arrays(mean, variance, target)
         return self._g(ndtr((y - m) / (np.sqrt(v) * self.scale_)))
 
-    def ppf(self, mean, variance, level) -> np.ndarray:
+    def ppf(self, mean, variance, level, distance=None) -> np.ndarray:
         """Calibrated quantiles ``F^-1(g^-1(p))``; ``level`` broadcasts against ``mean``."""
         m, v = _arrays(mean, variance)
         p = np.asarray(level, dtype=np.float64)
@@ -139,12 +144,12 @@ class RegressorCalibrator:
         z = ndtri(np.clip(self._g_inverse(p), _U_EPS, 1 - _U_EPS))
         return m + np.sqrt(v) * self.scale_ * z
 
-    def interval(self, mean, variance, level: float) -> tuple[np.ndarray, np.ndarray]:
+    def interval(self, mean, variance, level: float, distance=None) -> tuple[np.ndarray, np.ndarray]:
         """Central ``level`` interval."""
         lo, hi = interval_quantiles(level)
         return self.ppf(mean, variance, lo), self.ppf(mean, variance, hi)
 
-    def calibrated_variance(self, variance) -> np.ndarray:
+    def calibrated_variance(self, variance, distance=None) -> np.ndarray:
         """Variance of the calibrated distribution (exact for Gaussians, by quantiles otherwise)."""
         return np.asarray(variance, dtype=np.float64) * self.scale_**2 * self.z_var_
 
@@ -158,7 +163,12 @@ class RegressorCalibrator:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], name: str = "regressor") -> RegressorCalibrator:
-        if not isinstance(d, dict) or not isinstance(d.get("method"), str) or d["method"] not in METHODS:
+        if (
+            not isinstance(d, dict)
+            or not isinstance(d.get("method"), str)
+            or d["method"] not in METHODS
+            or METHODS[d["method"]].kind != "location-scale"
+        ):
             raise CalibratorFormatError(
                 f"{name}: unknown method {d.get('method') if isinstance(d, dict) else d!r}"
             )

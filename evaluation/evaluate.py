@@ -101,14 +101,14 @@ def evaluate_bundle(
         reliability_png(
             samples.scores,
             samples.correct,
-            ident.pit(samples.mean, samples.variance, samples.target),
+            ident.pit(samples.mean, samples.variance, samples.target, samples.reg_distance),
             f"uncalibrated: {split}",
             out / "reliability_uncalibrated.png",
         )
         reliability_png(
             cs.calibrate_scores(samples.scores),
             samples.correct,
-            cs.pit(samples.mean, samples.variance, samples.target),
+            cs.pit(samples.mean, samples.variance, samples.target, samples.reg_distance),
             f"calibrated: {split}",
             out / "reliability_calibrated.png",
         )

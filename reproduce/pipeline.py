@@ -333,14 +333,14 @@ def _fig3(be: CalibrationSamples, served: CalibratorSet, out: Path) -> None:
     reliability_png(
         be.scores,
         be.correct,
-        ident.pit(be.mean, be.variance, be.target),
+        ident.pit(be.mean, be.variance, be.target, be.reg_distance),
         "Fig. 3: uncalibrated, kitti64 eval",
         out / "fig3_uncalibrated.png",
     )
     reliability_png(
         served.calibrate_scores(be.scores),
         be.correct,
-        served.pit(be.mean, be.variance, be.target),
+        served.pit(be.mean, be.variance, be.target, be.reg_distance),
         "after calibrators fitted on kitti64 recal (auto)",
         out / "fig3_calibrated.png",
     )

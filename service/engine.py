@@ -24,6 +24,11 @@ IDENTITY = CalibratorSet.identity()
 VARIABLES = ("cls", *REGRESSORS)  # the hold-out table's columns, judged one by one
 
 
+def _shape(method: str) -> str:
+    """What reshaped a non-Gaussian calibrated distribution: an isotonic PIT map or a conformal table."""
+    return "conformal" if method == "conformal" else "isotonic"
+
+
 def _r(v: float, nd: int = 5) -> float | None:
     v = float(v)
     return round(v, nd) if math.isfinite(v) else None
@@ -84,6 +89,10 @@ class Engine:
             return []
         idx = np.flatnonzero(keep)
         iv = compute_intervals(det.mean[idx], det.variance[idx], det.pixel_xy[idx], cs, levels)
+        dist_names = {
+            n: "gaussian" if iv.gaussian[n] else f"non-gaussian ({_shape(cs.regressors_[n].method)})"
+            for n in REGRESSORS
+        }
         out = []
         for j, i in enumerate(idx):
             b = det.boxes[i]
@@ -107,7 +116,7 @@ class Engine:
                             "mean": _r(det.mean[i, k], 6),
                             "variance_raw": _r(det.variance[i, k], 8),
                             "variance_calibrated": _r(iv.variance[j, k], 8),
-                            "distribution": "gaussian" if iv.gaussian[n] else "non-gaussian (isotonic)",
+                            "distribution": dist_names[n],
                         }
                         for k, n in enumerate(REGRESSORS)
                     },
@@ -243,7 +252,7 @@ def _curves(cs: CalibratorSet, held: CalibrationSamples) -> dict[str, Any]:
         }
     }
     if held.n_reg:
-        pit = cs.pit(held.mean, held.variance, held.target)
+        pit = cs.pit(held.mean, held.variance, held.target, held.reg_distance)
         for k, n in enumerate(REGRESSORS):
             levels, obs = regression_calibration_curve(pit[:, k])
             out[n] = {"levels": [_r(v) for v in levels], "observed": [_r(v) for v in obs]}

@@ -38,7 +38,7 @@ class Regressor(BaseModel):
     mean: float = Field(description="encoding-space mean")
     variance_raw: float
     variance_calibrated: float
-    distribution: Literal["gaussian", "non-gaussian (isotonic)"]
+    distribution: Literal["gaussian", "non-gaussian (isotonic)", "non-gaussian (conformal)"]
 
 
 class YawInterval(BaseModel):

@@ -368,6 +368,9 @@ def test_the_method_registry_feeds_fit_auto_and_validation():
         again = CalibratorSet.from_json(cs.to_json())
         assert again.chosen_ == {p: (spec.score.method if p == "score" else name) for p in again.chosen_}
         reg = again.regressors_["dx"]
-        assert (reg.scale_ != 1.0) == spec.scale and (reg.u_knots_ is not None) == spec.pit_map
+        if spec.kind == "conformal":
+            assert reg.method == "conformal" and not reg.gaussian
+        else:
+            assert (reg.scale_ != 1.0) == spec.scale and (reg.u_knots_ is not None) == spec.pit_map
     with pytest.raises(ValueError, match="expected one of auto"):
         check_fit_method("magic")

@@ -294,3 +294,27 @@ def test_overload_answers_503_with_retry_after(default_bundle, tmp_path):
             t.join()
         assert 200 in codes and 503 in codes and set(codes) <= {200, 503}
         assert all(r == "1" for c, r in zip(codes, retry, strict=True) if c == 503)
+
+
+def test_a_conformal_refit_serves_per_band_intervals(default_bundle, tmp_path, nus_frames):
+    with ServiceProcess(default_bundle, tmp_path / "state") as svc:
+        r = recalibrate(svc, nus_frames[:16], {"method": "conformal", "force": "true", "holdout": "0.25"})
+        assert r.status_code == 200, r.text
+        assert r.json()["activated"] and set(r.json()["chosen"].values()) >= {"conformal"}
+        doc = httpx.get(svc.url + f"/v1/calibration/versions/{r.json()['version']}/calibrators").json()
+        assert (
+            doc["regressors"]["dx"]["method"] == "conformal"
+            and len(doc["regressors"]["dx"]["quantiles"]) == 3
+        )
+        d = httpx.post(
+            svc.url + "/v1/detect",
+            content=nus_frames[40].scan.points.tobytes(),
+            params={"format": "kitti", "score_threshold": 0.2},
+            headers={"Content-Type": "application/octet-stream"},
+        )
+        assert d.status_code == 200, d.text
+        dets = [x for f in d.json()["frames"] for x in f["detections"]]
+        assert dets and all(x["encoding"]["dx"]["distribution"] == "non-gaussian (conformal)" for x in dets)
+        for x in dets:
+            lo, hi = x["intervals"]["0.95"]["x"]
+            assert lo < x["box"]["x"] < hi

@@ -1,0 +1,156 @@
+"""Split-conformal recalibration of a Gaussian regressor, Mondrian by distance band.
+
+On the fit samples, the normalised residual ``z = (y - mu) / sigma`` is collected per distance band;
+a central ``p`` interval is ``mu +- q_b(p) sigma`` with ``q_b(p)`` the ``ceil((n_b + 1) p)``-th smallest
+``|z|`` of the detection's band ``b``. For exchangeable data that covers at least ``p`` of the cars of each
+band (Vovk et al. 2005; Angelopoulos & Bates 2021), not only on average. A band with fewer than
+``min_band`` samples borrows the pooled quantiles. The calibrated distribution is the symmetric one whose
+``|z|`` has those quantiles, so PIT values, ECE and variances follow from the same table.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from .heading import GRID, conformal_quantiles
+from .metrics import DISTANCE_BANDS
+from .validation import CalibratorFormatError, count
+
+_BIG = 1e6  # no finite quantile at that level (too few samples): treated as "anything"
+
+
+def _arrays(mean, variance, target=None):
+    m = np.asarray(mean, dtype=np.float64)
+    v = np.asarray(variance, dtype=np.float64)
+    if m.shape != v.shape or not (np.all(np.isfinite(m)) and np.all(np.isfinite(v))) or np.any(v <= 0):
+        raise ValueError("means must be finite and variances finite, positive and shaped like the means")
+    if target is None:
+        return m, v
+    y = np.asarray(target, dtype=np.float64)
+    if y.shape != m.shape or not np.all(np.isfinite(y)):
+        raise ValueError("targets must be finite and shaped like the means")
+    return m, v, y
+
+
+class ConformalRegressorCalibrator:
+    """``method = "conformal"``: per-band finite-sample quantiles of ``|z|`` (see the module)."""
+
+    method = "conformal"
+
+    def __init__(self, method: str = "conformal", min_band: int = 30) -> None:
+        if method != "conformal":
+            raise ValueError(f"ConformalRegressorCalibrator fits method 'conformal', not {method!r}")
+        self.min_band = min_band
+
+    # -- fitting ------------------------------------------------------------------------------------
+    def fit(self, mean, variance, target, distance=None) -> ConformalRegressorCalibrator:
+        m, v, y = _arrays(mean, variance, target)
+        if len(m) < 2:
+            raise ValueError("conformal calibration needs at least 2 samples")
+        a = np.abs(y - m) / np.sqrt(v)
+        d = np.zeros(len(m)) if distance is None else np.asarray(distance, dtype=np.float64)
+        self.band_edges_ = np.array([lo for lo, _ in DISTANCE_BANDS[1:]], dtype=np.float64)  # inner edges
+        pooled = conformal_quantiles(a)
+        band = self._band(d)
+        self.quantiles_ = np.empty((len(self.band_edges_) + 1, len(GRID)))
+        self.n_band_ = np.zeros(len(self.band_edges_) + 1, dtype=int)
+        for b in range(len(self.quantiles_)):
+            sel = a[band == b]
+            self.n_band_[b] = len(sel)
+            self.quantiles_[b] = conformal_quantiles(sel) if len(sel) >= self.min_band else pooled
+        self.n_samples_ = len(m)
+        self._moments()
+        return self
+
+    def _band(self, distance) -> np.ndarray:
+        return np.searchsorted(self.band_edges_, np.asarray(distance, dtype=np.float64), side="right")
+
+    def _moments(self) -> None:
+        """Per band, the variance of the calibrated standardised distribution (for variance_calibrated)."""
+        q = np.minimum(self.quantiles_, 50.0)  # past the last finite quantile: a wide but finite tail
+        self.z_var_ = np.array([float(np.mean(np.r_[0.0, row] ** 2)) for row in q])
+
+    def _rows(self, n: int, distance) -> np.ndarray:
+        return np.zeros(n, dtype=int) + (0 if distance is None else self._band(distance))
+
+    # -- the calibrated distribution ---------------------------------------------------------------
+    @property
+    def gaussian(self) -> bool:
+        return False
+
+    def cdf(self, mean, variance, target, distance=None) -> np.ndarray:
+        """Calibrated PIT values: ``1/2 + sign(z) G_b(|z|) / 2`` with ``G_b`` the band's |z| distribution."""
+        m, v, y = _arrays(mean, variance, target)
+        z = (y - m) / np.sqrt(v)
+        rows = self._rows(len(z), None if distance is None else np.broadcast_to(distance, z.shape))
+        q = np.minimum(self.quantiles_, _BIG)
+        g = np.empty(len(z))
+        for b in np.unique(rows):
+            sel = rows == b
+            g[sel] = np.interp(np.abs(z[sel]), np.r_[0.0, q[b]], np.r_[0.0, GRID], right=1.0)
+        return 0.5 + 0.5 * np.sign(z) * g
+
+    def ppf(self, mean, variance, level, distance=None) -> np.ndarray:
+        m, v = _arrays(mean, variance)
+        p = np.broadcast_to(np.asarray(level, dtype=np.float64), m.shape)
+        if np.any((p <= 0) | (p >= 1)):
+            raise ValueError("quantile levels must lie strictly between 0 and 1")
+        rows = self._rows(len(m), None if distance is None else np.broadcast_to(distance, m.shape))
+        central = np.abs(2.0 * p - 1.0)
+        zq = np.empty(len(m))
+        for b in np.unique(rows):
+            sel = rows == b
+            # below the grid's first level the |z| quantile shrinks linearly to 0 at level 0
+            zq[sel] = np.interp(central[sel], np.r_[0.0, GRID], np.r_[0.0, self.quantiles_[b]])
+        zq = np.minimum(zq, _BIG)
+        return m + np.sign(p - 0.5) * zq * np.sqrt(v)
+
+    def interval(self, mean, variance, level: float, distance=None) -> tuple[np.ndarray, np.ndarray]:
+        from .regression import interval_quantiles
+
+        lo, hi = interval_quantiles(level)
+        return self.ppf(mean, variance, lo, distance), self.ppf(mean, variance, hi, distance)
+
+    def calibrated_variance(self, variance, distance=None) -> np.ndarray:
+        v = np.asarray(variance, dtype=np.float64)
+        rows = self._rows(len(v), None if distance is None else np.broadcast_to(distance, v.shape))
+        return v * self.z_var_[rows]
+
+    # -- serialization -----------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "method": self.method,
+            "n_samples": self.n_samples_,
+            "min_band": self.min_band,
+            "band_edges": self.band_edges_.tolist(),
+            "levels": GRID.tolist(),
+            "quantiles": self.quantiles_.tolist(),
+            "n_band": self.n_band_.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], name: str = "regressor") -> ConformalRegressorCalibrator:
+        if not isinstance(d, dict) or d.get("method") != "conformal":
+            raise CalibratorFormatError(f"{name}: not a conformal calibrator")
+        self = cls(min_band=count(d.get("min_band", 30), f"{name} min_band"))
+        self.n_samples_ = count(d.get("n_samples", 0), f"{name} n_samples")
+        try:
+            edges = np.asarray(d.get("band_edges"), dtype=np.float64).reshape(-1)
+            levels = np.asarray(d.get("levels"), dtype=np.float64).reshape(-1)
+            q = np.asarray(d.get("quantiles"), dtype=np.float64)
+            n_band = np.asarray(d.get("n_band"), dtype=np.int64).reshape(-1)
+        except (TypeError, ValueError):
+            raise CalibratorFormatError(f"{name}: conformal tables must be numbers") from None
+        if not np.all(np.isfinite(edges)) or np.any(np.diff(edges) <= 0):
+            raise CalibratorFormatError(f"{name}: band_edges must be finite and increasing")
+        if levels.shape != GRID.shape or not np.allclose(levels, GRID):
+            raise CalibratorFormatError(f"{name}: levels must be the 199 levels k / 200")
+        if q.shape != (len(edges) + 1, len(GRID)) or n_band.shape != (len(edges) + 1,):
+            raise CalibratorFormatError(f"{name}: one row of quantiles and one count per band")
+        if not np.all(np.isfinite(q)) or np.any(q < 0) or np.any(np.diff(q, axis=1) < 0):
+            raise CalibratorFormatError(f"{name}: quantiles must be finite, non-negative and non-decreasing")
+        self.band_edges_, self.quantiles_, self.n_band_ = edges, np.minimum(q, _BIG), n_band
+        self._moments()
+        return self
