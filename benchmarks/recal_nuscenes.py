@@ -26,7 +26,7 @@ from detector.evaluation import calibration_gt  # noqa: E402
 from detector.kitti import KittiDataset  # noqa: E402
 from detector.runtime import DetectorRuntime  # noqa: E402
 from service.launch import ServiceProcess, kitti_recalibration_files  # noqa: E402
-from service.store import CalibratorStore  # noqa: E402
+from service.store import FileStore  # noqa: E402
 
 
 def main() -> None:
@@ -63,10 +63,10 @@ def main() -> None:
                 r.raise_for_status()
                 bodies[method] = r.json()
         bundle = load_bundle(args.bundle)
-        store = CalibratorStore(Path(state), bundle.onnx_sha256, bundle.calibrators_path)
-        old = store.read_version(0).calibrators
+        store = FileStore(Path(state), bundle.onnx_sha256, bundle.calibrators_path)
+        old = store.get(0).calibrators
         for method in methods:
-            refits[method] = store.read_version(bodies[method]["version"]).calibrators
+            refits[method] = store.get(bodies[method]["version"]).calibrators
     rt = DetectorRuntime(bundle, threads=2)
     parts = []
     for fid in rest:
