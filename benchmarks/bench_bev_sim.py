@@ -3,6 +3,7 @@ frames per second per core. Figures are ratios and rates measured in this one ru
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import numpy as np
@@ -22,6 +23,7 @@ def best_of(fn, repeat: int) -> float:
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__).parse_args()  # no options: --help says what it measures
     geom = BEVGeometry()
     frame = simulate_frame("kitti64", 0, 0)
     pts = frame.scan.points

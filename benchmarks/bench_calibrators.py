@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import numpy as np
@@ -12,6 +13,7 @@ from calibrators.synthetic import miscalibrated_samples
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__).parse_args()  # no options: --help says what it measures
     samples = miscalibrated_samples(10_000, 0)
     pix = np.random.default_rng(0).uniform(0, 60, (100, 2))
     for method in ("temperature", "isotonic", "temperature+isotonic", "auto"):

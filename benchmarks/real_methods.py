@@ -62,7 +62,9 @@ def main() -> int:
         float(np.mean([metrics.pit_ece(rng.uniform(0, 1, f.n_reg)) for _ in range(500)])) for f in folds[::-1]
     ]
     rows["noise_floor_regressor_ece"] = {"per_fold": floor, "mean": float(np.mean(floor))}
-    print(f"noise floor of a regressor's ECE at these sample sizes (perfectly calibrated): {np.mean(floor):.3f}")
+    print(
+        f"noise floor of a regressor's ECE at these sample sizes (perfectly calibrated): {np.mean(floor):.3f}"
+    )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0
