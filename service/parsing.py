@@ -24,7 +24,7 @@ from starlette.requests import ClientDisconnect
 from calibrators.regression import interval_quantiles
 from detector.errors import DataFormatError, PointLimitExceeded
 from detector.evaluation import calibration_gt, calibration_gt_by_class
-from detector.kitti import camera_to_lidar_boxes, parse_calib, parse_labels
+from detector.kitti import KittiCalib, camera_to_lidar_boxes, parse_calib, parse_labels
 from detector.pointio import RAW_FORMATS, parse_pointcloud2, parse_points_file, parse_raw
 
 from .body_limit import BodyError
@@ -50,6 +50,9 @@ class ReceivedFrames:
     uploads: list[UploadFile] = field(default_factory=list)
     form: FormData | None = None
     max_bytes: int | None = None  # what a compressed frame may decode to (the body limit)
+    ros_headers: list[dict[str, Any] | None] = field(
+        default_factory=list
+    )  # of PointCloud2 bodies, once parsed
 
 
 async def receive_frames(
@@ -105,9 +108,12 @@ async def receive_frames(
 POINTCLOUD2 = "pointcloud2"
 
 
-def parse_pointcloud2_json(body: bytes, where: str, max_points: int) -> np.ndarray:
+def parse_pointcloud2_json(
+    body: bytes, where: str, max_points: int
+) -> tuple[np.ndarray, dict[str, Any] | None]:
     """A :class:`~service.schemas.PointCloud2Body` (rosbridge's JSON of a sensor_msgs/PointCloud2, data
-    in base64) -> points; width x height is checked against ``max_points`` before the data is decoded."""
+    in base64) -> points and its header; width x height is checked against ``max_points`` before the
+    data is decoded."""
     try:
         msg = PointCloud2Body.model_validate_json(body)
     except ValidationError as exc:
@@ -124,8 +130,8 @@ def parse_pointcloud2_json(body: bytes, where: str, max_points: int) -> np.ndarr
             raise APIError(422, "invalid_point_cloud", f"{where}: data is not base64 ({exc})") from None
     else:
         data = np.asarray(msg.data, dtype=np.uint8).tobytes()
-    return parse_pointcloud2(
-        msg.fields,
+    pts = parse_pointcloud2(
+        [f.model_dump() for f in msg.fields],
         data,
         msg.width,
         msg.height,
@@ -135,6 +141,7 @@ def parse_pointcloud2_json(body: bytes, where: str, max_points: int) -> np.ndarr
         where,
         max_points,
     )
+    return pts, msg.header
 
 
 def parse_frames(got: ReceivedFrames, max_points: int) -> tuple[list[str], list[np.ndarray]]:
@@ -143,7 +150,8 @@ def parse_frames(got: ReceivedFrames, max_points: int) -> tuple[list[str], list[
     ``max_points`` points."""
     try:
         if got.body is not None and got.fmt == POINTCLOUD2:
-            pts = parse_pointcloud2_json(got.body, "body", max_points)
+            pts, header = parse_pointcloud2_json(got.body, "body", max_points)
+            got.ros_headers = [header]
             return ["body"], [_check_cloud(pts, "body", max_points)]
         if got.body is not None:
             pts = parse_raw(got.body, got.fmt or "kitti", "body", max_points)
@@ -175,6 +183,23 @@ async def read_frames(
     got = await receive_frames(request, fmt, max_frames, field)
     names, clouds = await run_in_threadpool(parse_frames, got, max_points)
     return names, clouds, got.form
+
+
+def read_calibs(form: FormData | None, n_frames: int, max_bytes: int) -> list[KittiCalib] | None:
+    """The KITTI ``calib`` files of a detect form (one per frame, in order), or None when there are none
+    (blocking: run it in a worker thread)."""
+    items = form.getlist("calib") if form is not None else []
+    if not items:
+        return None
+    if len(items) != n_frames:
+        raise APIError(422, "invalid_calib", f"{n_frames} frames need as many calib files; got {len(items)}")
+    out = []
+    for i, text in enumerate(_part_texts(items, max_bytes)):
+        try:
+            out.append(parse_calib(text, f"calib #{i}"))
+        except DataFormatError as exc:
+            raise APIError(422, "invalid_calib", str(exc)) from None
+    return out
 
 
 def parse_levels(levels: str | None) -> tuple[float, ...]:

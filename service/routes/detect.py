@@ -10,8 +10,19 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
+from detector.kitti import KittiCalib
+from detector.sim.camera import synthetic_calib
+
 from ..deps import State
-from ..parsing import parse_frames, parse_levels, receive_frames
+from ..errors import bad_request
+from ..outputs import (
+    OUTPUT_FORMATS,
+    kitti_lines,
+    nuscenes_document,
+    ros_detection_array,
+    ros_header,
+)
+from ..parsing import parse_frames, parse_levels, read_calibs, receive_frames
 from ..schemas import PointCloud2Body
 
 router = APIRouter(tags=["detect"])
@@ -80,6 +91,14 @@ _BODY_DOC = {
     summary="detect cars in one or several point clouds",
     openapi_extra=_BODY_DOC,
     response_class=JSONResponse,
+    responses={
+        200: {
+            "description": "the detections (calidet JSON; output=nuscenes / ros: their JSON documents)",
+            "content": {
+                "text/plain": {"schema": {"type": "string"}, "example": "Car -1 -1 ... (output=kitti)"}
+            },
+        }
+    },
 )
 async def detect(
     request: Request,
@@ -98,7 +117,25 @@ async def detect(
         str | None, Query(description="interval levels, comma-separated (default 0.68,0.95)")
     ] = None,
     calibrated: Annotated[bool, Query(description="apply the active calibrators")] = True,
+    output: Annotated[
+        str | None,
+        Query(
+            description="answer format: calidet (default, this JSON), kitti (KITTI result lines), nuscenes "
+            "(detection-submission JSON), ros (vision_msgs/Detection3DArray JSON with pose covariances)"
+        ),
+    ] = None,
+    sample_token: Annotated[
+        str | None, Query(description="output=nuscenes: the frames' sample tokens, comma-separated")
+    ] = None,
+    frame_id: Annotated[
+        str | None,
+        Query(
+            max_length=256, description="output=ros: header.frame_id (default: the PointCloud2's, or lidar)"
+        ),
+    ] = None,
 ) -> Response:
+    if output is not None and output not in OUTPUT_FORMATS:
+        raise bad_request(f"unknown output {output!r}: expected one of {', '.join(OUTPUT_FORMATS)}")
     lv = parse_levels(levels)
     thr = state.settings.default_score_threshold if score_threshold is None else score_threshold
     # The whole body first, holding no slot (a slow sender is the body deadline's business, not the
@@ -107,6 +144,7 @@ async def detect(
     async with state.limiter.admit(), state.limiter.compute():
         t0 = time.perf_counter()
         names, clouds = await run_in_threadpool(parse_frames, received, state.settings.max_points)
+        ros_headers, form = received.ros_headers, received.form
         del received
         parse_ms = (time.perf_counter() - t0) * 1e3
         t1 = time.perf_counter()
@@ -127,6 +165,9 @@ async def detect(
         "timing_ms": {"parse": round(parse_ms, 3), "pipeline": round(work_ms, 3)},
     }
     response["timing_ms"]["respond"] = round((time.perf_counter() - t2) * 1e3, 3)
+    if output not in (None, "calidet"):
+        calibs = await run_in_threadpool(read_calibs, form, len(names), state.settings.max_labels_bytes)
+        return _formatted(output, response["frames"], calibs, sample_token, frame_id, ros_headers)
     # Serialised here (plain floats already) rather than by FastAPI's jsonable_encoder: 10x cheaper;
     # the cost is reported in a Server-Timing header, since a body cannot hold its own encoding time.
     t3 = time.perf_counter()
@@ -136,3 +177,40 @@ async def detect(
         [f"parse;dur={parse_ms:.3f}", f"pipeline;dur={work_ms:.3f}", f"serialize;dur={serialize_ms:.3f}"]
     )
     return Response(body, media_type="application/json", headers={"Server-Timing": timing})
+
+
+def _formatted(
+    output: str,
+    frames: list[dict[str, Any]],
+    calibs: list[KittiCalib] | None,
+    sample_token: str | None,
+    frame_id: str | None,
+    ros_headers: list[dict[str, Any] | None],
+) -> Response:
+    """The answer as ``output`` (kitti, nuscenes, ros): one frame's document, or for several frames
+    (multipart) ``{"frames": [{"name", <output>}]}``."""
+    if output == "kitti":
+        cams = calibs or [synthetic_calib()] * len(frames)
+        texts = [kitti_lines(f["detections"], c) for f, c in zip(frames, cams, strict=True)]
+        headers = {"X-Calidet-Calib": "given" if calibs else "synthetic"}
+        if len(frames) == 1:
+            return Response(texts[0], media_type="text/plain", headers=headers)
+        body = {"frames": [{"name": f["name"], "kitti": t} for f, t in zip(frames, texts, strict=True)]}
+        return JSONResponse(body, headers=headers)
+    if output == "nuscenes":
+        tokens = sample_token.split(",") if sample_token else [f["name"] for f in frames]
+        if len(tokens) != len(frames):
+            raise bad_request(f"{len(frames)} frames need as many sample tokens; got {len(tokens)}")
+        return JSONResponse(
+            nuscenes_document([(t, f["detections"]) for t, f in zip(tokens, frames, strict=True)])
+        )
+    given = ros_headers or [None] * len(frames)
+    arrays = [
+        ros_detection_array(f["detections"], ros_header(h, frame_id))
+        for f, h in zip(frames, given, strict=True)
+    ]
+    if len(frames) == 1:
+        return JSONResponse(arrays[0])
+    return JSONResponse(
+        {"frames": [{"name": f["name"], "ros": a} for f, a in zip(frames, arrays, strict=True)]}
+    )
