@@ -19,7 +19,6 @@ until it is repaired. A directory the worker cannot write is served read-only: w
 
 from __future__ import annotations
 
-import datetime as _dt
 import fcntl
 import hashlib
 import json
@@ -37,16 +36,13 @@ from typing import Any
 from calibrators import CalibratorFormatError, CalibratorSet
 from calibrators.calset import atomic_write
 
+from . import records
 from .base import MAX_VERSION, ActiveCalibration, StoreUnwritable, VersionNotFound
 
 log = logging.getLogger("calidet.store")
 _NAME = re.compile(r"^v(\d{6})\.json$")
 _SHA = re.compile(r"^[0-9a-f]{64}$")
 _LOADED = 4  # calibrator sets kept parsed (the active one is held apart)
-
-
-def _now() -> str:
-    return _dt.datetime.now(_dt.UTC).isoformat(timespec="milliseconds")
 
 
 def parse_pointer(raw: bytes) -> tuple[int, str | None, dict[str, Any]]:
@@ -89,7 +85,7 @@ class FileStore:
         self._lineage: dict[int, list[int]] = {}
         self._loaded: dict[int, tuple[tuple, str | None, ActiveCalibration]] = {}  # recently read sets
         self._cache_lock = threading.Lock()
-        self._zero = self._version_zero(bundle_calibrators)
+        self._zero = records.version_zero(bundle_calibrators, self.model_sha256)
         self.read_only_reason: str | None = self._probe()
         if self.read_only_reason is None:
             try:
@@ -140,21 +136,6 @@ class FileStore:
     def _sidecar(self, version: int) -> Path:
         return self.versions_dir / f"v{version:06d}.sha256"
 
-    def _version_zero(self, bundle_calibrators: Path) -> dict[str, Any]:
-        if bundle_calibrators.is_file():
-            cs = CalibratorSet.load(bundle_calibrators, expected_model_sha256=self.model_sha256)
-        else:
-            cs = CalibratorSet.identity(self.model_sha256)
-        return {
-            "version": 0,
-            "parent": None,
-            "created_at": None,  # made with the bundle, not at the server's first start (which is unknown)
-            "source": "bundle",
-            "method": cs.method,
-            "evaluation": None,
-            "calibrators": cs.to_dict(),
-        }
-
     def _init_version_zero(self) -> None:
         if not self._path(0).is_file():
             data = json.dumps(self._zero, indent=1, allow_nan=False).encode()
@@ -167,7 +148,7 @@ class FileStore:
     def _point_at(self, version: int, sha: str, reason: str) -> None:
         """Replace the pointer, then log the activation; a failed log write puts the old pointer back, so
         the log never names a version that was not activated."""
-        entry = {"version": version, "sha256": sha, "activated_at": _now(), "reason": reason}
+        entry = {"version": version, "sha256": sha, "activated_at": records.now(), "reason": reason}
         pointer = self.root / "active.json"
         try:
             previous: bytes | None = pointer.read_bytes()
@@ -224,9 +205,7 @@ class FileStore:
             raw = self._path(version).read_bytes()
         except FileNotFoundError:
             if version == 0:  # a read-only store that was never initialised: the bundle's, from memory
-                record = {k: v for k, v in self._zero.items() if k != "calibrators"}
-                cs = CalibratorSet.from_dict(self._zero["calibrators"], self.model_sha256)
-                return None, ActiveCalibration(0, cs, record)
+                return None, records.from_memory(self._zero, self.model_sha256)
             raise VersionNotFound(version) from None
         sha = hashlib.sha256(raw).hexdigest()
         try:
@@ -235,14 +214,7 @@ class FileStore:
             recorded = None  # written before checksums were kept
         if recorded is not None and recorded != sha:
             raise CalibratorFormatError(f"calibration version {version}: file fails its sha256 check")
-        try:
-            record = json.loads(raw)
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise CalibratorFormatError(f"calibration version {version}: not valid JSON ({exc})") from None
-        if not isinstance(record, dict) or record.get("version") != version:
-            raise CalibratorFormatError(f"calibration version {version}: record is malformed")
-        cs = CalibratorSet.from_dict(record.get("calibrators"), expected_model_sha256=self.model_sha256)
-        return sha, ActiveCalibration(version, cs, {k: v for k, v in record.items() if k != "calibrators"})
+        return sha, records.decode(raw, version, self.model_sha256)
 
     def version_numbers(self) -> list[int]:
         try:
@@ -302,9 +274,8 @@ class FileStore:
             )
             return ActiveCalibration(got.version, got.calibrators, {**got.record, "fallback": problem})
         log.error("active calibration unusable (%s); serving the bundle's calibrators (version 0)", problem)
-        zero = {k: v for k, v in self._zero.items() if k != "calibrators"}
-        cs = CalibratorSet.from_dict(self._zero["calibrators"], self.model_sha256)
-        return ActiveCalibration(0, cs, {**zero, "fallback": problem})
+        got = records.from_memory(self._zero, self.model_sha256)
+        return ActiveCalibration(0, got.calibrators, {**got.record, "fallback": problem})
 
     def active(self) -> ActiveCalibration:
         """The active set; picks up a version activated by another worker or replica."""
@@ -378,19 +349,8 @@ class FileStore:
         version = max(self.version_numbers()) + 1
         if version > MAX_VERSION:
             raise StoreUnwritable(f"the store holds its maximum of {MAX_VERSION} versions")
-        record = {
-            "version": version,
-            "parent": parent,
-            "created_at": _now(),
-            "source": "recalibrate",
-            "method": method,
-            "evaluation": evaluation,
-            "activated_on_creation": activate,
-            "reason": reason,
-            "calibrators": cs.to_dict(),
-        }
-        data = json.dumps(record, indent=1, allow_nan=False).encode()
-        sha = hashlib.sha256(data).hexdigest()
+        record = records.new_record(version, cs, parent, method, evaluation, activate, reason)
+        data, sha = records.encode(record)
         try:
             atomic_write(self._sidecar(version), sha.encode())
             atomic_write(self._path(version), data)
