@@ -13,7 +13,7 @@ from .body_limit import BodyLimitMiddleware
 from .errors import ERROR_RESPONSES, install_error_handlers
 from .metrics import ServiceMetrics
 from .observe import ObserveMiddleware
-from .routes import calibration, detect, health, v2
+from .routes import calibration, detect, health, ui, v2
 from .settings import Settings
 from .state import AppState
 
@@ -50,6 +50,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(detect.router, responses=ERROR_RESPONSES)
     app.include_router(calibration.router, responses=ERROR_RESPONSES)
     app.include_router(v2.router)
+    app.include_router(ui.router)
 
     app.add_middleware(
         BodyLimitMiddleware,
