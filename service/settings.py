@@ -25,6 +25,11 @@ class Settings(BaseSettings):
         default_factory=default_state_dir,
         description="calibrator versions and the active pointer (default $XDG_STATE_HOME/calidet)",
     )
+    store_url: str | None = Field(
+        None,
+        description="postgresql://user@host:port/db selects the PostgreSQL calibrator store (replicas on "
+        "several machines); unset = the file store under state_dir",
+    )
     admin_token: str | None = Field(None, description="bearer token of the admin endpoints; unset = refused")
     # Measured on 2 cores (BENCHMARKS.md): 2 workers x 1 thread serve 27-29 req/s from 2 clients on, against
     # 21-22 for 1 x 2; 1 x 2 answers a lone client sooner (38 vs 61 ms p50). Throughput wins the default.

@@ -28,6 +28,8 @@ async def readyz(request: Request):
         "status": "ready",
         "model_sha256": state.bundle.onnx_sha256,
         "calibration_version": state.store.active().version,
+        # detection serves from memory either way; recalibrate / activate need a writable store
+        "store": {"writable": state.store.read_only_reason is None, "problem": state.store.read_only_reason},
         "worker_pid": os.getpid(),
     }
 

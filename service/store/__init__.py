@@ -3,6 +3,7 @@
 from .base import MAX_VERSION, ActiveCalibration, CalibrationStore, StoreUnwritable, VersionNotFound
 from .factory import BACKENDS, open_store
 from .files import FileStore
+from .postgres import PostgresStore
 
 __all__ = [
     "BACKENDS",
@@ -10,6 +11,7 @@ __all__ = [
     "ActiveCalibration",
     "CalibrationStore",
     "FileStore",
+    "PostgresStore",
     "StoreUnwritable",
     "VersionNotFound",
     "open_store",

@@ -9,6 +9,7 @@ from detector.bundle import Bundle
 from ..settings import Settings
 from .base import CalibrationStore
 from .files import FileStore
+from .postgres import PostgresStore
 
 
 def _file_store(settings: Settings, bundle: Bundle) -> CalibrationStore:
@@ -17,13 +18,27 @@ def _file_store(settings: Settings, bundle: Bundle) -> CalibrationStore:
     )
 
 
+def _postgres_store(settings: Settings, bundle: Bundle) -> CalibrationStore:
+    return PostgresStore(
+        str(settings.store_url), bundle.onnx_sha256, bundle.calibrators_path, settings.reload_interval_s
+    )
+
+
 BACKENDS: dict[str, Callable[[Settings, Bundle], CalibrationStore]] = {
     "file": _file_store,
+    "postgres": _postgres_store,
 }
 
 
-def open_store(settings: Settings, bundle: Bundle, backend: str = "file") -> CalibrationStore:
-    """The store the service uses; ``backend`` names an entry of :data:`BACKENDS`."""
+def backend_of(settings: Settings) -> str:
+    """``postgres`` for a ``postgresql://`` CALIDET_STORE_URL, else the file store under the state dir."""
+    url = settings.store_url or ""
+    return "postgres" if url.startswith(("postgresql://", "postgres://")) else "file"
+
+
+def open_store(settings: Settings, bundle: Bundle, backend: str | None = None) -> CalibrationStore:
+    """The store the service uses; ``backend`` names an entry of :data:`BACKENDS` (default: by settings)."""
+    backend = backend or backend_of(settings)
     try:
         make = BACKENDS[backend]
     except KeyError:
