@@ -81,86 +81,112 @@ def _pg_bin(name: str) -> str | None:
     return cands[-1] if cands else None
 
 
-@pytest.fixture(scope="session")
-def postgres_url(tmp_path_factory):
-    """A real PostgreSQL server on a free loopback port for the session (Debian's postgresql binaries; as
-    root they run as nobody, since the server refuses root). Skips where no server binaries exist."""
-    import os
-    import subprocess
-    import time
+class PgServer:
+    """A real PostgreSQL server in a temporary directory on a free loopback port, stoppable and
+    restartable on the same data (Debian's postgresql binaries; as root they run as nobody, since the
+    server refuses root). ``PgServer.available()`` says whether the binaries exist."""
 
-    initdb, postgres = _pg_bin("initdb"), _pg_bin("postgres")
-    if not (initdb and postgres):
-        pytest.skip("PostgreSQL server binaries not found (apt-get install postgresql)")
-    import shutil
-    import tempfile
+    def __init__(self) -> None:
+        import os
+        import subprocess
+        import tempfile
 
-    from service.launch import free_port
+        from service.launch import free_port
 
-    # not under pytest's tmp dir: that is private to root, and the server runs as nobody when we are root
-    root = Path(tempfile.mkdtemp(prefix="calidet-pg-"))
-    root.chmod(0o755)
-    data, sock = root / "data", root / "sock"
-    sock.mkdir()
-    as_root = os.geteuid() == 0
+        self.initdb, self.postgres = _pg_bin("initdb"), _pg_bin("postgres")
+        # not under pytest's tmp dir: that is private to root, and the server runs as nobody when we are root
+        self.root = Path(tempfile.mkdtemp(prefix="calidet-pg-"))
+        self.root.chmod(0o755)
+        self.data, self.sock = self.root / "data", self.root / "sock"
+        self.sock.mkdir()
+        self.as_root = os.geteuid() == 0
+        if self.as_root:
+            os.chown(self.root, 65534, 65534)
+            os.chown(self.sock, 65534, 65534)
+        self.env = {**os.environ, "LC_ALL": "C"}
+        subprocess.run(
+            [self.initdb, "-D", str(self.data), "-A", "trust", "-U", "calidet", "--no-sync", "-E", "UTF8"],
+            check=True,
+            capture_output=True,
+            preexec_fn=self._demote,
+            env=self.env,
+            cwd=self.root,
+        )
+        self.port = free_port()
+        self.url = f"postgresql://calidet@127.0.0.1:{self.port}/postgres"
+        self.proc = None
 
-    def demote():
-        if as_root:
+    @staticmethod
+    def available() -> bool:
+        return bool(_pg_bin("initdb") and _pg_bin("postgres"))
+
+    def _demote(self) -> None:
+        import os
+
+        if self.as_root:
             os.setgid(65534)
             os.setuid(65534)
 
-    if as_root:
-        os.chown(root, 65534, 65534)
-        os.chown(sock, 65534, 65534)
-    env = {**os.environ, "LC_ALL": "C"}
-    subprocess.run(
-        [initdb, "-D", str(data), "-A", "trust", "-U", "calidet", "--no-sync", "-E", "UTF8"],
-        check=True,
-        capture_output=True,
-        preexec_fn=demote,
-        env=env,
-        cwd=root,
-    )
-    port = free_port()
-    proc = subprocess.Popen(
-        [
-            postgres,
-            "-D",
-            str(data),
-            "-p",
-            str(port),
-            "-k",
-            str(sock),
-            "-c",
-            "listen_addresses=127.0.0.1",
-            "-c",
-            "fsync=off",
-            "-c",
-            "max_connections=100",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        preexec_fn=demote,
-        env=env,
-        cwd=root,
-    )
-    url = f"postgresql://calidet@127.0.0.1:{port}/postgres"
-    import psycopg
+    def start(self, timeout: float = 30.0) -> PgServer:
+        import subprocess
+        import time
 
-    deadline = time.time() + 30
-    while True:
-        try:
-            psycopg.connect(url, connect_timeout=1).close()
-            break
-        except psycopg.OperationalError:
-            if proc.poll() is not None or time.time() > deadline:
-                proc.kill()
-                pytest.skip(f"PostgreSQL did not start: {proc.stderr.read().decode(errors='replace')[-500:]}")
-            time.sleep(0.2)
-    yield url
-    proc.terminate()
-    proc.wait(10)
-    shutil.rmtree(root, ignore_errors=True)
+        import psycopg
+
+        self.proc = subprocess.Popen(
+            [self.postgres, "-D", str(self.data), "-p", str(self.port), "-k", str(self.sock)]
+            + ["-c", "listen_addresses=127.0.0.1", "-c", "fsync=off", "-c", "max_connections=100"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            preexec_fn=self._demote,
+            env=self.env,
+            cwd=self.root,
+        )
+        deadline = time.time() + timeout
+        while True:
+            try:
+                psycopg.connect(self.url, connect_timeout=1).close()
+                return self
+            except psycopg.OperationalError:
+                if self.proc.poll() is not None or time.time() > deadline:
+                    self.proc.kill()
+                    err = self.proc.stderr.read().decode(errors="replace")[-500:]
+                    raise RuntimeError(f"PostgreSQL did not start: {err}") from None
+                time.sleep(0.2)
+
+    def stop(self) -> None:
+        """Fast shutdown: open connections are cut, committed data stays."""
+        import signal
+
+        if self.proc and self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            self.proc.wait(15)
+
+    def remove(self) -> None:
+        import shutil
+
+        self.stop()
+        shutil.rmtree(self.root, ignore_errors=True)
+
+
+@pytest.fixture(scope="session")
+def postgres_url():
+    """The session's PostgreSQL server; skips where no server binaries exist."""
+    if not PgServer.available():
+        pytest.skip("PostgreSQL server binaries not found (apt-get install postgresql)")
+    server = PgServer().start()
+    yield server.url
+    server.remove()
+
+
+@pytest.fixture
+def pg_server():
+    """A PostgreSQL server of the test's own, to stop and restart."""
+    if not PgServer.available():
+        pytest.skip("PostgreSQL server binaries not found (apt-get install postgresql)")
+    server = PgServer().start()
+    yield server
+    server.remove()
 
 
 @pytest.fixture

@@ -140,3 +140,43 @@ def test_two_service_replicas_share_one_database(default_bundle, tmp_path, pg_da
         assert sorted(r.json()["version"] for r in results) == [2, 3]
         assert httpx.post(b.url + "/v1/calibration/activate/1", headers=AUTH).status_code == 200
         assert _until(lambda: httpx.get(a.url + "/v1/calibration").json()["version"] == 1, 1.0)
+
+
+def test_the_database_stopped_mid_recalibration_loses_no_version(default_bundle, tmp_path, pg_server):
+    frames = [simulate_frame("nuscenes32", 33, i) for i in range(12)]
+    with ServiceProcess(
+        default_bundle, tmp_path / "s", store_url=pg_server.url, reload_interval_s="0.2"
+    ) as svc:
+        assert recalibrate(svc, frames, {"method": "temperature", "force": "true"}).json()["version"] == 1
+        got: list = []
+        t = threading.Thread(
+            target=lambda: got.append(recalibrate(svc, frames, {"method": "isotonic", "force": "true"}))
+        )
+        t.start()
+        time.sleep(0.3)  # the refit is fitting: its transaction is open or about to be
+        pg_server.stop()
+        t.join()
+        r = got[0]
+        assert r.status_code in (200, 503), r.text  # either it committed before the stop, or it is refused
+        committed = r.status_code == 200
+        for _ in range(3):  # detection keeps serving the version in memory
+            d = httpx.post(
+                svc.url + "/v1/detect",
+                content=frames[0].scan.points.tobytes(),
+                headers={"Content-Type": "application/octet-stream"},
+            )
+            assert d.status_code == 200 and d.json()["calibration_version"] == (2 if committed else 1)
+        assert _until(lambda: httpx.get(svc.url + "/readyz").json()["store"]["writable"] is False, 3.0)
+        assert recalibrate(svc, frames, {"method": "temperature"}).status_code == 503
+        pg_server.start()
+        assert _until(lambda: httpx.get(svc.url + "/readyz").json()["store"]["writable"] is True, 5.0)
+        with psycopg.connect(pg_server.url) as conn:
+            rows = conn.execute(
+                "SELECT version, sha256, record FROM calidet_versions ORDER BY version"
+            ).fetchall()
+        import hashlib
+
+        assert [v for v, _, _ in rows] == ([0, 1, 2] if committed else [0, 1])  # nothing half-written
+        assert all(hashlib.sha256(bytes(rec)).hexdigest() == sha for _, sha, rec in rows)
+        r = recalibrate(svc, frames, {"method": "temperature", "force": "true"})
+        assert r.status_code == 200 and r.json()["version"] == len(rows)
