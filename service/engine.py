@@ -42,17 +42,26 @@ class Engine:
 
     # -- detect -----------------------------------------------------------------------------------
     def detect(
-        self, clouds: list[np.ndarray], score_threshold: float, levels: tuple[float, ...], calibrated: bool
+        self,
+        clouds: list[np.ndarray],
+        score_threshold: float,
+        levels: tuple[float, ...],
+        calibrated: bool,
+        stats: dict[str, float] | None = None,
     ) -> dict[str, Any]:
+        """Detections of each cloud; ``stats`` (optional) receives ``build_ms``, the part of the frames'
+        ``calibration`` time spent building the answer's dicts (the service's Server-Timing ``build``)."""
         cal = self.store.active()  # one consistent set for the whole request
         cs = cal.calibrators if calibrated else IDENTITY
         dets, timings = self.runtime.detect_batch(clouds, cs.raw_score_cutoff(score_threshold))
         frames = []
         geom = self.bundle.geometry
+        build_ms = 0.0
         for pts, det, tm in zip(clouds, dets, timings, strict=True):
             t0 = time.perf_counter()
-            body = self._frame(det, cs, score_threshold, levels)
+            body, t_build = self._frame(det, cs, score_threshold, levels)
             cal_ms = (time.perf_counter() - t0) * 1e3
+            build_ms += (time.perf_counter() - t_build) * 1e3 if t_build else 0.0
             in_range = int(
                 np.count_nonzero(
                     (pts[:, 0] >= geom.x_min)
@@ -76,23 +85,28 @@ class Engine:
                     },
                 }
             )
+        if stats is not None:
+            stats["build_ms"] = build_ms
         return {"calibration_version": cal.version, "calibrated": calibrated, "frames": frames}
 
     def _frame(
         self, det: Detections, cs: CalibratorSet, threshold: float, levels: tuple[float, ...]
-    ) -> list[dict]:
+    ) -> tuple[list[dict], float]:
+        """The frame's detections as answered, and when building them began (perf_counter; 0: nothing
+        to build)."""
         if len(det) == 0:
-            return []
+            return [], 0.0
         scores = cs.calibrate_scores(det.scores)
         keep = scores >= threshold
         if not keep.any():
-            return []
+            return [], 0.0
         idx = np.flatnonzero(keep)
         iv = compute_intervals(det.mean[idx], det.variance[idx], det.pixel_xy[idx], cs, levels)
         dist_names = {
             n: "gaussian" if iv.gaussian[n] else f"non-gaussian ({_shape(cs.regressors_[n].method)})"
             for n in REGRESSORS
         }
+        t_build = time.perf_counter()
         out = []
         for j, i in enumerate(idx):
             b = det.boxes[i]
@@ -136,7 +150,7 @@ class Engine:
                     },
                 }
             )
-        return out
+        return out, t_build
 
     # -- recalibrate ------------------------------------------------------------------------------
     def samples(

@@ -35,16 +35,25 @@ def kitti_recalibration_files(root: Path, frame_ids: list[str]) -> list[tuple[st
 
 class ServiceProcess:
     def __init__(
-        self, bundle: Path, state_dir: Path, token: str | None = "test-token", workers: int = 1, **env: str
+        self,
+        bundle: Path,
+        state_dir: Path,
+        token: str | None = "test-token",
+        workers: int = 1,
+        root: Path = ROOT,
+        **env: str,
     ) -> None:
+        """``root``: the source tree the service runs from (another checkout, e.g. a git worktree of an
+        older commit, for before / after benchmarks)."""
         self.port = free_port()
+        self.root = Path(root)
         self.url = f"http://127.0.0.1:{self.port}"
         self.env = {
             **os.environ,
             "CALIDET_BUNDLE": str(bundle),
             "CALIDET_STATE_DIR": str(state_dir),
             "CALIDET_THREADS": "1",
-            "PYTHONPATH": str(ROOT),
+            "PYTHONPATH": str(root),
             **{f"CALIDET_{k.upper()}": v for k, v in env.items()},
         }
         self.env.pop("CALIDET_ADMIN_TOKEN", None)
@@ -72,7 +81,7 @@ class ServiceProcess:
         self.proc = subprocess.Popen(
             cmd,
             env=self.env,
-            cwd=ROOT,
+            cwd=self.root,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             start_new_session=True,

@@ -148,7 +148,8 @@ async def detect(
         del received
         parse_ms = (time.perf_counter() - t0) * 1e3
         t1 = time.perf_counter()
-        result = await run_in_threadpool(state.engine.detect, clouds, thr, lv, calibrated)
+        stats: dict[str, float] = {}
+        result = await run_in_threadpool(state.engine.detect, clouds, thr, lv, calibrated, stats)
         work_ms = (time.perf_counter() - t1) * 1e3
     t2 = time.perf_counter()
     for name, frame in zip(names, result["frames"], strict=True):
@@ -174,7 +175,12 @@ async def detect(
     body = json.dumps(response, separators=(",", ":"), allow_nan=False).encode()
     serialize_ms = (time.perf_counter() - t3) * 1e3
     timing = ", ".join(
-        [f"parse;dur={parse_ms:.3f}", f"pipeline;dur={work_ms:.3f}", f"serialize;dur={serialize_ms:.3f}"]
+        [
+            f"parse;dur={parse_ms:.3f}",
+            f"pipeline;dur={work_ms:.3f}",
+            f"build;dur={stats.get('build_ms', 0.0):.3f}",
+            f"serialize;dur={serialize_ms:.3f}",
+        ]
     )
     return Response(body, media_type="application/json", headers={"Server-Timing": timing})
 
