@@ -25,12 +25,18 @@ class Timing:
 class DetectorRuntime:
     """One onnxruntime session over a bundle's model."""
 
-    def __init__(self, bundle: Bundle, threads: int = 2, optimization: str = "all") -> None:
+    def __init__(
+        self, bundle: Bundle, threads: int = 2, optimization: str = "all", spinning: bool = True
+    ) -> None:
         import onnxruntime as ort
 
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
+        # onnxruntime's pool threads spin (busy-wait) for work after each run by default; "0" makes them
+        # block instead, leaving the core to the rest of the request and to concurrent requests
+        for pool in ("intra_op", "inter_op"):
+            opts.add_session_config_entry(f"session.{pool}.allow_spinning", "1" if spinning else "0")
         opts.graph_optimization_level = {
             "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
             "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,

@@ -35,6 +35,11 @@ class Settings(BaseSettings):
     # 21-22 for 1 x 2; 1 x 2 answers a lone client sooner (38 vs 61 ms p50). Throughput wins the default.
     workers: int = Field(2, ge=1, le=64, description="uvicorn worker processes (calidet serve)")
     threads: int = Field(0, ge=0, le=64, description="onnxruntime threads per worker; 0 = cores / workers")
+    onnx_spinning: bool = Field(
+        False,
+        description="let onnxruntime's threads busy-wait for work after each run (its own default); off, "
+        "they block and leave the core to parsing, decoding and other requests (BENCHMARKS.md)",
+    )
     max_body_mb: float = Field(64.0, gt=0, description="request body limit (413 above)")
     max_points: int = Field(400_000, ge=1, description="points per frame")
     max_frames: int = Field(8, ge=1, description="frames per detect request")

@@ -26,7 +26,7 @@ class AppState:
     @classmethod
     def load(cls, settings: Settings, metrics: ServiceMetrics) -> AppState:
         bundle = load_bundle(settings.bundle)  # verifies the ONNX sha256
-        runtime = DetectorRuntime(bundle, threads=settings.onnx_threads)
+        runtime = DetectorRuntime(bundle, threads=settings.onnx_threads, spinning=settings.onnx_spinning)
         store = open_store(settings, bundle)
         limiter = ConcurrencyLimiter(settings.max_concurrency, settings.max_queue, metrics.inflight)
         return cls(settings, bundle, Engine(bundle, runtime, store), store, limiter, metrics)
