@@ -25,6 +25,12 @@ RAW_FORMATS = tuple(_FLOATS_PER_POINT)  # raw float32 layouts a body may be sent
 def _finish(points: np.ndarray, where: str) -> np.ndarray:
     if points.shape[0] == 0:
         raise DataFormatError(f"{where}: the point cloud is empty")
+    # a finite sum proves every value finite (a NaN or an infinity never sums to a finite number):
+    # one pass, against ~25x that for the per-row test, which only a cloud failing it pays for
+    with np.errstate(over="ignore", invalid="ignore"):
+        finite = bool(np.isfinite(np.add.reduce(points, axis=None)))
+    if finite:
+        return np.ascontiguousarray(points, dtype=np.float32)
     bad = ~np.isfinite(points).all(axis=1)
     if bad.any():
         raise DataFormatError(

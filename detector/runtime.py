@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .bev import encode_bev
+from .bev import BatchBuffers, BEVEncoder
 from .bundle import Bundle
 from .decode import Detections, decode_output
 
@@ -20,6 +20,7 @@ class Timing:
     bev_ms: float = 0.0
     inference_ms: float = 0.0
     decode_ms: float = 0.0
+    points_in_range: int = 0  # counted by the BEV pass: x_min <= x < x_max, and so for y and z
 
 
 class DetectorRuntime:
@@ -46,6 +47,8 @@ class DetectorRuntime:
         self.bundle = bundle
         self.session = ort.InferenceSession(str(bundle.onnx_path), opts, providers=["CPUExecutionProvider"])
         self.input_name = self.session.get_inputs()[0].name
+        self.encoder = BEVEncoder(bundle.geometry)
+        self._inputs = BatchBuffers(bundle.geometry.input_shape)
 
     def infer(self, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Batch ``(B, C, nx, ny)`` -> score probabilities (B, 1, ..), normalised means and log-variances."""
@@ -58,14 +61,19 @@ class DetectorRuntime:
         """Detections per cloud; ``min_score`` (raw) skips decoding what the caller would drop."""
         b = self.bundle
         timings = [Timing() for _ in clouds]
-        bevs = []
-        for t, pts in zip(timings, clouds, strict=True):
+        # encoded straight into a reused input tensor (encode_bev's result, bit for bit)
+        batch, dirty = self._inputs.take(len(clouds))
+        try:
+            for i, (t, pts) in enumerate(zip(timings, clouds, strict=True)):
+                t0 = time.perf_counter()
+                was, dirty[i] = dirty[i], True  # a row left half-written by an error is cleared whole
+                t.points_in_range, dirty[i] = self.encoder.encode(pts, batch[i], was)
+                t.bev_ms = (time.perf_counter() - t0) * 1e3
             t0 = time.perf_counter()
-            bevs.append(encode_bev(pts, b.geometry))
-            t.bev_ms = (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
-        score, reg, logvar = self.infer(np.stack(bevs))
-        inf_ms = (time.perf_counter() - t0) * 1e3 / max(len(clouds), 1)
+            score, reg, logvar = self.infer(batch)
+            inf_ms = (time.perf_counter() - t0) * 1e3 / max(len(clouds), 1)
+        finally:
+            self._inputs.give(batch, dirty)
         dets = []
         for i, t in enumerate(timings):
             t.inference_ms = inf_ms
