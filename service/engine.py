@@ -34,11 +34,53 @@ def _r(v: float, nd: int = 5) -> float | None:
     return round(v, nd) if math.isfinite(v) else None
 
 
+_EXACT = 2.0**52  # beyond this a float64 has no fraction left to round
+
+
+def rounded(a: np.ndarray, nd: int) -> list:
+    """``[_r(v, nd) for v in a]`` for a whole array at once (nested lists for 2-D), to the bit: Python's
+    round is the exact decimal rounding (half to even) of the binary value, and ``rint(a * 10**nd) /
+    10**nd`` is the same number wherever ``a * 10**nd`` lies clear of a tie by more than its own
+    rounding error (the division of two exact values is correctly rounded, as strtod is); the few values
+    next to a tie, too large, or not finite go through :func:`_r` itself."""
+    a = np.asarray(a, dtype=np.float64)
+    scale = 10.0**nd
+    with np.errstate(over="ignore", invalid="ignore"):
+        t = a * scale
+        near_tie = np.abs(t - np.floor(t) - 0.5) <= 1e-9 * np.maximum(1.0, np.abs(t))
+        odd = near_tie | ~(np.abs(t) < _EXACT)
+        y = np.rint(t) / scale
+    if not odd.any():
+        return y.tolist()
+    flat = y.ravel().tolist()
+    src = a.ravel()
+    for i in np.flatnonzero(odd.ravel()).tolist():
+        flat[i] = _r(src[i], nd)
+    if a.ndim <= 1:
+        return flat
+    cols = a.shape[-1]
+    return [flat[i : i + cols] for i in range(0, len(flat), cols)]
+
+
 class Engine:
     def __init__(self, bundle: Bundle, runtime: DetectorRuntime, store: CalibrationStore) -> None:
         self.bundle = bundle
         self.runtime = runtime
         self.store = store
+        # raw-score cutoff per (calibration version, calibrated, threshold): a 10 k-point grid through
+        # the score calibrator, the same answer for every request until the version changes
+        self._cutoffs: dict[tuple[int, bool, float], tuple[CalibratorSet, float]] = {}
+
+    def raw_score_cutoff(self, version: int, cs: CalibratorSet, calibrated: bool, threshold: float) -> float:
+        key = (version, calibrated, float(threshold))
+        hit = self._cutoffs.get(key)
+        if hit is not None and hit[0] is cs:
+            return hit[1]
+        cutoff = cs.raw_score_cutoff(threshold)
+        if len(self._cutoffs) >= 64:
+            self._cutoffs.clear()
+        self._cutoffs[key] = (cs, cutoff)
+        return cutoff
 
     # -- detect -----------------------------------------------------------------------------------
     def detect(
@@ -53,29 +95,19 @@ class Engine:
         ``calibration`` time spent building the answer's dicts (the service's Server-Timing ``build``)."""
         cal = self.store.active()  # one consistent set for the whole request
         cs = cal.calibrators if calibrated else IDENTITY
-        dets, timings = self.runtime.detect_batch(clouds, cs.raw_score_cutoff(score_threshold))
+        cutoff = self.raw_score_cutoff(cal.version, cs, calibrated, score_threshold)
+        dets, timings = self.runtime.detect_batch(clouds, cutoff)
         frames = []
-        geom = self.bundle.geometry
         build_ms = 0.0
         for pts, det, tm in zip(clouds, dets, timings, strict=True):
             t0 = time.perf_counter()
             body, t_build = self._frame(det, cs, score_threshold, levels)
             cal_ms = (time.perf_counter() - t0) * 1e3
             build_ms += (time.perf_counter() - t_build) * 1e3 if t_build else 0.0
-            in_range = int(
-                np.count_nonzero(
-                    (pts[:, 0] >= geom.x_min)
-                    & (pts[:, 0] < geom.x_max)
-                    & (pts[:, 1] >= geom.y_min)
-                    & (pts[:, 1] < geom.y_max)
-                    & (pts[:, 2] >= geom.z_min)
-                    & (pts[:, 2] < geom.z_max)
-                )
-            )
             frames.append(
                 {
                     "points": int(len(pts)),
-                    "points_in_range": in_range,
+                    "points_in_range": int(tm.points_in_range),  # counted by the BEV pass
                     "detections": body,
                     "timing_ms": {
                         "bev": _r(tm.bev_ms, 3),
@@ -107,46 +139,60 @@ class Engine:
             for n in REGRESSORS
         }
         t_build = time.perf_counter()
+        # every number rounded a whole array at a time, then the dicts zipped together
+        n = len(idx)
+        score_l, raw_l = rounded(scores[idx], 5), rounded(det.scores[idx], 5)
+        boxes = det.boxes[idx]
+        box_l = rounded(boxes[:, :6], 4)
+        yaw_l = rounded(boxes[:, 6], 5)
+        pix_l = rounded(det.pixel_xy[idx], 3)
+        mean_l = rounded(det.mean[idx], 6)
+        var_l = rounded(det.variance[idx], 8)
+        cal_l = rounded(iv.variance, 8)
+        flip_l = rounded(iv.flip_probability, 5)
+        center_l = rounded(iv.estimate["yaw"], 5)
+        per_level = []
+        for p in levels:
+            bounds = {
+                m: (rounded(iv.metric[m][p][0], 4), rounded(iv.metric[m][p][1], 4))
+                for m in ("x", "y", "l", "w")
+            }
+            per_level.append((f"{p:g}", bounds, rounded(iv.yaw_half[p], 5)))
+        dists = [dist_names[name] for name in REGRESSORS]
         out = []
-        for j, i in enumerate(idx):
-            b = det.boxes[i]
+        for j in range(n):
+            b, m, v, c = box_l[j], mean_l[j], var_l[j], cal_l[j]
             out.append(
                 {
                     "class": "Car",
-                    "score": _r(scores[i]),
-                    "raw_score": _r(det.scores[i]),
+                    "score": score_l[j],
+                    "raw_score": raw_l[j],
                     "box": {
-                        "x": _r(b[0], 4),
-                        "y": _r(b[1], 4),
-                        "z": _r(b[2], 4),
-                        "l": _r(b[3], 4),
-                        "w": _r(b[4], 4),
-                        "h": _r(b[5], 4),
-                        "yaw": _r(b[6], 5),
+                        "x": b[0],
+                        "y": b[1],
+                        "z": b[2],
+                        "l": b[3],
+                        "w": b[4],
+                        "h": b[5],
+                        "yaw": yaw_l[j],
                     },
-                    "pixel": {"x": _r(det.pixel_xy[i, 0], 3), "y": _r(det.pixel_xy[i, 1], 3)},
+                    "pixel": {"x": pix_l[j][0], "y": pix_l[j][1]},
                     "encoding": {
-                        n: {
-                            "mean": _r(det.mean[i, k], 6),
-                            "variance_raw": _r(det.variance[i, k], 8),
-                            "variance_calibrated": _r(iv.variance[j, k], 8),
-                            "distribution": dist_names[n],
+                        name: {
+                            "mean": m[k],
+                            "variance_raw": v[k],
+                            "variance_calibrated": c[k],
+                            "distribution": dists[k],
                         }
-                        for k, n in enumerate(REGRESSORS)
+                        for k, name in enumerate(REGRESSORS)
                     },
-                    "flip_probability": _r(iv.flip_probability[j], 5),
+                    "flip_probability": flip_l[j],
                     "intervals": {
-                        f"{p:g}": {
-                            **{
-                                m: [_r(iv.metric[m][p][0][j], 4), _r(iv.metric[m][p][1][j], 4)]
-                                for m in ("x", "y", "l", "w")
-                            },
-                            "yaw": {
-                                "center": _r(iv.estimate["yaw"][j], 5),
-                                "half_width": _r(iv.yaw_half[p][j], 5),
-                            },
+                        key: {
+                            **{mm: [lo[j], hi[j]] for mm, (lo, hi) in bounds.items()},
+                            "yaw": {"center": center_l[j], "half_width": half[j]},
                         }
-                        for p in levels
+                        for key, bounds, half in per_level
                     },
                 }
             )
