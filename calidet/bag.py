@@ -107,7 +107,11 @@ def local_detector(
     state = state_dir or Path(tempfile.mkdtemp(prefix="calidet-bag-"))
     settings = Settings(bundle=bundle, state_dir=state)
     b = load_bundle(bundle)
-    engine = Engine(b, DetectorRuntime(b, threads=settings.onnx_threads), open_store(settings, b))
+    engine = Engine(
+        b,
+        DetectorRuntime(b, settings.onnx_threads, providers=settings.execution_providers),
+        open_store(settings, b),
+    )
     thr = settings.default_score_threshold if score_threshold is None else score_threshold
     lv = tuple(levels) if levels else (0.68, 0.95)
 

@@ -5,7 +5,9 @@ points -> :func:`encode_bev` -> ONNX model -> :func:`decode_output`. No torch.
 
 from __future__ import annotations
 
+import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,6 +15,44 @@ import numpy as np
 from .bev import BatchBuffers, BEVEncoder
 from .bundle import Bundle
 from .decode import Detections, decode_output
+
+log = logging.getLogger("calidet.runtime")
+
+CPU = "CPUExecutionProvider"
+# CALIDET_PROVIDERS' short names -> onnxruntime execution providers (the full names are accepted too)
+PROVIDERS: dict[str, str] = {
+    "cpu": CPU,
+    "cuda": "CUDAExecutionProvider",
+    "tensorrt": "TensorrtExecutionProvider",
+    "rocm": "ROCMExecutionProvider",
+    "migraphx": "MIGraphXExecutionProvider",
+    "openvino": "OpenVINOExecutionProvider",
+    "directml": "DmlExecutionProvider",
+    "coreml": "CoreMLExecutionProvider",
+}
+
+
+def parse_providers(spec: str | Sequence[str]) -> list[str]:
+    """``"cuda,cpu"`` (or a list of names) -> onnxruntime provider names in order of preference, CPU
+    always last as the fallback. Unknown or repeated names raise ValueError."""
+    names = spec.split(",") if isinstance(spec, str) else list(spec)
+    by_lower = {**PROVIDERS, **{v.lower(): v for v in PROVIDERS.values()}}
+    out: list[str] = []
+    for raw in names:
+        name = raw.strip().lower()
+        if not name:
+            raise ValueError(f"empty provider name in {spec!r}")
+        if name not in by_lower:
+            raise ValueError(
+                f"unknown onnxruntime execution provider {raw.strip()!r}; known: {', '.join(PROVIDERS)}"
+            )
+        provider = by_lower[name]
+        if provider in out:
+            raise ValueError(f"provider {raw.strip()!r} given twice in {spec!r}")
+        out.append(provider)
+    if CPU in out and out[-1] != CPU:
+        raise ValueError(f"cpu must come last in {spec!r}: it is the fallback of every other provider")
+    return [*out, CPU] if CPU not in out else out
 
 
 @dataclass
@@ -27,7 +67,12 @@ class DetectorRuntime:
     """One onnxruntime session over a bundle's model."""
 
     def __init__(
-        self, bundle: Bundle, threads: int = 2, optimization: str = "all", spinning: bool = True
+        self,
+        bundle: Bundle,
+        threads: int = 2,
+        optimization: str = "all",
+        providers: str | Sequence[str] = ("cpu",),
+        spinning: bool = True,
     ) -> None:
         import onnxruntime as ort
 
@@ -45,7 +90,27 @@ class DetectorRuntime:
             "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
         }[optimization]
         self.bundle = bundle
-        self.session = ort.InferenceSession(str(bundle.onnx_path), opts, providers=["CPUExecutionProvider"])
+        self.requested_providers = parse_providers(providers)
+        available = ort.get_available_providers()
+        usable = [p for p in self.requested_providers if p in available]
+        for p in self.requested_providers:
+            if p not in available:
+                log.warning(
+                    "onnxruntime execution provider %s is not available in this onnxruntime build "
+                    "(available: %s); falling back to %s",
+                    p,
+                    ", ".join(available),
+                    ", ".join(usable),
+                )
+        self.session = ort.InferenceSession(str(bundle.onnx_path), opts, providers=usable)
+        # what the session really uses: a provider the build has can still fail to start (no driver)
+        self.providers: list[str] = list(self.session.get_providers())
+        self.missing_providers = [p for p in self.requested_providers if p not in self.providers]
+        for p in self.missing_providers:
+            if p in available:
+                log.warning(
+                    "onnxruntime execution provider %s did not start; running on %s", p, self.providers
+                )
         self.input_name = self.session.get_inputs()[0].name
         self.encoder = BEVEncoder(bundle.geometry)
         self._inputs = BatchBuffers(bundle.geometry.input_shape)

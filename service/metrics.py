@@ -95,6 +95,25 @@ class ServiceMetrics:
             "calidet_workers", "live worker processes", registry=self.registry, multiprocess_mode="livesum"
         )
         self.workers.set(1)
+        # an info metric in gauge form (prometheus_client's Info does not work across worker processes)
+        self.execution_provider = Gauge(
+            "calidet_execution_provider",
+            "1 for each onnxruntime execution provider the sessions use (rank 0 first); workers agree",
+            ["provider", "rank"],
+            registry=self.registry,
+            multiprocess_mode="livemax",
+        )
+        self.providers_missing = Gauge(
+            "calidet_execution_providers_missing",
+            "CALIDET_PROVIDERS entries not in use (absent from this onnxruntime build, or failed to start)",
+            registry=self.registry,
+            multiprocess_mode="livemax",
+        )
+
+    def set_providers(self, in_use: list[str], missing: list[str]) -> None:
+        for rank, provider in enumerate(in_use):
+            self.execution_provider.labels(provider=provider, rank=str(rank)).set(1)
+        self.providers_missing.set(len(missing))
 
     def exposition(self) -> bytes:
         """The text format of every worker's metrics (this process's only, outside multiprocess mode)."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_BUNDLE = Path(__file__).resolve().parents[1] / "models" / "default"
@@ -39,6 +39,12 @@ class Settings(BaseSettings):
         False,
         description="let onnxruntime's threads busy-wait for work after each run (its own default); off, "
         "they block and leave the core to parsing, decoding and other requests (BENCHMARKS.md)",
+    )
+    providers: str = Field(
+        "cpu",
+        description="onnxruntime execution providers in order of preference, comma-separated (cuda, "
+        "tensorrt, rocm, openvino, directml, coreml, cpu); CPU is always the last resort, and a provider "
+        "this onnxruntime build lacks is skipped with a warning (the gpu extra brings onnxruntime-gpu)",
     )
     max_body_mb: float = Field(64.0, gt=0, description="request body limit (413 above)")
     max_points: int = Field(400_000, ge=1, description="points per frame")
@@ -89,6 +95,21 @@ class Settings(BaseSettings):
         ge=0,
         description="on SIGTERM, requests in flight get this many seconds to finish before they are cut",
     )
+
+    @field_validator("providers")
+    @classmethod
+    def _known_providers(cls, v: str) -> str:
+        from detector.runtime import parse_providers
+
+        parse_providers(v)  # ValueError: unknown, repeated or empty names
+        return v
+
+    @property
+    def execution_providers(self) -> list[str]:
+        """onnxruntime provider names, CPU last (:func:`detector.runtime.parse_providers`)."""
+        from detector.runtime import parse_providers
+
+        return parse_providers(self.providers)
 
     @property
     def onnx_threads(self) -> int:

@@ -26,7 +26,13 @@ class AppState:
     @classmethod
     def load(cls, settings: Settings, metrics: ServiceMetrics) -> AppState:
         bundle = load_bundle(settings.bundle)  # verifies the ONNX sha256
-        runtime = DetectorRuntime(bundle, threads=settings.onnx_threads, spinning=settings.onnx_spinning)
+        runtime = DetectorRuntime(
+            bundle,
+            threads=settings.onnx_threads,
+            providers=settings.execution_providers,
+            spinning=settings.onnx_spinning,
+        )
+        metrics.set_providers(runtime.providers, runtime.missing_providers)
         store = open_store(settings, bundle)
         limiter = ConcurrencyLimiter(settings.max_concurrency, settings.max_queue, metrics.inflight)
         return cls(settings, bundle, Engine(bundle, runtime, store), store, limiter, metrics)

@@ -53,4 +53,6 @@ async def model(state: State) -> dict:
     training = dict(m.get("training", {}))
     training.pop("history", None)
     m["training"] = training
-    return {**m, "name": state.bundle.name}
+    runtime = state.engine.runtime
+    providers = {"in_use": runtime.providers, "requested": runtime.requested_providers}
+    return {**m, "name": state.bundle.name, "execution_providers": providers}
