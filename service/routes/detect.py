@@ -142,15 +142,13 @@ async def detect(
     # limiter's); then admission; parsing and inference in worker threads, max_concurrency at a time.
     received = await receive_frames(request, format, state.settings.max_frames)
     async with state.limiter.admit(), state.limiter.compute():
-        t0 = time.perf_counter()
-        names, clouds = await run_in_threadpool(parse_frames, received, state.settings.max_points)
+        stats: dict[str, float] = {}
+        names, result = await run_in_threadpool(
+            _parse_and_detect, state, received, thr, lv, calibrated, stats
+        )
         ros_headers, form = received.ros_headers, received.form
         del received
-        parse_ms = (time.perf_counter() - t0) * 1e3
-        t1 = time.perf_counter()
-        stats: dict[str, float] = {}
-        result = await run_in_threadpool(state.engine.detect, clouds, thr, lv, calibrated, stats)
-        work_ms = (time.perf_counter() - t1) * 1e3
+        parse_ms, work_ms = stats["parse_ms"], stats["pipeline_ms"]
     t2 = time.perf_counter()
     for name, frame in zip(names, result["frames"], strict=True):
         frame["name"] = name
@@ -183,6 +181,24 @@ async def detect(
         ]
     )
     return Response(body, media_type="application/json", headers={"Server-Timing": timing})
+
+
+def _parse_and_detect(
+    state: Any,
+    received: Any,
+    thr: float,
+    lv: tuple[float, ...],
+    calibrated: bool,
+    stats: dict[str, float],
+) -> tuple[list[str], dict[str, Any]]:
+    """Parsing and the pipeline in one worker-thread hop (blocking); their times into ``stats``."""
+    t0 = time.perf_counter()
+    names, clouds = parse_frames(received, state.settings.max_points)
+    t1 = time.perf_counter()
+    result = state.engine.detect(clouds, thr, lv, calibrated, stats)
+    stats["parse_ms"] = (t1 - t0) * 1e3
+    stats["pipeline_ms"] = (time.perf_counter() - t1) * 1e3
+    return names, result
 
 
 def _formatted(
