@@ -6,7 +6,11 @@ memory (all its processes). Each client sends a ~120 k-point kitti64 frame back 
 both services up at once and their cells interleaved (``--reps`` times each, in a shuffled order), and
 reports the CPU time the idle service burns in the half second after one request.
 
+``--trees A,B`` does the same with the service served from several source trees (before / after a
+change: ``git worktree add /tmp/before <commit>``).
+
     python benchmarks/bench_throughput.py [--seconds 10] [--splits 1x2,2x1,1x1,2x2] [--spinning 1,0]
+        [--trees .,/tmp/before] [--reps 2]
 """
 
 from __future__ import annotations
@@ -93,28 +97,38 @@ def main() -> None:
     ap.add_argument("--clients", default="1,2,4,8")
     ap.add_argument("--splits", default="1x2,2x1,1x1,2x2", help="WORKERSxTHREADS, comma-separated")
     ap.add_argument("--spinning", default="", help="onnxruntime spinning values to compare, e.g. 1,0")
+    ap.add_argument("--trees", default="", help="source trees to compare (git worktrees), comma-separated")
     ap.add_argument("--reps", type=int, default=1, help="cells per variant and client count (interleaved)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     body = simulate_frame("kitti64", 0, 0).scan.points.tobytes()
     clients = [int(c) for c in args.clients.split(",")]
     spins = [v for v in args.spinning.split(",") if v] or [None]
+    trees = [Path(t).resolve() for t in args.trees.split(",") if t] or [ROOT]
+    variants = [(t, spin) for t in trees for spin in spins]
+
+    def label(v: tuple[Path, str | None]) -> str:
+        tree, spin = v
+        name = "" if len(trees) == 1 else ("this tree" if tree == ROOT else tree.name)
+        return ", ".join(x for x in (name, "" if spin is None else f"spinning {spin}") if x) or "-"
+
     rng = random.Random(args.seed)
     rows = []
     print(f"{args.seconds:g} s per cell, ~{len(body) // 16} points per request")
-    print("| workers x threads | spinning | clients | req/s | p50 ms | p99 ms | 503s | errors | RSS MB |")
+    print("| workers x threads | variant | clients | req/s | p50 ms | p99 ms | 503s | errors | RSS MB |")
     print("|---|---|---|---|---|---|---|---|---|")
     for split in args.splits.split(","):
         workers, threads = (int(v) for v in split.split("x"))
         with tempfile.TemporaryDirectory() as state, ExitStack() as stack:
             svcs = {}
-            for spin in spins:
+            for k, (tree, spin) in enumerate(variants):
                 extra = {} if spin is None else {"onnx_spinning": spin}
-                svcs[spin] = stack.enter_context(
+                svcs[(tree, spin)] = stack.enter_context(
                     ServiceProcess(
                         args.bundle,
-                        Path(state) / f"spin{spin}",
+                        Path(state) / f"v{k}",
                         workers=workers,
+                        root=tree,
                         threads=str(threads),
                         max_queue="64",
                         **extra,
@@ -123,30 +137,30 @@ def main() -> None:
             for svc in svcs.values():
                 run_load(svc.url, body, clients=max(clients), seconds=2.0)  # warm every worker
             if spins != [None]:
-                for spin, svc in svcs.items():
+                for v, svc in svcs.items():
                     ms = idle_cpu_ms(svc.url, svc.proc.pid, body)
-                    print(
-                        f"{workers} x {threads}, spinning {spin}: {ms:.0f} CPU-ms in the 0.5 s after a request"
+                    print(f"{workers} x {threads}, {label(v)}: {ms:.0f} CPU-ms in the 0.5 s after a request")
+                    rows.append(
+                        {"workers": workers, "threads": threads, "variant": label(v), "idle_cpu_ms": ms}
                     )
-                    rows.append({"workers": workers, "threads": threads, "spinning": spin, "idle_cpu_ms": ms})
             for n in clients:
-                order = [spin for spin in spins for _ in range(args.reps)]
+                order = [v for v in variants for _ in range(args.reps)]
                 rng.shuffle(order)
-                for spin in order:
-                    svc = svcs[spin]
+                for v in order:
+                    svc = svcs[v]
                     s = run_load(svc.url, body, clients=n, seconds=args.seconds).summary()
                     mem = rss_mb(svc.proc.pid)
                     rows.append(
                         {
                             "workers": workers,
                             "threads": threads,
-                            "spinning": spin,
+                            "variant": label(v),
                             **s,
                             "rss_mb": round(mem, 1),
                         }
                     )
                     print(
-                        f"| {workers} x {threads} | {spin} | {n} | {s['throughput_rps']:.1f} | {s['p50_ms']} "
+                        f"| {workers} x {threads} | {label(v)} | {n} | {s['throughput_rps']:.1f} | {s['p50_ms']} "
                         f"| {s['p99_ms']} | {s['shed_503']} | {s['errors']} | {mem:.0f} |",
                         flush=True,
                     )
@@ -154,9 +168,7 @@ def main() -> None:
     best = {}
     for n in clients:
         cell = max((r for r in cells if r["clients"] == n), key=lambda r: r["throughput_rps"])
-        best[n] = f"{cell['workers']}x{cell['threads']}" + (
-            f" spinning {cell['spinning']}" if cell["spinning"] is not None else ""
-        )
+        best[n] = f"{cell['workers']}x{cell['threads']} {cell['variant']}"
     print("best split per client count:", json.dumps(best))
     print(json.dumps(rows))
 

@@ -6,6 +6,7 @@ points -> :func:`encode_bev` -> ONNX model -> :func:`decode_output`. No torch.
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -114,10 +115,15 @@ class DetectorRuntime:
         self.input_name = self.session.get_inputs()[0].name
         self.encoder = BEVEncoder(bundle.geometry)
         self._inputs = BatchBuffers(bundle.geometry.input_shape)
+        # onnxruntime runs are serialised: its threads already fill the cores, and a second run at once
+        # would only share them; meanwhile another request's parse, BEV and decoding go on in its thread
+        self._run_lock = threading.Lock()
 
     def infer(self, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Batch ``(B, C, nx, ny)`` -> score probabilities (B, 1, ..), normalised means and log-variances."""
-        score, reg, logvar = self.session.run(None, {self.input_name: np.ascontiguousarray(bev, np.float32)})
+        x = np.ascontiguousarray(bev, np.float32)
+        with self._run_lock:  # one run at a time: concurrent requests overlap around it, not inside it
+            score, reg, logvar = self.session.run(None, {self.input_name: x})
         return score, reg, logvar
 
     def detect_batch(
