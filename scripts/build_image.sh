@@ -16,8 +16,9 @@
 #   --keep-image   keep the image afterwards (default: kept; --remove-image removes it)
 # podman / buildah: STORAGE_DRIVER and BUILDAH_ISOLATION are honoured (chroot isolation by default here,
 # which also builds inside a container). When `podman run` cannot start a container (no rlimits or
-# namespaces in a sandbox) and buildah is present, the check runs it with `buildah run --isolation
-# chroot` instead: same image and user, host network, no read-only root.
+# namespaces in a sandbox) and buildah is present, the check runs the image's root filesystem itself
+# (buildah mount), read-only in a private mount namespace with tmpfs /tmp and state dir, as uid 10001 on
+# the host network (as root; otherwise `buildah run --isolation chroot`, root filesystem writable).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -140,16 +141,18 @@ NAME="calidet-check-$$"
 RUNNER=""
 BUILDAH_CTR=""
 BUILDAH_PID=""
+ROOTFS=""
 WORK="$(mktemp -d)"
 
 cleanup() {
     case "$RUNNER" in
         docker|podman) "$RUNNER" rm -f "$NAME" >/dev/null 2>&1 || true ;;
-        buildah)
+        buildah|chroot)
             if [ -n "$BUILDAH_PID" ]; then
                 kill -TERM -- "-$BUILDAH_PID" 2>/dev/null || true
                 wait "$BUILDAH_PID" 2>/dev/null || true
             fi
+            [ -n "$ROOTFS" ] && buildah umount "$BUILDAH_CTR" >/dev/null 2>&1 || true
             [ -n "$BUILDAH_CTR" ] && buildah rm "$BUILDAH_CTR" >/dev/null 2>&1 || true ;;
     esac
     rm -rf "$WORK"
@@ -171,9 +174,13 @@ run_engine() {
         -e MPLCONFIGDIR=/tmp/matplotlib "$TAG" >/dev/null
 }
 
+# the image's ENV lines, for the chroot runner (PATH first: the image's own, when it has one, wins)
+IMAGE_ENV=(PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin)
+
 in_image() {  # a command in the running container, its stdout here
     case "$RUNNER" in
         docker|podman) "$RUNNER" exec "$NAME" "$@" ;;
+        chroot) env -i "${IMAGE_ENV[@]}" chroot --userspec=10001:10001 "$ROOTFS" sh -c 'cd /app && exec "$@"' sh "$@" ;;
         buildah) buildah run --isolation chroot --user 10001:10001 "$BUILDAH_CTR" -- "$@" ;;
     esac
 }
@@ -187,15 +194,37 @@ else
     [ -s "$WORK/podman.err" ] && say "run: podman cannot start a container here: $(tail -1 "$WORK/podman.err")"
     podman rm -f "$NAME" >/dev/null 2>&1 || true
     command -v buildah >/dev/null || die "no engine can run the image"
-    say "run: buildah run --isolation chroot (host network, root filesystem writable)"
     BUILDAH_CTR="$(buildah from "$TAG")"
-    # the state dir must be writable by uid 10001, as the emptyDir of the Deployment
-    setsid buildah run --isolation chroot --user 10001:10001 \
-        --env CALIDET_ADMIN_TOKEN="$TOKEN" --env CALIDET_WORKERS=2 --env CALIDET_THREADS=1 \
-        "$BUILDAH_CTR" -- .venv-serve/bin/calidet serve --host 127.0.0.1 --port "$PORT" \
-        >"$WORK/server.log" 2>&1 &
-    BUILDAH_PID=$!
-    RUNNER=buildah
+    if [ "$(id -u)" = 0 ] && command -v unshare >/dev/null && command -v chroot >/dev/null; then
+        # the image's root filesystem mounted read-only in a private mount namespace, tmpfs on /tmp and
+        # the state dir, the service run in it as uid 10001: what the Deployment's securityContext does
+        say "run: the image's root read-only in a mount namespace (buildah mount, unshare, chroot; host network)"
+        ROOTFS="$(buildah mount "$BUILDAH_CTR")"
+        mapfile -t -O 1 IMAGE_ENV < <(buildah inspect --type image --format '{{range .OCIv1.Config.Env}}{{println .}}{{end}}' "$TAG" | sed '/^$/d')
+        cat >"$WORK/chroot.sh" <<SH
+set -e
+mount --bind "$ROOTFS" "$ROOTFS"
+mount -o remount,bind,ro "$ROOTFS"
+mount -t tmpfs -o mode=1777 tmpfs "$ROOTFS/tmp"
+mount -t tmpfs -o mode=1777 tmpfs "$ROOTFS/var/lib/calidet"
+mount -t proc proc "$ROOTFS/proc"
+mount --rbind /dev "$ROOTFS/dev"
+if touch "$ROOTFS/app/.write-check" 2>/dev/null; then echo "the root filesystem is writable"; exit 1; fi
+exec chroot --userspec=10001:10001 "$ROOTFS" sh -c 'cd /app && exec .venv-serve/bin/calidet serve --host 127.0.0.1 --port $PORT'
+SH
+        setsid env -i "${IMAGE_ENV[@]}" CALIDET_ADMIN_TOKEN="$TOKEN" CALIDET_WORKERS=2 CALIDET_THREADS=1 \
+            MPLCONFIGDIR=/tmp/matplotlib "$(command -v unshare)" -m bash "$WORK/chroot.sh" >"$WORK/server.log" 2>&1 &
+        BUILDAH_PID=$!
+        RUNNER=chroot
+    else
+        say "run: buildah run --isolation chroot (host network, root filesystem writable)"
+        setsid buildah run --isolation chroot --user 10001:10001 \
+            --env CALIDET_ADMIN_TOKEN="$TOKEN" --env CALIDET_WORKERS=2 --env CALIDET_THREADS=1 \
+            "$BUILDAH_CTR" -- .venv-serve/bin/calidet serve --host 127.0.0.1 --port "$PORT" \
+            >"$WORK/server.log" 2>&1 &
+        BUILDAH_PID=$!
+        RUNNER=buildah
+    fi
 fi
 say "run: $RUNNER, $URL, uid $(in_image id -u)"
 
@@ -206,18 +235,18 @@ import sys, urllib.request
 sys.exit(urllib.request.urlopen(sys.argv[1], timeout=2).status != 200)
 EOF
 do
-    if [ "$RUNNER" = buildah ] && ! kill -0 "$BUILDAH_PID" 2>/dev/null; then
+    if [ -n "$BUILDAH_PID" ] && ! kill -0 "$BUILDAH_PID" 2>/dev/null; then
         tail -30 "$WORK/server.log" >&2
         die "the service exited before it was ready (log above)"
     fi
-    if [ "$RUNNER" != buildah ] && [ "$("$RUNNER" inspect --format '{{.State.Running}}' "$NAME")" != true ]; then
+    if [ -z "$BUILDAH_PID" ] && [ "$("$RUNNER" inspect --format '{{.State.Running}}' "$NAME")" != true ]; then
         "$RUNNER" logs "$NAME" 2>&1 | tail -30 >&2
         die "the container exited before it was ready (log above)"
     fi
     if [ $(( $(date +%s) - t0 )) -gt 120 ]; then
         case "$RUNNER" in
             docker|podman) "$RUNNER" logs "$NAME" 2>&1 | tail -30 >&2 ;;
-            buildah) tail -30 "$WORK/server.log" >&2 ;;
+            buildah|chroot) tail -30 "$WORK/server.log" >&2 ;;
         esac
         die "/readyz did not answer 200 within 120 s"
     fi
