@@ -1,0 +1,212 @@
+"""calidet's /v1/detect against the floor under it, in one interleaved run: the same pipeline in-process
+(parse, BEV, onnxruntime, decode + NMS, calibration, the JSON answer; no HTTP) and bare onnxruntime
+inference of the same input and threads, for one client (p50 / p99) and for ``--clients`` concurrent
+clients (throughput), at each workers x threads split. Arms are interleaved in a shuffled order each
+round, and the first request after each switch is discarded. (A peer server such as BentoML is not
+wrapped here: see BENCHMARKS.md.)
+
+    python benchmarks/bench_peers.py [--splits 1x2,2x1] [--requests 40] [--clients 4] [--seconds 6]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import random
+import statistics
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from detector.sim.generate import simulate_frame  # noqa: E402
+from service.launch import ServiceProcess  # noqa: E402
+from service.loadgen import run_load  # noqa: E402
+
+THRESHOLD, LEVELS = 0.1, (0.68, 0.95)
+
+
+def _pipeline(bundle_dir: Path, state: Path, threads: int, bare: bool):
+    """One request's work in-process, as a function of the body: the service's pipeline (parse,
+    engine, JSON), or bare inference of the frame's BEV."""
+    from detector.bev import encode_bev
+    from detector.bundle import load_bundle
+    from detector.pointio import parse_raw
+    from detector.runtime import DetectorRuntime
+    from service.engine import Engine
+    from service.settings import Settings
+    from service.store import open_store
+
+    bundle = load_bundle(bundle_dir)
+    rt = DetectorRuntime(bundle, threads=threads, spinning=Settings().onnx_spinning)
+    if bare:
+        cache: dict[int, np.ndarray] = {}
+
+        def run_bare(body: bytes) -> None:
+            if id(body) not in cache:
+                cache[id(body)] = encode_bev(parse_raw(body, "kitti"), bundle.geometry)[None]
+            rt.infer(cache[id(body)])
+
+        return run_bare
+    engine = Engine(bundle, rt, open_store(Settings(bundle=bundle_dir, state_dir=state), bundle))
+
+    def run(body: bytes) -> None:
+        result = engine.detect([parse_raw(body, "kitti", "body", 400_000)], THRESHOLD, LEVELS, True)
+        json.dumps(result, separators=(",", ":"), allow_nan=False).encode()
+
+    return run
+
+
+def _proc_load(bundle_dir, state, threads, bare, body, n_threads, seconds, max_concurrency, out) -> None:
+    """In a process of its own (one per worker): ``n_threads`` closed-loop callers of the in-process
+    pipeline for ``seconds``, at most ``max_concurrency`` inside it at once (the service's limit)."""
+    f = _pipeline(Path(bundle_dir), Path(state), threads, bare)
+    f(body)
+    gate = threading.Semaphore(max_concurrency)
+    lat: list[float] = []
+    lock = threading.Lock()
+    stop = time.perf_counter() + seconds
+
+    def caller() -> None:
+        while time.perf_counter() < stop:
+            t = time.perf_counter()
+            with gate:
+                f(body)
+            with lock:
+                lat.append(time.perf_counter() - t)
+
+    ts = [threading.Thread(target=caller) for _ in range(n_threads)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    out.put(lat)
+
+
+def inprocess_load(bundle_dir, state, workers, threads, bare, body, clients, seconds) -> dict:
+    """Closed-loop throughput of the in-process pipeline: ``workers`` processes sharing ``clients``."""
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    share = [clients // workers + (1 if i < clients % workers else 0) for i in range(workers)]
+    procs = [
+        ctx.Process(
+            target=_proc_load,
+            args=(str(bundle_dir), str(Path(state) / f"w{i}"), threads, bare, body, n, seconds, 2, q),
+        )
+        for i, n in enumerate(share)
+        if n
+    ]
+    for p in procs:
+        p.start()
+    lat = [x for _ in procs for x in q.get()]
+    for p in procs:
+        p.join()
+    ms = np.asarray(lat) * 1e3
+    return {"req_s": len(lat) / seconds, "p50": float(np.percentile(ms, 50))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--bundle", type=Path, default=ROOT / "models" / "default")
+    ap.add_argument("--splits", default="1x2,2x1", help="WORKERSxTHREADS, comma-separated")
+    ap.add_argument("--requests", type=int, default=40, help="sequential requests per arm (latency)")
+    ap.add_argument("--block", type=int, default=5, help="requests per arm in a row, the first discarded")
+    ap.add_argument("--clients", type=int, default=4, help="concurrent clients for the throughput column")
+    ap.add_argument("--seconds", type=float, default=6.0, help="per throughput cell")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    body = simulate_frame("kitti64", 0, 0).scan.points.tobytes()
+    rng = random.Random(args.seed)
+    rows = []
+    for split in args.splits.split(","):
+        workers, threads = (int(v) for v in split.split("x"))
+        with (
+            tempfile.TemporaryDirectory() as state,
+            ServiceProcess(
+                args.bundle, Path(state) / "svc", workers=workers, threads=str(threads), max_queue="64"
+            ) as svc,
+        ):
+            client = httpx.Client(timeout=60)
+
+            def http(body=body, client=client, url=svc.url) -> None:
+                r = client.post(
+                    url + "/v1/detect", content=body, headers={"Content-Type": "application/octet-stream"}
+                )
+                assert r.status_code == 200, r.text
+
+            arms = {
+                "calidet": http,
+                "in-process pipeline": _pipeline(args.bundle, Path(state) / "inproc", threads, False),
+                "bare inference": _pipeline(args.bundle, Path(state) / "bare", threads, True),
+            }
+            lat: dict[str, list[float]] = {k: [] for k in arms}
+            for f in arms.values():
+                for _ in range(3):
+                    f(body) if f is not http else f()
+            names = list(arms)
+            for _ in range(-(-args.requests // (args.block - 1))):
+                rng.shuffle(names)
+                for name in names:
+                    f = arms[name]
+                    for k in range(args.block):
+                        t = time.perf_counter()
+                        f() if f is http else f(body)
+                        if k:
+                            lat[name].append((time.perf_counter() - t) * 1e3)
+            client.close()
+            del arms  # the in-process sessions: their memory and threads out of the way
+            tput: dict[str, list[float]] = {"calidet": [], "in-process pipeline": []}
+            order = ["calidet", "in-process pipeline"] * 2
+            rng.shuffle(order)
+            run_load(svc.url, body, clients=args.clients, seconds=1.0)  # warm every worker
+            for name in order:
+                if name == "calidet":
+                    s = run_load(svc.url, body, clients=args.clients, seconds=args.seconds).summary()
+                    tput[name].append(s["throughput_rps"])
+                else:
+                    r = inprocess_load(
+                        args.bundle, state, workers, threads, False, body, args.clients, args.seconds
+                    )
+                    tput[name].append(r["req_s"])
+        bare = statistics.median(lat["bare inference"])
+        for name, xs in lat.items():
+            rows.append(
+                {
+                    "split": split,
+                    "arm": name,
+                    "p50_ms": round(float(np.percentile(xs, 50)), 1),
+                    "p99_ms": round(float(np.percentile(xs, 99)), 1),
+                    "p50_over_bare": round(float(np.percentile(xs, 50)) / bare, 2),
+                    "req_s": round(statistics.mean(tput[name]), 1) if name in tput else None,
+                }
+            )
+    print(
+        f"{len(body) // 16} points, {args.requests} sequential requests per arm; "
+        f"throughput: {args.clients} closed-loop clients, {args.seconds:g} s per cell, 2 cells each"
+    )
+    print(f"| split | arm | p50 ms | p99 ms | p50 / bare inference | req/s, {args.clients} clients |")
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        rps = "" if r["req_s"] is None else f"{r['req_s']:.1f}"
+        print(
+            f"| {r['split']} | {r['arm']} | {r['p50_ms']} | {r['p99_ms']} | {r['p50_over_bare']:.2f}x | {rps} |"
+        )
+    for split in args.splits.split(","):
+        got = {r["arm"]: r for r in rows if r["split"] == split}
+        print(
+            f"{split}: calidet throughput {got['calidet']['req_s'] / got['in-process pipeline']['req_s']:.2f}x "
+            f"the in-process floor's"
+        )
+    print(json.dumps(rows))
+
+
+if __name__ == "__main__":
+    main()
