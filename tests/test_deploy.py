@@ -26,10 +26,13 @@ def _kustomization() -> dict[str, Any]:
     return yaml.safe_load((K8S / "kustomization.yaml").read_text())
 
 
+SECRET = "secret.example.yaml"  # created by hand (kubectl create secret), never applied from the repo
+
+
 def _resources() -> dict[str, dict[str, Any]]:
-    """kind -> the manifest, for every file the kustomization lists."""
+    """kind -> the manifest, for every file the kustomization lists and the example Secret."""
     out: dict[str, dict[str, Any]] = {}
-    for name in _kustomization()["resources"]:
+    for name in [*_kustomization()["resources"], SECRET]:
         docs = [d for d in yaml.safe_load_all((K8S / name).read_text()) if d]
         assert len(docs) == 1, f"{name}: one resource per file"
         assert docs[0]["kind"] not in out, f"{name}: a second {docs[0]['kind']}"
@@ -62,7 +65,7 @@ def _dockerfile(instruction: str) -> str:
 
 def test_every_file_is_a_listed_resource():
     listed = set(_kustomization()["resources"])
-    files = {p.name for p in K8S.glob("*.y*ml")} - {"kustomization.yaml"}
+    files = {p.name for p in K8S.glob("*.y*ml")} - {"kustomization.yaml", SECRET}
     assert files == listed
     assert {d["kind"] for d in _resources().values()} == {
         "ConfigMap",

@@ -1,4 +1,6 @@
 # kubectl apply -k deploy/k8s   (the image: `kustomize edit set image calidet=REGISTRY/calidet:TAG`)
+# The Secret calidet-secrets is not applied from here, so that an apply never overwrites the real one
+# with placeholders: create it first (secret.example.yaml says how).
 apiVersion: kustomize.config.k8s.io/v1beta1
 kind: Kustomization
 labels:
@@ -6,7 +8,6 @@ labels:
       app.kubernetes.io/part-of: calidet
 resources:
   - configmap.yaml
-  - secret.yaml
   - deployment.yaml
   - service.yaml
   - hpa.yaml

@@ -1,4 +1,5 @@
-# Placeholders: replace them before applying, or create the Secret yourself instead:
+# What the Deployment expects in the Secret calidet-secrets (not in kustomization.yaml: apply -k never
+# overwrites it). Create it with real values:
 #   kubectl create secret generic calidet-secrets \
 #     --from-literal=CALIDET_ADMIN_TOKEN="$(openssl rand -hex 32)" \
 #     --from-literal=CALIDET_STORE_URL='postgresql://calidet:PASSWORD@postgres:5432/calidet'
