@@ -1,24 +1,34 @@
 """calidet's /v1/detect against the floor under it, in one interleaved run: the same pipeline in-process
 (parse, BEV, onnxruntime, decode + NMS, calibration, the JSON answer; no HTTP) and bare onnxruntime
 inference of the same input and threads, for one client (p50 / p99) and for ``--clients`` concurrent
-clients (throughput), at each workers x threads split. Arms are interleaved in a shuffled order each
-round, and the first request after each switch is discarded. (A peer server such as BentoML is not
-wrapped here: see BENCHMARKS.md.)
+clients (throughput), at each workers x threads split; with ``--bentoml PYTHON`` (the interpreter of a
+virtual environment holding bentoml, e.g. ``python -m venv /tmp/bento && /tmp/bento/bin/pip install
+bentoml==1.4.40``) also the same pipeline served by BentoML (benchmarks/peers/bento_calidet.py; the
+frame as a file upload), its detections checked equal to calidet's. Arms are interleaved in a shuffled
+order each round, and the first request after each switch is discarded.
 
     python benchmarks/bench_peers.py [--splits 1x2,2x1] [--requests 40] [--clients 4] [--seconds 6]
+        [--bentoml /tmp/bento/bin/python]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
+import os
 import random
+import shutil
+import signal
+import site
 import statistics
+import subprocess
 import sys
 import tempfile
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -28,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from detector.sim.generate import simulate_frame  # noqa: E402
-from service.launch import ServiceProcess  # noqa: E402
+from service.launch import ServiceProcess, free_port  # noqa: E402
 from service.loadgen import run_load  # noqa: E402
 
 THRESHOLD, LEVELS = 0.1, (0.68, 0.95)
@@ -113,6 +123,72 @@ def inprocess_load(bundle_dir, state, workers, threads, bare, body, clients, sec
     return {"req_s": len(lat) / seconds, "p50": float(np.percentile(ms, 50))}
 
 
+@contextmanager
+def bentoml_service(python: str, bundle: Path, state: Path, workers: int, threads: int):
+    """``bentoml serve`` of benchmarks/peers/bento_calidet.py with the given interpreter; calidet's
+    code and this environment's packages are appended to its path (a sitecustomize), after bentoml's
+    own. Yields the base URL."""
+    work = Path(tempfile.mkdtemp(prefix="bento-"))
+    shutil.copy(ROOT / "benchmarks" / "peers" / "bento_calidet.py", work / "bento_calidet.py")
+    extra = [str(ROOT), *site.getsitepackages()]
+    (work / "sitecustomize.py").write_text(f"import sys\nsys.path.extend({extra!r})\n")
+    port = free_port()
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(work),
+        "PEER_BUNDLE": str(bundle),
+        "PEER_STATE": str(state),
+        "PEER_WORKERS": str(workers),
+        "PEER_THREADS": str(threads),
+    }
+    cmd = [python, "-m", "bentoml", "serve", "bento_calidet:Calidet", "--port", str(port)]
+    proc = subprocess.Popen(
+        cmd, cwd=work, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.time() + 120
+        while True:
+            if proc.poll() is not None or time.time() > deadline:
+                raise RuntimeError("bentoml serve did not start")
+            try:
+                if httpx.get(url + "/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.5)
+        yield url
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def upload_load(url: str, body: bytes, clients: int, seconds: float) -> float:
+    """Closed-loop requests per second of BentoML's /detect (the frame as a file upload)."""
+    done = []
+    lock = threading.Lock()
+    stop = time.perf_counter() + seconds
+
+    def client() -> None:
+        with httpx.Client(timeout=120) as c:
+            while time.perf_counter() < stop:
+                r = c.post(url + "/detect", files={"points": ("frame.bin", body)})
+                assert r.status_code == 200, r.text
+                with lock:
+                    done.append(1)
+
+    ts = [threading.Thread(target=client) for _ in range(clients)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    return len(done) / seconds
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--bundle", type=Path, default=ROOT / "models" / "default")
@@ -121,6 +197,7 @@ def main() -> None:
     ap.add_argument("--block", type=int, default=5, help="requests per arm in a row, the first discarded")
     ap.add_argument("--clients", type=int, default=4, help="concurrent clients for the throughput column")
     ap.add_argument("--seconds", type=float, default=6.0, help="per throughput cell")
+    ap.add_argument("--bentoml", default=None, help="python of a venv with bentoml: add BentoML as a peer")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     body = simulate_frame("kitti64", 0, 0).scan.points.tobytes()
@@ -128,12 +205,19 @@ def main() -> None:
     rows = []
     for split in args.splits.split(","):
         workers, threads = (int(v) for v in split.split("x"))
-        with (
-            tempfile.TemporaryDirectory() as state,
-            ServiceProcess(
-                args.bundle, Path(state) / "svc", workers=workers, threads=str(threads), max_queue="64"
-            ) as svc,
-        ):
+        with tempfile.TemporaryDirectory() as state, contextlib.ExitStack() as stack:
+            svc = stack.enter_context(
+                ServiceProcess(
+                    args.bundle, Path(state) / "svc", workers=workers, threads=str(threads), max_queue="64"
+                )
+            )
+            bento = (
+                stack.enter_context(
+                    bentoml_service(args.bentoml, args.bundle, Path(state) / "bento", workers, threads)
+                )
+                if args.bentoml
+                else None
+            )
             client = httpx.Client(timeout=60)
 
             def http(body=body, client=client, url=svc.url) -> None:
@@ -147,10 +231,24 @@ def main() -> None:
                 "in-process pipeline": _pipeline(args.bundle, Path(state) / "inproc", threads, False),
                 "bare inference": _pipeline(args.bundle, Path(state) / "bare", threads, True),
             }
+            if bento is not None:
+
+                def peer(body=body, client=client, url=bento) -> None:
+                    r = client.post(url + "/detect", files={"points": ("frame.bin", body)})
+                    assert r.status_code == 200, r.text
+
+                arms["BentoML"] = peer
+                mine = client.post(
+                    svc.url + "/v1/detect", content=body, headers={"Content-Type": "application/octet-stream"}
+                ).json()["frames"][0]["detections"]
+                theirs = client.post(bento + "/detect", files={"points": ("frame.bin", body)}).json()
+                if theirs["frames"][0]["detections"] != mine:
+                    sys.exit("BentoML's detections differ from calidet's")
+            http_arms = (http, arms.get("BentoML"))
             lat: dict[str, list[float]] = {k: [] for k in arms}
             for f in arms.values():
                 for _ in range(3):
-                    f(body) if f is not http else f()
+                    f() if f in http_arms else f(body)
             names = list(arms)
             for _ in range(-(-args.requests // (args.block - 1))):
                 rng.shuffle(names)
@@ -158,19 +256,23 @@ def main() -> None:
                     f = arms[name]
                     for k in range(args.block):
                         t = time.perf_counter()
-                        f() if f is http else f(body)
+                        f() if f in http_arms else f(body)
                         if k:
                             lat[name].append((time.perf_counter() - t) * 1e3)
             client.close()
             del arms  # the in-process sessions: their memory and threads out of the way
             tput: dict[str, list[float]] = {"calidet": [], "in-process pipeline": []}
-            order = ["calidet", "in-process pipeline"] * 2
+            if bento is not None:
+                tput["BentoML"] = []
+            order = list(tput) * 2
             rng.shuffle(order)
             run_load(svc.url, body, clients=args.clients, seconds=1.0)  # warm every worker
             for name in order:
                 if name == "calidet":
                     s = run_load(svc.url, body, clients=args.clients, seconds=args.seconds).summary()
                     tput[name].append(s["throughput_rps"])
+                elif name == "BentoML":
+                    tput[name].append(upload_load(bento, body, args.clients, args.seconds))
                 else:
                     r = inprocess_load(
                         args.bundle, state, workers, threads, False, body, args.clients, args.seconds
