@@ -14,7 +14,8 @@ from .state import AppState
 _bearer = HTTPBearer(auto_error=False)
 
 
-def get_state(request: Request) -> AppState:
+async def get_state(request: Request) -> AppState:
+    # async: FastAPI calls a plain def dependency in a worker thread, a hop per request for a lookup
     state = getattr(request.app.state, "calidet", None)
     if state is None:
         raise APIError(503, "not_ready", "the model bundle is not loaded yet", {"Retry-After": "1"})
