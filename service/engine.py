@@ -139,61 +139,65 @@ class Engine:
             for n in REGRESSORS
         }
         t_build = time.perf_counter()
-        # every number rounded a whole array at a time, then the dicts zipped together
-        n = len(idx)
-        score_l, raw_l = rounded(scores[idx], 5), rounded(det.scores[idx], 5)
+        # every number rounded at once, one matrix per number of decimals, then the dicts filled in
+        n, n_reg = len(idx), len(REGRESSORS)
         boxes = det.boxes[idx]
-        box_l = rounded(boxes[:, :6], 4)
-        yaw_l = rounded(boxes[:, 6], 5)
-        pix_l = rounded(det.pixel_xy[idx], 3)
-        mean_l = rounded(det.mean[idx], 6)
-        var_l = rounded(det.variance[idx], 8)
-        cal_l = rounded(iv.variance, 8)
-        flip_l = rounded(iv.flip_probability, 5)
-        center_l = rounded(iv.estimate["yaw"], 5)
-        per_level = []
-        for p in levels:
-            bounds = {
-                m: (rounded(iv.metric[m][p][0], 4), rounded(iv.metric[m][p][1], 4))
-                for m in ("x", "y", "l", "w")
-            }
-            per_level.append((f"{p:g}", bounds, rounded(iv.yaw_half[p], 5)))
+        metric = ("x", "y", "l", "w")
+        r3 = rounded(det.pixel_xy[idx], 3)
+        r4 = rounded(
+            np.column_stack(
+                [boxes[:, :6], *(iv.metric[m][p][k] for p in levels for m in metric for k in (0, 1))]
+            ),
+            4,
+        )
+        r5 = rounded(
+            np.column_stack(
+                [
+                    scores[idx],
+                    det.scores[idx],
+                    boxes[:, 6],
+                    iv.flip_probability,
+                    iv.estimate["yaw"],
+                    *(iv.yaw_half[p] for p in levels),
+                ]
+            ),
+            5,
+        )
+        r6 = rounded(det.mean[idx], 6)
+        r8 = rounded(np.column_stack([det.variance[idx], iv.variance]), 8)
         dists = [dist_names[name] for name in REGRESSORS]
+        keys = [f"{p:g}" for p in levels]
         out = []
         for j in range(n):
-            b, m, v, c = box_l[j], mean_l[j], var_l[j], cal_l[j]
+            b, f, m, v = r4[j], r5[j], r6[j], r8[j]
+            intervals = {}
+            for li, key in enumerate(keys):
+                o = 6 + 8 * li
+                intervals[key] = {
+                    "x": [b[o], b[o + 1]],
+                    "y": [b[o + 2], b[o + 3]],
+                    "l": [b[o + 4], b[o + 5]],
+                    "w": [b[o + 6], b[o + 7]],
+                    "yaw": {"center": f[4], "half_width": f[5 + li]},
+                }
             out.append(
                 {
                     "class": "Car",
-                    "score": score_l[j],
-                    "raw_score": raw_l[j],
-                    "box": {
-                        "x": b[0],
-                        "y": b[1],
-                        "z": b[2],
-                        "l": b[3],
-                        "w": b[4],
-                        "h": b[5],
-                        "yaw": yaw_l[j],
-                    },
-                    "pixel": {"x": pix_l[j][0], "y": pix_l[j][1]},
+                    "score": f[0],
+                    "raw_score": f[1],
+                    "box": {"x": b[0], "y": b[1], "z": b[2], "l": b[3], "w": b[4], "h": b[5], "yaw": f[2]},
+                    "pixel": {"x": r3[j][0], "y": r3[j][1]},
                     "encoding": {
                         name: {
                             "mean": m[k],
                             "variance_raw": v[k],
-                            "variance_calibrated": c[k],
+                            "variance_calibrated": v[n_reg + k],
                             "distribution": dists[k],
                         }
                         for k, name in enumerate(REGRESSORS)
                     },
-                    "flip_probability": flip_l[j],
-                    "intervals": {
-                        key: {
-                            **{mm: [lo[j], hi[j]] for mm, (lo, hi) in bounds.items()},
-                            "yaw": {"center": center_l[j], "half_width": half[j]},
-                        }
-                        for key, bounds, half in per_level
-                    },
+                    "flip_probability": f[3],
+                    "intervals": intervals,
                 }
             )
         return out, t_build
