@@ -147,7 +147,9 @@ class RegressorCalibrator:
     def interval(self, mean, variance, level: float, distance=None) -> tuple[np.ndarray, np.ndarray]:
         """Central ``level`` interval."""
         lo, hi = interval_quantiles(level)
-        return self.ppf(mean, variance, lo), self.ppf(mean, variance, hi)
+        m = np.asarray(mean, dtype=np.float64)
+        q = self.ppf(m, variance, np.array([lo, hi]).reshape((2,) + (1,) * m.ndim))  # both in one pass
+        return q[0], q[1]
 
     def calibrated_variance(self, variance, distance=None) -> np.ndarray:
         """Variance of the calibrated distribution (exact for Gaussians, by quantiles otherwise)."""

@@ -308,3 +308,24 @@ def test_engine_answers_the_same_json_bytes(default_bundle):
                 f.pop("timing_ms")
             assert json.dumps(doc, separators=(",", ":")) == json.dumps(want, separators=(",", ":"))
         assert sum(len(f["detections"]) for f in want["frames"]) > 0
+
+
+def test_an_interval_is_its_two_quantiles_to_the_bit():
+    """RegressorCalibrator.interval computes both bounds in one broadcast ppf call."""
+    from calibrators.methods import METHODS
+    from calibrators.regression import RegressorCalibrator, interval_quantiles
+
+    rng = np.random.default_rng(9)
+    mean, var = rng.normal(0, 1, 400), rng.uniform(0.01, 2, 400)
+    target = mean + rng.normal(0, 1.3, 400) * np.sqrt(var)
+    names = [n for n, m in METHODS.items() if m.kind == "location-scale"]
+    assert {"temperature", "isotonic"} <= set(names)
+    for name in names:
+        cal = RegressorCalibrator(name).fit(mean, var, target)
+        for level in (0.5, 0.68, 0.95, 0.999):
+            lo, hi = interval_quantiles(level)
+            got = cal.interval(mean[:50], var[:50], level)
+            np.testing.assert_array_equal(got[0], cal.ppf(mean[:50], var[:50], lo))
+            np.testing.assert_array_equal(got[1], cal.ppf(mean[:50], var[:50], hi))
+            one = cal.interval(mean[3], var[3], level)
+            assert one[0] == cal.ppf(mean[3], var[3], lo) and one[1] == cal.ppf(mean[3], var[3], hi)
