@@ -77,8 +77,9 @@ def main() -> None:
     bev = encode_bev(pts, bundle.geometry)[None]
     trees = [Path(t).resolve() for t in args.trees.split(",")]
     names = [t.name if t != ROOT else "this tree" for t in trees]
-    rt = DetectorRuntime(bundle, threads=args.threads)
-    lat: dict[str, list[float]] = {"bare inference": []}
+    rt = DetectorRuntime(bundle, threads=args.threads)  # as onnxruntime comes: its threads spin
+    rt_still = DetectorRuntime(bundle, threads=args.threads, spinning=False)
+    lat: dict[str, list[float]] = {"bare inference": [], "bare inference, no spinning": []}
     stages: dict[str, dict[str, list[float]]] = {}
     answers: dict[str, str] = {}
     with tempfile.TemporaryDirectory() as state:
@@ -109,7 +110,10 @@ def main() -> None:
                     headers={"Content-Type": "application/octet-stream"},
                 )
 
-            arms: list[tuple[str, object]] = [("bare inference", lambda: rt.infer(bev))]
+            arms: list[tuple[str, object]] = [
+                ("bare inference", lambda: rt.infer(bev)),
+                ("bare inference, no spinning", lambda: rt_still.infer(bev)),
+            ]
             if engine is not None:
                 from detector.pointio import parse_raw
 

@@ -56,7 +56,8 @@ def _pipeline(bundle_dir: Path, state: Path, threads: int, bare: bool):
     from service.store import open_store
 
     bundle = load_bundle(bundle_dir)
-    rt = DetectorRuntime(bundle, threads=threads, spinning=Settings().onnx_spinning)
+    # bare inference as onnxruntime comes (its threads spinning); the pipeline as the service runs it
+    rt = DetectorRuntime(bundle, threads=threads, spinning=True if bare else Settings().onnx_spinning)
     if bare:
         cache: dict[int, np.ndarray] = {}
 
