@@ -50,8 +50,8 @@ class ServiceProcess:
         self.url = f"http://127.0.0.1:{self.port}"
         self.env = {
             **os.environ,
-            "CALIDET_BUNDLE": str(bundle),
-            "CALIDET_STATE_DIR": str(state_dir),
+            "CALIDET_BUNDLE": str(Path(bundle).resolve()),  # the service runs in another directory
+            "CALIDET_STATE_DIR": str(Path(state_dir).resolve()),
             "CALIDET_THREADS": "1",
             "PYTHONPATH": str(root),
             **{f"CALIDET_{k.upper()}": v for k, v in env.items()},
