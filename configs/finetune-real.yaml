@@ -8,8 +8,8 @@
 # specs below are what a single `calidet train --config ... --init ...` uses.
 # Weights, normalisation and decoding come from the checkpoint; the optimizer is fresh. Phase 2 (loss
 # attenuation) only, at a low rate, 20 epochs with strong augmentation. label_fov: camera makes the output
-# pixels outside the left camera's view an ignore region (KITTI labels exist only there). mix_ratio 0.5
-# adds half as many random simulated frames to every epoch, against forgetting the simulated domain.
+# pixels outside the left camera's view an ignore region (KITTI labels exist only there). mix_ratio 2.0
+# adds twice as many random simulated frames to every epoch, against forgetting the simulated domain.
 name: finetune-real
 geometry: {x_min: 0.0, x_max: 70.4, y_min: -32.0, y_max: 32.0, z_min: -2.5, z_max: 1.0,
            resolution: 0.2, z_resolution: 0.25, downsample: 4, intensity_channel: density}
@@ -32,7 +32,7 @@ label_fov: camera
 augment: {rotation: 0.39, scale: [0.9, 1.1], point_dropout: 0.2, beam_dropout: 6, beam_step_deg: 0.4,
           reflectance_gain: 0.3, reflectance_noise: 0.05}
 mix_split: train
-mix_ratio: 0.5
+mix_ratio: 2.0  # 0.5 cost 7 points of kitti64 AP after the 3 + 10-epoch pre-training (reports/default-mix05)
 workers: 1
 threads: 1
 seed: 0
