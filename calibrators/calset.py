@@ -28,7 +28,11 @@ from .validation import CalibratorFormatError, count
 
 SCHEMA = "calidet.calibrators"
 SCHEMA_VERSION = 1
-MIN_ISOTONIC = 200  # below this many samples `auto` keeps to temperature scaling (paper Fig. 6)
+# Below this many samples `auto` keeps to temperature scaling (paper Fig. 6); above, cross-validation
+# decides. 200 made `auto` fall back to temperature in the 20-frame nuscenes32 draws with fewer than 200
+# matched cars, where temperature cannot undo the domain's bias (benchmarks/one_percent.py: avg ECE
+# 0.035 +- 0.039 at 200, 0.023 +- 0.004 at 100, 20 draws).
+MIN_ISOTONIC = 100
 PARTS = ("score", *REGRESSORS)  # the calibrators of a set, as named in ``chosen_`` (and ``combine``)
 TABLE_COLUMN = {"score": "cls", **{n: n for n in REGRESSORS}}  # part -> its ECE column in ``evaluate``
 

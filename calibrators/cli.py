@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .calset import CalibratorSet
+from .calset import MIN_ISOTONIC, CalibratorSet
 from .methods import FIT_METHODS
 from .samples import CalibrationSamples
 
@@ -74,7 +74,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--method", choices=FIT_METHODS, default="auto", help="auto: per variable by cross-validated ECE"
     )
     f.add_argument(
-        "--min-isotonic", type=int, default=200, help="auto keeps to temperature below this many samples"
+        "--min-isotonic",
+        type=int,
+        default=MIN_ISOTONIC,
+        help="auto keeps to temperature below this many samples",
     )
     f.add_argument("--model-sha256", default=None, help="bind the calibrators to this ONNX model")
     f.set_defaults(func=_fit)
