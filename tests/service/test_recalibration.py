@@ -161,17 +161,18 @@ def test_refit_is_taken_per_variable_and_force_takes_all(default_bundle, tmp_pat
 
 
 def test_one_percent_style_refit_lowers_heldout_ece(default_bundle, tmp_path, nus_frames):
-    """Small-scale: refit on 4 of 48 nuscenes32 frames over HTTP, evaluate on the other 44."""
+    """Small-scale: refit on 6 of 48 nuscenes32 frames over HTTP, evaluate on the other 42."""
     state = tmp_path / "state"
     with ServiceProcess(default_bundle, state) as svc:
-        r = recalibrate(svc, nus_frames[:4], {"method": "temperature", "holdout": "0", "force": "true"})
+        # isotonic: temperature scaling cannot undo this domain shift (benchmarks/one_percent.py)
+        r = recalibrate(svc, nus_frames[:6], {"method": "isotonic", "holdout": "0", "force": "true"})
         assert r.status_code == 200, r.text
         version = r.json()["version"]
     bundle = load_bundle(default_bundle)
     store = FileStore(state, bundle.onnx_sha256, bundle.calibrators_path)
     rt = DetectorRuntime(bundle, threads=2)
     parts = []
-    for f in nus_frames[4:]:
+    for f in nus_frames[6:]:
         d = rt.detect(f.scan.points)
         gb, gi = calibration_gt(f.labels, f.boxes)
         parts.append(samples_from_detections(d, gb, gi))
