@@ -222,6 +222,6 @@ def test_quick_results_are_strict_json_and_the_report_says_what_it_ran(quick):
     res = json.loads((out / "results.json").read_text(), parse_constant=refuse)
     readme = (out / "README.md").read_text()
     pct = f"{100 * res['nuscenes_fraction']:g} %"
-    assert f"on {pct} of nuscenes32" in readme and "(the paper: 1 %)" in readme  # quick refits 50 %
+    assert f"on {pct} (the paper: 1 %) of nuscenes32" in readme  # quick refits 50 %
     if "## Beyond the paper: the real KITTI frames" in readme and res.get("real"):
         assert "Far too few for an ECE to mean anything, so " in readme
