@@ -22,7 +22,7 @@ val_frames: 8
 batch_size: 2
 epochs_plain: 0
 epochs_attenuated: 20
-lr_attenuated: 0.001
+lr_attenuated: 0.0005  # 0.001 kept real AP (58.2) but cost kitti64 4 points (83.7; reports/default-mix2-lr001)
 warmup_iters: 16
 momentum: 0.9
 weight_decay: 0.0001

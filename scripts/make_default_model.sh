@@ -35,7 +35,8 @@ $CAL modelcard --bundle models/default \
   --stage "default of 12-13 02:40: 3 + 2 epochs pre-training, then the same real fine-tune (shipped; real in-sample)=reports/previous-3+2/real_dev_seen/metrics.json,reports/previous-3+2/kitti64_eval/metrics.json" \
   --stage "pre-trained: realistic kitti64 + augmentation + density input, 3 + 10 epochs=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \
   --stage "+ real fine-tune, simulated mix 0.5 (measured, not shipped; real in-sample)=reports/default-mix05/real_dev_seen/metrics.json,reports/default-mix05/kitti64_eval/metrics.json" \
-  --stage "+ real fine-tune, simulated mix 2.0 (shipped; real figure in-sample, see the out-of-fold section)=reports/default/real_dev_seen/metrics.json,reports/default/kitti64_eval/metrics.json" \
+  --stage "+ real fine-tune, simulated mix 2.0, lr 0.001 (measured, not shipped; real in-sample)=reports/default-mix2-lr001/real_dev_seen/metrics.json,reports/default-mix2-lr001/kitti64_eval/metrics.json" \
+  --stage "+ real fine-tune, simulated mix 2.0, lr 0.0005 (shipped; real figure in-sample, see the out-of-fold section)=reports/default/real_dev_seen/metrics.json,reports/default/kitti64_eval/metrics.json" \
   --report "kitti64 held-out=reports/default/kitti64_eval/metrics.json" \
   --report "nuscenes32 (domain shift)=reports/default/nuscenes32_eval/metrics.json" \
   --report "real KITTI dev frames (seen in fine-tuning: in-sample)=reports/default/real_dev_seen/metrics.json" \
