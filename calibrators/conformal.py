@@ -14,24 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from .heading import GRID, conformal_quantiles
+from .heading import _BIG, GRID, conformal_quantiles
 from .metrics import DISTANCE_BANDS
+from .regression import _arrays, interval_quantiles
 from .validation import CalibratorFormatError, count
-
-_BIG = 1e6  # no finite quantile at that level (too few samples): treated as "anything"
-
-
-def _arrays(mean, variance, target=None):
-    m = np.asarray(mean, dtype=np.float64)
-    v = np.asarray(variance, dtype=np.float64)
-    if m.shape != v.shape or not (np.all(np.isfinite(m)) and np.all(np.isfinite(v))) or np.any(v <= 0):
-        raise ValueError("means must be finite and variances finite, positive and shaped like the means")
-    if target is None:
-        return m, v
-    y = np.asarray(target, dtype=np.float64)
-    if y.shape != m.shape or not np.all(np.isfinite(y)):
-        raise ValueError("targets must be finite and shaped like the means")
-    return m, v, y
 
 
 class ConformalRegressorCalibrator:
@@ -108,8 +94,6 @@ class ConformalRegressorCalibrator:
         return m + np.sign(p - 0.5) * zq * np.sqrt(v)
 
     def interval(self, mean, variance, level: float, distance=None) -> tuple[np.ndarray, np.ndarray]:
-        from .regression import interval_quantiles
-
         lo, hi = interval_quantiles(level)
         return self.ppf(mean, variance, lo, distance), self.ppf(mean, variance, hi, distance)
 

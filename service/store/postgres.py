@@ -195,11 +195,11 @@ class PostgresStore:
         if row is None:
             raise VersionNotFound(version)
         sha, raw = row[0], bytes(row[1])
-        hit = self._loaded.get(version)
-        if hit is not None and hit[0] == sha and hashlib.sha256(raw).hexdigest() == sha:
-            return hit
         if hashlib.sha256(raw).hexdigest() != sha:
             raise CalibratorFormatError(f"calibration version {version}: record fails its sha256 check")
+        hit = self._loaded.get(version)
+        if hit is not None and hit[0] == sha:
+            return hit
         got = (sha, records.decode(raw, version, self.model_sha256))
         self._loaded[version] = got
         return got
