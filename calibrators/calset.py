@@ -19,7 +19,16 @@ from detector.codec import REGRESSORS
 
 from . import metrics
 from .conformal import ConformalRegressorCalibrator
-from .heading import HeadingCalibrator, heading_errors, heading_geometry
+from .covariance import (
+    ErrorCorrelation,
+    ellipse_coverage,
+    metric_errors,
+    metric_sd,
+    pair_values,
+    pairwise_correlation,
+)
+from .covariance import covariance as joint_covariance
+from .heading import GRID, HeadingCalibrator, heading_errors, heading_geometry
 from .methods import AUTO, AUTO_FALLBACK, METHODS, auto_candidates, check_fit_method, method
 from .regression import RegressorCalibrator
 from .samples import CalibrationSamples
@@ -115,6 +124,7 @@ class CalibratorSet:
             self.chosen_[name] = meth
             self.regressors_[name] = _regressor_for(meth).fit(m, v, y, d)
         self.heading_ = self._fit_heading(samples)
+        self.correlation_ = self._fit_correlation(samples)
         self.n_samples_ = {"cls": samples.n_cls, "reg": samples.n_reg}
         self.model_sha256_ = model_sha256
         self.created_at_ = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
@@ -136,6 +146,14 @@ class CalibratorSet:
         )
         return HeadingCalibrator(type(_score_for(flip_method))).fit(samples.mean, cal_var, samples.target)
 
+    def _fit_correlation(self, samples: CalibrationSamples) -> ErrorCorrelation:
+        """One correlation per pair of metric errors, normalised by the calibrated sds the set serves
+        (after the regressors and the heading are fitted); ``identity`` leaves them uncorrelated."""
+        if self.method == "identity":
+            return ErrorCorrelation.zero("zero: method identity")
+        msd = self.second_moment(samples.variance, samples.reg_distance)
+        return ErrorCorrelation().fit(samples.mean, msd, samples.target, self.heading_.scale_)
+
     def _choose(self, n: int, cv, candidates: tuple[str, ...]) -> str:
         if self.method != AUTO:
             return self.method
@@ -155,6 +173,7 @@ class CalibratorSet:
         }
         self.chosen_ = {"score": "identity", **{n: "identity" for n in REGRESSORS}}
         self.heading_ = HeadingCalibrator.identity()
+        self.correlation_ = ErrorCorrelation.zero("zero: uncalibrated")
         self.n_samples_ = {"cls": 0, "reg": 0}
         self.model_sha256_ = model_sha256
         self.created_at_ = _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")
@@ -191,6 +210,8 @@ class CalibratorSet:
         self.chosen_ = {p: src[p].chosen_[p] for p in PARTS}
         self.heading_ = copy.deepcopy(src["cos_yaw"].heading_)  # fitted on that source's yaw variances
         reg_src = new if any(take_new[n] for n in REGRESSORS) else current
+        # the correlations are scale-free (normalised errors): the refit's when any regressor is taken
+        self.correlation_ = copy.deepcopy(reg_src.correlation_)
         self.n_samples_ = {
             "cls": int(src["score"].n_samples_.get("cls", 0)),
             "reg": int(reg_src.n_samples_.get("reg", 0)),
@@ -210,6 +231,48 @@ class CalibratorSet:
     # -- applying -----------------------------------------------------------------------------------
     def calibrate_scores(self, scores: np.ndarray) -> np.ndarray:
         return self.score_.transform(scores)
+
+    def centre_offsets(self) -> np.ndarray:
+        """(6,) how far each regressor's calibrated distribution is centred from the predicted mean, in
+        units of the raw sd: the mean of its standardised calibrated quantiles at the levels k / 200. An
+        isotonic map moves it (a domain's bias, e.g. longer cars); Gaussian and conformal ones are
+        symmetric about the prediction (0)."""
+        got = getattr(self, "_offsets", None)
+        if got is not None and got[0] is self.regressors_:
+            return got[1]
+        out = np.zeros(len(REGRESSORS))
+        for k, n in enumerate(REGRESSORS):
+            cal = self.regressors_[n]
+            if not cal.gaussian and METHODS[cal.method].kind == "location-scale":
+                out[k] = float(np.mean(cal.ppf(np.zeros(len(GRID)), np.ones(len(GRID)), GRID)))
+        self._offsets = (self.regressors_, out)
+        return out
+
+    def second_moment(
+        self,
+        variance: np.ndarray,
+        distance: np.ndarray | None = None,
+        calibrated: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """(N, 6) calibrated mean squared error about the predicted mean: the calibrated variance plus
+        the squared :meth:`centre_offsets` (equal to the variance where the distribution is centred).
+        cos and sin keep their calibrated variance: the heading calibrator's scale, fitted on those,
+        already makes the yaw sd the RMS yaw error about the served heading. ``calibrated``: the
+        :meth:`calibrated_variance` of ``variance`` when the caller has it already."""
+        v = np.asarray(variance, dtype=np.float64).reshape(-1, len(REGRESSORS))
+        offsets = self.centre_offsets() * (np.arange(len(REGRESSORS)) >= 2)
+        cal = self.calibrated_variance(v, distance) if calibrated is None else calibrated
+        return cal + v * offsets**2
+
+    def covariance(
+        self, mean: np.ndarray, variance: np.ndarray, distance: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(N, 5, 5) calibrated covariance of the x, y, l, w, yaw errors about the served box (see
+        calibrators.covariance) from encoding means and raw variances (N, 6); ``distance`` picks a
+        conformal calibrator's band."""
+        return self.correlation_.covariance(
+            mean, self.second_moment(variance, distance), self.heading_.scale_
+        )
 
     def raw_score_cutoff(self, threshold: float, resolution: int = 10_001) -> float:
         """A raw score below which no calibrated score reaches ``threshold``: every score map is monotone
@@ -281,6 +344,28 @@ class CalibratorSet:
             else {},
             "ece_by_distance": {"cls": bands, **reg_bands},
             "heading": self.heading_metrics(samples, levels),
+            **self.joint_metrics(samples, levels),
+        }
+
+    def joint_metrics(self, samples: CalibrationSamples, levels=(0.68, 0.95)) -> dict[str, Any]:
+        """Coverage of the 2-D ellipses of (x, y) and (x, l) (chi-square 2-dof quantiles of the matched
+        errors' Mahalanobis distance), with the fitted correlations and without (``_independent``); the
+        fitted correlations and those observed on these samples (normalised errors, about zero)."""
+        if samples.n_reg == 0:
+            return {"ellipse_coverage": {}, "ellipse_coverage_independent": {}, "correlation": {}}
+        msd = self.second_moment(samples.variance, samples.reg_distance)
+        sd = metric_sd(samples.mean, msd, self.heading_.scale_)
+        errors = metric_errors(samples.mean, samples.target)
+        cov = joint_covariance(sd, self.correlation_.matrix_)
+        diag = sd[:, :, None] ** 2 * np.eye(sd.shape[1])[None]
+        return {
+            "ellipse_coverage": ellipse_coverage(errors, cov, levels),
+            "ellipse_coverage_independent": ellipse_coverage(errors, diag, levels),
+            "correlation": {
+                "source": self.correlation_.source_,
+                "fitted": pair_values(self.correlation_.matrix_),
+                "observed": pair_values(pairwise_correlation(errors / sd)[0]),
+            },
         }
 
     def heading_metrics(self, samples: CalibrationSamples, levels=(0.68, 0.95)) -> dict[str, Any]:
@@ -319,6 +404,7 @@ class CalibratorSet:
             "score": self.score_.to_dict(),
             "regressors": {n: self.regressors_[n].to_dict() for n in REGRESSORS},
             "heading": self.heading_.to_dict(),
+            "correlation": self.correlation_.to_dict(),
         }
 
     @classmethod
@@ -353,6 +439,9 @@ class CalibratorSet:
         self.heading_ = (
             HeadingCalibrator.from_dict(d["heading"]) if "heading" in d else HeadingCalibrator.identity()
         )
+        # files written before the joint model, or with a malformed block: zero correlation, and
+        # ``correlation_.source_`` says so (the detect response carries it)
+        self.correlation_ = ErrorCorrelation.load(d.get("correlation"))
         ns = d.get("n_samples", {})
         if not isinstance(ns, dict):
             raise CalibratorFormatError("calibrators: n_samples must be an object")

@@ -4,6 +4,8 @@ Metric space: ``x, y`` are the pixel centre plus the ``dx, dy`` intervals; ``l, 
 log-space bounds (exact, as exp is monotone); ``yaw`` is ``center +- half_width`` around
 ``atan2(sin, cos)``, conditional on the heading not being flipped (``flip_probability``; see
 calibrators.heading): the delta-method sd from the calibrated cos/sin variances times a fitted quantile.
+``covariance`` is the (K, 5, 5) joint uncertainty of (x, y, l, w, yaw) about the served box
+(calibrators.covariance, :meth:`CalibratorSet.covariance`).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ class Intervals:
     gaussian: dict[str, bool]  # per regressor: is the calibrated distribution Gaussian
     yaw_half: dict[float, np.ndarray]  # level -> half width in radians, <= pi
     flip_probability: np.ndarray  # (K,) calibrated probability that the heading is off by more than pi/2
+    covariance: np.ndarray  # (K, 5, 5) metric covariance of x, y, l, w, yaw errors (yaw given the heading)
 
 
 def compute_intervals(
@@ -73,4 +76,6 @@ def compute_intervals(
     }
     gaussian = {n: calset.regressors_[n].gaussian for n in REGRESSORS}
     flip = heading.flip_probability(mean, cal_var)
-    return Intervals(lv, enc, metric, estimate, cal_var, gaussian, yaw_half, flip)
+    msd = calset.second_moment(variance, distance, calibrated=cal_var)
+    cov = calset.correlation_.covariance(mean, msd, heading.scale_)
+    return Intervals(lv, enc, metric, estimate, cal_var, gaussian, yaw_half, flip, cov)
