@@ -13,6 +13,8 @@ import numpy as np
 
 from calibrators import CalibrationSamples, CalibratorSet, compute_intervals, samples_from_detections
 from calibrators.calset import PARTS, TABLE_COLUMN
+from calibrators.covariance import N_VAR
+from calibrators.covariance import VARIABLES as METRIC_VARIABLES
 from detector.bundle import Bundle
 from detector.codec import REGRESSORS
 from detector.decode import Detections
@@ -60,6 +62,16 @@ def rounded(a: np.ndarray, nd: int) -> list:
         return flat
     cols = a.shape[-1]
     return [flat[i : i + cols] for i in range(0, len(flat), cols)]
+
+
+def covariance_info(cs: CalibratorSet) -> dict[str, Any]:
+    """What every detection's ``covariance`` means: its variables in order and the correlation matrix
+    it was built with, and where that came from (``fitted``, or ``zero: <why>``)."""
+    return {
+        "variables": list(METRIC_VARIABLES),
+        "correlation": rounded(cs.correlation_.matrix_, 6),
+        "source": cs.correlation_.source_,
+    }
 
 
 class Engine:
@@ -119,7 +131,12 @@ class Engine:
             )
         if stats is not None:
             stats["build_ms"] = build_ms
-        return {"calibration_version": cal.version, "calibrated": calibrated, "frames": frames}
+        return {
+            "calibration_version": cal.version,
+            "calibrated": calibrated,
+            "covariance": covariance_info(cs),
+            "frames": frames,
+        }
 
     def _frame(
         self, det: Detections, cs: CalibratorSet, threshold: float, levels: tuple[float, ...]
@@ -165,6 +182,7 @@ class Engine:
         )
         r6 = rounded(det.mean[idx], 6)
         r8 = rounded(np.column_stack([det.variance[idx], iv.variance]), 8)
+        cov = rounded(iv.covariance.reshape(n * N_VAR, N_VAR), 8)  # N_VAR rows per detection
         dists = [dist_names[name] for name in REGRESSORS]
         keys = [f"{p:g}" for p in levels]
         out = []
@@ -198,6 +216,7 @@ class Engine:
                     },
                     "flip_probability": f[3],
                     "intervals": intervals,
+                    "covariance": cov[N_VAR * j : N_VAR * (j + 1)],
                 }
             )
         return out, t_build

@@ -54,6 +54,21 @@ class LevelIntervals(BaseModel):
     yaw: YawInterval = Field(description="given the heading is right (see flip_probability)")
 
 
+Row5 = Annotated[list[float | None], Field(min_length=5, max_length=5)]
+Matrix5 = Annotated[list[Row5], Field(min_length=5, max_length=5)]
+
+
+class CovarianceInfo(BaseModel):
+    variables: list[Literal["x", "y", "l", "w", "yaw"]] = Field(
+        description="the rows and columns of every detection's covariance, in order"
+    )
+    correlation: Matrix5 = Field(description="the calibrated correlation matrix the covariances use")
+    source: str = Field(
+        description="'fitted' (on the calibration's matched boxes), or 'zero: <why>' (uncalibrated, or "
+        "a calibrator file without correlations: the covariance is then diagonal)"
+    )
+
+
 class Detection(BaseModel):
     model_config = ConfigDict(populate_by_name=True)
 
@@ -67,6 +82,12 @@ class Detection(BaseModel):
         ge=0, le=1, description="calibrated probability that the true heading is more than pi/2 from box.yaw"
     )
     intervals: dict[str, LevelIntervals] = Field(description="level (e.g. '0.95') -> central intervals")
+    covariance: Matrix5 = Field(
+        description="5 x 5 covariance of the errors of (x, y, l, w, yaw) about `box`, row-major, metres and "
+        "radians (m^2, m*rad, rad^2): calibrated variances by the delta method and the calibrated "
+        "correlations of `DetectResponse.covariance`; the yaw entries are given the heading is right "
+        "(see flip_probability)"
+    )
 
 
 class FrameTiming(BaseModel):
@@ -93,6 +114,7 @@ class DetectResponse(BaseModel):
     model: ModelRef
     calibration_version: int
     calibrated: bool
+    covariance: CovarianceInfo
     frames: list[Frame]
     levels: list[float]
     score_threshold: float

@@ -129,6 +129,7 @@ def frame_reference(det, cs, threshold, levels):
                     }
                     for p in levels
                 },
+                "covariance": [[_r(v, 8) for v in row] for row in iv.covariance[j]],
             }
         )
     return out
@@ -302,7 +303,16 @@ def test_engine_answers_the_same_json_bytes(default_bundle):
                     "detections": frame_reference(det, use, thr, levels),
                 }
             )
-        want = {"calibration_version": 3, "calibrated": calibrated, "frames": frames}
+        want = {
+            "calibration_version": 3,
+            "calibrated": calibrated,
+            "covariance": {
+                "variables": ["x", "y", "l", "w", "yaw"],
+                "correlation": [[_r(v, 6) for v in row] for row in use.correlation_.matrix_],
+                "source": use.correlation_.source_,
+            },
+            "frames": frames,
+        }
         for doc in (got, again):
             for f in doc["frames"]:
                 f.pop("timing_ms")
