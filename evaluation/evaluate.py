@@ -2,7 +2,8 @@
 
 Car AP by the official KITTI protocol (detector/evaluation.py: easy / moderate / hard, R40 and R11;
 BEV and 3D at IoU 0.7 and 0.5, plus the non-official ``ap_bev_in_range``) and the calibration table of
-calibrators/ before and after the bundle's calibrators; JSON, reliability plots and, under
+calibrators/ before and after the bundle's calibrators (with the marginal interval coverage, the coverage of
+the 2-D 68 / 95 % ellipses of (x, y) and (x, l) from the served covariance, and the fitted correlations); JSON, reliability plots and, under
 ``--out``, ``results/<frame>.txt`` in the KITTI result format (for the devkit itself). No torch.
 """
 
@@ -136,6 +137,24 @@ def summary_line(report: dict[str, Any]) -> dict[str, Any]:
         },
         "avg_ece_uncalibrated": _finite(report["uncalibrated"]["table"]["avg"]),
         "avg_ece_calibrated": _finite(report["calibrated"]["table"]["avg"]),
+        # 2-D ellipses of (x, y) and (x, l) from the served covariance, next to the marginal coverage
+        "ellipse_coverage_calibrated": _rounded_tree(report["calibrated"].get("ellipse_coverage", {})),
+        "coverage_calibrated": _rounded_tree(
+            {
+                lvl: {n: cov[n] for n in ("dx", "dy", "log_l") if n in cov}
+                for lvl, cov in report["calibrated"].get("coverage", {}).items()
+            }
+        ),
+        "correlation_x_l": _finite(
+            report["calibrated"].get("correlation", {}).get("fitted", {}).get("x,l", np.nan)
+        ),
+    }
+
+
+def _rounded_tree(d: dict[str, Any], nd: int = 4) -> dict[str, Any]:
+    return {
+        k: _rounded_tree(v, nd) if isinstance(v, dict) else (round(v, nd) if np.isfinite(v) else None)
+        for k, v in d.items()
     }
 
 
