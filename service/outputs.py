@@ -8,9 +8,10 @@ returns (the default answer is left as it is):
   y forward, z up; a nuScenes scan sent with ``format=nuscenes`` or as ``.pcd.bin`` comes back in its own
   frame): translation, size (w, l, h), rotation (w, x, y, z), ``car``, the calibrated score.
 - ``ros``: a ``vision_msgs/Detection3DArray`` as JSON (ROS 2 field names), each hypothesis with a 6 x 6
-  pose covariance (x, y, z, roll, pitch, yaw; row-major) from the calibrated variances: x and y from
-  ``dx``, ``dy`` (metres squared), yaw from cos / sin by the delta method; z, roll and pitch are not
-  estimated by this bird's-eye-view detector and carry :data:`UNKNOWN_VARIANCE`."""
+  pose covariance (x, y, z, roll, pitch, yaw; row-major): the (x, y, yaw) block of the detection's joint
+  ``covariance`` (calibrators.covariance: calibrated variances by the delta method and calibrated
+  correlations); z, roll and pitch are not estimated by this bird's-eye-view detector and carry
+  :data:`UNKNOWN_VARIANCE`."""
 
 from __future__ import annotations
 
@@ -19,8 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from calibrators.heading import heading_geometry
-from detector.codec import REGRESSORS
 from detector.kitti import KittiCalib, detections_to_objects
 
 OUTPUT_FORMATS = ("calidet", "kitti", "nuscenes", "ros")
@@ -74,20 +73,17 @@ def nuscenes_document(frames: list[tuple[str, list[dict[str, Any]]]]) -> dict[st
 
 
 def pose_covariance(detections: list[dict[str, Any]]) -> np.ndarray:
-    """(K, 36) row-major 6 x 6 covariances over x, y, z, roll, pitch, yaw from calibrated variances."""
+    """(K, 36) row-major 6 x 6 covariances over x, y, z, roll, pitch, yaw: the (x, y, yaw) block of each
+    detection's joint ``covariance`` (calibrated variances and correlations, yaw given the heading);
+    z, roll and pitch :data:`UNKNOWN_VARIANCE`."""
     k = len(detections)
-    mean = np.array([[d["encoding"][r]["mean"] for r in REGRESSORS] for d in detections], np.float64)
-    var = np.array(
-        [[d["encoding"][r]["variance_calibrated"] for r in REGRESSORS] for d in detections], np.float64
-    )
     cov = np.zeros((k, 6, 6))
     if k == 0:
         return cov.reshape(0, 36)
-    _, yaw_sd, _ = heading_geometry(mean.reshape(k, 6), var.reshape(k, 6))
-    cov[:, 0, 0] = var[:, REGRESSORS.index("dx")]
-    cov[:, 1, 1] = var[:, REGRESSORS.index("dy")]
+    joint = np.array([d["covariance"] for d in detections], np.float64).reshape(k, 5, 5)
+    src, dst = np.array([0, 1, 4]), np.array([0, 1, 5])  # x, y, yaw of (x, y, l, w, yaw)
+    cov[:, dst[:, None], dst[None, :]] = joint[:, src[:, None], src[None, :]]
     cov[:, 2, 2] = cov[:, 3, 3] = cov[:, 4, 4] = UNKNOWN_VARIANCE
-    cov[:, 5, 5] = yaw_sd**2
     return np.where(np.isfinite(cov), cov, UNKNOWN_VARIANCE).reshape(k, 36)
 
 

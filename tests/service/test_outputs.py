@@ -133,6 +133,7 @@ def test_ros_detection_array_with_calibrated_covariances(service, points):
     dets = _dets(service, points)
     assert arr["header"] == {"stamp": {"sec": 1, "nanosec": 500}, "frame_id": "velodyne_top"}
     assert len(arr["detections"]) == len(dets) >= 3
+    yaw_ratio = []
     for det, d in zip(arr["detections"], dets, strict=True):
         hyp = det["results"][0]
         assert hyp["hypothesis"] == {"class_id": "car", "score": d["score"]}
@@ -143,13 +144,18 @@ def test_ros_detection_array_with_calibrated_covariances(service, points):
         assert det["bbox"]["size"] == {"x": d["box"]["l"], "y": d["box"]["w"], "z": d["box"]["h"]}
         cov = np.array(hyp["pose"]["covariance"]).reshape(6, 6)
         enc = d["encoding"]
-        assert cov[0, 0] == pytest.approx(enc["dx"]["variance_calibrated"], rel=1e-6)
-        assert cov[1, 1] == pytest.approx(enc["dy"]["variance_calibrated"], rel=1e-6)
+        assert cov[0, 0] >= enc["dx"]["variance_calibrated"] * (1 - 1e-6)  # plus any isotonic recentring
+        assert cov[1, 1] >= enc["dy"]["variance_calibrated"] * (1 - 1e-6)
         c, s = enc["cos_yaw"]["mean"], enc["sin_yaw"]["mean"]
         vc, vs = enc["cos_yaw"]["variance_calibrated"], enc["sin_yaw"]["variance_calibrated"]
-        assert cov[5, 5] == pytest.approx((c * c * vs + s * s * vc) / (c * c + s * s) ** 2, rel=1e-4)
+        # the delta-method yaw variance times the heading calibrator's scale squared, one for all
+        yaw_ratio.append(cov[5, 5] / ((c * c * vs + s * s * vc) / (c * c + s * s) ** 2))
+        # the (x, y, yaw) block of the joint covariance, correlations included
+        joint = np.array(d["covariance"])[np.ix_([0, 1, 4], [0, 1, 4])]
+        np.testing.assert_allclose(cov[np.ix_([0, 1, 5], [0, 1, 5])], joint, rtol=1e-6)
         assert cov[2, 2] == cov[3, 3] == cov[4, 4] == 1e6
-        assert np.count_nonzero(cov - np.diag(np.diag(cov))) == 0
+        assert np.linalg.eigvalsh(cov)[0] > 0
+    assert max(yaw_ratio) == pytest.approx(min(yaw_ratio), rel=1e-3) and min(yaw_ratio) > 0
     r = _detect(service, points, output="ros", frame_id="base_link")
     assert r.json()["header"] == {"stamp": {"sec": 0, "nanosec": 0}, "frame_id": "base_link"}
 
