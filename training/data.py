@@ -24,7 +24,7 @@ from torch.utils.data import Dataset
 from detector.bev import encode_bev
 from detector.decode import Normalisation
 from detector.geometry import BEVGeometry
-from detector.kitti import KittiDataset
+from detector.kitti import KittiDataset, KittiFrame
 
 from .augment import AugmentConfig, CarDatabase, Transform, draw_transform, paste_cars, sensor_noise
 from .targets import KITTI_IMAGE_WIDTH, build_targets, camera_fov_grid, normalisation_from, split_boxes
@@ -79,6 +79,13 @@ def staged_name(spec: str) -> str:
     )
 
 
+def dontcare_boxes(frame: KittiFrame) -> np.ndarray:
+    """The 3D boxes of DontCare labels that have one (the simulator writes them; real KITTI's are 2D
+    only, ``-1`` sizes): ignore regions for the score loss, like cars with too few returns."""
+    boxes = frame.boxes_of("DontCare").reshape(-1, 7)
+    return boxes[(boxes[:, 3:6] > 0).all(axis=1)]
+
+
 class BEVDataset(Dataset):
     def __init__(
         self,
@@ -122,16 +129,20 @@ class BEVDataset(Dataset):
         augmented with draws from ``rng`` when given."""
         frame = self.ds.read(self.ids[i])
         pts, cars, tf = frame.points, frame.boxes_of("Car"), Transform()
+        dontcare = dontcare_boxes(frame)
         if rng is not None and self.aug.enabled:
             if self.cars is not None:
                 occupied = frame.boxes[[o.type != "DontCare" for o in frame.objects]]
+                occupied = np.concatenate([occupied.reshape(-1, 7), dontcare])
                 pts, pasted = paste_cars(pts, occupied, self.cars, self.aug.gt_sampling, rng)
                 cars = np.concatenate([cars.reshape(-1, 7), pasted])
             pts = sensor_noise(pts, self.aug, rng)
             tf = draw_transform(self.aug, rng, self.allow_flip)
             if not tf.is_identity:
                 pts, cars = tf.points(pts), tf.boxes(cars)
+                dontcare = tf.boxes(dontcare) if len(dontcare) else dontcare
         pos, ign = split_boxes(pts, cars)
+        ign = np.concatenate([ign.reshape(-1, 7), dontcare])
         labelled = None
         if self.label_fov == "camera":
             to_recorded = None if tf.is_identity else tf.inverse_xy

@@ -5,7 +5,7 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,13 +42,28 @@ def simulate_frame(profile: str | SensorProfile, seed: int, index: int) -> SimFr
     calib = synthetic_calib()
     labels, boxes = [], []
     x0, x1, y0, y1 = LABEL_REGION
+    returns = np.bincount(scan.hit_owner[scan.hit_owner >= 0], minlength=len(scene.objects))
     for k, obj in enumerate(scene.objects):
         if not (x0 <= obj.box[0] <= x1 and y0 <= obj.box[1] <= y1):
             continue
         occ = occlusion_level(int(scan.rays_alone[k]), int(scan.rays_visible[k]))
-        labels.append(make_label(obj.cls, obj.box, calib, occ))
+        label = make_label(obj.cls, obj.box, calib, occ)
+        if not annotated(label, int(returns[k]), int(scan.rays_visible[k]), prof):
+            if scan.rays_visible[k] == 0:
+                continue  # nothing of it can be seen: an annotator would not know it is there
+            label = replace(label, type="DontCare")
+        labels.append(label)
         boxes.append(obj.box)
     return SimFrame(scene, scan, calib, labels, np.array(boxes).reshape(-1, 7))
+
+
+def annotated(label: KittiObject, returns: int, rays_visible: int, prof: SensorProfile) -> bool:
+    """Whether an annotator would label the object with its class: tall enough in the image (when it is
+    in the image at all) and with enough LiDAR returns to place a 3D box on."""
+    if prof.label_min_points > 0 and returns < prof.label_min_points:
+        return False
+    in_image = label.bbox_height > 0 and label.location[2] > 0
+    return not (in_image and label.bbox_height < prof.label_min_height_px)
 
 
 def _write_frame(args: tuple[str, int, int, str]) -> int:

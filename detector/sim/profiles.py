@@ -40,6 +40,20 @@ class SensorProfile:
     refl_ref_range: float = 10.0
     refl_zero_power: float = 0.0
     refl_zero_prob: float = 0.0  # chance that a black surface (reflectance 0) reports 0, scaled by 1 - r
+    # Vehicle surfaces (clear-coated paint, glass, tyres) send little diffuse power back at the laser's
+    # wavelength: their reflectance is scaled by ``vehicle_refl_scale`` (real KITTI cars read 0 for ~60 %
+    # of their returns even within 10 m).
+    vehicle_refl_scale: float = 1.0
+    # Detection threshold: a return is seen with probability 1 / (1 + (detect_power / P) ** detect_slope),
+    # P = noise-free reflectance * (refl_ref_range / r) ** 2, the received power; 0 turns it off. Weak
+    # (dark, far) surfaces lose returns first, as dark cars beyond ~30 m do in real scans.
+    detect_power: float = 0.0
+    detect_slope: float = 3.0
+    # Labelling, as KITTI's annotators did: an object needs a 2D box at least ``label_min_height_px`` tall
+    # and ``label_min_points`` LiDAR returns to be labelled; one that falls short but is seen by some ray
+    # becomes DontCare (its 3D box kept, an ignore region), one that no ray reaches gets no label.
+    label_min_height_px: float = 0.0
+    label_min_points: int = 0
     # the city: road half width, building setback behind the sidewalk, trees / bushes per side (m, counts)
     road_half_width: tuple[float, float] = (4.5, 8.5)
     building_setback: tuple[float, float] = (0.5, 6.0)
@@ -72,7 +86,7 @@ PROFILES: dict[str, SensorProfile] = {
         max_range=120.0,
         range_noise=0.02,
         dropout=0.02,
-        far_dropout=1.5,  # dark far returns: real scans lose them sooner (points per car at 30-50 m)
+        far_dropout=0.45,
         angle_noise_deg=0.01,
         # KITTI's cars (label_2 statistics): 3.88 x 1.63 x 1.53 m, height std ~0.14 m
         car_length=(3.88, 0.40),
@@ -92,6 +106,14 @@ PROFILES: dict[str, SensorProfile] = {
         refl_quantum=0.01,
         refl_ref_range=10.0,
         refl_zero_power=0.02,
+        # real KITTI cars: ~60 % of their returns read 0 within 10 m, ~90 % beyond 30 m, and they lose
+        # returns beyond ~30 m (median points per car 42 at 30-40 m, 20 at 40-50 m; dev frames)
+        vehicle_refl_scale=0.07,
+        detect_power=0.0012,
+        detect_slope=2.5,
+        # KITTI's labelled cars (dev frames): 2D boxes from 18 px up, 95 % with >= 10 returns
+        label_min_height_px=18.0,
+        label_min_points=10,
         # Karlsruhe's streets: narrower, buildings close to the sidewalk, more trees
         road_half_width=(3.5, 7.0),
         building_setback=(0.0, 3.0),

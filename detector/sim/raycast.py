@@ -9,6 +9,8 @@ import numpy as np
 from .profiles import SensorProfile
 from .scene import Scene
 
+VEHICLES = ("Car", "Van", "Truck")  # painted bodies: ``SensorProfile.vehicle_refl_scale`` applies
+
 
 @dataclass
 class Scan:
@@ -122,9 +124,15 @@ def cast(scene: Scene, prof: SensorProfile, rng: np.random.Generator) -> Scan:
 
     # sensor effects: range limit, range noise, dropout (worse for far, dark returns)
     t_meas = t_best + prof.range_noise * rng.standard_normal(t_best.shape)
-    refl = reflectance(albedo, cos_inc, prof, rng)
+    gain = None
+    if prof.vehicle_refl_scale != 1.0:
+        vehicle = np.array([o.cls in VEHICLES for o in scene.objects] + [False])  # owner -1: the last
+        gain = np.where(vehicle[owner], prof.vehicle_refl_scale, 1.0)
+    refl = reflectance(albedo, cos_inc, prof, rng, gain)
     p_drop = prof.dropout + prof.far_dropout * (np.clip(t_best / prof.max_range, 0, 1) ** 2) * (1 - refl)
     keep = np.isfinite(t_best) & (t_best < prof.max_range) & (rng.random(t_best.shape) >= p_drop)
+    if prof.detect_power > 0:
+        keep &= rng.random(t_best.shape) < detection_probability(albedo, cos_inc, t_best, prof, gain)
     pts = d[keep] * t_meas[keep, None]
     rep = reported_reflectance(refl[keep], t_best[keep], prof, rng)
     points = np.column_stack([pts, rep]).astype(np.float32)
@@ -172,12 +180,37 @@ def _convex_hit(
     return t_near, t_far, cosi
 
 
-def reflectance(
-    albedo: np.ndarray, cos_inc: np.ndarray, prof: SensorProfile, rng: np.random.Generator
+def base_reflectance(
+    albedo: np.ndarray, cos_inc: np.ndarray, prof: SensorProfile, gain: np.ndarray | None = None
 ) -> np.ndarray:
-    """Surface reflectance as the sensor estimates it (0..1): material, incidence angle and noise."""
+    """Noise-free reflectance of a surface (material and incidence angle); ``gain`` scales it per ray."""
     base = prof.refl_gain * np.power(np.clip(albedo, 0.0, None), prof.refl_gamma)
     r = base * ((1.0 - prof.refl_incidence) + prof.refl_incidence * cos_inc)
+    return r if gain is None else r * gain
+
+
+def detection_probability(
+    albedo: np.ndarray, cos_inc: np.ndarray, t: np.ndarray, prof: SensorProfile, gain: np.ndarray | None
+) -> np.ndarray:
+    """Chance that a return is strong enough to be seen: a soft threshold on the received power."""
+    power = (
+        base_reflectance(albedo, cos_inc, prof, gain)
+        * (prof.refl_ref_range / np.maximum(np.where(np.isfinite(t), t, 1e9), prof.refl_ref_range)) ** 2
+    )
+    with np.errstate(divide="ignore"):
+        ratio = prof.detect_power / np.maximum(power, 1e-12)
+    return 1.0 / (1.0 + ratio**prof.detect_slope)
+
+
+def reflectance(
+    albedo: np.ndarray,
+    cos_inc: np.ndarray,
+    prof: SensorProfile,
+    rng: np.random.Generator,
+    gain: np.ndarray | None = None,
+) -> np.ndarray:
+    """Surface reflectance as the sensor estimates it (0..1): material, incidence angle and noise."""
+    r = base_reflectance(albedo, cos_inc, prof, gain)
     if prof.refl_rel_noise > 0:
         r = r * np.exp(prof.refl_rel_noise * rng.standard_normal(r.shape))
     r = r + prof.refl_noise * rng.standard_normal(r.shape)

@@ -44,11 +44,17 @@ GROUND_CELL = 2.0  # m
 GROUND_TOL = 0.25  # m above the cell's ground height still counts as ground
 GROUND_MAX_STEP = 0.5  # m: a cell whose lowest point is this far above the frame ground holds no ground
 
+SMALL_BAND = 10  # real cars: below this a band's median is too uncertain to hold to +-25 % alone
+BOOTSTRAP = 2000  # resamples for the interval of a band's median
+
 GATES = {
     "reflectance_median": "reflectance median within 20 % of real",
     "reflectance_zero_fraction": "zero-reflectance fraction within 0.04 absolute",
     "elevation_median": "elevation median within 1 deg",
-    "points_per_car": "median points per car within 25 % per 10 m band (bands with >= 3 real cars)",
+    "points_per_car": (
+        "median points per car within 25 % per 10 m band (bands with >= 3 real cars; where fewer than "
+        f"{SMALL_BAND} real cars, inside the real median's bootstrap 90 % interval also passes)"
+    ),
     "car_height_std": "car height std within 0.04 m",
 }
 
@@ -163,14 +169,23 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
     }
 
 
+def median_interval(values: np.ndarray, rng: np.random.Generator, level: float = 0.90) -> list[float]:
+    """Bootstrap interval of the median of ``values`` (percentile method)."""
+    draws = np.median(rng.choice(np.asarray(values), (BOOTSTRAP, len(values))), axis=1)
+    tail = 100 * (1 - level) / 2
+    return [float(v) for v in np.percentile(draws, [tail, 100 - tail])]
+
+
 def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
     n = len(cars["range"])
     band = np.digitize(cars["range"], BAND_EDGES) - 1  # -1 below 0 m, 8 beyond 80 m
-    per_band_median, per_band_n = [], []
+    per_band_median, per_band_n, per_band_ci = [], [], []
+    rng = np.random.default_rng(0)
     for b in range(len(BAND_NAMES)):
         sel = cars["points"][band == b]
         per_band_n.append(len(sel))
         per_band_median.append(_f(np.median(sel)) if len(sel) else None)
+        per_band_ci.append(median_interval(sel, rng) if len(sel) else None)
     occ = cars["occluded"]
     occ_valid = occ[(occ >= 0) & (occ <= 3)]
     t = cars["truncated"]
@@ -191,6 +206,7 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
         "points_bands": BAND_NAMES,
         "points_median_per_band": per_band_median,
         "n_per_band": per_band_n,
+        "points_median_ci90_per_band": per_band_ci,
         **size,
         "occlusion_mix": [float((occ_valid == k).sum() / max(len(occ_valid), 1)) for k in range(4)],
         "truncation_bins": list(TRUNC_BINS),
@@ -264,20 +280,26 @@ def gates(sim: dict, real: dict) -> dict:
     se, re_ = sim["elevation"]["median"], real["elevation"]["median"]
     de = abs(se - re_) if se is not None and re_ is not None else None
     out["elevation_median"] = {"abs_diff_deg": de, "pass": de is not None and de <= 1.0}
-    band_ratios, ok = {}, True
-    for name, nr, mr, ms in zip(
+    band_ratios, band_inside, ok = {}, {}, True
+    real_ci = real["cars"].get("points_median_ci90_per_band") or [None] * len(BAND_NAMES)
+    for name, nr, mr, ms, ci in zip(
         BAND_NAMES,
         real["cars"]["n_per_band"],
         real["cars"]["points_median_per_band"],
         sim["cars"]["points_median_per_band"],
+        real_ci,
         strict=True,
     ):
         if nr < 3:
             continue
         r = _rel(ms, mr)
         band_ratios[name] = r
-        ok = ok and r is not None and abs(r - 1.0) <= 0.25
-    out["points_per_car"] = {"ratio_per_band": band_ratios, "pass": ok}
+        close = r is not None and abs(r - 1.0) <= 0.25
+        if nr < SMALL_BAND and ci is not None and ms is not None:
+            band_inside[name] = bool(ci[0] <= ms <= ci[1])
+            close = close or band_inside[name]
+        ok = ok and close
+    out["points_per_car"] = {"ratio_per_band": band_ratios, "inside_real_ci90": band_inside, "pass": ok}
     sh, rh = sim["cars"]["h_std"], real["cars"]["h_std"]
     dh = abs(sh - rh) if sh is not None and rh is not None else None
     out["car_height_std"] = {"abs_diff_m": dh, "pass": dh is not None and dh <= 0.04}
@@ -345,16 +367,14 @@ def _rows(result: dict) -> list[tuple[str, list[str]]]:
     add("ground fraction", lambda c: c["ground_fraction"])
     add("FOV cars per frame", lambda c: c["cars"]["per_frame"], 2)
     add("FOV cars (total)", lambda c: c["cars"]["n"])
+
+    def band_cell(c: dict, i: int) -> str:
+        cell = f"{_fmt(c['cars']['points_median_per_band'][i], 1)} ({c['cars']['n_per_band'][i]})"
+        ci = (c["cars"].get("points_median_ci90_per_band") or [None] * len(BAND_NAMES))[i]
+        return cell if ci is None else f"{cell} [{_fmt(ci[0], 0)}, {_fmt(ci[1], 0)}]"
+
     for i, b in enumerate(BAND_NAMES):
-        rows.append(
-            (
-                f"points/car median {b} m (n)",
-                [
-                    f"{_fmt(c['cars']['points_median_per_band'][i], 1)} ({c['cars']['n_per_band'][i]})"
-                    for c in cols
-                ],
-            )
-        )
+        rows.append((f"points/car median {b} m (n) [90 % CI]", [band_cell(c, i) for c in cols]))
     for k in ("l", "w", "h"):
         add(f"car {k} mean (m)", lambda c, k=k: c["cars"][f"{k}_mean"])
         add(f"car {k} std (m)", lambda c, k=k: c["cars"][f"{k}_std"])
@@ -373,7 +393,15 @@ def _gate_detail(name: str, g: dict) -> str:
     if name == "elevation_median":
         return f"Δ {_fmt(g['abs_diff_deg'], 2)}°"
     if name == "points_per_car":
-        return " ".join(f"{b}:{_fmt(r, 2)}" for b, r in g["ratio_per_band"].items()) or "no band"
+        inside = g.get("inside_real_ci90", {})
+        return (
+            " ".join(
+                f"{b}:{_fmt(r, 2)}"
+                + ("" if b not in inside else " (in CI)" if inside[b] else " (outside CI)")
+                for b, r in g["ratio_per_band"].items()
+            )
+            or "no band"
+        )
     return f"Δ {_fmt(g['abs_diff_m'])} m"
 
 

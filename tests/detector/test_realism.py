@@ -95,3 +95,36 @@ def test_against_real_kitti(real_data, tiny_sim):
         "points_per_car",
         "car_height_std",
     }
+
+
+def _stats(points_by_range: dict[float, list[int]]) -> dict:
+    """Realism stats whose only content is cars at the given ranges with the given point counts."""
+    from detector.sim.realism import car_stats
+
+    rng = np.concatenate([np.full(len(v), r) for r, v in points_by_range.items()])
+    pts = np.concatenate([np.asarray(v) for v in points_by_range.values()])
+    n = len(pts)
+    cars = {"range": rng, "points": pts, "l": np.full(n, 4.0), "w": np.full(n, 1.6), "h": np.full(n, 1.5)}
+    cars |= {"occluded": np.zeros(n, int), "truncated": np.zeros(n)}
+    return {
+        "reflectance": {"median": 0.3, "zero_fraction": 0.1},
+        "elevation": {"median": -7.0},
+        "cars": car_stats(cars, 10),
+    }
+
+
+def test_points_per_car_gate_holds_big_bands_to_25_percent_and_small_ones_to_their_interval():
+    from detector.sim.realism import gates
+
+    # 12 real cars at 35 m (a big band) and 4 at 55 m (a small one, widely spread)
+    real = _stats({35.0: [40] * 6 + [44] * 6, 55.0: [10, 14, 21, 24]})
+    real_ci = real["cars"]["points_median_ci90_per_band"][5]
+    assert real_ci[0] <= 17.5 <= real_ci[1] and real_ci[1] - real_ci[0] > 5
+    good = gates(_stats({35.0: [45] * 20, 55.0: [12] * 20}), real)["points_per_car"]
+    assert good["pass"] and good["inside_real_ci90"] == {"50-60": True}
+    assert good["ratio_per_band"]["30-40"] == pytest.approx(45 / 42)
+    # the small band far outside its interval and 25 %: fails
+    assert not gates(_stats({35.0: [45] * 20, 55.0: [4] * 20}), real)["points_per_car"]["pass"]
+    # a big band 40 % off fails, whatever the interval (none is granted to bands of >= 10 real cars)
+    off = gates(_stats({35.0: [59] * 20, 55.0: [12] * 20}), real)["points_per_car"]
+    assert not off["pass"] and "30-40" not in off["inside_real_ci90"]

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from detector.boxes import count_points_in_boxes, points_in_box_mask
 from detector.kitti import KittiDataset
-from detector.sim.generate import generate_dataset, simulate_frame
+from detector.sim.generate import LABEL_REGION, annotated, generate_dataset, simulate_frame
+from detector.sim.profiles import get_profile
+from detector.sim.raycast import detection_probability
 
 
 def test_roundtrip_through_kitti_reader(sim_kitti):
@@ -133,3 +137,54 @@ def test_generate_resumes_and_refuses_another_world(tmp_path):
     assert (out / "velodyne" / "000001.bin").read_bytes() == first
     with pytest.raises(ValueError, match="another world"):
         generate_dataset("nuscenes32", 2, 1, out, workers=1, progress=False)
+
+
+def test_kitti64_labels_like_kittis_annotators():
+    """Cars too small in the image or with too few returns become DontCare (3D box kept), unseen ones
+    get no label; nuscenes32 keeps labelling everything in its region."""
+    prof = get_profile("kitti64")
+    dontcare, cars = 0, 0
+    for i in range(4):
+        f = simulate_frame(prof, 5, i)
+        returns = np.bincount(f.scan.hit_owner[f.scan.hit_owner >= 0], minlength=len(f.scene.objects))
+        x0, x1, y0, y1 = LABEL_REGION
+        in_region = [
+            k for k, o in enumerate(f.scene.objects) if x0 <= o.box[0] <= x1 and y0 <= o.box[1] <= y1
+        ]
+        seen = [k for k in in_region if f.scan.rays_visible[k] > 0]
+        assert len(f.labels) == len(seen)  # exactly the objects some ray reaches
+        for k, lab, box in zip(seen, f.labels, f.boxes, strict=True):
+            np.testing.assert_allclose(box, f.scene.objects[k].box)
+            if lab.type == "DontCare":
+                dontcare += 1
+                assert returns[k] < prof.label_min_points or 0 < lab.bbox_height < prof.label_min_height_px
+                assert (box[3:6] > 0).all()
+            else:
+                cars += lab.type == "Car"
+                assert returns[k] >= prof.label_min_points
+                assert lab.bbox_height == 0 or lab.bbox_height >= prof.label_min_height_px
+                assert annotated(lab, int(returns[k]), 1, prof)
+    assert dontcare > 0 and cars > 0
+    assert all(o.type != "DontCare" for i in range(2) for o in simulate_frame("nuscenes32", 5, i).labels)
+
+
+def test_detection_threshold_loses_dark_far_returns_first():
+    prof = get_profile("kitti64")
+    t = np.array([5.0, 20.0, 35.0, 50.0, 70.0])
+    ones = np.ones_like(t)
+    paint = detection_probability(0.4 * ones, ones, t, prof, prof.vehicle_refl_scale * ones)
+    road = detection_probability(0.12 * ones, 0.1 * ones, t, prof, None)
+    assert np.all(np.diff(paint) < 0)  # farther: weaker
+    assert paint[0] > 0.99 and paint[1] > 0.85 and paint[-1] < 0.5
+    assert np.all(road[:-1] > 0.99) and road[-1] > 0.95  # bright diffuse surfaces barely lose any
+
+    def far_object_returns(p) -> int:
+        n = 0
+        for i in range(3):
+            f = simulate_frame(p, 2, i)
+            far = np.hypot(f.scan.points[:, 0], f.scan.points[:, 1]) > 30
+            n += int(((f.scan.hit_owner >= 0) & far).sum())
+        return n
+
+    # in whole frames: objects beyond 30 m keep fewer returns than without the threshold
+    assert far_object_returns(prof) < 0.85 * far_object_returns(dataclasses.replace(prof, detect_power=0.0))

@@ -278,3 +278,27 @@ def test_normalisation_follows_the_augmented_targets(real_data):
     assert rot[0] != plain[0] and rot[1:] == plain[1:]  # the decoding heights are the recorded cars'
     none = AugmentConfig.from_dict({**AugmentConfig.mirror_only().to_dict(), "flip": False})
     assert BEVDataset(str(real_data / "kitti"), "dev[:8]", GEOM, augment=none).estimate_statistics() == plain
+
+
+def test_simulated_dontcare_boxes_are_ignore_regions_not_background(sim_kitti, real_data):
+    """A DontCare with a 3D box (the simulator writes them) is ignored by the score loss, like a car with
+    too few returns; real KITTI's DontCare (2D only, -1 sizes) adds nothing."""
+    from training.data import dontcare_boxes
+
+    ds = BEVDataset(str(sim_kitti), None, GEOM, augment=False)
+    inside = 0
+    for i, fid in enumerate(ds.ids):
+        dc = dontcare_boxes(ds.ds.read(fid))
+        _, _, ign, _ = ds.raw(i)
+        for box in dc:
+            assert any(np.allclose(box, b) for b in ign)
+            in_grid = GEOM.x_min + 2 < box[0] < GEOM.x_max - 2 and GEOM.y_min + 2 < box[1] < GEOM.y_max - 2
+            if in_grid and box[3] > 2.5:  # a vehicle: covers output pixels (a pedestrian may not)
+                t = build_targets(np.zeros((0, 7)), box[None], GEOM)
+                assert t.ignore.any() and t.cls.sum() == 0
+                inside += 1
+    assert inside > 0
+    real = KittiDataset(real_data / "kitti")
+    frames = [real.read(fid) for fid in real.frame_ids("dev")[:6]]
+    assert any(o.type == "DontCare" for f in frames for o in f.objects)
+    assert all(len(dontcare_boxes(f)) == 0 for f in frames)
