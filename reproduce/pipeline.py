@@ -471,14 +471,15 @@ def real_refit_over_http(
     bundle_dir: Path,
     root: Path,
     threads: int = 1,
-    methods: tuple[str, ...] = ("temperature", "isotonic", "auto"),
+    methods: tuple[str, ...] = ("temperature", "isotonic", "conformal", "auto"),
+    fit_half: int = 0,
 ) -> dict[str, Any]:
     """The real frames before and after a refit on half of them through the running service's
     /v1/recalibrate: AP (official protocol), ECE, 95 % coverage per variable and ECE per distance band on
-    the other half (ids sorted; the first half fits)."""
+    the other half (ids sorted; ``fit_half`` 0 fits the first half, 1 the second)."""
     ids = sorted(KittiDataset(root).frame_ids())
     half = len(ids) // 2
-    fit_ids, eval_ids = ids[:half], ids[half:]
+    fit_ids, eval_ids = (ids[:half], ids[half:]) if fit_half == 0 else (ids[half:], ids[:half])
     http = _recalibrate_over_http(Path(bundle_dir), Path(root), fit_ids, methods, threads)
     bundle = load_bundle(bundle_dir)
     got = collect(bundle, root, None, threads=threads, progress=False, ids=eval_ids)
