@@ -1,18 +1,39 @@
 """The calibration methods, declared once: the fit, ``auto``'s candidates, the stored files' validation,
 the service's and the CLI's accepted values and the OpenAPI enum all read this registry.
 
-A method is a location-scale map on each regressor's standardised residual (an optional temperature and
-an optional isotonic map on the PIT value), or a conformal table per distance band, together with the
-score calibrator it fits. A new method of either kind is one line in :data:`METHODS`.
+A method is a location-scale map on each regressor's standardised residual (an optional temperature or
+shift and scale, then an optional isotonic map on the PIT value, raw or kernel-smoothed, optionally shrunk
+towards the identity at small n), or a conformal table per distance band, together with the score
+calibrator it fits. A new method of either kind is one line in :data:`METHODS`.
+
+What the 1 % nuscenes32 refit measured for each (benchmarks/one_percent.py, BENCHMARKS.md): the shift of
+the new domain is a location shift of the standardised residuals (wider cars: log_w by +1.9 sd), which a
+temperature cannot move; past that, every method's error is the sampling error of a 240-car fit set.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .score import IdentityScoreCalibrator, IsotonicScoreCalibrator, TemperatureScoreCalibrator
+from .score import (
+    BetaScoreCalibrator,
+    CentredIsotonicScoreCalibrator,
+    IdentityScoreCalibrator,
+    IsotonicScoreCalibrator,
+    PlattScoreCalibrator,
+    TemperatureScoreCalibrator,
+)
 
-ScoreCalibrator = IdentityScoreCalibrator | IsotonicScoreCalibrator | TemperatureScoreCalibrator
+ScoreCalibrator = (
+    IdentityScoreCalibrator
+    | IsotonicScoreCalibrator
+    | CentredIsotonicScoreCalibrator
+    | TemperatureScoreCalibrator
+    | PlattScoreCalibrator
+    | BetaScoreCalibrator
+)
+
+SHRINK = 300.0  # prior count of the shrunk PIT maps: weight n / (n + 300) on the map (see below)
 
 
 @dataclass(frozen=True)
@@ -25,6 +46,11 @@ class Method:
     auto_regressor: bool  # ``auto`` may choose it for a regressor
     summary: str
     kind: str = "location-scale"  # or "conformal": per-band quantiles (calibrators.conformal)
+    # regressors, with ``scale``: a shift as well, z <- (z - b) / s, both fitted to the central 90 % of
+    # the empirical CDF of z (a minimum-distance fit, robust to the heavy tails of a few bad matches)
+    shift: bool = False
+    smooth: bool = False  # with ``pit_map``: the isotonic map kernel-smoothed (a smoothed ECDF)
+    shrink: float = 0.0  # with ``pit_map``: prior count n0, the map weighted n / (n + n0) against u
 
     def score_calibrator(self) -> ScoreCalibrator:
         return self.score()
@@ -49,6 +75,59 @@ METHODS: dict[str, Method] = {
         # split conformal on normalised residuals, Mondrian by distance band; the score part is isotonic
         Method(
             "conformal", IsotonicScoreCalibrator, False, False, False, False, "split conformal", "conformal"
+        ),
+        # two parameters per variable: Platt scaling of the score's logit, a shift and scale of each
+        # regressor's standardised residual (a Gaussian, no longer centred on the prediction)
+        Method(
+            "affine", PlattScoreCalibrator, True, False, True, True, "Platt / shift and scale", shift=True
+        ),
+        Method("beta", BetaScoreCalibrator, True, False, True, False, "beta calibration", shift=True),
+        # smoothed isotonic: centred isotonic for the score, a kernel-smoothed isotonic PIT map
+        Method(
+            "smoothed-isotonic",
+            CentredIsotonicScoreCalibrator,
+            True,
+            True,
+            True,
+            True,
+            "smoothed isotonic regression",
+            shift=True,
+            smooth=True,
+        ),
+        # a PIT map shrunk towards the identity at small n: towards the shifted and scaled Gaussian, or
+        # towards the temperature map; the score keeps the two-parameter map (shrinkage did not help it)
+        Method(
+            "affine+isotonic",
+            PlattScoreCalibrator,
+            True,
+            True,
+            False,
+            True,
+            "shift and scale, then isotonic shrunk towards it",
+            shift=True,
+            shrink=SHRINK,
+        ),
+        Method(
+            "affine+smoothed-isotonic",
+            PlattScoreCalibrator,
+            True,
+            True,
+            False,
+            True,
+            "shift and scale, then smoothed isotonic shrunk towards it",
+            shift=True,
+            smooth=True,
+            shrink=SHRINK,
+        ),
+        Method(
+            "temperature+shrunk-isotonic",
+            IsotonicScoreCalibrator,
+            True,
+            True,
+            False,
+            False,  # cannot undo a shifted domain either: the map it shrinks towards is centred
+            "temperature, then isotonic shrunk towards it",
+            shrink=SHRINK,
         ),
     )
 }

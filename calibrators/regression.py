@@ -1,9 +1,11 @@
 """Per-regressor recalibration of Gaussian predictions (paper Sec. V-A/B, Kuleshov et al. 2018).
 
-Every method is a location-scale map on the standardised residual: the calibrated CDF is
-``F'(y) = g(Phi((y - mu) / (s * sigma)))`` with a scale ``s = 1 / sqrt(T)`` (temperature scaling,
-sigma^2 <- sigma^2 / T) and an optional monotone map ``g`` on the PIT value (isotonic regression).
-With ``g`` present the calibrated distribution is no longer Gaussian.
+Every method is a location-scale map on the standardised residual ``z = (y - mu) / sigma``: the
+calibrated CDF is ``F'(y) = g(Phi((z - b) / s))`` with a scale ``s = 1 / sqrt(T)`` (temperature scaling,
+sigma^2 <- sigma^2 / T) or a shift and scale ``(b, s)`` fitted together, and an optional monotone map
+``g`` on the PIT value: isotonic regression, or its kernel-smoothed version, optionally shrunk towards
+the identity, ``g <- w g + (1 - w) u`` with ``w = n / (n + n0)``. With ``g`` or a shift present the
+calibrated distribution is no longer the Gaussian ``N(mu, variance)``.
 """
 
 from __future__ import annotations
@@ -12,13 +14,16 @@ import math
 from typing import Any
 
 import numpy as np
+from scipy.optimize import least_squares
 from scipy.special import ndtr, ndtri
 
 from .methods import METHODS, method
-from .validation import SCALE_RANGE, CalibratorFormatError, count, monotone_knots, scale
+from .validation import SCALE_RANGE, CalibratorFormatError, count, finite_array, monotone_knots, scale
 
 _U_EPS = 1e-7
 _GRID = (np.arange(4000) + 0.5) / 4000
+_CENTRAL = 0.05  # the shift and scale fit the empirical CDF of z between its 5 % and 95 % points
+_Z_KNOTS = np.linspace(-8.0, 8.0, 321)  # where a smoothed PIT map is tabulated (standardised units)
 
 
 def _arrays(mean, variance, target=None):
@@ -43,6 +48,42 @@ def temperature_closed_form(mean, variance, target) -> float:
     if z2 <= 0:
         raise ValueError("temperature scaling needs at least one non-zero residual")
     return len(m) / z2
+
+
+def shift_scale_fit(z: np.ndarray) -> tuple[float, float]:
+    """``(b, s)`` with ``Phi((z - b) / s)`` closest, in least squares, to the empirical CDF of ``z`` at
+    its sample points between the 5 % and 95 % plotting positions (a minimum-distance fit): the central
+    part that the ECE levels 0.05 ... 0.95 judge, untouched by a few wild residuals."""
+    zs = np.sort(np.asarray(z, dtype=np.float64))
+    n = len(zs)
+    pos = (np.arange(n) + 0.5) / n
+    keep = (pos >= _CENTRAL) & (pos <= 1 - _CENTRAL)
+    b0 = float(np.median(zs))
+    s0 = float(np.median(np.abs(zs - b0))) * 1.4826 or float(zs.std()) or 1.0
+
+    def resid(theta: np.ndarray) -> np.ndarray:
+        return ndtr((zs[keep] - theta[0]) * np.exp(-theta[1])) - pos[keep]
+
+    theta = least_squares(resid, np.array([b0, np.log(s0)]), method="lm" if keep.sum() >= 2 else "trf").x
+    b, s = float(theta[0]), float(np.exp(theta[1]))
+    if not (np.isfinite(b) and np.isfinite(s)):
+        b, s = b0, s0
+    return b, float(np.clip(s, *SCALE_RANGE))
+
+
+def smoothed_ecdf_knots(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel-smoothed empirical CDF of standardised residuals ``t`` as a PIT map: knots
+    ``(Phi(z_k), mean_i Phi((z_k - t_i) / h))`` on a fixed grid of ``z``, with (0, 0) and (1, 1) added;
+    ``h`` is Silverman's rule, ``0.9 min(sd, IQR / 1.349) n^(-1/5)``."""
+    t = np.asarray(t, dtype=np.float64)
+    q1, q3 = np.quantile(t, [0.25, 0.75])
+    spread = min(float(t.std()), float(q3 - q1) / 1.349) or float(t.std()) or 1.0
+    h = 0.9 * spread * len(t) ** -0.2
+    g = np.empty(len(_Z_KNOTS))
+    for lo in range(0, len(_Z_KNOTS), 32):  # (32, n) at a time: bounded memory for large fit sets
+        zk = _Z_KNOTS[lo : lo + 32]
+        g[lo : lo + 32] = ndtr((zk[:, None] - t[None, :]) / h).mean(axis=1)
+    return np.r_[0.0, ndtr(_Z_KNOTS), 1.0], np.maximum.accumulate(np.clip(np.r_[0.0, g, 1.0], 0, 1))
 
 
 def empirical_cdf(u: np.ndarray) -> np.ndarray:
@@ -79,19 +120,29 @@ class RegressorCalibrator:
         m, v, y = _arrays(mean, variance, target)
         if len(m) < 2:
             raise ValueError("regression calibration needs at least 2 samples")
-        self.scale_ = 1.0
+        self.scale_, self.shift_ = 1.0, 0.0
         self.u_knots_: np.ndarray | None = None
         self.g_knots_: np.ndarray | None = None
-        if spec.scale:
+        z = (y - m) / np.sqrt(v)
+        if spec.scale and spec.shift:
+            self.shift_, self.scale_ = shift_scale_fit(z)
+        elif spec.scale:
             # clipped to what a stored calibrator may hold, so every fitted set can be read back
             self.scale_ = float(np.clip(1.0 / np.sqrt(temperature_closed_form(m, v, y)), *SCALE_RANGE))
         if spec.pit_map:
-            from sklearn.isotonic import IsotonicRegression
+            t = (z - self.shift_) / self.scale_
+            if spec.smooth:
+                x, g = smoothed_ecdf_knots(t)
+            else:
+                from sklearn.isotonic import IsotonicRegression
 
-            u = ndtr((y - m) / (np.sqrt(v) * self.scale_))
-            iso = IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip").fit(u, empirical_cdf(u))
-            x = np.r_[0.0, np.asarray(iso.X_thresholds_, float), 1.0]
-            g = np.r_[0.0, np.asarray(iso.y_thresholds_, float), 1.0]
+                u = ndtr(t)
+                iso = IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip").fit(u, empirical_cdf(u))
+                x = np.r_[0.0, np.asarray(iso.X_thresholds_, float), 1.0]
+                g = np.r_[0.0, np.asarray(iso.y_thresholds_, float), 1.0]
+            if spec.shrink > 0:  # towards the identity: the pre-map alone, trusted more at small n
+                w = len(m) / (len(m) + spec.shrink)
+                g = w * g + (1.0 - w) * x
             self.u_knots_, self.g_knots_ = x, np.maximum.accumulate(np.clip(g, 0, 1))
         self.n_samples_ = len(m)
         self._moments()
@@ -112,8 +163,9 @@ class RegressorCalibrator:
     # -- the calibrated distribution ---------------------------------------------------------------
     @property
     def gaussian(self) -> bool:
-        """True when the calibrated distribution is still Gaussian (no isotonic map)."""
-        return self.u_knots_ is None
+        """True when the calibrated distribution is the Gaussian ``N(mean, calibrated variance)``: no
+        isotonic map and no shift (a shifted Gaussian is not centred on the served mean)."""
+        return self.u_knots_ is None and self.shift_ == 0.0
 
     def _g(self, u: np.ndarray) -> np.ndarray:
         return u if self.u_knots_ is None else np.interp(u, self.u_knots_, self.g_knots_)
@@ -133,7 +185,7 @@ class RegressorCalibrator:
     def cdf(self, mean, variance, target, distance=None) -> np.ndarray:
         """Calibrated PIT values ``F'(y)``."""
         m, v, y = _arrays(mean, variance, target)
-        return self._g(ndtr((y - m) / (np.sqrt(v) * self.scale_)))
+        return self._g(ndtr(((y - m) / np.sqrt(v) - self.shift_) / self.scale_))
 
     def ppf(self, mean, variance, level, distance=None) -> np.ndarray:
         """Calibrated quantiles ``F^-1(g^-1(p))``; ``level`` broadcasts against ``mean``."""
@@ -142,7 +194,7 @@ class RegressorCalibrator:
         if np.any((p <= 0) | (p >= 1)):
             raise ValueError("quantile levels must lie strictly between 0 and 1")
         z = ndtri(np.clip(self._g_inverse(p), _U_EPS, 1 - _U_EPS))
-        return m + np.sqrt(v) * self.scale_ * z
+        return m + np.sqrt(v) * (self.shift_ + self.scale_ * z)
 
     def interval(self, mean, variance, level: float, distance=None) -> tuple[np.ndarray, np.ndarray]:
         """Central ``level`` interval."""
@@ -158,6 +210,8 @@ class RegressorCalibrator:
     # -- serialization -----------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"method": self.method, "scale": self.scale_, "n_samples": self.n_samples_}
+        if METHODS[self.method].shift:
+            d["shift"] = self.shift_
         if self.u_knots_ is not None:
             d["u_knots"] = self.u_knots_.tolist()
             d["g_knots"] = self.g_knots_.tolist()
@@ -179,6 +233,11 @@ class RegressorCalibrator:
         self.n_samples_ = count(d.get("n_samples", 0), f"{name} n_samples")
         self.u_knots_ = self.g_knots_ = None
         spec = METHODS[d["method"]]
+        self.shift_ = 0.0
+        if spec.shift:
+            self.shift_ = float(finite_array([d.get("shift")], f"{name} shift")[0])
+        elif "shift" in d:
+            raise CalibratorFormatError(f"{name}: method {d['method']} carries no shift")
         if spec.pit_map:
             u, g = monotone_knots(d, "u_knots", "g_knots", name)
             if u[0] != 0 or u[-1] != 1 or g[0] != 0 or g[-1] != 1:

@@ -1,0 +1,173 @@
+"""Small-n refits (the paper's 1 %): Platt / beta / centred isotonic scores, the shift-and-scale regressor
+maps, smoothed and shrunk PIT maps, on simulated data of a shifted domain with known truth."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.special import expit, logit, ndtr
+
+from calibrators import CalibrationSamples, CalibratorSet, RegressorCalibrator
+from calibrators.methods import METHODS, SHRINK, auto_candidates
+from calibrators.regression import shift_scale_fit, smoothed_ecdf_knots
+from calibrators.score import (
+    BetaScoreCalibrator,
+    CentredIsotonicScoreCalibrator,
+    IsotonicScoreCalibrator,
+    PlattScoreCalibrator,
+    score_calibrator_from_dict,
+)
+from calibrators.validation import CalibratorFormatError
+from detector.codec import N_REG
+
+# per regressor: the new domain's shift and spread of the standardised residual, like nuscenes32's
+# (benchmarks/one_percent.py: log_w +1.9 sd, log_l +1.5, dx +1.1; spreads 0.7 to 1.3)
+SHIFT = np.array([0.1, 0.3, 1.1, 0.05, 1.9, 1.5])
+SPREAD = np.array([0.8, 1.1, 1.3, 1.25, 0.7, 0.95])
+
+
+def _shifted_domain(n_cls: int, n_reg: int, seed: int) -> CalibrationSamples:
+    """Overconfident scores (true P(correct) = sigmoid(2.7 logit(s) - 3.3), nuscenes32's Platt fit) and
+    regressors whose standardised residual is N(SHIFT, SPREAD^2) with 3 % wild outliers."""
+    rng = np.random.default_rng(seed)
+    s = rng.beta(2.0, 2.0, n_cls)
+    correct = rng.random(n_cls) < expit(2.7 * logit(s) - 3.3)
+    mean = rng.normal(0, 1, (n_reg, N_REG))
+    sigma = rng.uniform(0.05, 0.5, (n_reg, N_REG))
+    z = SHIFT + SPREAD * rng.standard_normal((n_reg, N_REG))
+    wild = rng.random((n_reg, N_REG)) < 0.03
+    z[wild] = rng.normal(0, 8, wild.sum())
+    dist = rng.uniform(0, 70, n_reg)
+    return CalibrationSamples(
+        s, correct, rng.uniform(0, 70, n_cls), mean, sigma**2, mean + z * sigma, dist, np.zeros((n_reg, 2))
+    )
+
+
+def _table(method: str, fit: CalibrationSamples, held: CalibrationSamples) -> dict[str, float]:
+    return CalibratorSet(method).fit(fit).evaluate(held)["table"]
+
+
+def test_a_one_percent_sized_refit_of_a_shifted_domain_reaches_ece_002():
+    """240 matched boxes and 600 scored detections, as in a 20-frame nuscenes32 draw: the shift-and-scale
+    maps, then a smoothed PIT map shrunk towards them, stay under 0.02 avg ECE on held-out data; plain
+    isotonic pays the sampling noise of a step map, temperature scaling cannot move the bias at all."""
+    held = _shifted_domain(20000, 20000, 999)
+    got: dict[str, list[float]] = {m: [] for m in ("affine+smoothed-isotonic", "isotonic", "temperature")}
+    cls: dict[str, list[float]] = {m: [] for m in got}
+    for seed in range(6):
+        fit = _shifted_domain(600, 240, seed)
+        for m in got:
+            t = _table(m, fit, held)
+            got[m].append(t["avg"])
+            cls[m].append(t["cls"])
+    mean = {m: float(np.mean(v)) for m, v in got.items()}
+    assert mean["affine+smoothed-isotonic"] <= 0.02, mean
+    assert mean["affine+smoothed-isotonic"] < mean["isotonic"] - 0.002, mean
+    assert mean["temperature"] > 0.1, mean  # a scale alone leaves the shift in place
+    assert np.mean(cls["affine+smoothed-isotonic"]) < np.mean(cls["isotonic"])  # Platt vs isotonic score
+
+
+def test_shift_scale_fit_recovers_location_and_spread_despite_wild_residuals():
+    rng = np.random.default_rng(0)
+    z = 1.9 + 0.7 * rng.standard_normal(4000)
+    z[:120] = rng.normal(0, 30, 120)  # 3 % wild: the mean and sd would be far off
+    b, s = shift_scale_fit(z)
+    assert b == pytest.approx(1.9, abs=0.05) and s == pytest.approx(0.7, abs=0.05)
+    assert abs(z.mean() - 1.9) > 0.1 or abs(z.std() - 0.7) > 1.0
+    b2, s2 = shift_scale_fit(np.array([1.0, 3.0]))  # two points: the CDF passes through both positions
+    assert ndtr((1.0 - b2) / s2) == pytest.approx(0.25, abs=1e-6)
+    assert ndtr((3.0 - b2) / s2) == pytest.approx(0.75, abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    "method", ["affine", "affine+isotonic", "smoothed-isotonic", "affine+smoothed-isotonic"]
+)
+def test_shifted_maps_round_trip_and_are_not_centred_gaussians(method):
+    rng = np.random.default_rng(1)
+    m, v = rng.normal(0, 1, 300), rng.uniform(0.01, 0.3, 300)
+    y = m + np.sqrt(v) * (1.5 + 0.8 * rng.standard_normal(300))
+    cal = RegressorCalibrator(method).fit(m, v, y)
+    assert cal.shift_ == pytest.approx(1.5, abs=0.2) and not cal.gaussian
+    again = RegressorCalibrator.from_dict(json.loads(json.dumps(cal.to_dict())))
+    np.testing.assert_allclose(again.cdf(m, v, y), cal.cdf(m, v, y))
+    for level in (0.1, 0.5, 0.9):
+        q = cal.ppf(m[:20], v[:20], level)
+        np.testing.assert_allclose(cal.cdf(m[:20], v[:20], q), level, atol=2e-3)
+    u = cal.cdf(m, v, y)
+    assert abs(np.mean(u <= 0.5) - 0.5) < 0.06  # the calibrated median follows the shift
+    d = cal.to_dict()
+    d.pop("shift")
+    with pytest.raises(CalibratorFormatError, match="shift"):
+        RegressorCalibrator.from_dict(d)
+
+
+def test_shrunk_pit_map_lies_between_the_raw_map_and_the_identity():
+    rng = np.random.default_rng(2)
+    m, v = np.zeros(120), np.ones(120)
+    y = 0.9 * rng.standard_normal(120) + 0.2
+    raw = RegressorCalibrator("temperature+isotonic").fit(m, v, y)
+    shrunk = RegressorCalibrator("temperature+shrunk-isotonic").fit(m, v, y)
+    assert shrunk.scale_ == raw.scale_
+    u = np.linspace(0.01, 0.99, 99)
+    w = 120 / (120 + SHRINK)
+    np.testing.assert_allclose(shrunk._g(u), w * raw._g(u) + (1 - w) * u, atol=1e-12)
+
+
+def test_smoothed_ecdf_is_a_monotone_map_close_to_the_ecdf():
+    rng = np.random.default_rng(3)
+    t = rng.standard_normal(500)
+    u, g = smoothed_ecdf_knots(t)
+    assert u[0] == g[0] == 0 and u[-1] == g[-1] == 1 and np.all(np.diff(u) > 0) and np.all(np.diff(g) >= 0)
+    at = ndtr(np.sort(t))
+    ecdf = (np.arange(500) + 1) / 500
+    assert np.max(np.abs(np.interp(at, u, g) - ecdf)) < 0.05
+
+
+def test_logistic_score_maps_recover_their_parameters_and_stay_monotone():
+    rng = np.random.default_rng(4)
+    s = rng.uniform(0.01, 0.99, 20000)
+    c = rng.random(20000) < expit(2.7 * logit(s) - 3.3)
+    platt = PlattScoreCalibrator().fit(s, c)
+    assert platt.a_ == pytest.approx(2.7, rel=0.06) and platt.c_ == pytest.approx(-3.3, rel=0.06)
+    c2 = rng.random(20000) < expit(2.0 * np.log(s) + 0.5 * np.log1p(-s) * -1 + 0.3)
+    beta = BetaScoreCalibrator().fit(s, c2)
+    assert beta.a_ == pytest.approx(2.0, rel=0.1) and beta.b_ == pytest.approx(0.5, abs=0.1)
+    # an anti-correlated fit set: the slope is held at 0, never negative (the map stays monotone)
+    anti = PlattScoreCalibrator().fit(s[:500], s[:500] < 0.3)
+    grid = np.linspace(0, 1, 101)
+    assert anti.a_ == 0 and np.all(np.diff(anti.transform(grid)) >= 0)
+    for cal in (platt, beta, anti):
+        again = score_calibrator_from_dict(json.loads(json.dumps(cal.to_dict())))
+        np.testing.assert_allclose(again.transform(grid), cal.transform(grid))
+    with pytest.raises(CalibratorFormatError, match="non-negative"):
+        score_calibrator_from_dict({"method": "beta", "a": -1.0, "b": 0.5, "c": 0.0})
+
+
+def test_centred_isotonic_interpolates_between_run_centres():
+    s = np.array([0.1, 0.2, 0.3, 0.4, 0.6, 0.7, 0.8, 0.9])
+    c = np.array([0, 0, 1, 0, 1, 0, 1, 1], dtype=float)
+    iso = IsotonicScoreCalibrator().fit(s, c)
+    cir = CentredIsotonicScoreCalibrator().fit(s, c)
+    grid = np.linspace(0, 1, 201)
+    assert np.all(np.diff(cir.transform(grid)) >= 0)
+    # runs of the isotonic fit: {0.1, 0.2} -> 0, {0.3 ... 0.7} -> 0.5, {0.8, 0.9} -> 1; centres 0.15, 0.5, 0.85
+    assert cir.transform(np.array([0.15, 0.5, 0.85])) == pytest.approx([0.0, 0.5, 1.0])
+    assert cir.transform(np.array([0.325]))[0] == pytest.approx(0.25)  # halfway between two run centres
+    assert iso.transform(np.array([0.325]))[0] == pytest.approx(0.5)  # the step map is already at 0.5
+    assert score_calibrator_from_dict(cir.to_dict()).method == "centred-isotonic"
+
+
+def test_auto_compares_the_new_methods_and_every_one_fits_a_small_batch():
+    assert {"affine", "beta", "smoothed-isotonic"} <= set(auto_candidates("score"))
+    assert {"affine", "affine+isotonic", "affine+smoothed-isotonic"} <= set(auto_candidates("regressor"))
+    fit = _shifted_domain(300, 120, 7)
+    for name, spec in METHODS.items():
+        cs = CalibratorSet(name).fit(fit)
+        assert cs.score_.method == spec.score.method
+        again = CalibratorSet.from_json(cs.to_json())
+        assert again.chosen_ == {**cs.chosen_, "score": spec.score.method}  # a file names the score's map
+        np.testing.assert_allclose(
+            again.pit(fit.mean, fit.variance, fit.target), cs.pit(fit.mean, fit.variance, fit.target)
+        )
