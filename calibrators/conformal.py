@@ -3,9 +3,14 @@
 On the fit samples, the normalised residual ``z = (y - mu) / sigma`` is collected per distance band;
 a central ``p`` interval is ``mu +- q_b(p) sigma`` with ``q_b(p)`` the ``ceil((n_b + 1) p)``-th smallest
 ``|z|`` of the detection's band ``b``. For exchangeable data that covers at least ``p`` of the cars of each
-band (Vovk et al. 2005; Angelopoulos & Bates 2021), not only on average. A band with fewer than
-``min_band`` samples borrows the pooled quantiles. The calibrated distribution is the symmetric one whose
-``|z|`` has those quantiles, so PIT values, ECE and variances follow from the same table.
+band (Vovk et al. 2005; Angelopoulos & Bates 2021), not only on average. The guarantee is one-sided: the
+expected coverage of a band with ``n`` samples is ``ceil((n + 1) p) / (n + 1)``, up to ``1 / (n + 1)`` above
+``p`` (3 % at n = 30). A band with fewer than ``min_band`` samples (50: at most 2 % above) is therefore
+merged with its neighbour, the one with fewer samples, until every group of adjacent bands has
+``min_band`` (or all are one group): a coarser Mondrian taxonomy, whose guarantee holds per group, and a
+neighbour's residuals are closer to a band's own than the pooled ones. The calibrated distribution is the
+symmetric one whose ``|z|`` has those quantiles, so PIT values, ECE and variances follow from the same
+table.
 """
 
 from __future__ import annotations
@@ -19,13 +24,36 @@ from .metrics import DISTANCE_BANDS
 from .regression import _arrays, interval_quantiles
 from .validation import CalibratorFormatError, count
 
+MIN_BAND = 50  # a band's quantile over-covers by at most 1 / (n + 1): under 2 % from 50 samples
+
+
+def band_groups(n_band: np.ndarray, min_band: int) -> np.ndarray:
+    """A group id per band: runs of adjacent bands, each holding at least ``min_band`` samples unless all
+    bands are one group. The smallest group below ``min_band`` is merged with its smaller neighbour
+    first."""
+    groups = [[b] for b in range(len(n_band))]
+    size = [int(n_band[b]) for b in range(len(n_band))]
+    while len(groups) > 1 and min(size) < min_band:
+        i = int(np.argmin(size))
+        if i == 0 or (i < len(groups) - 1 and size[i + 1] < size[i - 1]):
+            j = i + 1
+        else:
+            j = i - 1
+        lo, hi = min(i, j), max(i, j)
+        groups[lo : hi + 1] = [groups[lo] + groups[hi]]
+        size[lo : hi + 1] = [size[lo] + size[hi]]
+    out = np.empty(len(n_band), dtype=int)
+    for g, members in enumerate(groups):
+        out[members] = g
+    return out
+
 
 class ConformalRegressorCalibrator:
     """``method = "conformal"``: per-band finite-sample quantiles of ``|z|`` (see the module)."""
 
     method = "conformal"
 
-    def __init__(self, method: str = "conformal", min_band: int = 30) -> None:
+    def __init__(self, method: str = "conformal", min_band: int = MIN_BAND) -> None:
         if method != "conformal":
             raise ValueError(f"ConformalRegressorCalibrator fits method 'conformal', not {method!r}")
         self.min_band = min_band
@@ -38,14 +66,13 @@ class ConformalRegressorCalibrator:
         a = np.abs(y - m) / np.sqrt(v)
         d = np.zeros(len(m)) if distance is None else np.asarray(distance, dtype=np.float64)
         self.band_edges_ = np.array([lo for lo, _ in DISTANCE_BANDS[1:]], dtype=np.float64)  # inner edges
-        pooled = conformal_quantiles(a)
         band = self._band(d)
-        self.quantiles_ = np.empty((len(self.band_edges_) + 1, len(GRID)))
-        self.n_band_ = np.zeros(len(self.band_edges_) + 1, dtype=int)
-        for b in range(len(self.quantiles_)):
-            sel = a[band == b]
-            self.n_band_[b] = len(sel)
-            self.quantiles_[b] = conformal_quantiles(sel) if len(sel) >= self.min_band else pooled
+        n_bands = len(self.band_edges_) + 1
+        self.n_band_ = np.bincount(band, minlength=n_bands)
+        self.group_ = band_groups(self.n_band_, self.min_band)
+        self.quantiles_ = np.empty((n_bands, len(GRID)))
+        for g in np.unique(self.group_):
+            self.quantiles_[self.group_ == g] = conformal_quantiles(a[self.group_[band] == g])
         self.n_samples_ = len(m)
         self._moments()
         return self

@@ -59,3 +59,37 @@ def test_conformal_sets_round_trip_and_bad_tables_are_refused():
     doc["regressors"]["dx"]["quantiles"][1][7] = -1.0
     with pytest.raises(CalibratorFormatError, match="non-decreasing"):
         CalibratorSet.from_dict(doc)
+
+
+def test_small_bands_merge_with_their_smaller_neighbour():
+    from calibrators.conformal import band_groups
+
+    assert band_groups(np.array([80, 120, 60]), 50).tolist() == [0, 1, 2]  # all large enough: kept apart
+    assert band_groups(np.array([80, 120, 30]), 50).tolist() == [0, 1, 1]  # the far band joins 20-40 m
+    assert band_groups(np.array([20, 120, 60]), 50).tolist() == [0, 0, 1]
+    assert band_groups(np.array([20, 120, 30]), 50).tolist() == [0, 0, 0]  # neither edge band stands alone
+    assert band_groups(np.array([200, 10, 90]), 50).tolist() == [0, 1, 1]  # the middle: its smaller side
+    assert band_groups(np.array([10, 10, 10]), 50).tolist() == [0, 0, 0]  # too few anywhere: one group
+    assert band_groups(np.array([0, 0, 0]), 1).tolist() == [0, 0, 0]
+
+
+def test_a_small_far_band_borrows_its_neighbour_not_the_pool():
+    """Near residuals are tight and the far ones wide; 30 far samples are too few for a quantile within 2 %
+    (it over-covers by up to 1/31), so the far band uses the 20-40 m band with it, which is as wide."""
+    rng = np.random.default_rng(6)
+    dist = np.r_[rng.uniform(0, 20, 400), rng.uniform(20, 40, 400), rng.uniform(40, 70, 30)]
+    sd = np.where(dist < 20, 0.5, 2.0)
+    z = rng.standard_normal(len(dist)) * sd
+    cal = ConformalRegressorCalibrator().fit(np.zeros(len(z)), np.ones(len(z)), z, dist)
+    assert cal.n_band_.tolist() == [400, 400, 30] and cal.group_.tolist() == [0, 1, 1]
+    np.testing.assert_array_equal(cal.quantiles_[2], cal.quantiles_[1])
+    mid_far = np.abs(z[dist >= 20])
+    assert cal.ppf(np.zeros(1), np.ones(1), 0.975, np.array([50.0]))[0] == pytest.approx(
+        np.sort(mid_far)[int(np.ceil((len(mid_far) + 1) * 0.95)) - 1]
+    )
+    # held-out far cars: the merged quantile covers them about as asked; the pooled one would not
+    far = rng.standard_normal(20000) * 2.0
+    lo, hi = cal.interval(np.zeros(len(far)), np.ones(len(far)), 0.95, np.full(len(far), 50.0))
+    assert abs(np.mean((far >= lo) & (far <= hi)) - 0.95) < 0.02
+    pooled = np.sort(np.abs(z))[int(np.ceil((len(z) + 1) * 0.95)) - 1]
+    assert np.mean(np.abs(far) <= pooled) < 0.93
