@@ -6,7 +6,11 @@ milliseconds, so the spread over draws is measured, not guessed. This is the off
 ``benchmarks/recal_nuscenes.py`` (which sends one draw through /v1/recalibrate over HTTP): both run
 ``CalibratorSet(method).fit`` on the same samples.
 
-    python benchmarks/one_percent.py --data data/nuscenes32 --draws 20
+    python benchmarks/one_percent.py --data data/nuscenes32 --draws 20 [--seed 1] [--per-variable]
+
+``--per-variable`` adds each column's mean ECE over the draws (cls and the six regressors), to see which
+variable dominates the average. ``--seed`` picks another set of draws (seed 0 chose the methods' settings;
+seed 1 checks them on draws they were not tuned on).
 """
 
 from __future__ import annotations
@@ -24,6 +28,9 @@ sys.path.insert(0, str(ROOT))
 from calibrators import CalibrationSamples, CalibratorSet  # noqa: E402
 from calibrators.methods import FIT_METHODS  # noqa: E402
 from detector.bundle import load_bundle  # noqa: E402
+from detector.codec import REGRESSORS  # noqa: E402
+
+COLUMNS = ("cls", *REGRESSORS)
 
 
 def frame_samples(bundle_dir: Path, data: Path, cache: Path, threads: int) -> list[CalibrationSamples]:
@@ -58,17 +65,19 @@ def main() -> int:
         "--methods", default=",".join(m for m in FIT_METHODS if m != "identity"), help="comma-separated"
     )
     ap.add_argument("--threads", type=int, default=2, help="onnxruntime threads")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the random draws")
+    ap.add_argument("--per-variable", action="store_true", help="also print each column's mean ECE")
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = ap.parse_args()
     sha = load_bundle(args.bundle).onnx_sha256[:12]
     cache = args.cache or ROOT / "runs" / f"one_percent-{sha}.npz"
     cache.parent.mkdir(parents=True, exist_ok=True)
     parts = frame_samples(args.bundle, args.data, cache, args.threads)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(args.seed)
     draws = [rng.permutation(len(parts)) for _ in range(args.draws)]
     out: dict[str, dict] = {}
     for method in ["identity", *args.methods.split(",")]:
-        eces, cls, n_reg = [], [], []
+        eces, cls, n_reg, cols = [], [], [], []
         for order in draws:
             fit = CalibrationSamples.concat([parts[i] for i in order[: args.frames]])
             held = CalibrationSamples.concat([parts[i] for i in order[args.frames :]])
@@ -79,6 +88,7 @@ def main() -> int:
             t = cs.evaluate(held)["table"]
             eces.append(t["avg"])
             cls.append(t["cls"])
+            cols.append([t[c] for c in COLUMNS])
             n_reg.append(fit.n_reg)
         out[method] = {
             "avg_ece_mean": float(np.mean(eces)),
@@ -87,6 +97,7 @@ def main() -> int:
             "score_ece_mean": float(np.mean(cls)),
             "draws": len(eces),
             "matched_cars_per_draw": float(np.mean(n_reg)),
+            "ece_mean_per_variable": dict(zip(COLUMNS, np.mean(cols, axis=0).tolist(), strict=True)),
         }
         r = out[method]
         print(
@@ -94,6 +105,8 @@ def main() -> int:
             f"score ECE {r['score_ece_mean']:.4f}, {r['draws']} draws of {args.frames} frames "
             f"({r['matched_cars_per_draw']:.0f} matched cars each)"
         )
+        if args.per_variable:
+            print("    " + " ".join(f"{c} {v:.4f}" for c, v in r["ece_mean_per_variable"].items()))
     if args.json:
         args.json.write_text(json.dumps(out, indent=1))
     return 0
