@@ -68,27 +68,41 @@ def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
     return np.array_split(np.random.default_rng(seed).permutation(n), k)
 
 
-def _cv_score_ece(s, c, method: str, k: int, seed: int) -> float:
-    errs = []
+def _cv_score_logloss(s, c, method: str, k: int, seed: int) -> float:
+    """Mean ``k``-fold cross-validated log-loss of a score map (:func:`metrics.log_loss`).
+
+    A proper scoring rule, not ECE: on the ~120 scores of a fold of a 1 % batch a binned ECE rewards the
+    step map of isotonic regression, which fills fewer bins (benchmarks/one_percent.py, 18 of 20 draws
+    chose it; the held-out ECE was 0.0215 against Platt's 0.0164)."""
+    total = 0.0
     for hold in _folds(len(s), k, seed):
         fit = np.setdiff1d(np.arange(len(s)), hold)
         cal = _score_for(method).fit(s[fit], c[fit])
-        errs.append(metrics.classification_ece(cal.transform(s[hold]), c[hold]) * len(hold))
-    return float(np.sum(errs) / len(s))
+        total += float(np.sum(metrics.log_loss(cal.transform(s[hold]), c[hold])))
+    return total / len(s)
 
 
-def _cv_reg_ece(m, v, y, d, method: str, k: int, seed: int) -> float:
-    errs = []
+def _cv_reg_crps(m, v, y, d, method: str, k: int, seed: int) -> float:
+    """Mean ``k``-fold cross-validated CRPS of a regressor map's calibrated distribution, in units of
+    the raw sd (:func:`metrics.quantile_crps` on its quantiles): a proper rule, where the PIT ECE of a
+    fold's ~50 cars is a noisy, improper one."""
+    total = 0.0
+    levels = metrics.CRPS_LEVELS[:, None]
     for hold in _folds(len(m), k, seed):
         fit = np.setdiff1d(np.arange(len(m)), hold)
         cal = _regressor_for(method).fit(m[fit], v[fit], y[fit], d[fit])
-        errs.append(metrics.pit_ece(cal.cdf(m[hold], v[hold], y[hold], d[hold])) * len(hold))
-    return float(np.sum(errs) / len(m))
+        shape = (len(levels), len(hold))
+        mh, vh, dh = (np.broadcast_to(a[hold], shape) for a in (m, v, d))
+        q = cal.ppf(mh.ravel(), vh.ravel(), np.broadcast_to(levels, shape).ravel(), dh.ravel())
+        sd = np.sqrt(v[hold])
+        total += float(np.sum(metrics.quantile_crps(y[hold] / sd, q.reshape(shape) / sd)))
+    return total / len(m)
 
 
 class CalibratorSet:
     """Score + six regressor calibrators. ``method`` is ``auto`` (per variable, the candidate of
-    ``calibrators.methods`` with the lowest cross-validated ECE) or one registered method for all."""
+    ``calibrators.methods`` with the lowest cross-validated proper score on the fit batch: log-loss for
+    the score and the flip probability, CRPS for each regressor) or one registered method for all."""
 
     def __init__(
         self, method: str = AUTO, min_isotonic: int = MIN_ISOTONIC, cv_folds: int = 5, seed: int = 0
@@ -108,7 +122,7 @@ class CalibratorSet:
         self.chosen_: dict[str, str] = {}
         self.chosen_["score"] = self._choose(
             samples.n_cls,
-            lambda meth: _cv_score_ece(s, c, meth, self.cv_folds, self.seed),
+            lambda meth: _cv_score_logloss(s, c, meth, self.cv_folds, self.seed),
             auto_candidates("score"),
         )
         self.score_ = _score_for(self.chosen_["score"]).fit(s, c)
@@ -118,7 +132,7 @@ class CalibratorSet:
             m, v, y = samples.mean[:, k], samples.variance[:, k], samples.target[:, k]
             meth = self._choose(
                 samples.n_reg,
-                lambda meth, m=m, v=v, y=y: _cv_reg_ece(m, v, y, d, meth, self.cv_folds, self.seed),
+                lambda meth, m=m, v=v, y=y: _cv_reg_crps(m, v, y, d, meth, self.cv_folds, self.seed),
                 auto_candidates("regressor"),
             )
             self.chosen_[name] = meth
@@ -141,7 +155,7 @@ class CalibratorSet:
         flipped = heading_errors(samples.mean, samples.target)[1].astype(np.float64)
         flip_method = self._choose(
             samples.n_reg,
-            lambda meth: _cv_score_ece(p_raw, flipped, meth, self.cv_folds, self.seed),
+            lambda meth: _cv_score_logloss(p_raw, flipped, meth, self.cv_folds, self.seed),
             auto_candidates("score"),
         )
         return HeadingCalibrator(type(_score_for(flip_method))).fit(samples.mean, cal_var, samples.target)

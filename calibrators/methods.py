@@ -131,7 +131,10 @@ METHODS: dict[str, Method] = {
         ),
     )
 }
-AUTO = "auto"  # per variable, the candidate with the lowest cross-validated ECE
+AUTO = "auto"  # per variable, the candidate with the lowest cross-validated log-loss / CRPS
+# for a small batch (the 1 % refit): the lowest held-out avg ECE of benchmarks/one_percent.py on both sets
+# of draws (BENCHMARKS.md, "Calibration on new domains")
+RECOMMENDED = "affine+smoothed-isotonic"
 AUTO_FALLBACK = "temperature"  # what ``auto`` takes with too few samples for isotonic regression
 FIT_METHODS: tuple[str, ...] = (AUTO, *METHODS)
 

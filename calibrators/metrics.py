@@ -14,6 +14,8 @@ from scipy.special import ndtr
 
 DEFAULT_LEVELS = np.round(np.arange(1, 20) * 0.05, 10)  # 0.05, 0.10, ..., 0.95
 DISTANCE_BANDS = ((0.0, 20.0), (20.0, 40.0), (40.0, 70.0))
+LOG_LOSS_EPS = 1e-4  # log_loss clips probabilities to [eps, 1 - eps]: a map's 0 or 1 costs -ln(eps) = 9.2
+CRPS_LEVELS = (np.arange(200) + 0.5) / 200  # quantile levels of quantile_crps (midpoints of 200 bins)
 
 
 def _check_pair(a: np.ndarray, b: np.ndarray, name: str) -> None:
@@ -104,6 +106,28 @@ def regression_ece(
 ) -> float | np.ndarray:
     """Regression ECE of Gaussian predictions (scalar for 1-D input, per column for 2-D)."""
     return pit_ece(gaussian_pit(mean, variance, target), levels)
+
+
+def log_loss(probability: np.ndarray, correct: np.ndarray, eps: float = LOG_LOSS_EPS) -> np.ndarray:
+    """Per-sample log-loss ``-ln p`` of the outcome (a proper scoring rule), with ``p`` clipped to
+    ``[eps, 1 - eps]`` so that a map answering exactly 0 or 1 is penalised, not infinite."""
+    p = np.clip(np.asarray(probability, dtype=np.float64), eps, 1.0 - eps)
+    c = np.asarray(correct, dtype=np.float64)
+    _check_pair(p, c, "log_loss")
+    return -(c * np.log(p) + (1.0 - c) * np.log1p(-p))
+
+
+def quantile_crps(target: np.ndarray, quantiles: np.ndarray, levels: np.ndarray | None = None) -> np.ndarray:
+    """Per-sample CRPS of a predictive distribution given by its quantiles ``(L, N)`` at ``levels``
+    (default :data:`CRPS_LEVELS`): twice the mean pinball loss over the levels, the quantile form of
+    ``CRPS = integral of (F(t) - 1[t >= y])^2 dt`` (Gneiting & Raftery 2007), a proper scoring rule."""
+    tau = CRPS_LEVELS if levels is None else np.asarray(levels, dtype=np.float64)
+    q = np.asarray(quantiles, dtype=np.float64)
+    y = np.asarray(target, dtype=np.float64)
+    if q.shape != (len(tau), len(y)):
+        raise ValueError(f"quantile_crps: quantiles must have shape ({len(tau)}, {len(y)}), got {q.shape}")
+    e = y[None, :] - q
+    return 2.0 * np.mean(np.maximum(tau[:, None] * e, (tau[:, None] - 1.0) * e), axis=0)
 
 
 def gaussian_nll(mean: np.ndarray, variance: np.ndarray, target: np.ndarray) -> float:

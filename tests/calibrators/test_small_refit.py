@@ -171,3 +171,43 @@ def test_auto_compares_the_new_methods_and_every_one_fits_a_small_batch():
         np.testing.assert_allclose(
             again.pit(fit.mean, fit.variance, fit.target), cs.pit(fit.mean, fit.variance, fit.target)
         )
+
+
+def test_auto_chooses_by_proper_scores_and_reaches_ece_002_at_one_percent():
+    """``auto`` cross-validates on the batch by log-loss (score) and CRPS (regressors). By the binned ECE
+    of a fold's ~120 scores it took the step map of isotonic regression for the score (fewer bins
+    filled, a small-sample ECE biased low); by log-loss it takes a two-parameter map for this Platt-type
+    shift, and its held-out avg ECE is that of the recommended method, within 0.02."""
+    held = _shifted_domain(20000, 20000, 999)
+    auto, best, score_choice = [], [], []
+    for seed in range(6):
+        fit = _shifted_domain(600, 240, seed)
+        cs = CalibratorSet("auto").fit(fit)
+        score_choice.append(cs.chosen_["score"])
+        auto.append(cs.evaluate(held)["table"]["avg"])
+        best.append(_table("affine+smoothed-isotonic", fit, held)["avg"])
+    assert sum(c in ("affine", "beta") for c in score_choice) >= 5, score_choice
+    assert np.mean(auto) <= 0.02, auto
+    assert np.mean(auto) < np.mean(best) + 0.001, (auto, best)
+
+
+def test_log_loss_and_quantile_crps_are_the_proper_rules_they_claim():
+    from scipy.stats import norm
+
+    from calibrators.metrics import CRPS_LEVELS, LOG_LOSS_EPS, log_loss, quantile_crps
+
+    np.testing.assert_allclose(log_loss(np.array([0.8, 0.8]), np.array([1, 0])), -np.log([0.8, 0.2]))
+    assert log_loss(np.array([0.0]), np.array([1]))[0] == pytest.approx(-np.log(LOG_LOSS_EPS))
+    # a standard normal's CRPS in closed form (Gneiting & Raftery 2007) against the quantile form
+    y = np.array([-2.5, -0.3, 0.0, 1.0, 4.0])
+    exact = y * (2 * ndtr(y) - 1) + 2 * norm.pdf(y) - 1 / np.sqrt(np.pi)
+    q = np.broadcast_to(norm.ppf(CRPS_LEVELS)[:, None], (len(CRPS_LEVELS), len(y)))
+    np.testing.assert_allclose(quantile_crps(y, q), exact, atol=3e-3)
+    # proper: the true distribution scores best in expectation, a too-narrow or shifted one worse
+    z = np.random.default_rng(4).standard_normal(4000)
+    base = norm.ppf(CRPS_LEVELS)[:, None]
+    right = quantile_crps(z, np.broadcast_to(base, (len(CRPS_LEVELS), len(z)))).mean()
+    for wrong in (0.5 * base, base + 0.5, 2.0 * base):
+        assert quantile_crps(z, np.broadcast_to(wrong, (len(CRPS_LEVELS), len(z)))).mean() > right + 0.01
+    with pytest.raises(ValueError, match="shape"):
+        quantile_crps(y, q[:10])
