@@ -93,6 +93,11 @@ class ConformalRegressorCalibrator:
     def gaussian(self) -> bool:
         return False
 
+    @property
+    def distribution(self) -> str:
+        """The calibrated distribution's kind (``calibrators.regression.DISTRIBUTIONS``)."""
+        return "non-gaussian (conformal)"
+
     def cdf(self, mean, variance, target, distance=None) -> np.ndarray:
         """Calibrated PIT values: ``1/2 + sign(z) G_b(|z|) / 2`` with ``G_b`` the band's |z| distribution."""
         m, v, y = _arrays(mean, variance, target)

@@ -24,6 +24,11 @@ _U_EPS = 1e-7
 _GRID = (np.arange(4000) + 0.5) / 4000
 _CENTRAL = 0.05  # the shift and scale fit the empirical CDF of z between its 5 % and 95 % points
 _Z_KNOTS = np.linspace(-8.0, 8.0, 321)  # where a smoothed PIT map is tabulated (standardised units)
+# What a calibrated distribution is, as served (``distribution`` of /v1/detect's encoding entries):
+# N(mean, variance_calibrated); a Gaussian whose centre is moved off the predicted mean (a shift, the
+# centre is then the midpoint of every central interval); reshaped by a (possibly smoothed) isotonic
+# PIT map; or a conformal table (calibrators.conformal).
+DISTRIBUTIONS = ("gaussian", "gaussian (shifted)", "non-gaussian (isotonic)", "non-gaussian (conformal)")
 
 
 def _arrays(mean, variance, target=None):
@@ -166,6 +171,13 @@ class RegressorCalibrator:
         """True when the calibrated distribution is the Gaussian ``N(mean, calibrated variance)``: no
         isotonic map and no shift (a shifted Gaussian is not centred on the served mean)."""
         return self.u_knots_ is None and self.shift_ == 0.0
+
+    @property
+    def distribution(self) -> str:
+        """The calibrated distribution's kind, one of :data:`DISTRIBUTIONS`."""
+        if self.u_knots_ is not None:
+            return "non-gaussian (isotonic)"
+        return "gaussian" if self.shift_ == 0.0 else "gaussian (shifted)"
 
     def _g(self, u: np.ndarray) -> np.ndarray:
         return u if self.u_knots_ is None else np.interp(u, self.u_knots_, self.g_knots_)

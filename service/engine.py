@@ -26,11 +26,6 @@ IDENTITY = CalibratorSet.identity()
 VARIABLES = ("cls", *REGRESSORS)  # the hold-out table's columns, judged one by one
 
 
-def _shape(method: str) -> str:
-    """What reshaped a non-Gaussian calibrated distribution: an isotonic PIT map or a conformal table."""
-    return "conformal" if method == "conformal" else "isotonic"
-
-
 def _r(v: float, nd: int = 5) -> float | None:
     v = float(v)
     return round(v, nd) if math.isfinite(v) else None
@@ -151,10 +146,7 @@ class Engine:
             return [], 0.0
         idx = np.flatnonzero(keep)
         iv = compute_intervals(det.mean[idx], det.variance[idx], det.pixel_xy[idx], cs, levels)
-        dist_names = {
-            n: "gaussian" if iv.gaussian[n] else f"non-gaussian ({_shape(cs.regressors_[n].method)})"
-            for n in REGRESSORS
-        }
+        dist_names = {n: cs.regressors_[n].distribution for n in REGRESSORS}
         t_build = time.perf_counter()
         # every number rounded at once, one matrix per number of decimals, then the dicts filled in
         n, n_reg = len(idx), len(REGRESSORS)

@@ -12,6 +12,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from calibrators.methods import AUTO, FIT_METHODS
+from calibrators.regression import DISTRIBUTIONS
 
 from .store import MAX_VERSION
 
@@ -38,7 +39,12 @@ class Regressor(BaseModel):
     mean: float = Field(description="encoding-space mean")
     variance_raw: float
     variance_calibrated: float
-    distribution: Literal["gaussian", "non-gaussian (isotonic)", "non-gaussian (conformal)"]
+    distribution: Literal[DISTRIBUTIONS] = Field(  # type: ignore[valid-type]
+        description="'gaussian': N(mean, variance_calibrated); 'gaussian (shifted)': a Gaussian of that "
+        "variance centred off the mean (at the midpoint of the central intervals); 'non-gaussian "
+        "(isotonic)': reshaped by an isotonic PIT map; 'non-gaussian (conformal)': a split-conformal "
+        "table per distance band"
+    )
 
 
 class YawInterval(BaseModel):

@@ -211,3 +211,33 @@ def test_log_loss_and_quantile_crps_are_the_proper_rules_they_claim():
         assert quantile_crps(z, np.broadcast_to(wrong, (len(CRPS_LEVELS), len(z)))).mean() > right + 0.01
     with pytest.raises(ValueError, match="shape"):
         quantile_crps(y, q[:10])
+
+
+def test_each_fitted_map_names_its_distribution():
+    """What /v1/detect serves as ``distribution``: a pure shift-and-scale map is a Gaussian moved off the
+    mean (its intervals are centred on mean + shift sd), not an isotonic reshape; a scale alone is the
+    plain Gaussian; a PIT map (smoothed or not) reshapes it; conformal is its own table."""
+    from calibrators.calset import _regressor_for
+    from calibrators.regression import DISTRIBUTIONS
+
+    rng = np.random.default_rng(5)
+    m, v = rng.normal(0, 1, 400), rng.uniform(0.01, 0.3, 400)
+    y = m + np.sqrt(v) * (1.5 + 0.8 * rng.standard_normal(400))
+    want = {
+        "identity": "gaussian",
+        "temperature": "gaussian",
+        "affine": "gaussian (shifted)",
+        "isotonic": "non-gaussian (isotonic)",
+        "smoothed-isotonic": "non-gaussian (isotonic)",
+        "affine+smoothed-isotonic": "non-gaussian (isotonic)",
+        "conformal": "non-gaussian (conformal)",
+    }
+    for name, label in want.items():
+        cal = _regressor_for(name).fit(m, v, y)
+        assert cal.distribution == label and label in DISTRIBUTIONS, (name, cal.distribution)
+        assert cal.gaussian == (label == "gaussian")
+    aff = RegressorCalibrator("affine").fit(m, v, y)
+    lo, hi = aff.interval(m, v, 0.9)
+    np.testing.assert_allclose((lo + hi) / 2, m + aff.shift_ * np.sqrt(v), atol=1e-9)
+    np.testing.assert_allclose(aff.calibrated_variance(v), v * aff.scale_**2)
+    assert RegressorCalibrator.from_dict(aff.to_dict()).distribution == "gaussian (shifted)"

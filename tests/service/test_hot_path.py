@@ -23,7 +23,7 @@ from detector.nms import rotated_nms
 from detector.pointio import parse_raw
 from detector.runtime import DetectorRuntime
 from detector.sim.generate import simulate_frame
-from service.engine import IDENTITY, Engine, _r, _shape, rounded
+from service.engine import IDENTITY, Engine, _r, rounded
 
 # -- reference copies of the replaced code --------------------------------------------------------
 
@@ -84,10 +84,7 @@ def frame_reference(det, cs, threshold, levels):
         return []
     idx = np.flatnonzero(keep)
     iv = compute_intervals(det.mean[idx], det.variance[idx], det.pixel_xy[idx], cs, levels)
-    dist_names = {
-        n: "gaussian" if iv.gaussian[n] else f"non-gaussian ({_shape(cs.regressors_[n].method)})"
-        for n in REGRESSORS
-    }
+    dist_names = {n: cs.regressors_[n].distribution for n in REGRESSORS}
     out = []
     for j, i in enumerate(idx):
         b = det.boxes[i]
