@@ -24,6 +24,7 @@ from .metrics import DISTANCE_BANDS
 from .regression import _arrays, interval_quantiles
 from .validation import CalibratorFormatError, count
 
+_VAR_FLOOR = 1e-12  # the smallest standardised variance served (a band of exact predictions)
 MIN_BAND = 50  # a band's quantile over-covers by at most 1 / (n + 1): under 2 % from 50 samples
 
 
@@ -81,9 +82,17 @@ class ConformalRegressorCalibrator:
         return np.searchsorted(self.band_edges_, np.asarray(distance, dtype=np.float64), side="right")
 
     def _moments(self) -> None:
-        """Per band, the variance of the calibrated standardised distribution (for variance_calibrated)."""
-        q = np.minimum(self.quantiles_, 50.0)  # past the last finite quantile: a wide but finite tail
-        self.z_var_ = np.array([float(np.mean(np.r_[0.0, row] ** 2)) for row in q])
+        """Per band, the second moment of the calibrated standardised distribution about the prediction
+        (variance_calibrated, and so the joint covariance): the mean squared |z| quantile over the levels
+        0, 1/200, ..., 199/200, the levels past the last finite quantile (``ceil((n + 1) p) > n``, about
+        1 / (n + 1) of them) counted at that last finite one, which the table vouches for. Counting them
+        at |z| = 50 made the variances 13x too large at n = 100 (40x at n = 60) and the 2-D ellipses
+        cover 0.997-1.000 (BENCHMARKS.md). The intervals do not use it."""
+        q = self.quantiles_
+        top = np.max(np.where(q < _BIG, q, 0.0), axis=1, keepdims=True)
+        capped = np.minimum(q, top)
+        z_var = (capped**2).sum(axis=1) / (q.shape[1] + 1)  # level 0 contributes |z| = 0
+        self.z_var_ = np.maximum(z_var, _VAR_FLOOR)  # every residual zero: still a positive variance
 
     def _rows(self, n: int, distance) -> np.ndarray:
         return np.zeros(n, dtype=int) + (0 if distance is None else self._band(distance))

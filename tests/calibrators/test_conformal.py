@@ -93,3 +93,44 @@ def test_a_small_far_band_borrows_its_neighbour_not_the_pool():
     assert abs(np.mean((far >= lo) & (far <= hi)) - 0.95) < 0.02
     pooled = np.sort(np.abs(z))[int(np.ceil((len(z) + 1) * 0.95)) - 1]
     assert np.mean(np.abs(far) <= pooled) < 0.93
+
+
+def test_conformal_variance_is_finite_and_its_ellipses_cover_what_they_say():
+    """variance_calibrated of a conformal band is the table's second moment with the levels past the last
+    finite quantile counted at that quantile: about the residuals' own (1 for well-specified Gaussians), not
+    inflated by counting the tail at |z| = 50 (which gave ~13x at n = 100 and ellipses covering ~1.0).
+    The intervals stay the finite-sample quantiles."""
+    rng = np.random.default_rng(6)
+    n = 100
+    z = rng.standard_normal(n)
+    cal = ConformalRegressorCalibrator(min_band=10).fit(np.zeros(n), np.ones(n), z, np.full(n, 5.0))
+    v = cal.calibrated_variance(np.array([2.0]), np.array([5.0]))[0]
+    assert v == pytest.approx(2.0 * np.mean(z**2), rel=0.15) and v < 2.0 * 1.5
+    lo, hi = cal.interval(np.zeros(1), np.ones(1), 0.95, np.array([5.0]))
+    assert hi[0] == pytest.approx(np.sort(np.abs(z))[int(np.ceil((n + 1) * 0.95)) - 1])
+    again = ConformalRegressorCalibrator.from_dict(json.loads(json.dumps(cal.to_dict())))
+    np.testing.assert_allclose(again.z_var_, cal.z_var_)
+    zero = ConformalRegressorCalibrator(min_band=10).fit(
+        np.zeros(5), np.ones(5), np.zeros(5), np.full(5, 5.0)
+    )
+    assert np.all(zero.calibrated_variance(np.ones(3), np.full(3, 5.0)) > 0)
+    # the joint covariance inherits it: with Gaussian residuals whose sd is off by a factor per band, the
+    # 2-D ellipses of a conformal fit cover their level (they covered about 1.0 before)
+    fit, held = _gaussian_bands(3000, 7), _gaussian_bands(20000, 8)
+    ev = CalibratorSet("conformal").fit(fit).evaluate(held)
+    for level, cov in ev["ellipse_coverage"].items():
+        for c in cov.values():
+            assert abs(c - float(level)) < 0.03, ev["ellipse_coverage"]
+
+
+def _gaussian_bands(n: int, seed: int) -> CalibrationSamples:
+    rng = np.random.default_rng(seed)
+    dist = rng.uniform(0, 70, n)
+    sigma = rng.uniform(0.05, 0.4, (n, N_REG))
+    factor = np.where(dist < 20, 1.0, np.where(dist < 40, 1.6, 2.5))[:, None]
+    mean = rng.normal(0, 1, (n, N_REG))
+    target = mean + rng.standard_normal((n, N_REG)) * sigma * factor
+    scores = rng.uniform(0, 1, n)
+    return CalibrationSamples(
+        scores, rng.random(n) < scores, dist, mean, sigma**2, target, dist, np.zeros((n, 2))
+    )
