@@ -12,12 +12,14 @@ import numpy as np
 import pytest
 
 from calibrators import CalibrationSamples, CalibratorSet, samples_from_detections
+from calibrators.methods import RECOMMENDED
 from detector.bundle import load_bundle
 from detector.evaluation import calibration_gt
 from detector.runtime import DetectorRuntime
 from detector.sim.generate import simulate_frame
 from service.engine import VARIABLES, judge
 from service.launch import ServiceProcess
+from service.schemas import DetectResponse
 from service.store import FileStore
 
 from .helpers import AUTH, recal_payload, recalibrate
@@ -180,6 +182,75 @@ def test_one_percent_style_refit_lowers_heldout_ece(default_bundle, tmp_path, nu
     before = store.get(0).calibrators.evaluate(held)["table"]["avg"]
     after = store.get(version).calibrators.evaluate(held)["table"]["avg"]
     assert after < before, (before, after)
+
+
+def _held_out_samples(bundle, frames) -> CalibrationSamples:
+    rt = DetectorRuntime(bundle, threads=2)
+    parts = []
+    for f in frames:
+        gb, gi = calibration_gt(f.labels, f.boxes)
+        parts.append(samples_from_detections(rt.detect(f.scan.points), gb, gi))
+    return CalibrationSamples.concat(parts)
+
+
+def test_the_recommended_small_batch_refit_over_http_beats_uncalibrated_on_held_out_frames(
+    default_bundle, tmp_path, nus_frames
+):
+    """The 1 % refit at small scale, the way a user runs it: 16 labelled simulated nuscenes32 frames
+    posted to /v1/recalibrate with the recommended method and a hold-out (no force), so the per-variable
+    judgement decides; the version it activates, read back over HTTP, is judged on 32 frames it never
+    saw: its avg ECE must be well under the uncalibrated detector's and the kitti64 calibrators'. Its
+    detections name their distributions, and a pure shift-and-scale refit serves "gaussian (shifted)"."""
+    bundle = load_bundle(default_bundle)
+    with ServiceProcess(default_bundle, tmp_path / "state") as svc:
+        form = {"method": RECOMMENDED, "holdout": "0.25", "seed": "0"}
+        r = recalibrate(svc, nus_frames[:16], form, kitti_labels=True)
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert body["activated"] and body["method"] == RECOMMENDED, body["reason"]
+        active = httpx.get(svc.url + "/v1/calibration").json()
+        assert active["version"] == body["version"]
+        doc = httpx.get(svc.url + f"/v1/calibration/versions/{body['version']}/calibrators").json()
+        refit = CalibratorSet.from_dict(doc, bundle.onnx_sha256)
+        v0 = CalibratorSet.from_dict(httpx.get(svc.url + "/v1/calibration/versions/0/calibrators").json())
+        det = httpx.post(
+            svc.url + "/v1/detect",
+            content=nus_frames[40].scan.points.tobytes(),
+            params={"score_threshold": 0.1},
+            headers={"Content-Type": "application/octet-stream"},
+        )
+        assert det.status_code == 200, det.text
+        DetectResponse.model_validate(det.json())
+        dets = [x for f in det.json()["frames"] for x in f["detections"]]
+        assert dets
+        for name in ("dx", "log_l"):
+            want = refit.regressors_[name].distribution
+            assert all(x["encoding"][name]["distribution"] == want for x in dets)
+        r = recalibrate(svc, nus_frames[:16], {"method": "affine", "holdout": "0", "force": "true"})
+        assert r.status_code == 200, r.text
+        affine = CalibratorSet.from_dict(
+            httpx.get(svc.url + f"/v1/calibration/versions/{r.json()['version']}/calibrators").json()
+        )
+        det = httpx.post(
+            svc.url + "/v1/detect",
+            content=nus_frames[40].scan.points.tobytes(),
+            params={"score_threshold": 0.1},
+            headers={"Content-Type": "application/octet-stream"},
+        )
+        DetectResponse.model_validate(det.json())
+        x = next(x for f in det.json()["frames"] for x in f["detections"])
+        assert affine.regressors_["log_l"].shift_ != 0.0  # nuscenes32 cars are longer than predicted
+        assert x["encoding"]["log_l"]["distribution"] == "gaussian (shifted)"
+        lo, hi = x["intervals"]["0.95"]["l"]  # centred on exp(mean + shift sd), not on the served box
+        centre = x["encoding"]["log_l"]["mean"] + affine.regressors_["log_l"].shift_ * np.sqrt(
+            x["encoding"]["log_l"]["variance_raw"]
+        )
+        assert np.log(lo * hi) / 2 == pytest.approx(centre, abs=1e-3)
+    held = _held_out_samples(bundle, nus_frames[16:])
+    uncal = CalibratorSet.identity().evaluate(held)["table"]["avg"]
+    kitti = v0.evaluate(held)["table"]["avg"]
+    after = refit.evaluate(held)["table"]["avg"]
+    assert after < 0.5 * uncal and after < 0.5 * kitti, (uncal, kitti, after)
 
 
 def test_bad_labels_refused_and_state_untouched(default_bundle, tmp_path, nus_frames):
