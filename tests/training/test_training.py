@@ -42,8 +42,10 @@ def tiny_run(sim_kitti, tmp_path_factory):
 
 def test_tiny_config_trains_and_loss_falls(tiny_run):
     out, summary = tiny_run
+    cfg = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
     plain = [h["train_loss"] for h in summary["history"] if h["phase"] == 1]
-    assert len(summary["history"]) == 5 and len(plain) == 4
+    assert len(summary["history"]) == cfg.epochs_plain + cfg.epochs_attenuated
+    assert len(plain) == cfg.epochs_plain > 1
     # the loss falls (phase 2's attenuated loss is on another scale). An epoch is 4 iterations on augmented
     # frames with a handful of cars: the regression term swings with the cars drawn, the score term falls.
     assert plain[-1]["cls"] < 0.9 * plain[0]["cls"]
@@ -58,9 +60,11 @@ def test_resume_continues_from_checkpoint(tiny_run, sim_kitti, tmp_path):
     run.mkdir()
     (run / "last.pt").write_bytes((out / "last.pt").read_bytes())
     cfg = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
-    cfg.epochs_attenuated = 2
+    done = cfg.epochs_plain + cfg.epochs_attenuated
+    cfg.epochs_attenuated += 1
     summary = train(cfg, str(sim_kitti), run, resume=True, progress=False)
-    assert [h["epoch"] for h in summary["history"]] == [1, 2, 3, 4, 5, 6]
+    assert [h["epoch"] for h in summary["history"]] == list(range(1, done + 2))
+    assert summary["history"][-1]["phase"] == 2
 
 
 def _cars_in_grid(frame, g) -> np.ndarray:
