@@ -24,13 +24,16 @@ from reproduce.report import real_refit_section  # noqa: E402
 
 
 def pooled_coverage(runs: list[dict]) -> dict[str, dict[str, float]]:
-    """Each calibrator row's 95 % coverage over the cars of every run's held-out half together (rows
-    matched by position: every run lists the same calibrators in the same order)."""
+    """Each calibrator row's 95 % coverage over the cars of every run's held-out half together, weighted
+    by each half's matched cars (rows matched by position: every run lists the same calibrators in the
+    same order). Conditional columns (``yaw|heading``: unflipped cars only) have other denominators and
+    are left out."""
     n = np.array([r["eval_samples"]["matched"] for r in runs], dtype=float)
     tables = [list(r["coverage95"].values()) for r in runs]
     out = {}
     for i, name in enumerate(runs[0]["coverage95"]):
-        out[name] = {c: float(np.dot(n, [t[i][c] for t in tables]) / n.sum()) for c in tables[0][i]}
+        cols = [c for c in tables[0][i] if "|" not in c]
+        out[name] = {c: float(np.dot(n, [t[i][c] for t in tables]) / n.sum()) for c in cols}
     return out
 
 

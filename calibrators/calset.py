@@ -449,6 +449,12 @@ class CalibratorSet:
         self.score_ = score_calibrator_from_dict(d.get("score"))
         self.regressors_ = {n: regressor_from_dict(regs[n], f"regressor {n}") for n in REGRESSORS}
         self.chosen_ = {"score": self.score_.method, **{n: self.regressors_[n].method for n in REGRESSORS}}
+        stored = d.get("chosen")  # the registry names the fit chose (a map's own name may differ: platt)
+        if isinstance(stored, dict) and set(stored) == set(self.chosen_):
+            try:
+                self.chosen_ = {k: check_fit_method(v) for k, v in stored.items()}
+            except (TypeError, ValueError):
+                pass  # a malformed record: keep the names the maps give themselves
         # files written before the heading model: raw flip probability, Gaussian yaw intervals
         self.heading_ = (
             HeadingCalibrator.from_dict(d["heading"]) if "heading" in d else HeadingCalibrator.identity()

@@ -477,6 +477,8 @@ def real_refit_over_http(
     """The real frames before and after a refit on half of them through the running service's
     /v1/recalibrate: AP (official protocol), ECE, 95 % coverage per variable and ECE per distance band on
     the other half (ids sorted; ``fit_half`` 0 fits the first half, 1 the second)."""
+    if fit_half not in (0, 1):
+        raise ValueError(f"fit_half must be 0 (the first half fits) or 1 (the second), got {fit_half!r}")
     ids = sorted(KittiDataset(root).frame_ids())
     half = len(ids) // 2
     fit_ids, eval_ids = (ids[:half], ids[half:]) if fit_half == 0 else (ids[half:], ids[:half])

@@ -33,7 +33,9 @@ def test_real_refit_pools_coverage_by_held_out_cars():
     spec.loader.exec_module(mod)
     a = {"eval_samples": {"matched": 30}, "coverage95": {"none": {"x": 1.0}, "fit on 12 real": {"x": 0.9}}}
     b = {"eval_samples": {"matched": 10}, "coverage95": {"none": {"x": 0.6}, "fit on 11 real": {"x": 0.5}}}
+    a["coverage95"]["none"]["yaw|heading"] = b["coverage95"]["none"]["yaw|heading"] = 0.9
     pooled = mod.pooled_coverage([a, b])
     assert list(pooled) == ["none", "fit on 12 real"]
+    assert "yaw|heading" not in pooled["none"]  # another denominator (unflipped cars): not pooled
     assert pooled["none"]["x"] == pytest.approx(0.9) and pooled["fit on 12 real"]["x"] == pytest.approx(0.8)
     assert "over 40 held-out cars" in mod.pooled_markdown(pooled, 40)

@@ -48,7 +48,7 @@ def simulate_frame(profile: str | SensorProfile, seed: int, index: int) -> SimFr
             continue
         occ = occlusion_level(int(scan.rays_alone[k]), int(scan.rays_visible[k]))
         label = make_label(obj.cls, obj.box, calib, occ)
-        if not annotated(label, int(returns[k]), int(scan.rays_visible[k]), prof):
+        if not annotated(label, int(returns[k]), prof):
             if scan.rays_visible[k] == 0:
                 continue  # nothing of it can be seen: an annotator would not know it is there
             label = replace(label, type="DontCare")
@@ -57,7 +57,7 @@ def simulate_frame(profile: str | SensorProfile, seed: int, index: int) -> SimFr
     return SimFrame(scene, scan, calib, labels, np.array(boxes).reshape(-1, 7))
 
 
-def annotated(label: KittiObject, returns: int, rays_visible: int, prof: SensorProfile) -> bool:
+def annotated(label: KittiObject, returns: int, prof: SensorProfile) -> bool:
     """Whether an annotator would label the object with its class: tall enough in the image (when it is
     in the image at all) and with enough LiDAR returns to place a 3D box on."""
     if prof.label_min_points > 0 and returns < prof.label_min_points:

@@ -265,6 +265,20 @@ def test_json_roundtrip_identical_outputs(tmp_path):
         )
 
 
+@pytest.mark.parametrize("method", ["affine", "affine+smoothed-isotonic", "smoothed-isotonic", "conformal"])
+def test_the_chosen_registry_names_survive_a_reload(tmp_path, method):
+    """A map may name itself otherwise (Platt for ``affine``): what /v1/calibration reports after a restart
+    is still the method the fit chose."""
+    cs = CalibratorSet(method).fit(miscalibrated_samples(1500, 8))
+    cs.save(tmp_path / "c.json")
+    back = CalibratorSet.load(tmp_path / "c.json")
+    assert back.chosen_ == cs.chosen_ and back.chosen_["score"] == method
+    d = json.loads((tmp_path / "c.json").read_text())
+    d["chosen"]["score"] = "no-such-method"  # a bad record falls back to the maps' own names
+    (tmp_path / "bad.json").write_text(json.dumps(d))
+    assert CalibratorSet.load(tmp_path / "bad.json").chosen_["score"] == back.score_.method
+
+
 def _valid_dict():
     return json.loads(
         CalibratorSet("temperature+isotonic").fit(miscalibrated_samples(1000, 6), "cd" * 32).to_json()

@@ -163,7 +163,7 @@ def test_kitti64_labels_like_kittis_annotators():
                 cars += lab.type == "Car"
                 assert returns[k] >= prof.label_min_points
                 assert lab.bbox_height == 0 or lab.bbox_height >= prof.label_min_height_px
-                assert annotated(lab, int(returns[k]), 1, prof)
+                assert annotated(lab, int(returns[k]), prof)
     assert dontcare > 0 and cars > 0
     assert all(o.type != "DontCare" for i in range(2) for o in simulate_frame("nuscenes32", 5, i).labels)
 
@@ -188,3 +188,24 @@ def test_detection_threshold_loses_dark_far_returns_first():
 
     # in whole frames: objects beyond 30 m keep fewer returns than without the threshold
     assert far_object_returns(prof) < 0.85 * far_object_returns(dataclasses.replace(prof, detect_power=0.0))
+
+
+@pytest.mark.parametrize(
+    ("index", "digest"),
+    [
+        (0, "eb04cb706bab20f5d511da6724459e8aebc8bb0540f84e2aea06c729ae924697"),
+        (3, "c09c893c503b972ce90cc44776a1399806b98c81cc7cab7ddbf1e4d46e4dd6ad"),
+    ],
+)
+def test_nuscenes32_world_is_pinned(tmp_path, index, digest):
+    """nuscenes32 is the other domain: kitti64's realism changes must not move it (points and labels of
+    two frames, as generated before those changes, byte for byte)."""
+    import hashlib
+
+    from detector.kitti import write_labels
+
+    f = simulate_frame("nuscenes32", 7, index)
+    h = hashlib.sha256(f.scan.points.tobytes())
+    write_labels(tmp_path / "l.txt", f.labels)
+    h.update((tmp_path / "l.txt").read_bytes())
+    assert h.hexdigest() == digest
