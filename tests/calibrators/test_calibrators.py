@@ -380,7 +380,9 @@ def test_the_method_registry_feeds_fit_auto_and_validation():
     for name, spec in METHODS.items():  # every registered method fits, round-trips and says what it is
         cs = CalibratorSet(name).fit(samples)
         again = CalibratorSet.from_json(cs.to_json())
-        assert again.chosen_ == {p: (spec.score.method if p == "score" else name) for p in again.chosen_}
+        # the file keeps the registry names the fit chose; the score's map names itself (platt, ...)
+        assert again.chosen_ == cs.chosen_ == {p: name for p in again.chosen_}
+        assert again.score_.method == spec.score.method
         reg = again.regressors_["dx"]
         if spec.kind == "conformal":
             assert reg.method == "conformal" and not reg.gaussian

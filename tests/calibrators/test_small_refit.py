@@ -167,7 +167,8 @@ def test_auto_compares_the_new_methods_and_every_one_fits_a_small_batch():
         cs = CalibratorSet(name).fit(fit)
         assert cs.score_.method == spec.score.method
         again = CalibratorSet.from_json(cs.to_json())
-        assert again.chosen_ == {**cs.chosen_, "score": spec.score.method}  # a file names the score's map
+        assert again.chosen_ == cs.chosen_  # the registry names the fit chose, as the fit reported them
+        assert again.score_.method == spec.score.method  # the score's map still names itself
         np.testing.assert_allclose(
             again.pit(fit.mean, fit.variance, fit.target), cs.pit(fit.mean, fit.variance, fit.target)
         )
