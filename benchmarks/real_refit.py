@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from reproduce.pipeline import real_refit_over_http  # noqa: E402
-from reproduce.report import real_refit_section  # noqa: E402
+from reproduce.report import _table, real_refit_section  # noqa: E402
 
 
 def pooled_coverage(runs: list[dict]) -> dict[str, dict[str, float]]:
@@ -39,14 +39,9 @@ def pooled_coverage(runs: list[dict]) -> dict[str, dict[str, float]]:
 
 def pooled_markdown(pooled: dict[str, dict[str, float]], cars: int) -> str:
     cols = list(next(iter(pooled.values())))
-    lines = [
-        f"### Both halves pooled: 95 % coverage over {cars} held-out cars (nominal 0.95)",
-        "",
-        "| calibrators | " + " | ".join(cols) + " |",
-        "|---" * (len(cols) + 1) + "|",
-    ]
-    lines += [f"| {n} | " + " | ".join(f"{v[c]:.2f}" for c in cols) + " |" for n, v in pooled.items()]
-    return "\n".join(lines) + "\n"
+    rows = [[n, *(f"{v[c]:.2f}" for c in cols)] for n, v in pooled.items()]
+    head = [f"### Both halves pooled: 95 % coverage over {cars} held-out cars (nominal 0.95)", ""]
+    return "\n".join(head + _table(["calibrators", *cols], rows)) + "\n"
 
 
 def main() -> int:

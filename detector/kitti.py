@@ -47,6 +47,11 @@ class KittiObject:
     def bbox_height(self) -> float:
         return self.bbox[3] - self.bbox[1]
 
+    @property
+    def in_image(self) -> bool:
+        """In front of the camera with a 2D box of some height: what the camera's labels can cover."""
+        return self.bbox_height > 0 and self.location[2] > 0
+
     def difficulty(self) -> int:
         """0 easy, 1 moderate, 2 hard, -1 when it meets none of KITTI's levels."""
         for level in range(3):

@@ -62,8 +62,7 @@ def annotated(label: KittiObject, returns: int, prof: SensorProfile) -> bool:
     in the image at all) and with enough LiDAR returns to place a 3D box on."""
     if prof.label_min_points > 0 and returns < prof.label_min_points:
         return False
-    in_image = label.bbox_height > 0 and label.location[2] > 0
-    return not (in_image and label.bbox_height < prof.label_min_height_px)
+    return not (label.in_image and label.bbox_height < prof.label_min_height_px)
 
 
 def _write_frame(args: tuple[str, int, int, str]) -> int:

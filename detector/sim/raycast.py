@@ -193,13 +193,14 @@ def detection_probability(
     albedo: np.ndarray, cos_inc: np.ndarray, t: np.ndarray, prof: SensorProfile, gain: np.ndarray | None
 ) -> np.ndarray:
     """Chance that a return is strong enough to be seen: a soft threshold on the received power."""
-    power = (
-        base_reflectance(albedo, cos_inc, prof, gain)
-        * (prof.refl_ref_range / np.maximum(np.where(np.isfinite(t), t, 1e9), prof.refl_ref_range)) ** 2
-    )
-    with np.errstate(divide="ignore"):
-        ratio = prof.detect_power / np.maximum(power, 1e-12)
+    power = received_power(base_reflectance(albedo, cos_inc, prof, gain), t, prof)  # 0 for rays that miss
+    ratio = prof.detect_power / np.maximum(power, 1e-12)
     return 1.0 / (1.0 + ratio**prof.detect_slope)
+
+
+def received_power(refl: np.ndarray, r: np.ndarray, prof: SensorProfile) -> np.ndarray:
+    """Reflectance scaled by the inverse square of the range beyond ``refl_ref_range`` (1 within it)."""
+    return refl * (prof.refl_ref_range / np.maximum(r, prof.refl_ref_range)) ** 2
 
 
 def reflectance(
@@ -224,8 +225,7 @@ def reported_reflectance(
     (and, at random, more often the darker the surface)."""
     out = refl
     if prof.refl_zero_power > 0:
-        power = refl * (prof.refl_ref_range / np.maximum(rng_m, prof.refl_ref_range)) ** 2
-        out = np.where(power < prof.refl_zero_power, 0.0, out)
+        out = np.where(received_power(refl, rng_m, prof) < prof.refl_zero_power, 0.0, out)
     if prof.refl_zero_prob > 0:
         out = np.where(rng.random(out.shape) < prof.refl_zero_prob * (1.0 - refl), 0.0, out)
     if prof.refl_quantum > 0:

@@ -144,11 +144,7 @@ def ground_mask(points: np.ndarray) -> np.ndarray:
 def in_camera_fov(frame: KittiFrame, types: tuple[str, ...] = ("Car",)) -> np.ndarray:
     """Indices of the objects of ``types`` inside the camera's field of view (bbox height > 0, in front)."""
     return np.array(
-        [
-            i
-            for i, o in enumerate(frame.objects)
-            if o.type in types and o.bbox_height > 0 and o.location[2] > 0
-        ],
+        [i for i, o in enumerate(frame.objects) if o.type in types and o.in_image],
         dtype=np.int64,
     )
 
