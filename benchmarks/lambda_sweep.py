@@ -1,0 +1,218 @@
+"""The calibration loss (paper Eq. 5), swept: BEV AP and ECE per weight lambda, over several seeds.
+
+One small config (configs/sweep.yaml) trained per (seed, lambda). The loss only acts in phase 2, so each
+seed's phase 1 is trained once and every lambda resumes from that checkpoint: the runs of one seed differ
+in lambda alone. Each run is exported to an ONNX bundle and scored on kitti64 through onnxruntime:
+
+- BEV AP@0.7 R40 on ``--frames`` eval frames, ground truth outside the 38.4 m grid ignored
+  (``ap_bev_in_range``: the grid is a quarter of the default's, so the official figure would mostly count
+  cars it cannot see);
+- ECE on those frames uncalibrated, and after isotonic regression and temperature scaling fitted on
+  ``--frames`` recal frames (the paper's Table II rows).
+
+Every step resumes: rerun the same command after an interruption.
+
+    python benchmarks/lambda_sweep.py --data data/kitti64 --runs runs/sweep --out reports/paper \\
+        --lambdas 0 1 5 20 --seeds 0 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from calibrators import CalibratorSet  # noqa: E402
+from detector.bundle import load_bundle  # noqa: E402
+from detector.evaluation import kitti_bev_ap  # noqa: E402
+from evaluation.evaluate import collect  # noqa: E402
+from reproduce.experiments import TABLE_COLUMNS, ece_row  # noqa: E402
+from reproduce.report import _table  # noqa: E402
+from reproduce.runs import ensure_bundle  # noqa: E402
+from training.config import CHECKPOINT, TrainConfig  # noqa: E402
+
+ROWS = ("uncalibrated", "isotonic", "temperature")
+
+
+def _trained(cfg: TrainConfig, data: Path, out: Path, start_from: Path | None) -> Path:
+    """``out``'s finished checkpoint: resumed (or started from ``start_from``'s) until every epoch ran."""
+    from training.train import train
+
+    ckpt = out / CHECKPOINT
+    out.mkdir(parents=True, exist_ok=True)
+    if not ckpt.is_file() and start_from is not None:
+        shutil.copy2(start_from, ckpt)
+        shutil.copy2(start_from.parent / "history.json", out / "history.json")
+    hist = out / "history.json"
+    done = hist.is_file() and len(json.loads(hist.read_text())) >= cfg.total_epochs
+    if not done:
+        train(cfg, str(data), out, resume=True, progress=False)
+    return ckpt
+
+
+def _score(bundle_dir: Path, data: Path, frames: int, threads: int) -> dict:
+    """AP on eval, ECE per Table II row on eval (calibrators fitted on recal)."""
+    bd = load_bundle(bundle_dir)
+    got = {
+        sp: collect(bd, data, sp, limit=frames, threads=threads, progress=False) for sp in ("recal", "eval")
+    }
+    recal, ev = got["recal"]["samples"], got["eval"]["samples"]
+    ap = kitti_bev_ap(got["eval"]["results"], bd.geometry, in_range=True)
+    ece: dict[str, dict[str, float] | None] = {"uncalibrated": ece_row(CalibratorSet.identity(), ev)}
+    for method in ("isotonic", "temperature"):
+        try:
+            ece[method] = ece_row(CalibratorSet(method).fit(recal), ev)
+        except ValueError as exc:  # a collapsed run leaves too few matched boxes to fit
+            print(f"{bundle_dir}: {method} not fitted: {exc}", file=sys.stderr)
+            ece[method] = None
+    return {
+        "ap_bev_in_range": {lvl: ap[lvl]["ap40"] for lvl in ("easy", "moderate", "hard")},
+        "ece": ece,
+        "samples": {"scored": ev.n_cls, "matched": ev.n_reg},
+    }
+
+
+def _mean_sd(values: list[float | None]) -> str:
+    if any(x is None for x in values):
+        return "–"
+    v = np.asarray(values, dtype=float)
+    return f"{v.mean():.3f} ± {v.std(ddof=1):.3f}" if len(v) > 1 else f"{v.mean():.3f}"
+
+
+def write_report(res: dict, path: Path) -> None:
+    """The sweep as markdown: per run, then mean ± sd over seeds per lambda."""
+    runs = res["runs"]
+    lam = sorted({r["lambda"] for r in runs})
+    L = [
+        "# The calibration loss, swept (paper Eq. 5)",
+        "",
+        f"Config `{res['config']}` ({res['epochs_plain']} plain + {res['epochs_attenuated']} attenuated epochs, "
+        f"{res['train_frames']} kitti64 training frames), seeds {', '.join(map(str, res['seeds']))}. "
+        f"Scored on the first {res['frames']} kitti64 eval frames (calibrators fitted on the first "
+        f"{res['frames']} recal frames). AP: BEV AP@0.7 R40, ground truth outside the "
+        f"{res['grid']} grid ignored. "
+        "Each seed's phase 1 is shared by its lambdas.",
+        "",
+        f"Command: `{res['command']}`",
+        "",
+        "## Mean ± sd over seeds",
+        "",
+    ]
+    rows = []
+    for x in lam:
+        rs = [r for r in runs if r["lambda"] == x]
+        rows.append(
+            [
+                f"{x:g}",
+                *(_mean_sd([r["ap_bev_in_range"][lvl] for r in rs]) for lvl in ("easy", "moderate", "hard")),
+                *(_mean_sd([(r["ece"][row] or {}).get("avg") for r in rs]) for row in ROWS),
+                _mean_sd([r["ece"]["uncalibrated"]["cls"] for r in rs]),
+                _mean_sd([np.mean([r["ece"]["uncalibrated"][c] for c in TABLE_COLUMNS[1:-1]]) for r in rs]),
+            ]
+        )
+    L += _table(
+        [
+            "lambda",
+            "AP easy",
+            "AP moderate",
+            "AP hard",
+            "avg ECE uncal.",
+            "avg ECE isotonic",
+            "avg ECE temp.",
+            "score ECE uncal.",
+            "regression ECE uncal.",
+        ],
+        rows,
+    )
+    L += ["", "## Every run", ""]
+    L += _table(
+        ["lambda", "seed", "AP moderate", *(f"ECE {c} uncal." for c in TABLE_COLUMNS), "avg isotonic"],
+        [
+            [
+                f"{r['lambda']:g}",
+                str(r["seed"]),
+                f"{r['ap_bev_in_range']['moderate']:.2f}",
+                *(f"{r['ece']['uncalibrated'][c]:.3f}" for c in TABLE_COLUMNS),
+                _mean_sd([(r["ece"]["isotonic"] or {}).get("avg")]),
+            ]
+            for r in sorted(runs, key=lambda r: (r["lambda"], r["seed"]))
+        ],
+    )
+    path.write_text("\n".join(L) + "\n")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--config", type=Path, default=ROOT / "configs" / "sweep.yaml")
+    ap.add_argument("--data", type=Path, required=True, help="the kitti64 dataset root")
+    ap.add_argument("--runs", type=Path, default=ROOT / "runs" / "sweep", help="run directories")
+    ap.add_argument("--out", type=Path, default=ROOT / "reports" / "paper", help="report directory")
+    ap.add_argument("--lambdas", type=float, nargs="+", default=[0.0, 1.0, 5.0, 20.0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    ap.add_argument("--frames", type=int, default=300, help="recal and eval frames scored per run")
+    ap.add_argument("--threads", type=int, default=1, help="onnxruntime threads while scoring")
+    args = ap.parse_args()
+
+    base = TrainConfig.from_yaml(args.config)
+    g = base.geometry
+    t0 = time.time()
+    res = {
+        "config": str(args.config.relative_to(ROOT) if args.config.is_relative_to(ROOT) else args.config),
+        "epochs_plain": base.epochs_plain,
+        "epochs_attenuated": base.epochs_attenuated,
+        "train_frames": base.max_frames,
+        "grid": f"{g.x_max - g.x_min:g} m x {g.y_max - g.y_min:g} m",
+        "seeds": args.seeds,
+        "frames": args.frames,
+        "command": "python benchmarks/lambda_sweep.py " + " ".join(sys.argv[1:]),
+        "runs": [],
+    }
+    args.out.mkdir(parents=True, exist_ok=True)
+    for seed in args.seeds:
+        phase1_cfg = replace(base, seed=seed, epochs_attenuated=0, name=f"{base.name}-seed{seed}-phase1")
+        phase1 = _trained(phase1_cfg, args.data, args.runs / f"seed{seed}-phase1", None)
+        for lam in args.lambdas:
+            cfg = replace(base, seed=seed, calib_weight=lam, name=f"{base.name}-seed{seed}-lambda{lam:g}")
+            run_dir = args.runs / f"seed{seed}-lambda{lam:g}"
+            ckpt = _trained(cfg, args.data, run_dir, phase1)
+            bundle = ensure_bundle(ckpt, run_dir / "bundle")
+            sha = load_bundle(bundle).onnx_sha256
+            cached = run_dir / "scores.json"
+            scores = json.loads(cached.read_text()) if cached.is_file() else {}
+            if scores.get("onnx_sha256") != sha or scores.get("frames") != args.frames:
+                scores = {
+                    "onnx_sha256": sha,
+                    "frames": args.frames,
+                    **_score(bundle, args.data, args.frames, args.threads),
+                }
+                cached.write_text(json.dumps(scores, indent=1))
+            res["runs"].append({"lambda": lam, "seed": seed, **scores})
+            res["seconds_this_invocation"] = round(time.time() - t0, 1)
+            (args.out / "lambda_sweep.json").write_text(json.dumps(res, indent=1))
+            write_report(res, args.out / "lambda_sweep.md")
+            print(
+                json.dumps(
+                    {
+                        "lambda": lam,
+                        "seed": seed,
+                        "ap_moderate": scores["ap_bev_in_range"]["moderate"],
+                        "avg_ece_uncal": scores["ece"]["uncalibrated"]["avg"],
+                    }
+                ),
+                flush=True,
+            )
+    print(f"wrote {args.out / 'lambda_sweep.md'} in {res['seconds_this_invocation']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
