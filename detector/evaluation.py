@@ -61,10 +61,12 @@ from .kitti import (
     MIN_HEIGHT,
     KittiCalib,
     KittiObject,
+    has_box3d,
     project_boxes_to_image,
 )
 
 IGNORED_CLASSES = ("Van",)
+DONTCARE = "DontCare"
 METRICS = ("bbox", "bev", "3d")
 N_SAMPLE_PTS = 41
 
@@ -499,7 +501,8 @@ def kitti_official(
 def calibration_gt(
     objects: list[KittiObject], boxes: np.ndarray, target: str = "Car"
 ) -> tuple[np.ndarray, np.ndarray]:
-    """GT for calibration samples: every ``target`` counts, Vans are ignored (DESIGN.md matching rules)."""
+    """GT for calibration samples: every ``target`` counts; Vans, and DontCare regions that carry a 3D box
+    (the simulator's unlabelled-looking cars), are ignored (DESIGN.md matching rules)."""
     return calibration_gt_by_class([o.type for o in objects], boxes, target)
 
 
@@ -507,7 +510,12 @@ def calibration_gt_by_class(
     classes: list[str], boxes: np.ndarray, target: str = "Car"
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`calibration_gt` for boxes named by class only (the service's JSON labels)."""
-    keep = [i for i, c in enumerate(classes) if c == target or c in IGNORED_CLASSES]
-    ign = np.array([classes[i] != target for i in keep], dtype=bool)
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)
+    region = has_box3d(boxes)
+    keep = [
+        i
+        for i, c in enumerate(classes)
+        if c == target or c in IGNORED_CLASSES or (c == DONTCARE and region[i])
+    ]
+    ign = np.array([classes[i] != target for i in keep], dtype=bool)
     return (boxes[keep] if keep else np.zeros((0, 7))), ign

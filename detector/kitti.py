@@ -234,6 +234,13 @@ def lidar_to_camera_box(box: np.ndarray, calib: KittiCalib) -> tuple[tuple[float
     return (float(loc[0]), float(loc[1]), float(loc[2])), float(ry)
 
 
+def has_box3d(boxes: np.ndarray) -> np.ndarray:
+    """Which (N, 7) LiDAR boxes are real 3D boxes: positive finite sizes. Real KITTI's DontCare labels
+    are 2D regions with ``-1`` sizes; the simulator's carry the object's 3D box."""
+    sizes = np.asarray(boxes, dtype=np.float64).reshape(-1, 7)[:, 3:6]
+    return (np.isfinite(sizes) & (sizes > 0)).all(axis=1)
+
+
 @dataclass
 class KittiFrame:
     """One frame of a KITTI object dataset: points, labels and their LiDAR-frame boxes."""

@@ -24,7 +24,7 @@ from torch.utils.data import Dataset
 from detector.bev import encode_bev
 from detector.decode import Normalisation
 from detector.geometry import BEVGeometry
-from detector.kitti import KittiDataset, KittiFrame
+from detector.kitti import KittiDataset, KittiFrame, has_box3d
 
 from .augment import AugmentConfig, CarDatabase, Transform, draw_transform, paste_cars, sensor_noise
 from .targets import KITTI_IMAGE_WIDTH, build_targets, camera_fov_grid, normalisation_from, split_boxes
@@ -83,7 +83,7 @@ def dontcare_boxes(frame: KittiFrame) -> np.ndarray:
     """The 3D boxes of DontCare labels that have one (the simulator writes them; real KITTI's are 2D
     only, ``-1`` sizes): ignore regions for the score loss, like cars with too few returns."""
     boxes = frame.boxes_of("DontCare").reshape(-1, 7)
-    return boxes[(boxes[:, 3:6] > 0).all(axis=1)]
+    return boxes[has_box3d(boxes)]
 
 
 class BEVDataset(Dataset):

@@ -11,8 +11,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from calibrators.samples import samples_from_frame
 from detector.evaluation import (
     _assign,
+    calibration_gt,
     evaluate_prepared,
     get_thresholds,
     iou3d_matrix,
@@ -138,6 +140,29 @@ def test_van_is_ignored_other_classes_are_not_considered():
     truck = kitti_bev_ap([(det, scores, [_obj(), _obj(), _obj(), _obj("Truck")], gt)])
     assert van["hard"]["ap40"] == pytest.approx(5.0) and van["hard"]["n_gt"] == 3
     assert truck["hard"]["ap40"] == pytest.approx(3.75)
+
+
+def test_calibration_samples_leave_out_detections_on_simulated_dontcare_boxes():
+    """A DontCare with a 3D box (a simulated car too small or too sparse to label) is an ignored GT for
+    calibration samples: a detection on it is neither correct nor incorrect. Real KITTI's DontCare, 2D
+    only with -1 sizes, stays out of the GT (a detection there stays incorrect, as in the devkit's BEV)."""
+    dc_box = np.array([[40, 0, -1, 4, 1.7, 1.5, 0.0]])
+    real_dc = np.array([[-1000, -1000, -1000, -1, -1, -1, -10]], dtype=float)
+    objects = [_obj(), _obj(), _obj(), _obj("DontCare"), _obj("DontCare")]
+    gt_b, gt_i = calibration_gt(objects, np.concatenate([CARS, dc_box, real_dc]))
+    assert len(gt_b) == 4 and gt_i.tolist() == [False, False, False, True]
+    det = np.concatenate([CARS, dc_box])
+    n = len(det)
+    s = samples_from_frame(
+        det, np.array([0.9, 0.8, 0.7, 0.6]), np.zeros((n, 6)), np.ones((n, 6)), det[:, :2], gt_b, gt_i
+    )
+    assert s.n_cls == 3 and s.correct.all() and 0.6 not in s.scores
+    # without the 3D box (real KITTI) the same detection is a false positive
+    gt_b, gt_i = calibration_gt(objects[:4], np.concatenate([CARS, real_dc]))
+    s = samples_from_frame(
+        det, np.array([0.9, 0.8, 0.7, 0.6]), np.zeros((n, 6)), np.ones((n, 6)), det[:, :2], gt_b, gt_i
+    )
+    assert s.n_cls == 4 and s.correct.tolist() == [True, True, True, False]
 
 
 def test_gt_height_at_min_height_is_not_counted():

@@ -280,9 +280,9 @@ def test_normalisation_follows_the_augmented_targets(real_data):
     assert BEVDataset(str(real_data / "kitti"), "dev[:8]", GEOM, augment=none).estimate_statistics() == plain
 
 
-def test_simulated_dontcare_boxes_are_ignore_regions_not_background(sim_kitti, real_data):
+def test_simulated_dontcare_boxes_are_ignore_regions_not_background(sim_kitti):
     """A DontCare with a 3D box (the simulator writes them) is ignored by the score loss, like a car with
-    too few returns; real KITTI's DontCare (2D only, -1 sizes) adds nothing."""
+    too few returns."""
     from training.data import dontcare_boxes
 
     ds = BEVDataset(str(sim_kitti), None, GEOM, augment=False)
@@ -298,6 +298,35 @@ def test_simulated_dontcare_boxes_are_ignore_regions_not_background(sim_kitti, r
                 assert t.ignore.any() and t.cls.sum() == 0
                 inside += 1
     assert inside > 0
+
+
+def test_simulated_dontcare_boxes_move_with_the_augmentation(sim_kitti):
+    """Augmented frames keep every DontCare region, rotated, mirrored and scaled with the points: the
+    same scale s multiplies its size and its distance from the sensor (rotation and mirror keep it)."""
+    from training.data import dontcare_boxes
+
+    aug = AugmentConfig(rotation=0.39, scale=(0.9, 1.1), point_dropout=0.0, reflectance_gain=0.0)
+    ds = BEVDataset(str(sim_kitti), None, GEOM, augment=aug)
+    moved = 0
+    for i, fid in enumerate(ds.ids):
+        dc = dontcare_boxes(ds.ds.read(fid))
+        if not len(dc):
+            continue
+        _, _, ign, _ = ds.raw(i, np.random.default_rng(i))
+        for box in dc:
+            s = ign[:, 3:6] / box[3:6]
+            same = (np.ptp(s, axis=1) < 1e-6) & (s[:, 0] >= 0.9 - 1e-9) & (s[:, 0] <= 1.1 + 1e-9)
+            r = np.hypot(ign[:, 0], ign[:, 1]) / np.hypot(box[0], box[1])
+            hit = same & np.isclose(r, s[:, 0], rtol=1e-6)
+            assert hit.any(), f"frame {fid}: DontCare {box} lost by the augmentation"
+            moved += int(not np.allclose(ign[hit][0], box))
+    assert moved > 0  # the transform did act
+
+
+def test_real_dontcare_regions_carry_no_3d_box(real_data):
+    """Real KITTI's DontCare labels are 2D only (``-1`` sizes): they add no ignore box to training."""
+    from training.data import dontcare_boxes
+
     real = KittiDataset(real_data / "kitti")
     frames = [real.read(fid) for fid in real.frame_ids("dev")[:6]]
     assert any(o.type == "DontCare" for f in frames for o in f.objects)
