@@ -39,6 +39,7 @@ OUTPUTS: dict[str, tuple[list[int], str]] = {
     "flip_probability": ([-1], "calibrated probability that the heading is more than pi/2 off"),
     "intervals": ([-1, -1, 4, 2], "per level: [lower, upper] of x, y, l, w (metres)"),
     "yaw_half_width": ([-1, -1], "per level: the yaw interval is yaw +- this (radians)"),
+    "covariance": ([-1, 5, 5], "joint covariance of the errors of x, y, l, w, yaw (m^2, m rad, rad^2)"),
     "levels": ([-1], "the interval levels, in the order of the intervals' second axis"),
 }
 
@@ -247,6 +248,7 @@ def detection_tensors(detections: list[dict[str, Any]], levels: tuple[float, ...
         "yaw_half_width": f32(
             [[d["intervals"][p]["yaw"]["half_width"] for p in keys] for d in detections], (k, nl)
         ),
+        "covariance": f32([d["covariance"] for d in detections], (k, 5, 5)),
         "levels": np.array(levels, dtype=np.float32),
     }
 

@@ -18,7 +18,16 @@ from detector.sim.generate import simulate_frame  # noqa: E402
 from service.launch import ServiceProcess  # noqa: E402
 
 MAX_POINTS = 300_000
-OUTPUTS = ("boxes", "scores", "raw_scores", "variances", "raw_variances", "flip_probability", "intervals")
+OUTPUTS = (
+    "boxes",
+    "scores",
+    "raw_scores",
+    "variances",
+    "raw_variances",
+    "flip_probability",
+    "intervals",
+    "covariance",
+)
 
 
 @pytest.fixture(scope="module")
@@ -67,6 +76,7 @@ def _v1_tensors(dets: list[dict]) -> dict[str, np.ndarray]:
             [[[d["intervals"][p][m] for m in ("x", "y", "l", "w")] for p in ("0.68", "0.95")] for d in dets],
             f,
         ),
+        "covariance": np.array([d["covariance"] for d in dets], f).reshape(len(dets), 5, 5),
     }
 
 
@@ -130,6 +140,7 @@ def test_no_detection_gives_empty_tensors(client):
     pts = np.array([[5.0, 0.0, -1.0, 0.3]], np.float32)
     res = _infer(client, pts, binary=True)
     assert res.as_numpy("boxes").shape == (0, 7) and res.as_numpy("intervals").shape == (0, 2, 4, 2)
+    assert res.as_numpy("covariance").shape == (0, 5, 5)
 
 
 def _post(service, doc=None, raw: bytes | None = None, headers=None, path="/v2/models/calidet/infer"):
