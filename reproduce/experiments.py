@@ -1,7 +1,7 @@
 """The paper's measurements as pure functions of calibration samples (no I/O, no models).
 
-Table II rows, the recalibration-size study of Fig. 6, metric-space interval coverage, ECE per distance
-band and the error correlation of Fig. 7.
+Table II rows, the recalibration-size study of Fig. 6, metric-space interval coverage, ECE and interval
+coverage per distance band, the error correlation of Fig. 7 and the small refit over many draws.
 """
 
 from __future__ import annotations
@@ -178,3 +178,52 @@ def error_correlation(samples: CalibrationSamples, mask: np.ndarray | None = Non
 def distance_bands(calset: CalibratorSet, samples: CalibrationSamples) -> dict[str, dict[str, float]]:
     """ECE of the score and of each regressor per distance band."""
     return calset.evaluate(samples)["ece_by_distance"]
+
+
+BAND_VARIABLES = {"dx": "x", "dy": "y", "log_w": "w", "log_l": "l"}  # the regressors an interval covers
+
+
+def band_coverage(calset: CalibratorSet, samples: CalibrationSamples) -> dict[str, Any]:
+    """Interval coverage of x, y, w, l per distance band at 68 and 95 %, and the worst
+    |coverage - level| over them per level: what a per-band (Mondrian) guarantee is about."""
+    cov = calset.evaluate(samples)["coverage_by_distance"]
+    out: dict[str, Any] = {"bands": {}, "worst_abs_error": {}}
+    for lvl in ("0.68", "0.95"):
+        tab = {f"{m} {b}": float(c) for r, m in BAND_VARIABLES.items() for b, c in cov[lvl][r].items()}
+        out["bands"][lvl] = tab
+        finite = [abs(c - float(lvl)) for c in tab.values() if np.isfinite(c)]
+        out["worst_abs_error"][lvl] = max(finite) if finite else float("nan")
+    return out
+
+
+def refit_draws(
+    parts: Sequence[CalibrationSamples],
+    methods: Sequence[str],
+    k: int,
+    draws: int,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The small refit many times over: each draw fits every method on ``k`` random frames and measures
+    avg ECE on all the other frames (the same draws for every method). Per method: mean, sd, the share
+    of draws above 0.02 and each draw's figure; a draw a method cannot fit counts in ``failed``."""
+    rng = np.random.default_rng(seed)
+    orders = [rng.permutation(len(parts)) for _ in range(draws)]
+    out: dict[str, Any] = {"frames": len(parts), "fit_frames": k, "draws": draws, "methods": {}}
+    for method in methods:
+        got, failed = [], 0
+        for order in orders:
+            fit = CalibrationSamples.concat([parts[i] for i in order[:k]])
+            held = CalibrationSamples.concat([parts[i] for i in order[k:]])
+            try:
+                got.append(ece_row(CalibratorSet(method).fit(fit), held)["avg"])
+            except ValueError:  # too few samples in this draw
+                failed += 1
+        v = np.asarray(got, dtype=float)
+        out["methods"][method] = {
+            "mean": float(v.mean()) if len(v) else float("nan"),
+            "sd": float(v.std(ddof=1)) if len(v) > 1 else float("nan"),
+            "above_0.02": int((v > 0.02).sum()),
+            "per_draw": [float(x) for x in v],
+            "failed": failed,
+        }
+    return out

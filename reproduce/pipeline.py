@@ -179,7 +179,12 @@ TABLE3_ROWS = (
     ("ts_nuscenes32", "Temp. Scaling (nuscenes32 {pct}, HTTP)", "nuscenes32"),
     ("ir_nuscenes32", "Isotonic Regr. (nuscenes32 {pct}, HTTP)", "nuscenes32"),
     ("auto_nuscenes32", "auto (nuscenes32 {pct}, HTTP)", "nuscenes32"),
+    ("asi_nuscenes32", "affine+smoothed-isotonic (nuscenes32 {pct}, HTTP; recommended)", "nuscenes32"),
+    ("cp_nuscenes32", "conformal (nuscenes32 {pct}, HTTP)", "nuscenes32"),
 )
+RECOMMENDED = "affine+smoothed-isotonic"  # the README's method for a refit on a few frames
+HTTP_METHODS = ("temperature", "isotonic", "auto", RECOMMENDED, "conformal")
+DRAW_METHODS = ("temperature", "isotonic", RECOMMENDED, "auto")
 
 
 @dataclass
@@ -209,10 +214,12 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
     sections, k64 = stage_kitti64(opts, bundles, out, sw)
     res.update(sections)
     nus = stage_nuscenes(opts, k64, sw)
-    for key in ("coverage95", "distance_bands"):
+    for key in ("coverage95", "distance_bands", "band_coverage"):
         res[key].update(nus.pop(key))
     res.update(nus)
     res.update(stage_real(opts, k64, sw))
+    sweep = out / "lambda_sweep.json"  # benchmarks/lambda_sweep.py's, when it was run into this directory
+    res["lambda_sweep"] = json.loads(sweep.read_text()) if sweep.is_file() else None
     res["seconds"] = {"total": sw.total, **sw.stages}
     # strict JSON: a NaN or infinity (an empty bin, an undefined ECE) is written as null
     (out / "results.json").write_text(
@@ -323,6 +330,13 @@ def stage_kitti64(
             "auto (kitti64 recal)": ex.distance_bands(served, be),
         }
     }
+    sec["band_coverage"] = {
+        "kitti64 eval": {
+            "temperature": ex.band_coverage(fitted["Temp. Scaling"], be),
+            "isotonic": ex.band_coverage(fitted["Isotonic Regr."], be),
+            "conformal": ex.band_coverage(CalibratorSet("conformal").fit(s["baseline", "recal"]), be),
+        }
+    }
     sw.lap("fig 7, coverage, bands")
     return sec, Kitti64(bundles, geom, got["baseline", "recal"]["parts"], be, fitted, served)
 
@@ -390,9 +404,7 @@ def stage_nuscenes(opts: ReproduceOptions, k64: Kitti64, sw: Stopwatch) -> dict[
         served_dir = _served_bundle(
             k64.bundles["baseline"], CalibratorSet.from_dict(k64.served.to_dict()), Path(tmp) / "bundle"
         )
-        http = _recalibrate_over_http(
-            served_dir, opts.nuscenes, fit_ids, ("temperature", "isotonic", "auto"), opts.threads
-        )
+        http = _recalibrate_over_http(served_dir, opts.nuscenes, fit_ids, HTTP_METHODS, opts.threads)
     sw.lap("recalibration over HTTP")
     nus = collect(
         load_bundle(k64.bundles["baseline"]),
@@ -413,6 +425,8 @@ def stage_nuscenes(opts: ReproduceOptions, k64: Kitti64, sw: Stopwatch) -> dict[
         "ts_nuscenes32": m["temperature"]["calset"],
         "ir_nuscenes32": m["isotonic"]["calset"],
         "auto_nuscenes32": m["auto"]["calset"],
+        "asi_nuscenes32": m[RECOMMENDED]["calset"],
+        "cp_nuscenes32": m["conformal"]["calset"],
     }
     pct = f"{100 * opts.fraction:g}%"
     sec: dict[str, Any] = {
@@ -446,6 +460,15 @@ def stage_nuscenes(opts: ReproduceOptions, k64: Kitti64, sw: Stopwatch) -> dict[
             f"auto (nuscenes32 {pct})": ex.distance_bands(nus_auto, ns),
         }
     }
+    sec["band_coverage"] = {
+        f"nuscenes32 rest ({pct} refit, HTTP)": {
+            name: ex.band_coverage(m[name]["calset"], ns) for name in ("temperature", "isotonic", "conformal")
+        }
+    }
+    if len(nus["parts"]) > 2 * len(fit_ids):  # the same small refit, many draws from the other frames
+        sec["refit_draws"] = ex.refit_draws(
+            nus["parts"], DRAW_METHODS, len(fit_ids), draws=2 * opts.seeds, seed=opts.seed
+        )
     sw.lap("table III")
     return sec
 

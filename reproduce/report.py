@@ -148,6 +148,36 @@ def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
             t3[nir]["avg"] < t3[nts]["avg"],
         )
     )
+    rd = res.get("refit_draws")
+    if rd and rd["methods"]:
+        best = min(rd["methods"], key=lambda m: rd["methods"][m]["mean"])
+        b = rd["methods"][best]["mean"]
+        out.append(
+            (
+                f"Table III: a refit on {pct} of the new domain reaches avg ECE 0.030 (ours: mean of {rd['draws']} draws)",
+                f"{best} {b:.4f}",
+                b <= 0.030,
+            )
+        )
+    sw = res.get("lambda_sweep")
+    if sw and sw.get("runs"):
+        base = [r["ap_bev_in_range"]["moderate"] for r in sw["runs"] if r["lambda"] == 0]
+        lams = sorted({r["lambda"] for r in sw["runs"] if r["lambda"] > 0})
+        if base and lams:
+            gains = {
+                lam: float(
+                    np.mean([r["ap_bev_in_range"]["moderate"] for r in sw["runs"] if r["lambda"] == lam])
+                )
+                - float(np.mean(base))
+                for lam in lams
+            }
+            out.append(
+                (
+                    "Sweep: some calibration-loss weight raises BEV AP (moderate, mean over seeds)",
+                    ", ".join(f"lambda {lam:g} {g:+.2f}" for lam, g in gains.items()),
+                    any(g > 0 for g in gains.values()),
+                )
+            )
     att = [
         h
         for h in res["fig4"]["baseline"]
@@ -430,6 +460,105 @@ def _bands(res: dict[str, Any]) -> list[str]:
     return L
 
 
+def _band_coverage(res: dict[str, Any]) -> list[str]:
+    """Interval coverage per distance band: conformal against temperature and isotonic."""
+    bc = res.get("band_coverage")
+    if not bc:
+        return []
+    L = ["", "## Beyond the paper: interval coverage per distance band (68 / 95 %)", ""]
+    for dom, sets in bc.items():
+        cols = list(next(iter(sets.values()))["bands"]["0.95"])
+        L += [f"**{dom}**, coverage at 68 % / 95 % per variable and band:", ""]
+        rows = [
+            [name, *(f"{_f(d['bands']['0.68'][c], 2)} / {_f(d['bands']['0.95'][c], 2)}" for c in cols)]
+            for name, d in sets.items()
+        ]
+        L += _table(["calibrators", *cols], rows)
+        worst = "; ".join(
+            f"{name} {_f(d['worst_abs_error']['0.68'])} / {_f(d['worst_abs_error']['0.95'])}"
+            for name, d in sets.items()
+        )
+        L += ["", f"Worst |coverage - level| over the bands, 68 % / 95 %: {worst}.", ""]
+    L += [
+        "`conformal` is split conformal on normalised residuals with one quantile per distance band "
+        "(Mondrian): its guarantee is per band, on average over refits; temperature and isotonic are fitted "
+        "on all bands at once."
+    ]
+    return L
+
+
+def _refit_draws(res: dict[str, Any]) -> list[str]:
+    """The small nuscenes32 refit over many draws."""
+    rd = res.get("refit_draws")
+    if not rd:
+        return []
+    L = [
+        "",
+        f"## Beyond the paper: the {rd['fit_frames']}-frame nuscenes32 refit, {rd['draws']} draws",
+        "",
+        f"Each draw fits every method on {rd['fit_frames']} random frames of the {rd['frames']} judged above and "
+        "measures avg ECE on the others (same draws for every method; offline, the same `CalibratorSet.fit` "
+        "as `/v1/recalibrate`). The paper's 1 % refit: 0.030.",
+        "",
+    ]
+    L += _table(
+        ["method", "mean avg ECE", "sd", "draws above 0.02", "failed"],
+        [
+            [
+                m,
+                _f(d["mean"], 4),
+                _f(d["sd"], 4),
+                f"{d['above_0.02']} of {len(d['per_draw'])}",
+                str(d["failed"]),
+            ]
+            for m, d in rd["methods"].items()
+        ],
+    )
+    return L
+
+
+def _sweep(res: dict[str, Any]) -> list[str]:
+    """The calibration-loss sweep of benchmarks/lambda_sweep.py, when it ran into this directory."""
+    sw = res.get("lambda_sweep")
+    if not sw or not sw.get("runs"):
+        return []
+    runs = sw["runs"]
+    L = [
+        "",
+        "## Beyond the paper: the calibration loss, swept over lambda",
+        "",
+        f"`{sw['command']}`: config `{sw['config']}` ({sw['grid']} grid, {sw['train_frames']} training frames, "
+        f"{sw['epochs_plain']} + {sw['epochs_attenuated']} epochs), seeds {', '.join(map(str, sw['seeds']))}, each "
+        f"seed's phase 1 shared by its lambdas; AP on {sw['frames']} kitti64 eval frames (ground truth outside the "
+        "grid ignored), ECE there, calibrators fitted on as many recal frames. Mean ± sd over seeds; "
+        "details in `lambda_sweep.md`.",
+        "",
+    ]
+    rows = []
+    for lam in sorted({r["lambda"] for r in runs}):
+        rs = [r for r in runs if r["lambda"] == lam]
+
+        def ms(vals: list[float | None]) -> str:
+            v = np.array([np.nan if x is None else x for x in vals], dtype=float)
+            sd = f" ± {np.std(v, ddof=1):.3f}" if len(v) > 1 else ""
+            return f"{np.mean(v):.3f}{sd}"
+
+        rows.append(
+            [
+                f"{lam:g}",
+                str(len(rs)),
+                ms([r["ap_bev_in_range"]["moderate"] for r in rs]),
+                ms([r["ece"]["uncalibrated"]["avg"] for r in rs]),
+                ms([(r["ece"]["isotonic"] or {}).get("avg") for r in rs]),
+                ms([(r["ece"]["temperature"] or {}).get("avg") for r in rs]),
+            ]
+        )
+    L += _table(
+        ["lambda", "runs", "BEV AP moderate", "avg ECE uncal.", "avg ECE isotonic", "avg ECE temp."], rows
+    )
+    return L
+
+
 def _real(res: dict[str, Any]) -> list[str]:
     """The real KITTI frames and their refit."""
     L: list[str] = []
@@ -497,7 +626,23 @@ def _claims(res: dict[str, Any]) -> list[str]:
     return L
 
 
-_SECTIONS = (_runs, _table1, _fig3, _fig4, _table2, _fig6, _table3, _fig7, _coverage, _bands, _real, _claims)
+_SECTIONS = (
+    _runs,
+    _table1,
+    _fig3,
+    _fig4,
+    _table2,
+    _fig6,
+    _table3,
+    _refit_draws,
+    _fig7,
+    _coverage,
+    _bands,
+    _band_coverage,
+    _sweep,
+    _real,
+    _claims,
+)
 
 
 def write_readme(res: dict[str, Any], path: Path) -> None:

@@ -116,6 +116,35 @@ def test_recal_size_study_subsamples_frames_and_isotonic_needs_data():
     assert len(ts["0.05"]["avg_ece"]) == 4 and ts["0.05"]["std"] > 0
 
 
+def test_band_coverage_reads_every_band_and_conformal_holds_them():
+    rng = np.random.default_rng(3)
+    fit = _with_pixels(miscalibrated_samples(6000, seed=1), rng)
+    held = _with_pixels(miscalibrated_samples(20000, seed=2), rng)
+    raw = ex.band_coverage(CalibratorSet.identity(), held)
+    conf = ex.band_coverage(CalibratorSet("conformal").fit(fit), held)
+    assert set(conf["bands"]) == {"0.68", "0.95"}
+    assert len(conf["bands"]["0.95"]) % 4 == 0 and any(k.startswith("w ") for k in conf["bands"]["0.95"])
+    worst = max(abs(c - 0.95) for c in conf["bands"]["0.95"].values())
+    assert conf["worst_abs_error"]["0.95"] == pytest.approx(worst)
+    assert conf["worst_abs_error"]["0.95"] < 0.03 < raw["worst_abs_error"]["0.95"]
+
+
+def test_refit_draws_fit_each_method_on_the_same_small_draws():
+    parts = [miscalibrated_samples(60, seed=i) for i in range(40)]
+    got = ex.refit_draws(parts, ("temperature", "isotonic"), k=4, draws=5, seed=0)
+    assert got["frames"] == 40 and got["fit_frames"] == 4 and got["draws"] == 5
+    uncal = ex.ece_row(CalibratorSet.identity(), CalibrationSamples.concat(parts))["avg"]
+    for m in ("temperature", "isotonic"):
+        d = got["methods"][m]
+        assert len(d["per_draw"]) == 5 and d["failed"] == 0
+        assert d["mean"] == pytest.approx(np.mean(d["per_draw"])) and d["mean"] < uncal
+        assert d["above_0.02"] == sum(x > 0.02 for x in d["per_draw"])
+    again = ex.refit_draws(parts, ("temperature",), k=4, draws=5, seed=0)
+    assert again["methods"]["temperature"]["per_draw"] == got["methods"]["temperature"]["per_draw"]
+    other = ex.refit_draws(parts, ("temperature",), k=4, draws=5, seed=1)
+    assert other["methods"]["temperature"]["per_draw"] != got["methods"]["temperature"]["per_draw"]
+
+
 def test_config_key_ignores_labels_but_not_the_loss():
     a = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
     b = TrainConfig.from_yaml(ROOT / "configs" / "tiny-calib.yaml")
@@ -160,6 +189,7 @@ def test_quick_reproduce_writes_every_table_and_figure(quick):
         "Fig. 7",
         "coverage",
         "distance band",
+        "interval coverage per distance band",
         "real KITTI",
         "claims",
     ):
@@ -195,12 +225,19 @@ def test_quick_reproduce_writes_every_table_and_figure(quick):
 def test_quick_reproduce_refits_through_the_service(quick):
     _, _, res, _ = quick
     info = res["table3_info"]
-    # three refits, three new versions on top of version 0, and version 0 is the kitti64 fit served
-    assert [info["recalibrate"][m]["version"] for m in ("temperature", "isotonic", "auto")] == [1, 2, 3]
+    # five refits, five new versions on top of version 0, and version 0 is the kitti64 fit served
+    methods = ("temperature", "isotonic", "auto", "affine+smoothed-isotonic", "conformal")
+    assert [info["recalibrate"][m]["version"] for m in methods] == [1, 2, 3, 4, 5]
     assert info["version0_matches_kitti_fit"] is True
     assert info["fit_frames"] + info["eval_frames"] == 40
     t3 = res["table3"]
-    assert len(t3) == 7
+    assert len(t3) == 9
+    assert t3["cp_nuscenes32"]["label"].startswith("conformal (nuscenes32")
+    bc = res["band_coverage"]
+    assert set(bc) == {"kitti64 eval", "nuscenes32 rest (50% refit, HTTP)"}
+    for sets in bc.values():
+        assert set(sets) == {"temperature", "isotonic", "conformal"}
+        assert all(set(d["worst_abs_error"]) == {"0.68", "0.95"} for d in sets.values())
     assert t3["ir_nuscenes32"]["label"].startswith("Isotonic Regr. (nuscenes32")
     assert t3["ir_nuscenes32"]["cls"] < t3["uncalibrated"]["cls"]
 
