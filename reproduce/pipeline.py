@@ -289,6 +289,7 @@ def stage_kitti64(
     geom = load_bundle(bundles["baseline"]).geometry
     s = {k: v["samples"] for k, v in got.items()}
     sec: dict[str, Any] = {
+        "grid": f"{geom.x_max - geom.x_min:g} m x {geom.y_max - geom.y_min:g} m",
         "data": {
             "kitti64": str(opts.kitti),
             "nuscenes32": str(opts.nuscenes),
@@ -301,6 +302,14 @@ def stage_kitti64(
         # Table I: AP on the whole val split (recal + eval): calibrators do not move boxes.
         "table1": {
             tag: _ap_table(kitti_bev_ap(got[tag, "recal"]["results"] + got[tag, "eval"]["results"], geom))
+            for tag in bundles
+        },
+        # the same with ground truth outside the detector's grid ignored (not official): what a grid
+        # smaller than KITTI's labelled range (the sweep's) can be judged on
+        "table1_in_range": {
+            tag: _ap_table(
+                kitti_bev_ap(got[tag, "recal"]["results"] + got[tag, "eval"]["results"], geom, in_range=True)
+            )
             for tag in bundles
         },
     }

@@ -265,6 +265,17 @@ def _table1(res: dict[str, Any]) -> list[str]:
         for t in res["table1"]
     ]
     L += _table(["network", "easy", "moderate", "hard", "source"], rows)
+    inr = res.get("table1_in_range")
+    if inr:
+        L += [
+            "",
+            f"The same with ground truth outside the detector's {res.get('grid', 'BEV')} grid ignored (not the official "
+            "protocol, which counts every labelled car): "
+            + "; ".join(
+                f"{t} {' / '.join(_f(inr[t][k], 2) for k in ('easy', 'moderate', 'hard'))}" for t in inr
+            )
+            + ".",
+        ]
     return L
 
 

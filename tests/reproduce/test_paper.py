@@ -211,7 +211,8 @@ def test_quick_reproduce_writes_every_table_and_figure(quick):
         "Calib. Loss + Temp. Scaling",
         "Calib. Loss + Isotonic Regr.",
     }
-    assert set(res["table1"]) == {"baseline", "calib_loss"}
+    assert set(res["table1"]) == set(res["table1_in_range"]) == {"baseline", "calib_loss"}
+    assert "grid ignored (not the official protocol" in readme
     assert res["runs"]["baseline"]["calib_weight"] == 0 and res["runs"]["calib_loss"]["calib_weight"] > 0
     assert res["runs"]["baseline"]["onnx_sha256"] != res["runs"]["calib_loss"]["onnx_sha256"]
     # the score calibrators, fitted on recal, cut the score ECE on eval (hundreds of scored detections)
