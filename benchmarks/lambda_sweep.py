@@ -32,23 +32,39 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from calibrators import CalibratorSet  # noqa: E402
+from calibrators.calset import atomic_write  # noqa: E402
 from detector.bundle import load_bundle  # noqa: E402
 from detector.evaluation import kitti_bev_ap  # noqa: E402
 from evaluation.evaluate import collect  # noqa: E402
 from reproduce.experiments import TABLE_COLUMNS, ece_row  # noqa: E402
 from reproduce.report import _table  # noqa: E402
-from reproduce.runs import ensure_bundle  # noqa: E402
+from reproduce.runs import config_key, ensure_bundle  # noqa: E402
 from training.config import CHECKPOINT, TrainConfig  # noqa: E402
 
 ROWS = ("uncalibrated", "isotonic", "temperature")
+# Bump when what _score measures changes (2: simulated DontCare boxes are ignored ground truth), so
+# cached scores of an older rule are recomputed.
+SCORING = 2
 
 
 def _trained(cfg: TrainConfig, data: Path, out: Path, start_from: Path | None) -> Path:
     """``out``'s finished checkpoint: resumed (or started from ``start_from``'s) until every epoch ran."""
+    import torch
+
     from training.train import train
 
     ckpt = out / CHECKPOINT
     out.mkdir(parents=True, exist_ok=True)
+    if ckpt.is_file():  # a folder of another config (an edited sweep.yaml) is not resumed silently
+        saved = TrainConfig.from_dict(
+            json.loads(torch.load(ckpt, map_location="cpu", weights_only=True)["config"])
+        )
+        # a phase-1 checkpoint just copied in holds the phase-1 config
+        phase1 = replace(cfg, epochs_attenuated=0, calib_weight=0.0)
+        if config_key(saved) not in (config_key(cfg), config_key(phase1) if start_from is not None else None):
+            raise RuntimeError(
+                f"{ckpt} was trained with another config (key {config_key(saved)}); move it away"
+            )
     if not ckpt.is_file() and start_from is not None:
         shutil.copy2(start_from, ckpt)
         shutil.copy2(start_from.parent / "history.json", out / "history.json")
@@ -81,15 +97,27 @@ def _score(bundle_dir: Path, data: Path, frames: int, threads: int) -> dict:
     }
 
 
-def _mean_sd(values: list[float | None]) -> str:
-    if any(x is None for x in values):
+def _mean_sd(values: list[float | None], digits: int = 3) -> str:
+    if not values or any(x is None for x in values):
         return "–"
     v = np.asarray(values, dtype=float)
-    return f"{v.mean():.3f} ± {v.std(ddof=1):.3f}" if len(v) > 1 else f"{v.mean():.3f}"
+    sd = f" ± {v.std(ddof=1):.{digits}f}" if len(v) > 1 else ""
+    return f"{v.mean():.{digits}f}{sd}"
 
 
-def write_report(res: dict, path: Path) -> None:
-    """The sweep as markdown: per run, then mean ± sd over seeds per lambda."""
+def paired_gains(runs: list[dict]) -> tuple[list[int], dict[float, list[float]]]:
+    """The seeds every lambda has, and per lambda > 0 its BEV AP (moderate) minus lambda 0's on each of
+    them: paired by seed, as each seed's lambdas share their phase 1."""
+    lams = sorted({r["lambda"] for r in runs})
+    ap = {(r["lambda"], r["seed"]): r["ap_bev_in_range"]["moderate"] for r in runs}
+    seeds = sorted(s for s in {r["seed"] for r in runs} if all((x, s) in ap for x in lams))
+    if 0.0 not in lams:
+        return seeds, {}
+    return seeds, {x: [ap[x, s] - ap[0.0, s] for s in seeds] for x in lams if x > 0}
+
+
+def report_markdown(res: dict) -> str:
+    """The sweep as markdown: mean ± sd over the seeds every lambda has, paired AP gains, every run."""
     runs = res["runs"]
     lam = sorted({r["lambda"] for r in runs})
     L = [
@@ -113,12 +141,19 @@ def write_report(res: dict, path: Path) -> None:
         rows.append(
             [
                 f"{x:g}",
-                *(_mean_sd([r["ap_bev_in_range"][lvl] for r in rs]) for lvl in ("easy", "moderate", "hard")),
+                *(
+                    _mean_sd([r["ap_bev_in_range"][lvl] for r in rs], 2)
+                    for lvl in ("easy", "moderate", "hard")
+                ),
                 *(_mean_sd([(r["ece"][row] or {}).get("avg") for r in rs]) for row in ROWS),
                 _mean_sd([r["ece"]["uncalibrated"]["cls"] for r in rs]),
                 _mean_sd([np.mean([r["ece"]["uncalibrated"][c] for c in TABLE_COLUMNS[1:-1]]) for r in rs]),
             ]
         )
+    if not res.get("complete", True):
+        L += ["**Partial: the sweep is still running or was interrupted.**", ""]
+    seeds, gains = paired_gains(runs)
+    runs_all, runs = runs, [r for r in runs if r["seed"] in seeds]
     L += _table(
         [
             "lambda",
@@ -133,6 +168,12 @@ def write_report(res: dict, path: Path) -> None:
         ],
         rows,
     )
+    if gains:
+        L += ["", f"BEV AP moderate against lambda 0 on the same seed ({', '.join(map(str, seeds))}):", ""]
+        L += _table(
+            ["lambda", *(f"seed {s}" for s in seeds), "mean"],
+            [[f"{x:g}", *(f"{g:+.2f}" for g in d), f"{np.mean(d):+.2f}"] for x, d in gains.items()],
+        )
     L += ["", "## Every run", ""]
     L += _table(
         ["lambda", "seed", "AP moderate", *(f"ECE {c} uncal." for c in TABLE_COLUMNS), "avg isotonic"],
@@ -144,10 +185,10 @@ def write_report(res: dict, path: Path) -> None:
                 *(f"{r['ece']['uncalibrated'][c]:.3f}" for c in TABLE_COLUMNS),
                 _mean_sd([(r["ece"]["isotonic"] or {}).get("avg")]),
             ]
-            for r in sorted(runs, key=lambda r: (r["lambda"], r["seed"]))
+            for r in sorted(runs_all, key=lambda r: (r["lambda"], r["seed"]))
         ],
     )
-    path.write_text("\n".join(L) + "\n")
+    return "\n".join(L) + "\n"
 
 
 def main() -> int:
@@ -188,17 +229,20 @@ def main() -> int:
             sha = load_bundle(bundle).onnx_sha256
             cached = run_dir / "scores.json"
             scores = json.loads(cached.read_text()) if cached.is_file() else {}
-            if scores.get("onnx_sha256") != sha or scores.get("frames") != args.frames:
-                scores = {
-                    "onnx_sha256": sha,
-                    "frames": args.frames,
-                    **_score(bundle, args.data, args.frames, args.threads),
-                }
-                cached.write_text(json.dumps(scores, indent=1))
+            key = {
+                "onnx_sha256": sha,
+                "frames": args.frames,
+                "scoring": SCORING,
+                "config_key": config_key(cfg),
+            }
+            if any(scores.get(k) != v for k, v in key.items()):
+                scores = {**key, **_score(bundle, args.data, args.frames, args.threads)}
+                atomic_write(cached, json.dumps(scores, indent=1).encode())
             res["runs"].append({"lambda": lam, "seed": seed, **scores})
             res["seconds_this_invocation"] = round(time.time() - t0, 1)
-            (args.out / "lambda_sweep.json").write_text(json.dumps(res, indent=1))
-            write_report(res, args.out / "lambda_sweep.md")
+            res["complete"] = len(res["runs"]) == len(args.seeds) * len(args.lambdas)
+            atomic_write(args.out / "lambda_sweep.json", json.dumps(res, indent=1).encode())
+            atomic_write(args.out / "lambda_sweep.md", report_markdown(res).encode())
             print(
                 json.dumps(
                     {

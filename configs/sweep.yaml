@@ -1,6 +1,7 @@
-# The calibration-loss sweep (benchmarks/lambda_sweep.py): a PIXOR small enough that 5 weights x 2 seeds
-# train on one core of this machine in about an hour. Same data, input, augmentation and two-phase schedule
-# as configs/default.yaml on a quarter of its area (38.4 m x 38.4 m), with a shallower backbone and 600 frames.
+# The calibration-loss sweep (benchmarks/lambda_sweep.py): a PIXOR small enough that 4 weights x 2 seeds
+# train on one core of this machine in about two hours (~100-200 s per epoch under load). Same data, input
+# and augmentation as configs/default.yaml on a third of its area (38.4 m x 38.4 m), a shallower backbone,
+# 600 frames and a short schedule: 4 plain epochs, then 3 attenuated ones (no rate decay) where lambda acts.
 name: sweep
 geometry: {x_min: 0.0, x_max: 38.4, y_min: -19.2, y_max: 19.2, z_min: -2.5, z_max: 1.0,
            resolution: 0.2, z_resolution: 0.25, downsample: 4, intensity_channel: density}
