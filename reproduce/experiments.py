@@ -205,7 +205,8 @@ def refit_draws(
 ) -> dict[str, Any]:
     """The small refit many times over: each draw fits every method on ``k`` random frames and measures
     avg ECE on all the other frames (the same draws for every method). Per method: mean, sd, the share
-    of draws above 0.02 and each draw's figure; a draw a method cannot fit counts in ``failed``."""
+    of draws above 0.02 and each draw's figure; a draw a method cannot fit (or whose ECE is undefined)
+    counts in ``failed`` instead."""
     rng = np.random.default_rng(seed)
     orders = [rng.permutation(len(parts)) for _ in range(draws)]
     out: dict[str, Any] = {"frames": len(parts), "fit_frames": k, "draws": draws, "methods": {}}
@@ -215,8 +216,12 @@ def refit_draws(
             fit = CalibrationSamples.concat([parts[i] for i in order[:k]])
             held = CalibrationSamples.concat([parts[i] for i in order[k:]])
             try:
-                got.append(ece_row(CalibratorSet(method).fit(fit), held)["avg"])
+                avg = ece_row(CalibratorSet(method).fit(fit), held)["avg"]
             except ValueError:  # too few samples in this draw
+                avg = float("nan")
+            if np.isfinite(avg):
+                got.append(avg)
+            else:
                 failed += 1
         v = np.asarray(got, dtype=float)
         out["methods"][method] = {

@@ -22,6 +22,7 @@ import httpx
 import numpy as np
 
 from calibrators import CalibrationSamples, CalibratorSet
+from calibrators.methods import RECOMMENDED
 from calibrators.plots import reliability_png
 from detector.bundle import CALIBRATORS_NAME, load_bundle
 from detector.evaluation import kitti_bev_ap
@@ -182,7 +183,6 @@ TABLE3_ROWS = (
     ("asi_nuscenes32", "affine+smoothed-isotonic (nuscenes32 {pct}, HTTP; recommended)", "nuscenes32"),
     ("cp_nuscenes32", "conformal (nuscenes32 {pct}, HTTP)", "nuscenes32"),
 )
-RECOMMENDED = "affine+smoothed-isotonic"  # the README's method for a refit on a few frames
 HTTP_METHODS = ("temperature", "isotonic", "auto", RECOMMENDED, "conformal")
 DRAW_METHODS = ("temperature", "isotonic", RECOMMENDED, "auto")
 
@@ -218,8 +218,7 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
         res[key].update(nus.pop(key))
     res.update(nus)
     res.update(stage_real(opts, k64, sw))
-    sweep = out / "lambda_sweep.json"  # benchmarks/lambda_sweep.py's, when it was run into this directory
-    res["lambda_sweep"] = json.loads(sweep.read_text()) if sweep.is_file() else None
+    res["lambda_sweep"] = _sweep_results(out / "lambda_sweep.json", opts.log)
     res["seconds"] = {"total": sw.total, **sw.stages}
     # strict JSON: a NaN or infinity (an empty bin, an undefined ECE) is written as null
     (out / "results.json").write_text(
@@ -228,6 +227,18 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
     write_readme(res, out / "README.md")
     opts.log(f"reproduce ({res['mode']}) took {sw.total:.0f} s; report in {out / 'README.md'}")
     return res
+
+
+def _sweep_results(path: Path, log) -> dict[str, Any] | None:
+    """benchmarks/lambda_sweep.py's results when it ran into the report directory (None if absent or
+    unreadable: the report then has no sweep section)."""
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        log(f"{path}: not read ({exc}); the report has no sweep section")
+        return None
 
 
 def _configs(opts: ReproduceOptions) -> tuple[TrainConfig, TrainConfig]:
@@ -371,9 +382,9 @@ def _fig3(be: CalibrationSamples, served: CalibratorSet, out: Path) -> None:
 
 def _fig4(bundles: dict[str, Path], out: Path) -> dict[str, list[dict[str, Any]]]:
     """The validation curves logged during training."""
-    histories = {
-        "baseline": load_bundle(bundles["baseline"]).manifest["training"]["history"],
-        "calib. loss": load_bundle(bundles["calib_loss"]).manifest["training"]["history"],
+    histories = {  # the epochs that were validated (a config with val_frames 0 logs none)
+        name: [h for h in load_bundle(bundles[tag]).manifest["training"]["history"] if "val" in h]
+        for name, tag in (("baseline", "baseline"), ("calib. loss", "calib_loss"))
     }
     figures.fig4_training(histories, out / "fig4_training.png")
     return {

@@ -149,9 +149,10 @@ def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
         )
     )
     rd = res.get("refit_draws")
-    if rd and rd["methods"]:
-        best = min(rd["methods"], key=lambda m: rd["methods"][m]["mean"])
-        b = rd["methods"][best]["mean"]
+    finite = {m: d["mean"] for m, d in (rd or {}).get("methods", {}).items() if _finite_number(d["mean"])}
+    if finite:
+        best = min(finite, key=finite.__getitem__)
+        b = finite[best]
         out.append(
             (
                 f"Table III: a refit on {pct} of the new domain reaches avg ECE 0.030 (ours: mean of {rd['draws']} draws)",
@@ -161,21 +162,14 @@ def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
         )
     sw = res.get("lambda_sweep")
     if sw and sw.get("runs"):
-        base = [r["ap_bev_in_range"]["moderate"] for r in sw["runs"] if r["lambda"] == 0]
-        lams = sorted({r["lambda"] for r in sw["runs"] if r["lambda"] > 0})
-        if base and lams:
-            gains = {
-                lam: float(
-                    np.mean([r["ap_bev_in_range"]["moderate"] for r in sw["runs"] if r["lambda"] == lam])
-                )
-                - float(np.mean(base))
-                for lam in lams
-            }
+        seeds, gains = sweep_gains(sw["runs"])
+        if gains:
             out.append(
                 (
-                    "Sweep: some calibration-loss weight raises BEV AP (moderate, mean over seeds)",
-                    ", ".join(f"lambda {lam:g} {g:+.2f}" for lam, g in gains.items()),
-                    any(g > 0 for g in gains.values()),
+                    "Sweep: a calibration-loss weight raises BEV AP (moderate) on every seed",
+                    "; ".join(f"lambda {x:g} " + ", ".join(f"{g:+.2f}" for g in d) for x, d in gains.items())
+                    + f" (seeds {', '.join(map(str, seeds))}, against lambda 0 on the same seed)",
+                    any(min(d) > 0 for d in gains.values()),
                 )
             )
     att = [
@@ -320,7 +314,10 @@ def _fig4(res: dict[str, Any]) -> list[str]:
                     _f(h["ap_moderate"], 2),
                 ]
             )
-    L += _table(["run", "epoch", "phase", "ECE dy", "ECE dx", "ECE avg", "L2 dy", "AP mod."], f4rows)
+    if f4rows:
+        L += _table(["run", "epoch", "phase", "ECE dy", "ECE dx", "ECE avg", "L2 dy", "AP mod."], f4rows)
+    else:
+        L += ["No epoch was validated during training (the configs set `val_frames: 0`)."]
     return L
 
 
@@ -471,6 +468,21 @@ def _bands(res: dict[str, Any]) -> list[str]:
     return L
 
 
+def _finite_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and bool(np.isfinite(v))
+
+
+def sweep_gains(runs: list[dict[str, Any]]) -> tuple[list[int], dict[float, list[float]]]:
+    """The seeds every lambda of the sweep has, and per lambda > 0 its BEV AP (moderate) minus lambda 0's
+    on each of those seeds (paired: a seed's lambdas share its phase 1)."""
+    lams = sorted({r["lambda"] for r in runs})
+    ap = {(r["lambda"], r["seed"]): r["ap_bev_in_range"]["moderate"] for r in runs}
+    seeds = sorted(s for s in {r["seed"] for r in runs} if all((x, s) in ap for x in lams))
+    if 0.0 not in lams or not seeds:
+        return seeds, {}
+    return seeds, {x: [ap[x, s] - ap[0.0, s] for s in seeds] for x in lams if x > 0}
+
+
 def _band_coverage(res: dict[str, Any]) -> list[str]:
     """Interval coverage per distance band: conformal against temperature and isotonic."""
     bc = res.get("band_coverage")
@@ -533,39 +545,53 @@ def _sweep(res: dict[str, Any]) -> list[str]:
     sw = res.get("lambda_sweep")
     if not sw or not sw.get("runs"):
         return []
-    runs = sw["runs"]
+    seeds, gains = sweep_gains(sw["runs"])
+    runs = [r for r in sw["runs"] if r["seed"] in seeds]
     L = [
         "",
         "## Beyond the paper: the calibration loss, swept over lambda",
         "",
         f"`{sw['command']}`: config `{sw['config']}` ({sw['grid']} grid, {sw['train_frames']} training frames, "
-        f"{sw['epochs_plain']} + {sw['epochs_attenuated']} epochs), seeds {', '.join(map(str, sw['seeds']))}, each "
-        f"seed's phase 1 shared by its lambdas; AP on {sw['frames']} kitti64 eval frames (ground truth outside the "
-        "grid ignored), ECE there, calibrators fitted on as many recal frames. Mean ± sd over seeds; "
-        "details in `lambda_sweep.md`.",
+        f"{sw['epochs_plain']} + {sw['epochs_attenuated']} epochs), each seed's phase 1 shared by its lambdas; AP on "
+        f"{sw['frames']} kitti64 eval frames (ground truth outside the grid ignored), ECE there, calibrators fitted "
+        f"on as many recal frames. Mean ± sd over the seeds every lambda has ({', '.join(map(str, seeds)) or 'none'}); "
+        "every run in `lambda_sweep.md`.",
         "",
     ]
+    if not sw.get("complete", True):
+        L += ["**Partial: the sweep had not finished when this report was written.**", ""]
+
+    def ms(vals: list[Any], digits: int = 3) -> str:
+        v = [x for x in vals if _finite_number(x)]
+        if len(v) < len(vals) or not v:
+            return "–"
+        sd = f" ± {_f(float(np.std(v, ddof=1)), digits)}" if len(v) > 1 else ""
+        return f"{_f(float(np.mean(v)), digits)}{sd}"
+
     rows = []
     for lam in sorted({r["lambda"] for r in runs}):
         rs = [r for r in runs if r["lambda"] == lam]
-
-        def ms(vals: list[float | None]) -> str:
-            v = np.array([np.nan if x is None else x for x in vals], dtype=float)
-            sd = f" ± {np.std(v, ddof=1):.3f}" if len(v) > 1 else ""
-            return f"{np.mean(v):.3f}{sd}"
-
+        g = gains.get(lam)
         rows.append(
             [
                 f"{lam:g}",
-                str(len(rs)),
-                ms([r["ap_bev_in_range"]["moderate"] for r in rs]),
+                ms([r["ap_bev_in_range"]["moderate"] for r in rs], 2),
+                ", ".join(f"{x:+.2f}" for x in g) if g else "–",
                 ms([r["ece"]["uncalibrated"]["avg"] for r in rs]),
                 ms([(r["ece"]["isotonic"] or {}).get("avg") for r in rs]),
                 ms([(r["ece"]["temperature"] or {}).get("avg") for r in rs]),
             ]
         )
     L += _table(
-        ["lambda", "runs", "BEV AP moderate", "avg ECE uncal.", "avg ECE isotonic", "avg ECE temp."], rows
+        [
+            "lambda",
+            "BEV AP moderate",
+            "AP against lambda 0, per seed",
+            "avg ECE uncal.",
+            "avg ECE isotonic",
+            "avg ECE temp.",
+        ],
+        rows,
     )
     return L
 

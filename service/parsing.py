@@ -254,7 +254,9 @@ def labels_from_json(
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """JSON labels ``{"frames": [{"boxes": [{"class": "Car", "box": [...]}]}]}`` -> (boxes, ignore) per frame.
 
-    Cars count, Vans are ignored (neither true nor false positives), other classes are dropped. A document
+    Cars count; Vans and DontCare boxes (a car too small or sparse to label, given with its 3D box) are
+    ignored (a detection matching one at the IoU rule is neither true nor false positive); other classes
+    are dropped. A document
     over ``max_bytes`` is refused before parsing (413); the parser (pydantic's, in Rust) refuses nesting
     deeper than a few hundred levels; the frame count is compared before the frames are validated, so a
     document of millions of frames costs one parse, not millions of models."""

@@ -263,3 +263,145 @@ def test_quick_results_are_strict_json_and_the_report_says_what_it_ran(quick):
     assert f"on {pct} (the paper: 1 %) of nuscenes32" in readme  # quick refits 50 %
     if "## Beyond the paper: the real KITTI frames" in readme and res.get("real"):
         assert "Far too few for an ECE to mean anything, so " in readme
+
+
+def _sweep_run(lam: float, seed: int, ap: float, iso: float | None = 0.02) -> dict:
+    ece = {"avg": 0.1, "cls": 0.1}
+    return {
+        "lambda": lam,
+        "seed": seed,
+        "ap_bev_in_range": {"easy": ap, "moderate": ap, "hard": ap},
+        "ece": {"uncalibrated": ece, "isotonic": None if iso is None else {"avg": iso}, "temperature": ece},
+    }
+
+
+def _sweep_doc(runs: list[dict], complete: bool) -> dict:
+    return {
+        "command": "python benchmarks/lambda_sweep.py",
+        "config": "configs/sweep.yaml",
+        "grid": "38.4 m x 38.4 m",
+        "train_frames": 600,
+        "epochs_plain": 4,
+        "epochs_attenuated": 3,
+        "frames": 300,
+        "complete": complete,
+        "runs": runs,
+    }
+
+
+def test_sweep_gains_pair_by_seed_and_a_partial_sweep_is_marked():
+    from reproduce.report import _sweep, sweep_gains
+
+    # lambda 0 on seeds 0 and 1, lambda 5 on seed 0 only: only seed 0 is comparable
+    runs = [_sweep_run(0.0, 0, 10.0), _sweep_run(0.0, 1, 20.0), _sweep_run(5.0, 0, 12.0)]
+    seeds, gains = sweep_gains(runs)
+    assert seeds == [0] and gains == {5.0: [2.0]}
+    text = "\n".join(_sweep({"lambda_sweep": _sweep_doc(runs, complete=False)}))
+    assert "Partial" in text and "+2.00" in text
+    assert "| 0 | 10.00 |" in text  # seed 1's lambda 0 is left out of the mean
+    # an unfitted calibrator (None) shows as a dash, not nan
+    runs = [_sweep_run(0.0, 0, 10.0), _sweep_run(5.0, 0, 9.0, iso=None)]
+    text = "\n".join(_sweep({"lambda_sweep": _sweep_doc(runs, complete=True)}))
+    assert "nan" not in text and "Partial" not in text and "–" in text
+
+
+def test_sweep_claim_needs_a_gain_on_every_seed():
+    from reproduce.report import claims
+
+    def claim(runs):
+        res = _claims_base()
+        res["lambda_sweep"] = _sweep_doc(runs, complete=True)
+        return [c for c in claims(res) if c[0].startswith("Sweep")]
+
+    mixed = [
+        _sweep_run(0.0, 0, 10.0),
+        _sweep_run(0.0, 1, 10.0),
+        _sweep_run(5.0, 0, 13.0),
+        _sweep_run(5.0, 1, 9.0),
+    ]
+    assert claim(mixed)[0][2] is False
+    both = [
+        _sweep_run(0.0, 0, 10.0),
+        _sweep_run(0.0, 1, 10.0),
+        _sweep_run(5.0, 0, 11.0),
+        _sweep_run(5.0, 1, 10.5),
+    ]
+    assert claim(both)[0][2] is True
+
+
+def test_refit_draw_claim_skips_methods_without_a_figure():
+    from reproduce.report import _refit_draws, claims
+
+    res = _claims_base()
+    res["refit_draws"] = {
+        "frames": 100,
+        "fit_frames": 20,
+        "draws": 3,
+        "methods": {
+            "temperature": {
+                "mean": float("nan"),
+                "sd": float("nan"),
+                "above_0.02": 0,
+                "per_draw": [],
+                "failed": 3,
+            },
+            "isotonic": {
+                "mean": 0.025,
+                "sd": 0.004,
+                "above_0.02": 2,
+                "per_draw": [0.02, 0.03, 0.025],
+                "failed": 0,
+            },
+        },
+    }
+    got = [c for c in claims(res) if "0.030" in c[0]]
+    assert got[0][1] == "isotonic 0.0250" and got[0][2] is True
+    text = "\n".join(_refit_draws(res))
+    assert "| temperature | – | – | 0 of 0 | 3 |" in text and "2 of 3" in text
+
+
+def _claims_base() -> dict:
+    """The smallest results dict claims() reads, every claim but the ones under test neutral."""
+    row = {c: 0.1 for c in ex.TABLE_COLUMNS}
+    t2 = {
+        k: dict(row)
+        for k in (
+            "Uncalibrated (Baseline)",
+            "Calib. Loss",
+            "Temp. Scaling",
+            "Isotonic Regr.",
+            "Calib. Loss + Temp. Scaling",
+            "Calib. Loss + Isotonic Regr.",
+        )
+    }
+    t3 = {
+        k: dict(row)
+        for k in (
+            "uncalibrated",
+            "ts_kitti64",
+            "ir_kitti64",
+            "ts_nuscenes32",
+            "ir_nuscenes32",
+            "auto_nuscenes32",
+        )
+    }
+    ap = {"easy": 1.0, "moderate": 1.0, "hard": 1.0}
+    return {
+        "table1": {"baseline": ap, "calib_loss": ap},
+        "table2": t2,
+        "table3": t3,
+        "fig6": {"methods": {"temperature": {}, "isotonic": {}}},
+        "fig4": {"baseline": []},
+        "fig7": {"straight_ahead": {"pearson_long_length": 0.5, "n": 10}},
+        "nuscenes_fraction": 0.01,
+    }
+
+
+def test_fig4_without_validated_epochs_says_so(tmp_path):
+    from reproduce import figures
+    from reproduce.report import _fig4
+
+    figures.fig4_training({"baseline": [], "calib. loss": []}, tmp_path / "fig4.png")
+    assert (tmp_path / "fig4.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = "\n".join(_fig4({"fig4": {"baseline": [], "calib. loss": []}}))
+    assert "No epoch was validated" in text
