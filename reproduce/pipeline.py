@@ -11,7 +11,9 @@ from __future__ import annotations
 import json
 import math
 import secrets
+import shlex
 import shutil
+import sys
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -207,6 +209,7 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
     out = Path(opts.out)
     out.mkdir(parents=True, exist_ok=True)
     res: dict[str, Any] = {
+        "command": _command_line(),
         "mode": "quick" if opts.quick else "full",
         "nuscenes_fraction": opts.fraction,
     }
@@ -227,6 +230,14 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
     write_readme(res, out / "README.md")
     opts.log(f"reproduce ({res['mode']}) took {sw.total:.0f} s; report in {out / 'README.md'}")
     return res
+
+
+def _command_line() -> str | None:
+    """How this run was started, when it was started as ``calidet reproduce ...``."""
+    args = sys.argv[1:]
+    if not args or args[0] != "reproduce":
+        return None
+    return "calidet " + " ".join(shlex.quote(a) for a in args)
 
 
 def _sweep_results(path: Path, log) -> dict[str, Any] | None:
