@@ -37,7 +37,7 @@ from detector.bundle import load_bundle  # noqa: E402
 from detector.evaluation import kitti_bev_ap  # noqa: E402
 from evaluation.evaluate import collect  # noqa: E402
 from reproduce.experiments import TABLE_COLUMNS, ece_row  # noqa: E402
-from reproduce.report import _table  # noqa: E402
+from reproduce.report import _table, sweep_gains  # noqa: E402
 from reproduce.runs import config_key, ensure_bundle  # noqa: E402
 from training.config import CHECKPOINT, TrainConfig  # noqa: E402
 
@@ -105,17 +105,6 @@ def _mean_sd(values: list[float | None], digits: int = 3) -> str:
     return f"{v.mean():.{digits}f}{sd}"
 
 
-def paired_gains(runs: list[dict]) -> tuple[list[int], dict[float, list[float]]]:
-    """The seeds every lambda has, and per lambda > 0 its BEV AP (moderate) minus lambda 0's on each of
-    them: paired by seed, as each seed's lambdas share their phase 1."""
-    lams = sorted({r["lambda"] for r in runs})
-    ap = {(r["lambda"], r["seed"]): r["ap_bev_in_range"]["moderate"] for r in runs}
-    seeds = sorted(s for s in {r["seed"] for r in runs} if all((x, s) in ap for x in lams))
-    if 0.0 not in lams:
-        return seeds, {}
-    return seeds, {x: [ap[x, s] - ap[0.0, s] for s in seeds] for x in lams if x > 0}
-
-
 def report_markdown(res: dict) -> str:
     """The sweep as markdown: mean ± sd over the seeds every lambda has, paired AP gains, every run."""
     runs = res["runs"]
@@ -152,7 +141,7 @@ def report_markdown(res: dict) -> str:
         )
     if not res.get("complete", True):
         L += ["**Partial: the sweep is still running or was interrupted.**", ""]
-    seeds, gains = paired_gains(runs)
+    seeds, gains = sweep_gains(runs)
     runs_all, runs = runs, [r for r in runs if r["seed"] in seeds]
     L += _table(
         [
