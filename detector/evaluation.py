@@ -55,6 +55,7 @@ from .boxes import _intersection_area, as_boxes, bev_corners, bev_iou_matrix
 from .geometry import BEVGeometry
 from .kitti import (
     DIFFICULTY_NAMES,
+    DONTCARE,
     IMAGE_SIZE,
     MAX_OCCLUSION,
     MAX_TRUNCATION,
@@ -66,7 +67,6 @@ from .kitti import (
 )
 
 IGNORED_CLASSES = ("Van",)
-DONTCARE = "DontCare"
 METRICS = ("bbox", "bev", "3d")
 N_SAMPLE_PTS = 41
 

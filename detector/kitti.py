@@ -13,7 +13,8 @@ import numpy as np
 
 from .errors import DataFormatError
 
-CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", "DontCare")
+DONTCARE = "DontCare"  # KITTI's label for a region not to be scored
+CLASSES = ("Car", "Van", "Truck", "Pedestrian", "Person_sitting", "Cyclist", "Tram", "Misc", DONTCARE)
 
 # KITTI difficulty: min 2D box height (px), max occlusion level, max truncation.
 DIFFICULTY_NAMES = ("easy", "moderate", "hard")
@@ -41,7 +42,7 @@ class KittiObject:
 
     @property
     def is_dontcare(self) -> bool:
-        return self.type == "DontCare"
+        return self.type == DONTCARE
 
     @property
     def bbox_height(self) -> float:

@@ -24,7 +24,7 @@ from torch.utils.data import Dataset
 from detector.bev import encode_bev
 from detector.decode import Normalisation
 from detector.geometry import BEVGeometry
-from detector.kitti import KittiDataset, KittiFrame, has_box3d
+from detector.kitti import DONTCARE, KittiDataset, KittiFrame, has_box3d
 
 from .augment import AugmentConfig, CarDatabase, Transform, draw_transform, paste_cars, sensor_noise
 from .targets import KITTI_IMAGE_WIDTH, build_targets, camera_fov_grid, normalisation_from, split_boxes
@@ -82,7 +82,7 @@ def staged_name(spec: str) -> str:
 def dontcare_boxes(frame: KittiFrame) -> np.ndarray:
     """The 3D boxes of DontCare labels that have one (the simulator writes them; real KITTI's are 2D
     only, ``-1`` sizes): ignore regions for the score loss, like cars with too few returns."""
-    boxes = frame.boxes_of("DontCare").reshape(-1, 7)
+    boxes = frame.boxes_of(DONTCARE).reshape(-1, 7)
     return boxes[has_box3d(boxes)]
 
 
@@ -132,7 +132,7 @@ class BEVDataset(Dataset):
         dontcare = dontcare_boxes(frame)
         if rng is not None and self.aug.enabled:
             if self.cars is not None:
-                occupied = frame.boxes[[o.type != "DontCare" for o in frame.objects]]
+                occupied = frame.boxes[[not o.is_dontcare for o in frame.objects]]
                 occupied = np.concatenate([occupied.reshape(-1, 7), dontcare])
                 pts, pasted = paste_cars(pts, occupied, self.cars, self.aug.gt_sampling, rng)
                 cars = np.concatenate([cars.reshape(-1, 7), pasted])
