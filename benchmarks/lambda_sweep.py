@@ -37,7 +37,7 @@ from detector.bundle import load_bundle  # noqa: E402
 from detector.evaluation import kitti_bev_ap  # noqa: E402
 from evaluation.evaluate import collect  # noqa: E402
 from reproduce.experiments import TABLE_COLUMNS, ece_row  # noqa: E402
-from reproduce.report import _table, sweep_gains  # noqa: E402
+from reproduce.report import _table, mean_sd, sweep_gains  # noqa: E402
 from reproduce.runs import config_key, ensure_bundle  # noqa: E402
 from training.config import CHECKPOINT, TrainConfig  # noqa: E402
 
@@ -97,14 +97,6 @@ def _score(bundle_dir: Path, data: Path, frames: int, threads: int) -> dict:
     }
 
 
-def _mean_sd(values: list[float | None], digits: int = 3) -> str:
-    if not values or any(x is None for x in values):
-        return "–"
-    v = np.asarray(values, dtype=float)
-    sd = f" ± {v.std(ddof=1):.{digits}f}" if len(v) > 1 else ""
-    return f"{v.mean():.{digits}f}{sd}"
-
-
 def report_markdown(res: dict) -> str:
     """The sweep as markdown: mean ± sd over the seeds every lambda has, paired AP gains, every run."""
     runs = res["runs"]
@@ -124,6 +116,8 @@ def report_markdown(res: dict) -> str:
         "## Mean ± sd over seeds",
         "",
     ]
+    seeds, gains = sweep_gains(runs)  # the means pair the seeds every lambda has
+    runs_all, runs = runs, [r for r in runs if r["seed"] in seeds]
     rows = []
     for x in lam:
         rs = [r for r in runs if r["lambda"] == x]
@@ -131,18 +125,16 @@ def report_markdown(res: dict) -> str:
             [
                 f"{x:g}",
                 *(
-                    _mean_sd([r["ap_bev_in_range"][lvl] for r in rs], 2)
+                    mean_sd([r["ap_bev_in_range"][lvl] for r in rs], 2)
                     for lvl in ("easy", "moderate", "hard")
                 ),
-                *(_mean_sd([(r["ece"][row] or {}).get("avg") for r in rs]) for row in ROWS),
-                _mean_sd([r["ece"]["uncalibrated"]["cls"] for r in rs]),
-                _mean_sd([np.mean([r["ece"]["uncalibrated"][c] for c in TABLE_COLUMNS[1:-1]]) for r in rs]),
+                *(mean_sd([(r["ece"][row] or {}).get("avg") for r in rs]) for row in ROWS),
+                mean_sd([r["ece"]["uncalibrated"]["cls"] for r in rs]),
+                mean_sd([np.mean([r["ece"]["uncalibrated"][c] for c in TABLE_COLUMNS[1:-1]]) for r in rs]),
             ]
         )
     if not res.get("complete", True):
         L += ["**Partial: the sweep is still running or was interrupted.**", ""]
-    seeds, gains = sweep_gains(runs)
-    runs_all, runs = runs, [r for r in runs if r["seed"] in seeds]
     L += _table(
         [
             "lambda",
@@ -172,7 +164,7 @@ def report_markdown(res: dict) -> str:
                 str(r["seed"]),
                 f"{r['ap_bev_in_range']['moderate']:.2f}",
                 *(f"{r['ece']['uncalibrated'][c]:.3f}" for c in TABLE_COLUMNS),
-                _mean_sd([(r["ece"]["isotonic"] or {}).get("avg")]),
+                mean_sd([(r["ece"]["isotonic"] or {}).get("avg")]),
             ]
             for r in sorted(runs_all, key=lambda r: (r["lambda"], r["seed"]))
         ],

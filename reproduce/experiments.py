@@ -209,26 +209,24 @@ def refit_draws(
     counts in ``failed`` instead."""
     rng = np.random.default_rng(seed)
     orders = [rng.permutation(len(parts)) for _ in range(draws)]
-    out: dict[str, Any] = {"frames": len(parts), "fit_frames": k, "draws": draws, "methods": {}}
-    for method in methods:
-        got, failed = [], 0
-        for order in orders:
-            fit = CalibrationSamples.concat([parts[i] for i in order[:k]])
-            held = CalibrationSamples.concat([parts[i] for i in order[k:]])
+    got: dict[str, list[float]] = {m: [] for m in methods}
+    for order in orders:  # each draw's samples concatenated once, for every method
+        fit = CalibrationSamples.concat([parts[i] for i in order[:k]])
+        held = CalibrationSamples.concat([parts[i] for i in order[k:]])
+        for method in methods:
             try:
-                avg = ece_row(CalibratorSet(method).fit(fit), held)["avg"]
+                got[method].append(ece_row(CalibratorSet(method).fit(fit), held)["avg"])
             except ValueError:  # too few samples in this draw
-                avg = float("nan")
-            if np.isfinite(avg):
-                got.append(avg)
-            else:
-                failed += 1
-        v = np.asarray(got, dtype=float)
+                got[method].append(float("nan"))
+    out: dict[str, Any] = {"frames": len(parts), "fit_frames": k, "draws": draws, "methods": {}}
+    for method, vals in got.items():
+        v = np.asarray(vals, dtype=float)
+        v = v[np.isfinite(v)]
         out["methods"][method] = {
             "mean": float(v.mean()) if len(v) else float("nan"),
             "sd": float(v.std(ddof=1)) if len(v) > 1 else float("nan"),
             "above_0.02": int((v > 0.02).sum()),
             "per_draw": [float(x) for x in v],
-            "failed": failed,
+            "failed": len(vals) - len(v),
         }
     return out

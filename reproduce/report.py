@@ -472,6 +472,15 @@ def _finite_number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and bool(np.isfinite(v))
 
 
+def mean_sd(values: list[Any], digits: int = 3) -> str:
+    """``mean ± sd`` (sample sd; the mean alone for one value), or a dash when any value is missing."""
+    v = [x for x in values if _finite_number(x)]
+    if len(v) < len(values) or not v:
+        return "–"
+    sd = f" ± {_f(float(np.std(v, ddof=1)), digits)}" if len(v) > 1 else ""
+    return f"{_f(float(np.mean(v)), digits)}{sd}"
+
+
 def sweep_gains(runs: list[dict[str, Any]]) -> tuple[list[int], dict[float, list[float]]]:
     """The seeds every lambda of the sweep has, and per lambda > 0 its BEV AP (moderate) minus lambda 0's
     on each of those seeds (paired: a seed's lambdas share its phase 1)."""
@@ -561,14 +570,6 @@ def _sweep(res: dict[str, Any]) -> list[str]:
     ]
     if not sw.get("complete", True):
         L += ["**Partial: the sweep had not finished when this report was written.**", ""]
-
-    def ms(vals: list[Any], digits: int = 3) -> str:
-        v = [x for x in vals if _finite_number(x)]
-        if len(v) < len(vals) or not v:
-            return "–"
-        sd = f" ± {_f(float(np.std(v, ddof=1)), digits)}" if len(v) > 1 else ""
-        return f"{_f(float(np.mean(v)), digits)}{sd}"
-
     rows = []
     for lam in sorted({r["lambda"] for r in runs}):
         rs = [r for r in runs if r["lambda"] == lam]
@@ -576,11 +577,11 @@ def _sweep(res: dict[str, Any]) -> list[str]:
         rows.append(
             [
                 f"{lam:g}",
-                ms([r["ap_bev_in_range"]["moderate"] for r in rs], 2),
+                mean_sd([r["ap_bev_in_range"]["moderate"] for r in rs], 2),
                 ", ".join(f"{x:+.2f}" for x in g) if g else "–",
-                ms([r["ece"]["uncalibrated"]["avg"] for r in rs]),
-                ms([(r["ece"]["isotonic"] or {}).get("avg") for r in rs]),
-                ms([(r["ece"]["temperature"] or {}).get("avg") for r in rs]),
+                mean_sd([r["ece"]["uncalibrated"]["avg"] for r in rs]),
+                mean_sd([(r["ece"]["isotonic"] or {}).get("avg") for r in rs]),
+                mean_sd([(r["ece"]["temperature"] or {}).get("avg") for r in rs]),
             ]
         )
     L += _table(
