@@ -40,6 +40,7 @@ def _serve(args: argparse.Namespace) -> int:
         os.environ["CALIDET_THREADS"] = str(args.threads)
     if args.workers:
         os.environ["CALIDET_WORKERS"] = str(args.workers)
+    from .protocol import PROTOCOLS
     from .settings import Settings
 
     settings = Settings()  # fail fast on bad settings, before workers start
@@ -54,9 +55,9 @@ def _serve(args: argparse.Namespace) -> int:
             port=args.port,
             workers=settings.workers,
             log_level=args.log_level,
-            # h11 with a request-head deadline (service/protocol.py) and a head size limit; httptools
-            # has neither, so a slow or endless head would hold a connection
-            http="service.protocol:GuardedH11Protocol",
+            # a request-head deadline and a head size limit on either parser (service/protocol.py):
+            # uvicorn's own have no deadline, so a slow or endless head would hold a connection
+            http=PROTOCOLS[settings.http_parser],
             h11_max_incomplete_event_size=settings.max_header_kb * 1024,
             timeout_keep_alive=settings.keep_alive_s,
             timeout_graceful_shutdown=settings.graceful_shutdown_s,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -80,6 +81,11 @@ class Settings(BaseSettings):
         gt=0,
         description="a connection must deliver a request's complete headers this many seconds after it "
         "opens (or after the first byte of a keep-alive request); else 408 and the connection is closed",
+    )
+    http_parser: Literal["httptools", "h11"] = Field(
+        "httptools",
+        description="HTTP/1.1 parser of calidet serve: httptools (C, the faster) or h11 (pure Python); "
+        "both with the head deadline and size limit of service/protocol.py",
     )
     keep_alive_s: int = Field(5, ge=1, description="idle keep-alive connections are closed after this")
     max_header_kb: int = Field(

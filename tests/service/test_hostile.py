@@ -45,6 +45,20 @@ def svc(default_bundle, tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def svc_h11(default_bundle, tmp_path_factory):
+    """The same head limits on the other HTTP parser (h11; the default is httptools)."""
+    with ServiceProcess(
+        default_bundle,
+        tmp_path_factory.mktemp("hostile_h11_state"),
+        token=TOKEN,
+        header_timeout_s="2",
+        max_header_kb="16",
+        http_parser="h11",
+    ) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
 def points():
     return simulate_frame("kitti64", 123, 0).scan.points
 
@@ -137,7 +151,9 @@ def test_slow_bodies_hold_no_slot_and_get_408(svc, points):
     assert _metric(m, "calidet_requests_total", route="/v1/detect", status="408") >= 6
 
 
-def test_slow_or_oversized_request_heads_are_cut(svc):
+@pytest.mark.parametrize("parser", ["httptools", "h11"])
+def test_slow_or_oversized_request_heads_are_cut(parser, request):
+    svc = request.getfixturevalue("svc" if parser == "httptools" else "svc_h11")
     partial = _connect(svc)
     partial.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")  # and never the blank line
     silent = _connect(svc)  # opens and sends nothing
@@ -153,6 +169,30 @@ def test_slow_or_oversized_request_heads_are_cut(svc):
     huge.close()
     long_url = httpx.get(svc.url + "/healthz?" + "q" * (32 * 1024), timeout=10)
     assert long_url.status_code == 431
+    trickle = _connect(svc)  # 20 reads of 1 KiB header lines: the limit counts across reads
+    trickle.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+    status = None
+    try:
+        for i in range(20):
+            trickle.sendall(b"X-%d: %s\r\n" % (i, b"b" * 1024))
+            time.sleep(0.02)
+    except (BrokenPipeError, ConnectionResetError):
+        pass  # cut once it crossed the limit
+    status, _, body = _read_response(trickle, timeout=5)
+    assert status == 431 and json.loads(body)["error"] == "headers_too_large"
+    trickle.close()
+    second = _connect(svc)  # keep-alive: a fine request, then one whose head is too large
+    second.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+    assert _read_response(second, timeout=5)[0] == 200
+    second.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Big: " + b"c" * (20 * 1024) + b"\r\n\r\n")
+    assert _read_response(second, timeout=5)[0] == 431
+    second.close()
+    junk = _connect(svc)
+    junk.sendall(b"NOT AN HTTP REQUEST\r\n\r\n")
+    status, headers, body = _read_response(junk, timeout=5)
+    assert status == 400 and json.loads(body)["error"] == "bad_request"
+    assert headers["content-type"] == "application/json"
+    junk.close()
     assert httpx.get(svc.url + "/healthz", timeout=5).json() == {"status": "ok"}
 
 
