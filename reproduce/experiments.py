@@ -186,7 +186,12 @@ BAND_VARIABLES = {"dx": "x", "dy": "y", "log_w": "w", "log_l": "l"}  # the regre
 def band_coverage(calset: CalibratorSet, samples: CalibrationSamples) -> dict[str, Any]:
     """Interval coverage of x, y, w, l per distance band at 68 and 95 %, and the worst
     |coverage - level| over them per level: what a per-band (Mondrian) guarantee is about."""
-    cov = calset.evaluate(samples)["coverage_by_distance"]
+    return _band_coverage_of(calset.evaluate(samples))
+
+
+def _band_coverage_of(evaluation: dict[str, Any]) -> dict[str, Any]:
+    """:func:`band_coverage` from a ``CalibratorSet.evaluate`` result."""
+    cov = evaluation["coverage_by_distance"]
     out: dict[str, Any] = {"bands": {}, "worst_abs_error": {}}
     for lvl in ("0.68", "0.95"):
         tab = {f"{m} {b}": float(c) for r, m in BAND_VARIABLES.items() for b, c in cov[lvl][r].items()}
@@ -202,23 +207,34 @@ def refit_draws(
     k: int,
     draws: int,
     seed: int = 0,
+    band_methods: Sequence[str] = (),
 ) -> dict[str, Any]:
     """The small refit many times over: each draw fits every method on ``k`` random frames and measures
     avg ECE on all the other frames (the same draws for every method). Per method: mean, sd, the share
     of draws above 0.02 and each draw's figure; a draw a method cannot fit (or whose ECE is undefined)
-    counts in ``failed`` instead."""
+    counts in ``failed`` instead. For ``band_methods`` also the interval coverage per distance band,
+    averaged over the draws (a split-conformal band's guarantee is about that mean), with the worst
+    |mean coverage - level| and, as the spread one refit shows, the mean over draws of each draw's own
+    worst band (``band_coverage``)."""
     rng = np.random.default_rng(seed)
     orders = [rng.permutation(len(parts)) for _ in range(draws)]
     got: dict[str, list[float]] = {m: [] for m in methods}
+    bands: dict[str, list[dict[str, Any]]] = {m: [] for m in band_methods}
     for order in orders:  # each draw's samples concatenated once, for every method
         fit = CalibrationSamples.concat([parts[i] for i in order[:k]])
         held = CalibrationSamples.concat([parts[i] for i in order[k:]])
-        for method in methods:
+        for method in dict.fromkeys([*methods, *band_methods]):
             try:
-                got[method].append(ece_row(CalibratorSet(method).fit(fit), held)["avg"])
+                ev = CalibratorSet(method).fit(fit).evaluate(held)
             except ValueError:  # too few samples in this draw
-                got[method].append(float("nan"))
+                ev = None
+            if method in got:
+                got[method].append(float(ev["table"]["avg"]) if ev is not None else float("nan"))
+            if method in bands and ev is not None:
+                bands[method].append(_band_coverage_of(ev))
     out: dict[str, Any] = {"frames": len(parts), "fit_frames": k, "draws": draws, "methods": {}}
+    if band_methods:
+        out["band_coverage"] = {m: _mean_band_coverage(b) for m, b in bands.items()}
     for method, vals in got.items():
         v = np.asarray(vals, dtype=float)
         v = v[np.isfinite(v)]
@@ -230,3 +246,24 @@ def refit_draws(
             "failed": len(vals) - len(v),
         }
     return out
+
+
+def _mean_band_coverage(per_draw: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Band coverage averaged over draws (cells NaN in a draw, an empty band, are left out of its mean)."""
+    out: dict[str, Any] = {"draws": len(per_draw), "bands": {}, "worst_abs_error": {}, "mean_draw_worst": {}}
+    if not per_draw:
+        return out
+    for lvl in per_draw[0]["bands"]:
+        cells = per_draw[0]["bands"][lvl]
+        mean = {c: _finite_mean([d["bands"][lvl][c] for d in per_draw]) for c in cells}
+        out["bands"][lvl] = mean
+        finite = [abs(v - float(lvl)) for v in mean.values() if np.isfinite(v)]
+        out["worst_abs_error"][lvl] = max(finite) if finite else float("nan")
+        out["mean_draw_worst"][lvl] = _finite_mean([d["worst_abs_error"][lvl] for d in per_draw])
+    return out
+
+
+def _finite_mean(values: Sequence[float]) -> float:
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if len(v) else float("nan")

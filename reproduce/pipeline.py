@@ -187,6 +187,7 @@ TABLE3_ROWS = (
 )
 HTTP_METHODS = ("temperature", "isotonic", "auto", RECOMMENDED, "conformal")
 DRAW_METHODS = ("temperature", "isotonic", RECOMMENDED, "auto")
+BAND_METHODS = ("temperature", "isotonic", "conformal")  # per-band coverage over the refit draws
 
 
 @dataclass
@@ -498,7 +499,12 @@ def stage_nuscenes(opts: ReproduceOptions, k64: Kitti64, sw: Stopwatch) -> dict[
     }
     if len(nus["parts"]) > 2 * len(fit_ids):  # the same small refit, many draws from the other frames
         sec["refit_draws"] = ex.refit_draws(
-            nus["parts"], DRAW_METHODS, len(fit_ids), draws=2 * opts.seeds, seed=opts.seed
+            nus["parts"],
+            DRAW_METHODS,
+            len(fit_ids),
+            draws=2 * opts.seeds,
+            seed=opts.seed,
+            band_methods=BAND_METHODS,
         )
     sw.lap("table III")
     return sec

@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from calibrators.conformal import MIN_BAND
+
 from .experiments import TABLE_COLUMNS
 
 # Feng et al. 2019, transcribed from ../shared/paper/feng2019-can-we-trust-you.tex.
@@ -547,6 +549,31 @@ def _refit_draws(res: dict[str, Any]) -> list[str]:
         ],
     )
     L += [""]
+    bc = rd.get("band_coverage")
+    if bc:
+        cols = list(next(iter(bc.values()))["bands"].get("0.95", {}))
+        L += [
+            f"Interval coverage per distance band at 95 %, averaged over the {rd['draws']} draws (what a "
+            "per-band guarantee of split conformal is about); then the worst |mean coverage - level| over "
+            "x, y, w, l and the bands, and the spread one refit shows: each draw's own worst band, averaged "
+            f"over the draws. A band with fewer than {MIN_BAND} refit samples shares its neighbour's "
+            "conformal quantiles, so in such a draw the guarantee covers the merged bands, not that band.",
+            "",
+        ]
+        L += _table(
+            ["method", *cols, "worst of the mean, 68 % / 95 %", "one draw's worst, 68 % / 95 %"],
+            [
+                [
+                    m,
+                    *(_f(d["bands"]["0.95"][c], 3) for c in cols),
+                    f"{_f(d['worst_abs_error']['0.68'])} / {_f(d['worst_abs_error']['0.95'])}",
+                    f"{_f(d['mean_draw_worst']['0.68'])} / {_f(d['mean_draw_worst']['0.95'])}",
+                ]
+                for m, d in bc.items()
+                if d["bands"]
+            ],
+        )
+        L += [""]
     return L
 
 

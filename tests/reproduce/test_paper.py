@@ -146,6 +146,36 @@ def test_refit_draws_fit_each_method_on_the_same_small_draws():
     assert other["methods"]["temperature"]["per_draw"] != got["methods"]["temperature"]["per_draw"]
 
 
+def test_refit_draws_average_band_coverage_over_the_same_draws():
+    rng = np.random.default_rng(5)
+    parts = [_with_pixels(miscalibrated_samples(150, seed=i), rng) for i in range(30)]
+    got = ex.refit_draws(
+        parts, ("temperature",), k=6, draws=4, seed=2, band_methods=("conformal", "isotonic")
+    )
+    assert set(got["methods"]) == {"temperature"}  # band methods add coverage, not ECE rows
+    bc = got["band_coverage"]
+    assert set(bc) == {"conformal", "isotonic"} and bc["conformal"]["draws"] == 4
+    orders = [p for r in [np.random.default_rng(2)] for p in [r.permutation(30) for _ in range(4)]]
+    per_draw = [
+        ex.band_coverage(
+            CalibratorSet("conformal").fit(CalibrationSamples.concat([parts[i] for i in o[:6]])),
+            CalibrationSamples.concat([parts[i] for i in o[6:]]),
+        )
+        for o in orders
+    ]
+    for lvl in ("0.68", "0.95"):
+        for cell, mean in bc["conformal"]["bands"][lvl].items():
+            assert mean == pytest.approx(np.mean([d["bands"][lvl][cell] for d in per_draw]))
+        worst = max(abs(v - float(lvl)) for v in bc["conformal"]["bands"][lvl].values())
+        assert bc["conformal"]["worst_abs_error"][lvl] == pytest.approx(worst)
+        assert bc["conformal"]["mean_draw_worst"][lvl] == pytest.approx(
+            np.mean([d["worst_abs_error"][lvl] for d in per_draw])
+        )
+        # averaging over draws can only shrink the worst band's error
+        assert bc["conformal"]["worst_abs_error"][lvl] <= bc["conformal"]["mean_draw_worst"][lvl] + 1e-12
+    assert bc["conformal"]["worst_abs_error"]["0.95"] < 0.03
+
+
 def test_config_key_ignores_labels_but_not_the_loss():
     a = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
     b = TrainConfig.from_yaml(ROOT / "configs" / "tiny-calib.yaml")
@@ -349,6 +379,19 @@ def test_refit_draw_claim_skips_methods_without_a_figure():
     assert got[0][1] == "isotonic 0.0250" and got[0][2] is True
     text = "\n".join(_refit_draws(res))
     assert "| temperature | – | – | 0 of 0 | 3 |" in text and "2 of 3" in text
+    assert "averaged over the 3 draws" not in text  # no band coverage recorded: no table
+    cell = {"0.68": {"x 0-20m": 0.66}, "0.95": {"x 0-20m": 0.951}}
+    res["refit_draws"]["band_coverage"] = {
+        "conformal": {
+            "draws": 3,
+            "bands": cell,
+            "worst_abs_error": {"0.68": 0.02, "0.95": 0.001},
+            "mean_draw_worst": {"0.68": 0.05, "0.95": 0.03},
+        }
+    }
+    text = "\n".join(_refit_draws(res))
+    assert "averaged over the 3 draws" in text
+    assert "| conformal | 0.951 | 0.020 / 0.001 | 0.050 / 0.030 |" in text
 
 
 def _claims_base() -> dict:
