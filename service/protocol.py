@@ -5,8 +5,10 @@ client may take to send a request line and headers: a connection that opens and 
 header byte now and then, is held forever; and with httptools nothing bounds a head's size. Here a
 connection must deliver a complete request head ``header_timeout_s`` after it opens (or after the first
 byte of a keep-alive request), else it is answered 408 and closed, and a head over
-``h11_max_incomplete_event_size`` bytes is answered 431 on the read that crosses the limit, however the
-bytes arrive. Bad heads get the service's JSON error body.
+``h11_max_incomplete_event_size`` bytes is answered 431, however the bytes arrive: in one read or many,
+after leading empty lines, pipelined behind other requests, or while an earlier request is in the app
+(a pipelined head that starts inside a read may overshoot by the rest of that read before it is cut).
+Bad heads get the service's JSON error body.
 
 Two parsers carry the same guard: httptools (llhttp, C; the default: it receives a 1.9 MB point cloud in
 about half the time h11 takes, BENCHMARKS.md) and h11 (pure Python; ``CALIDET_HTTP_PARSER=h11``)."""
@@ -47,11 +49,25 @@ def _error_response(status: int, reason: bytes, error: str, detail: str) -> byte
     return head + body
 
 
+def head_size(buf: bytes, limit: int) -> int:
+    """Bytes of the request head at the start of ``buf``: up to and including the blank line that ends it
+    (leading empty lines, which parsers skip, count too), or all of ``buf`` while it has none; only the
+    first ``limit + 4`` bytes past the leading empty lines are searched, enough to tell "over limit"."""
+    start = len(buf) - len(buf.lstrip(b"\r\n"))
+    end = buf.find(b"\r\n\r\n", start, start + limit + 4)
+    return end + 4 if end >= 0 else len(buf)
+
+
+class _HeadTooLarge(Exception):
+    """Raised from a parser callback: the head being parsed outgrew the limit."""
+
+
 class _HeadGuard:
     """The deadline and the refusals, shared by both parsers; each says when it awaits a head and how
     many head bytes it holds."""
 
     header_timer: asyncio.TimerHandle | None = None
+    upgraded = False
     max_head: int
     loop: asyncio.AbstractEventLoop
     transport: asyncio.Transport
@@ -63,7 +79,7 @@ class _HeadGuard:
         raise NotImplementedError
 
     def _after_read(self) -> None:
-        if self.transport.is_closing():
+        if self.transport.is_closing() or self.upgraded:
             self._cancel_header_timer()
         elif self._awaiting_head():
             self._arm_header_timer()  # (part of) a request head, not complete yet: its clock runs
@@ -71,7 +87,7 @@ class _HeadGuard:
             self._cancel_header_timer()  # a request is in the app; its body has the app's deadline
 
     def _arm_header_timer(self) -> None:
-        if self.header_timer is None:
+        if self.header_timer is None and not self.upgraded:
             self.header_timer = self.loop.call_later(_header_timeout_s(), self._header_timeout)
 
     def _cancel_header_timer(self) -> None:
@@ -81,7 +97,7 @@ class _HeadGuard:
 
     def _header_timeout(self) -> None:
         self.header_timer = None
-        if self.transport.is_closing() or not self._awaiting_head():
+        if self.transport.is_closing() or self.upgraded or not self._awaiting_head():
             return
         if self._head_bytes():  # a client that started a request head: tell it why it is cut
             detail = f"the request headers did not arrive within {_header_timeout_s():g} s"
@@ -108,12 +124,19 @@ class _HeadGuard:
         )
         self.transport.close()
 
+    def handle_websocket_upgrade(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        # the connection leaves this protocol (its connection_lost is never called): no head to wait for
+        self.upgraded = True
+        self._cancel_header_timer()
+        super().handle_websocket_upgrade(*args, **kwargs)  # type: ignore[misc]
+
 
 class GuardedH11Protocol(_HeadGuard, H11Protocol):
     def __init__(self, config, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
         super().__init__(config, *args, **kwargs)
         # h11 checks its limit only while a head is incomplete: a larger head that arrives in one read
-        # would pass. The limit is checked here on every read, so it holds however the bytes arrive.
+        # would pass. The limit is checked here whenever h11 is about to parse a head from its buffer
+        # (after each read, and for a pipelined request once the previous response is done).
         self.max_head = config.h11_max_incomplete_event_size or DEFAULT_MAX_INCOMPLETE_EVENT_SIZE
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
@@ -131,29 +154,33 @@ class GuardedH11Protocol(_HeadGuard, H11Protocol):
         return len(self.conn.trailing_data[0])
 
     def data_received(self, data: bytes) -> None:
-        if self._awaiting_head():
-            pending, _ = self.conn.trailing_data
-            probe = pending + data[: self.max_head + 4]
-            end = probe.find(b"\r\n\r\n")
-            if (end + 4 if end >= 0 else len(probe)) > self.max_head:
-                self._refuse_head_too_large()
-                return
         super().data_received(data)
-        self._after_read()
+        if not self.upgraded:
+            self._after_read()
+
+    def handle_events(self) -> None:
+        if self._awaiting_head() and head_size(self.conn.trailing_data[0], self.max_head) > self.max_head:
+            self._refuse_head_too_large()
+            return
+        super().handle_events()
 
     def send_400_response(self, msg: str) -> None:
         self._refuse_malformed(msg)
 
 
 class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
-    """httptools keeps no head bytes of its own to measure: this counts them as they arrive (up to the
-    blank line that ends the head), and starts again after each complete head."""
+    """httptools keeps no head bytes of its own to measure, and llhttp has no head limit. The parser's
+    own callbacks say where it is: from the end of a message (or the connection's start) to the end of
+    the next head it is in a head, and every byte read then counts (kept, up to the limit, to find the
+    blank line across reads); heads that begin later in the same read (pipelined) are counted by their
+    request line and header callbacks."""
 
     def __init__(self, config, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
         super().__init__(config, *args, **kwargs)
         self.max_head = config.h11_max_incomplete_event_size or DEFAULT_MAX_INCOMPLETE_EVENT_SIZE
-        self.head_seen = 0  # bytes of the current, incomplete request head
-        self.head_tail = b""  # its last 3 bytes: a blank line may straddle two reads
+        self.in_head = True  # the parser is between messages or inside a request head
+        self.head_buf = b""  # the bytes of the current, incomplete head read so far
+        self.parsed_head = 0  # request line + header bytes of the head being parsed, from callbacks
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
@@ -164,29 +191,48 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
         super().connection_lost(exc)
 
     def _awaiting_head(self) -> bool:
-        # each complete head starts a new cycle: the latest cycle is the request being answered
-        return self.cycle is None or self.cycle.response_complete
+        # the parser in a head, and no response owed: a head that arrives while a request is in the app
+        # is counted but not timed (the app may take its time)
+        return self.in_head and (self.cycle is None or self.cycle.response_complete)
 
     def _head_bytes(self) -> int:
-        return self.head_seen
+        return max(len(self.head_buf), self.parsed_head)
 
     def data_received(self, data: bytes) -> None:
-        if self._awaiting_head():
-            probe = self.head_tail + data[: self.max_head + 4]
-            end = probe.find(b"\r\n\r\n")
-            taken = end + 4 - len(self.head_tail) if end >= 0 else len(data)
-            self.head_seen += taken
-            if self.head_seen > self.max_head:
+        if self.in_head:
+            probe = self.head_buf + data[: self.max_head + 4]
+            if head_size(probe, self.max_head) > self.max_head:
                 self._refuse_head_too_large()
                 return
-            self.head_tail = probe[-3:] if end < 0 else b""
+            self.head_buf = probe  # the head ends in this read or later; reset when it does
         super().data_received(data)
-        if self.parser is not None:  # None once the connection is lost
+        if self.parser is not None and not self.upgraded:  # None once the connection is lost
             self._after_read()
 
+    def on_message_begin(self) -> None:
+        self.parsed_head = 0
+        super().on_message_begin()
+
+    def on_url(self, url: bytes) -> None:
+        self._count(len(url))
+        super().on_url(url)
+
+    def on_header(self, name: bytes, value: bytes) -> None:
+        self._count(len(name) + len(value) + 4)
+        super().on_header(name, value)
+
+    def _count(self, n: int) -> None:
+        self.parsed_head += n
+        if self.parsed_head > self.max_head:
+            raise _HeadTooLarge  # httptools raises it as a parser error: send_400_response answers 431
+
     def on_headers_complete(self) -> None:
-        self.head_seen, self.head_tail = 0, b""
+        self.in_head, self.head_buf = False, b""
         super().on_headers_complete()
+
+    def on_message_complete(self) -> None:
+        self.in_head, self.head_buf, self.parsed_head = True, b"", 0
+        super().on_message_complete()
 
     def send_400_response(self, msg: str) -> None:
         self._refuse_malformed(msg)

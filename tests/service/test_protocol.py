@@ -1,0 +1,130 @@
+"""The request-head guard of both HTTP parsers (service/protocol.py) against a bare ASGI app served by
+uvicorn on loopback: heads pipelined in one write, after empty lines, trickled while an earlier request is
+still in the app, exactly at the limit; an answer given before its body was read leaves no stray 408 /
+431 on a kept-alive connection."""
+
+from __future__ import annotations
+
+import asyncio
+import re
+import socket
+import threading
+import time
+
+import pytest
+import uvicorn
+
+from service import protocol
+
+LIMIT = 16384
+
+
+async def _app(scope, receive, send) -> None:  # noqa: ANN001
+    if scope["type"] != "http":
+        return
+    if scope["path"] == "/slow":
+        await asyncio.sleep(1.5)
+    body = b"ok"
+    await send({"type": "http.response.start", "status": 200, "headers": [(b"content-length", b"2")]})
+    await send({"type": "http.response.body", "body": body})
+
+
+@pytest.fixture(scope="module", params=["httptools", "h11"])
+def server(request):
+    protocol._HEADER_TIMEOUT_S = 1.0  # the worker's setting, read once per process
+    cls = protocol.GuardedHttpToolsProtocol if request.param == "httptools" else protocol.GuardedH11Protocol
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    cfg = uvicorn.Config(
+        _app,
+        host="127.0.0.1",
+        port=port,
+        http=cls,
+        log_level="critical",
+        lifespan="off",
+        h11_max_incomplete_event_size=LIMIT,
+    )
+    srv = uvicorn.Server(cfg)
+    th = threading.Thread(target=srv.run, daemon=True)
+    th.start()
+    deadline = time.monotonic() + 10
+    while not srv.started and time.monotonic() < deadline:
+        time.sleep(0.02)
+    yield port
+    srv.should_exit = True
+    th.join(10)
+    protocol._HEADER_TIMEOUT_S = None
+
+
+def _statuses(port: int, chunks: list[bytes], pause: float = 0.0, wait: float = 3.0) -> list[str]:
+    """Send ``chunks`` (``pause`` s apart), then read until the server closes or ``wait`` s pass: the
+    status of every response, then "closed" if the server closed the connection."""
+    with socket.create_connection(("127.0.0.1", port), timeout=wait) as c:
+        try:
+            for ch in chunks:
+                c.sendall(ch)
+                time.sleep(pause)
+        except (BrokenPipeError, ConnectionResetError):
+            pass  # cut while sending
+        raw, closed = b"", False
+        end = time.monotonic() + wait
+        try:
+            while time.monotonic() < end:
+                c.settimeout(max(0.01, end - time.monotonic()))
+                got = c.recv(65536)
+                if not got:
+                    closed = True
+                    break
+                raw += got
+        except TimeoutError:
+            pass
+        except ConnectionResetError:
+            closed = True
+    out = [m.decode() for m in re.findall(rb"HTTP/1\.1 (\d{3}) ", raw)]  # bodies here never hold one
+    return [*out, "closed"] if closed else out
+
+
+def _head(extra: int) -> bytes:
+    """A GET whose head is exactly ``len(base) + extra`` bytes."""
+    base = b"GET /x HTTP/1.1\r\nHost: x\r\nX-Pad: \r\n\r\n"
+    return base[:-4] + b"p" * extra + b"\r\n\r\n"
+
+
+SMALL = b"GET /x HTTP/1.1\r\nHost: x\r\n\r\n"
+
+
+def test_a_head_at_the_limit_passes_and_one_byte_more_is_refused(server):
+    at = _head(LIMIT - len(_head(0)))
+    assert len(at) == LIMIT
+    assert _statuses(server, [at], wait=0.5) == ["200"]
+    assert _statuses(server, [at[:-4] + b"p\r\n\r\n"]) == ["431", "closed"]
+
+
+def test_an_oversized_head_pipelined_behind_a_small_request_in_one_write(server):
+    # httptools parses both heads in one go and is cut before the first answer; h11 answers it first
+    got = _statuses(server, [SMALL + _head(40 * 1024)])
+    assert got in (["200", "431", "closed"], ["431", "closed"]), got
+
+
+def test_empty_lines_before_a_head_do_not_hide_its_size(server):
+    assert _statuses(server, [b"\r\n\r\n" + _head(40 * 1024)]) == ["431", "closed"]
+
+
+def test_a_head_trickled_while_an_earlier_request_is_in_the_app(server):
+    lines = [b"X-%d: %s\r\n" % (i, b"d" * 2048) for i in range(40)]  # 80 KiB of header lines
+    got = _statuses(
+        server,
+        [b"GET /slow HTTP/1.1\r\nHost: x\r\n\r\n", b"GET /x HTTP/1.1\r\nHost: x\r\n", *lines],
+        pause=0.01,
+        wait=4,
+    )
+    assert "431" in got and got[-1] == "closed" and got.count("200") <= 1, got
+
+
+def test_an_answer_before_the_body_leaves_no_stray_refusal(server):
+    # the app answers without reading; the body's bytes are not a head, and the next request is served
+    head = b"POST /x HTTP/1.1\r\nHost: x\r\nContent-Length: 60000\r\n\r\n"
+    got = _statuses(server, [head, *[b"z" * 10000] * 6, SMALL], pause=0.05, wait=2.5)
+    assert "431" not in got and "408" not in got, got
