@@ -49,7 +49,12 @@ def main() -> int:
     ap.add_argument("--methods", default=f"{RECOMMENDED},{AUTO}", help="comma-separated, one refit each")
     ap.add_argument("--draws", type=int, default=1, help="random draws of the fit frames")
     ap.add_argument("--seed", type=int, default=0, help="seed of the draws (as benchmarks/one_percent.py)")
-    ap.add_argument("--json", type=Path, default=None, help="also write the results here")
+    ap.add_argument(
+        "--json",
+        type=Path,
+        default=None,
+        help="also write the results here (reports/paper/recal_nuscenes.json: calidet reproduce adds them)",
+    )
     args = ap.parse_args()
     try:
         methods = [check_fit_method(m) for m in args.methods.split(",")]
@@ -118,7 +123,16 @@ def main() -> int:
     print("|---|---|---|---|---|---|")
     for name, v in base.items():
         print(f"| {name} | {np.mean(v):.4f} | | | | |")
-    out = {"base": base, "methods": {}}
+    out: dict = {
+        "command": "python benchmarks/recal_nuscenes.py " + " ".join(sys.argv[1:]),
+        "bundle": {"name": bundle.name, "onnx_sha256": bundle.onnx_sha256},
+        "fit_frames": args.frames,
+        "held_frames": len(ids) - args.frames,
+        "draws": args.draws,
+        "seed": args.seed,
+        "base": base,
+        "methods": {},
+    }
     for method, rs in rows.items():
         avg = [r["http"]["avg"] for r in rs]
         cls = [r["http"]["cls"] for r in rs]

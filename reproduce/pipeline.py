@@ -223,6 +223,7 @@ def reproduce(opts: ReproduceOptions) -> dict[str, Any]:
     res.update(nus)
     res.update(stage_real(opts, k64, sw))
     res["lambda_sweep"] = _sweep_results(out / "lambda_sweep.json", opts.log)
+    res["served_refit"] = _sweep_results(out / "recal_nuscenes.json", opts.log)
     res["seconds"] = {"total": sw.total, **sw.stages}
     # strict JSON: a NaN or infinity (an empty bin, an undefined ECE) is written as null
     (out / "results.json").write_text(
@@ -242,14 +243,15 @@ def _command_line() -> str | None:
 
 
 def _sweep_results(path: Path, log) -> dict[str, Any] | None:
-    """benchmarks/lambda_sweep.py's results when it ran into the report directory (None if absent or
-    unreadable: the report then has no sweep section)."""
+    """A benchmark's results when it wrote them into the report directory (benchmarks/lambda_sweep.py,
+    benchmarks/recal_nuscenes.py --json); None if absent or unreadable: the report then has no such
+    section."""
     if not path.is_file():
         return None
     try:
         return json.loads(path.read_text())
     except (OSError, ValueError) as exc:
-        log(f"{path}: not read ({exc}); the report has no sweep section")
+        log(f"{path}: not read ({exc}); the report has no section for it")
         return None
 
 

@@ -50,6 +50,11 @@ def _mean_finite(values: list[float]) -> float:
     return float(v.mean()) if v.size else float("nan")
 
 
+def _floats(values: list[Any]) -> list[float]:
+    """Numbers from results.json, where an undefined one was written as null."""
+    return [float("nan") if v is None else float(v) for v in values]
+
+
 def _table(header: list[str], rows: list[list[str]]) -> list[str]:
     return [
         "| " + " | ".join(header) + " |",
@@ -160,6 +165,19 @@ def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
                 f"Table III: a refit on {pct} of the new domain reaches avg ECE 0.030 (ours: mean of {rd['draws']} draws)",
                 f"{best} {b:.4f}",
                 b <= 0.030,
+            )
+        )
+    sr = res.get("served_refit")
+    served = {m: _mean_finite(_floats(d["avg_ece"])) for m, d in (sr or {}).get("methods", {}).items()}
+    served = {m: v for m, v in served.items() if np.isfinite(v)}
+    if served:
+        best = min(served, key=served.__getitem__)
+        out.append(
+            (
+                f"Table III, the shipped model over HTTP: a refit on {sr.get('fit_frames')} nuscenes32 frames "
+                f"reaches avg ECE 0.030 (ours: mean of {sr.get('draws')} draws)",
+                f"{best} {served[best]:.4f}",
+                served[best] <= 0.030,
             )
         )
     sw = res.get("lambda_sweep")
@@ -577,6 +595,44 @@ def _refit_draws(res: dict[str, Any]) -> list[str]:
     return L
 
 
+def _served_refit(res: dict[str, Any]) -> list[str]:
+    """The shipped model's small nuscenes32 refit over HTTP (benchmarks/recal_nuscenes.py --json), when it
+    ran into this directory."""
+    sr = res.get("served_refit")
+    if not sr or not sr.get("methods"):
+        return []
+    b = sr.get("bundle", {})
+    L = [
+        "",
+        f"## Beyond the paper: the shipped model's {sr.get('fit_frames', '?')}-frame nuscenes32 refit over HTTP",
+        "",
+        f"`{sr.get('command', 'benchmarks/recal_nuscenes.py')}`: bundle `{b.get('name', '?')}` (ONNX "
+        f"`{str(b.get('onnx_sha256', '?'))[:8]}`, not the models above); each of {sr.get('draws', '?')} draws "
+        f"posts {sr.get('fit_frames', '?')} frames with their label_2 and calib files to a running service's "
+        "`/v1/recalibrate`, reads the stored version back over HTTP and judges it on the other "
+        f"{sr.get('held_frames', '?')} frames. The paper's 1 % refit: 0.030.",
+        "",
+    ]
+    rows = [[name, _f(_mean_finite(_floats(v)), 4), "", "", ""] for name, v in sr.get("base", {}).items()]
+    for m, d in sr["methods"].items():
+        avg = _floats(d["avg_ece"])
+        finite = [x for x in avg if np.isfinite(x)]
+        sd = float(np.std(finite)) if len(finite) > 1 else float("nan")
+        secs = _mean_finite(_floats(d.get("seconds", [])))
+        rows.append(
+            [
+                f"{m} (refit)",
+                _f(_mean_finite(avg), 4),
+                _f(sd, 4),
+                f"{sum(x <= 0.02 for x in finite)} of {len(avg)}",
+                f"{secs:.1f} s" if np.isfinite(secs) else "–",
+            ]
+        )
+    L += _table(["calibrators", "mean avg ECE", "sd", "draws <= 0.02", "/v1/recalibrate"], rows)
+    L += [""]
+    return L
+
+
 def _sweep(res: dict[str, Any]) -> list[str]:
     """The calibration-loss sweep of benchmarks/lambda_sweep.py, when it ran into this directory."""
     sw = res.get("lambda_sweep")
@@ -702,6 +758,7 @@ _SECTIONS = (
     _fig6,
     _table3,
     _refit_draws,
+    _served_refit,
     _fig7,
     _coverage,
     _bands,

@@ -394,6 +394,32 @@ def test_refit_draw_claim_skips_methods_without_a_figure():
     assert "| conformal | 0.951 | 0.020 / 0.001 | 0.050 / 0.030 |" in text
 
 
+def test_the_shipped_models_refit_over_http_gets_a_section_and_a_claim():
+    from reproduce.report import _served_refit, claims
+
+    res = _claims_base()
+    assert _served_refit(res) == [] and not [c for c in claims(res) if "over HTTP" in c[0]]
+    res["served_refit"] = {
+        "command": "python benchmarks/recal_nuscenes.py --draws 3",
+        "bundle": {"name": "default", "onnx_sha256": "661d60a9ccbf00"},
+        "fit_frames": 20,
+        "held_frames": 1980,
+        "draws": 3,
+        "seed": 0,
+        "base": {"uncalibrated": [0.2, 0.2, None]},
+        "methods": {
+            "auto": {"avg_ece": [0.018, 0.022, None], "seconds": [4.0, 5.0, 6.0]},
+            "isotonic": {"avg_ece": [0.03, 0.04, 0.035], "seconds": [1.0, 1.0, 1.0]},
+        },
+    }
+    text = "\n".join(_served_refit(res))
+    assert "ONNX `661d60a9`" in text and "the other 1980 frames" in text
+    assert "| auto (refit) | 0.0200 | 0.0020 | 1 of 3 | 5.0 s |" in text  # a null draw is left out
+    assert "| uncalibrated | 0.2000 |" in text
+    got = [c for c in claims(res) if "over HTTP" in c[0]]
+    assert got == [(got[0][0], "auto 0.0200", True)] and "mean of 3 draws" in got[0][0]
+
+
 def _claims_base() -> dict:
     """The smallest results dict claims() reads, every claim but the ones under test neutral."""
     row = {c: 0.1 for c in ex.TABLE_COLUMNS}
