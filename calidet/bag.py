@@ -94,18 +94,17 @@ def remote_detector(
 
 
 def local_detector(
-    bundle: Path, state_dir: Path | None, score_threshold: float | None, levels: list[float] | None
+    bundle: Path, state_dir: Path, score_threshold: float | None, levels: list[float] | None
 ) -> Detector:
-    """The service's Engine in this process: the bundle's calibrators (version 0 of a fresh store), or
-    the active version of ``state_dir``."""
+    """The service's Engine in this process: the bundle's calibrators (version 0 of a fresh store, which
+    the caller removes), or the active version of ``state_dir``."""
     from detector.bundle import load_bundle
     from detector.runtime import DetectorRuntime
     from service.engine import Engine
     from service.settings import Settings
     from service.store import open_store
 
-    state = state_dir or Path(tempfile.mkdtemp(prefix="calidet-bag-"))
-    settings = Settings(bundle=bundle, state_dir=state)
+    settings = Settings(bundle=bundle, state_dir=state_dir)
     b = load_bundle(bundle)
     engine = Engine(
         b,
@@ -122,13 +121,20 @@ def local_detector(
 
 
 def _detect_bag(args: argparse.Namespace) -> int:
+    if args.url or args.state_dir:
+        return _detect_bag_with(args, args.state_dir)
+    with tempfile.TemporaryDirectory(prefix="calidet-bag-") as fresh:  # a fresh store, gone afterwards
+        return _detect_bag_with(args, Path(fresh))
+
+
+def _detect_bag_with(args: argparse.Namespace, state_dir: Path | None) -> int:
     from tqdm import tqdm
 
     levels = [float(v) for v in args.levels.split(",")] if args.levels else None
     if args.url:
         detect = remote_detector(args.url, args.token, args.score_threshold, levels)
     else:
-        detect = local_detector(args.bundle, args.state_dir, args.score_threshold, levels)
+        detect = local_detector(args.bundle, state_dir, args.score_threshold, levels)
     from .client import CalidetError
 
     total = count_messages(args.bag, args.topic)

@@ -5,6 +5,7 @@ running service (--url, calidet.client) and in-process (--bundle)."""
 from __future__ import annotations
 
 import json
+import tempfile
 
 import httpx
 import numpy as np
@@ -116,14 +117,18 @@ def test_bag_lines_equal_the_bin_detections(service, scans, tmp_path, version):
         assert line["detections"] == dets, i
 
 
-def test_bag_detected_in_process_with_the_bundle(service, scans, default_bundle, tmp_path):
+def test_bag_detected_in_process_with_the_bundle(service, scans, default_bundle, tmp_path, monkeypatch):
     bag = tmp_path / "drive"
     write_ros2(bag, scans)
     out = tmp_path / "local.jsonl"
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(scratch))  # where its fresh calibrator store goes
     argv = ["detect", "--bag", str(bag), "--topic", TOPIC, "--bundle", str(default_bundle), "--out", str(out)]
     assert main([*argv, "--score-threshold", "0.2", "--quiet"]) == 0
     lines = [json.loads(ln) for ln in out.read_text().splitlines()]
     assert [ln["detections"] for ln in lines] == _expected(service, scans)
+    assert list(scratch.iterdir()) == []  # and it is gone
 
 
 def test_bag_errors_are_named(service, scans, tmp_path, capsys):

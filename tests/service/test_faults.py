@@ -57,7 +57,10 @@ def _post_recal(svc: ServiceProcess, frames, out: list) -> None:
 @pytest.mark.parametrize("delay", [0.3, 1.0, 2.0])
 def test_kill_9_during_recalibration_leaves_a_loadable_store(default_bundle, tmp_path, nus_frames, delay):
     state = tmp_path / "state"
-    svc = ServiceProcess(default_bundle, state).start()
+    svc = ServiceProcess(default_bundle, state)
+    # a killed server cannot remove the metrics directory it would make: give it one under tmp_path
+    svc.env["PROMETHEUS_MULTIPROC_DIR"] = str(tmp_path / "metrics")
+    svc.start()
     got: list = []
     t = threading.Thread(target=_post_recal, args=(svc, nus_frames, got))
     t.start()
