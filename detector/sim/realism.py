@@ -16,11 +16,16 @@ Statistics (all from the LiDAR frame: x forward, y left, z up; range = horizonta
   box in front of the camera). Real KITTI labels exist only inside the image while simulated labels are
   360 deg, so this restriction is applied to both sides to keep the car statistics comparable. For those:
   points inside each box (median per 10 m band), l/w/h mean and std, cars per frame, occlusion level mix
-  (0/1/2/3) and truncation mix (0, (0,0.15], (0.15,0.3], (0.3,0.5], >0.5).
+  (0/1/2/3) and truncation mix (0, (0,0.15], (0.15,0.3], (0.3,0.5], >0.5), and how each car is seen:
+  ``|cos(heading - bearing)|`` (1 = its front or rear faces the sensor, 0 = its side does; KITTI's
+  ``rotation_y - alpha`` is the bearing), as the share of cars seen end-on (above cos 45 deg) per 20 m
+  band. Where the points of a car lie relative to its box centre follows from that: an end-on car shows
+  its near face, about l / 2 in front of the centre; a side-on one about w / 2.
 
 Gates (per sim column): reflectance median within 20 % of real; zero-reflectance fraction within 0.04
 absolute; elevation median within 1 deg; median points per car within 25 % of real in every 10 m band
-with >= 3 real cars; car height std within 0.04 m.
+with >= 3 real cars; car height std within 0.04 m; end-on share within 0.15 of real in every 20 m band
+with >= 10 real cars.
 """
 
 from __future__ import annotations
@@ -45,6 +50,10 @@ GROUND_TOL = 0.25  # m above the cell's ground height still counts as ground
 GROUND_MAX_STEP = 0.5  # m: a cell whose lowest point is this far above the frame ground holds no ground
 
 SMALL_BAND = 10  # real cars: below this a band's median is too uncertain to hold to +-25 % alone
+VIEW_EDGES = np.array([0.0, 20.0, 40.0, 80.0])  # bands of the view-angle statistic (fewer cars per band)
+VIEW_NAMES = [f"{int(a)}-{int(b)}" for a, b in zip(VIEW_EDGES[:-1], VIEW_EDGES[1:], strict=True)]
+END_ON_COS = float(np.cos(np.pi / 4))  # |cos(heading - bearing)| above this: seen end-on
+END_ON_TOL = 0.15
 BOOTSTRAP = 2000  # resamples for the interval of a band's median
 
 GATES = {
@@ -56,6 +65,7 @@ GATES = {
         f"{SMALL_BAND} real cars, inside the real median's bootstrap 90 % interval also passes)"
     ),
     "car_height_std": "car height std within 0.04 m",
+    "car_view": f"share of cars seen end-on within {END_ON_TOL:g} of real per 20 m band (>= {SMALL_BAND} real cars)",
 }
 
 
@@ -150,7 +160,8 @@ def in_camera_fov(frame: KittiFrame, types: tuple[str, ...] = ("Car",)) -> np.nd
 
 
 def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
-    """Per-car arrays of one frame (FOV cars only): range, points inside, l, w, h, occlusion, truncation."""
+    """Per-car arrays of one frame (FOV cars only): range, points inside, l, w, h, |cos(heading -
+    bearing)|, occlusion, truncation."""
     idx = in_camera_fov(frame)
     boxes = frame.boxes[idx] if len(idx) else np.zeros((0, 7))
     counts = count_points_in_boxes(frame.points, boxes) if len(boxes) else np.zeros(0, dtype=np.int64)
@@ -160,6 +171,7 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
         "l": boxes[:, 3],
         "w": boxes[:, 4],
         "h": boxes[:, 5],
+        "view_cos": np.abs(np.cos(boxes[:, 6] - np.arctan2(boxes[:, 1], boxes[:, 0]))),
         "occluded": np.array([frame.objects[i].occluded for i in idx], dtype=np.int64),
         "truncated": np.array([frame.objects[i].truncated for i in idx], dtype=np.float64),
     }
@@ -196,9 +208,17 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
     for k in ("l", "w", "h"):
         size[f"{k}_mean"] = _f(cars[k].mean()) if n else None
         size[f"{k}_std"] = _f(cars[k].std()) if n else None
+    vband = np.digitize(cars["range"], VIEW_EDGES) - 1
+    end_on = cars["view_cos"] > END_ON_COS
+    view_n = [int((vband == b).sum()) for b in range(len(VIEW_NAMES))]
+    view_share = [_f(end_on[vband == b].mean()) if k else None for b, k in enumerate(view_n)]
     return {
         "n": n,
         "per_frame": n / max(n_frames, 1),
+        "view_bands": VIEW_NAMES,
+        "end_on_share_per_band": view_share,
+        "n_per_view_band": view_n,
+        "end_on_share": _f(end_on.mean()) if n else None,
         "points_bands": BAND_NAMES,
         "points_median_per_band": per_band_median,
         "n_per_band": per_band_n,
@@ -299,6 +319,20 @@ def gates(sim: dict, real: dict) -> dict:
     sh, rh = sim["cars"]["h_std"], real["cars"]["h_std"]
     dh = abs(sh - rh) if sh is not None and rh is not None else None
     out["car_height_std"] = {"abs_diff_m": dh, "pass": dh is not None and dh <= 0.04}
+    view_diff, ok = {}, True
+    for name, nr, r, sv in zip(
+        VIEW_NAMES,
+        real["cars"]["n_per_view_band"],
+        real["cars"]["end_on_share_per_band"],
+        sim["cars"]["end_on_share_per_band"],
+        strict=True,
+    ):
+        if nr < SMALL_BAND:
+            continue
+        d = None if r is None or sv is None else sv - r
+        view_diff[name] = d
+        ok = ok and d is not None and abs(d) <= END_ON_TOL
+    out["car_view"] = {"diff_per_band": view_diff, "pass": ok}  # no band with enough real cars: passes
     return out
 
 
@@ -374,6 +408,17 @@ def _rows(result: dict) -> list[tuple[str, list[str]]]:
     for k in ("l", "w", "h"):
         add(f"car {k} mean (m)", lambda c, k=k: c["cars"][f"{k}_mean"])
         add(f"car {k} std (m)", lambda c, k=k: c["cars"][f"{k}_std"])
+    add("cars seen end-on (share)", lambda c: c["cars"]["end_on_share"], 2)
+    for i, b in enumerate(VIEW_NAMES):
+        rows.append(
+            (
+                f"cars seen end-on {b} m (n)",
+                [
+                    f"{_fmt(c['cars']['end_on_share_per_band'][i], 2)} ({c['cars']['n_per_view_band'][i]})"
+                    for c in cols
+                ],
+            )
+        )
     for j in range(4):
         add(f"occlusion {j} fraction", lambda c, j=j: c["cars"]["occlusion_mix"][j])
     for j, b in enumerate(TRUNC_BINS):
@@ -398,6 +443,8 @@ def _gate_detail(name: str, g: dict) -> str:
             )
             or "no band"
         )
+    if name == "car_view":
+        return " ".join(f"{b}:{_fmt(d, 2)}" for b, d in g["diff_per_band"].items()) or "no band"
     return f"Δ {_fmt(g['abs_diff_m'])} m"
 
 

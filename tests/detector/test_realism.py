@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from detector.kitti import KittiFrame
 from detector.sim.realism import compare, parse_sim_args, write_report
 
 
@@ -94,11 +95,13 @@ def test_against_real_kitti(real_data, tiny_sim):
         "elevation_median",
         "points_per_car",
         "car_height_std",
+        "car_view",
     }
 
 
-def _stats(points_by_range: dict[float, list[int]]) -> dict:
-    """Realism stats whose only content is cars at the given ranges with the given point counts."""
+def _stats(points_by_range: dict[float, list[int]], view_cos: np.ndarray | None = None) -> dict:
+    """Realism stats whose only content is cars at the given ranges with the given point counts (and
+    |cos(heading - bearing)|, end-on by default)."""
     from detector.sim.realism import car_stats
 
     rng = np.concatenate([np.full(len(v), r) for r, v in points_by_range.items()])
@@ -106,6 +109,7 @@ def _stats(points_by_range: dict[float, list[int]]) -> dict:
     n = len(pts)
     cars = {"range": rng, "points": pts, "l": np.full(n, 4.0), "w": np.full(n, 1.6), "h": np.full(n, 1.5)}
     cars |= {"occluded": np.zeros(n, int), "truncated": np.zeros(n)}
+    cars["view_cos"] = np.ones(n) if view_cos is None else np.asarray(view_cos, dtype=float)
     return {
         "reflectance": {"median": 0.3, "zero_fraction": 0.1},
         "elevation": {"median": -7.0},
@@ -128,3 +132,33 @@ def test_points_per_car_gate_holds_big_bands_to_25_percent_and_small_ones_to_the
     # a big band 40 % off fails, whatever the interval (none is granted to bands of >= 10 real cars)
     off = gates(_stats({35.0: [59] * 20, 55.0: [12] * 20}), real)["points_per_car"]
     assert not off["pass"] and "30-40" not in off["inside_real_ci90"]
+
+
+def test_view_cos_is_one_end_on_and_zero_side_on():
+    from detector.kitti import KittiObject
+    from detector.sim.camera import synthetic_calib
+    from detector.sim.realism import car_records
+
+    # LiDAR boxes [x y z l w h yaw]: ahead pointing away, ahead broadside, diagonal along its bearing
+    boxes = np.array(
+        [
+            [20, 0, -1, 4, 1.6, 1.5, 0.0],
+            [20, 0, -1, 4, 1.6, 1.5, np.pi / 2],
+            [10, 10, -1, 4, 1.6, 1.5, -3 * np.pi / 4],
+        ]
+    )
+    car = KittiObject("Car", 0.0, 0, 0.0, (0, 0, 10, 20), (1.5, 1.6, 4.0), (0, 1, 20), 0.0)
+    frame = KittiFrame("x", np.zeros((0, 4), np.float32), [car] * 3, synthetic_calib(), boxes)
+    assert car_records(frame)["view_cos"] == pytest.approx([1.0, 0.0, 1.0], abs=1e-12)
+
+
+def test_view_gate_holds_each_band_with_enough_real_cars_to_the_tolerance():
+    from detector.sim.realism import gates
+
+    real = _stats({30.0: [40] * 20, 70.0: [10] * 4}, view_cos=[0.95] * 20 + [0.1] * 4)
+    assert real["cars"]["end_on_share_per_band"] == [None, 1.0, 0.0]
+    near = gates(_stats({30.0: [40] * 20, 70.0: [10] * 4}, view_cos=[0.95] * 18 + [0.2] * 6), real)
+    assert near["car_view"]["pass"] and near["car_view"]["diff_per_band"] == {"20-40": pytest.approx(-0.1)}
+    # half the cars side-on where real ones are all end-on: fails; the 4-car band is not judged
+    far = gates(_stats({30.0: [40] * 20, 70.0: [10] * 4}, view_cos=[0.95] * 10 + [0.2] * 14), real)
+    assert not far["car_view"]["pass"] and set(far["car_view"]["diff_per_band"]) == {"20-40"}
