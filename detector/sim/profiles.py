@@ -58,6 +58,14 @@ class SensorProfile:
     road_half_width: tuple[float, float] = (4.5, 8.5)
     building_setback: tuple[float, float] = (0.5, 6.0)
     vegetation_per_side: tuple[int, int] = (0, 6)
+    # the layout: a lot of cars parked across the street on this share of roadside stretches; parked cars
+    # along each kerb (chance per slot, times ``traffic``; metres between slots); moving vehicles in the
+    # lanes (Poisson mean, times ``traffic``); cars on a cross street (0 .. this many)
+    parking_lot_share: float = 0.3
+    kerb_parking: float = 0.55
+    kerb_gap: tuple[float, float] = (4.8, 9.0)
+    lane_traffic: float = 6.0
+    cross_cars_max: int = 4
     car_length_range: tuple[float, float] = (3.2, 5.6)
     car_width_range: tuple[float, float] = (1.45, 2.1)
     car_height_range: tuple[float, float] = (1.3, 1.95)
@@ -113,6 +121,15 @@ PROFILES: dict[str, SensorProfile] = {
         detect_slope=2.5,
         # KITTI's labelled cars (dev frames): 2D boxes from 18 px up, 95 % with >= 10 returns
         label_min_height_px=18.0,
+        # KITTI's cars are seen end-on (front or rear to the sensor) 97 % of the time (dev frames,
+        # reports/realism); lots across the street on 30 % of roadside stretches made half the cars beyond
+        # 20 m side-on. Rarer lots and cross traffic, denser kerbside rows and lanes keep ~4 labelled cars
+        # per camera view (real: 4.3).
+        parking_lot_share=0.05,
+        kerb_parking=0.9,
+        kerb_gap=(4.8, 7.5),
+        lane_traffic=8.0,
+        cross_cars_max=2,
         label_min_points=10,
         # Karlsruhe's streets: narrower, buildings close to the sidewalk, more trees
         road_half_width=(3.5, 7.0),

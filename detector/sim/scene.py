@@ -273,7 +273,7 @@ def _roadside(scene: Scene, rng, prof: SensorProfile, side: int, cross_s, cross_
         zc = float(ground.height(np.array(x), np.array(y)))
         scene.add_box(float(x), float(y), zc - 0.6, b - a, road.sidewalk, 0.75, road.angle, 0.3)
         t_b = side * (road.half_width + road.sidewalk)
-        if rng.random() < 0.3:
+        if rng.random() < prof.parking_lot_share:
             _parking_lot(scene, rng, prof, road, a, b, side, t_b)
             continue
         _frontage(scene, rng, prof, side, a, b, t_b)
@@ -340,19 +340,19 @@ def _parked_cars(rng, prof: SensorProfile, road: Road, place) -> None:
     for side in (-1, 1):
         pos = S_MIN + float(rng.uniform(0, 6))
         while pos < S_MAX:
-            if rng.random() < 0.55 * prof.traffic:
+            if rng.random() < prof.kerb_parking * prof.traffic:
                 heading = road.angle + (0.0 if rng.random() < 0.7 else np.pi) + float(rng.normal(0, 0.04))
                 t_pos = side * (road.half_width - 1.1 - rng.uniform(0, 0.3))
                 if rng.random() < 0.1:
                     place(_van, pos, t_pos, heading, 3.0)
                 else:
                     place(_car, pos, t_pos, heading, 2.4, prof)
-            pos += float(rng.uniform(4.8, 9.0))
+            pos += float(rng.uniform(*prof.kerb_gap))
 
 
 def _traffic(rng, prof: SensorProfile, road: Road, place) -> None:
     """Moving traffic in the lanes, both directions: cars, vans, trucks, cyclists."""
-    for _ in range(int(rng.poisson(6 * prof.traffic))):
+    for _ in range(int(rng.poisson(prof.lane_traffic * prof.traffic))):
         lane = float(rng.choice([-1, 1]))
         heading = road.angle + (0.0 if lane < 0 else np.pi) + float(rng.normal(0, 0.03))
         t_pos = lane * road.half_width * float(rng.uniform(0.15, 0.5))
@@ -370,7 +370,7 @@ def _traffic(rng, prof: SensorProfile, road: Road, place) -> None:
 
 def _cross_traffic(rng, prof: SensorProfile, road: Road, cross_s: float, place) -> None:
     """Cars on the cross street, turning, any heading."""
-    for _ in range(int(rng.integers(0, 5))):
+    for _ in range(int(rng.integers(0, prof.cross_cars_max + 1))):
         t_pos = float(rng.choice([-1, 1])) * float(rng.uniform(road.half_width + 3, 40))
         heading = road.angle + np.pi / 2 * float(rng.choice([-1, 1])) + float(rng.normal(0, 0.3))
         place(_car, cross_s + float(rng.uniform(-2.5, 2.5)), t_pos, heading, 2.4, prof)
