@@ -17,9 +17,9 @@ Statistics (all from the LiDAR frame: x forward, y left, z up; range = horizonta
   360 deg, so this restriction is applied to both sides to keep the car statistics comparable. For those:
   points inside each box (median per 10 m band), l/w/h mean and std, cars per frame, occlusion level mix
   (0/1/2/3) and truncation mix (0, (0,0.15], (0.15,0.3], (0.3,0.5], >0.5), and how each car is seen:
-  ``|cos(heading - bearing)|`` (1 = its front or rear faces the sensor, 0 = its side does; KITTI's
-  ``rotation_y - alpha`` is the bearing), as the share of cars seen end-on (above cos 45 deg) per 20 m
-  band. Where the points of a car lie relative to its box centre follows from that: an end-on car shows
+  ``|cos(heading - bearing)|`` (1 = its front or rear faces the sensor, 0 = its side does; it equals
+  ``|sin(alpha)|`` of a KITTI label), as the share of cars seen end-on (above cos 45 deg) overall and per
+  20 m band (cars beyond 80 m count only overall). Where the points of a car lie relative to its box centre follows from that: an end-on car shows
   its near face, about l / 2 in front of the centre; a side-on one about w / 2.
 
 Gates (per sim column): reflectance median within 20 % of real; zero-reflectance fraction within 0.04

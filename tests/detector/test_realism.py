@@ -162,3 +162,29 @@ def test_view_gate_holds_each_band_with_enough_real_cars_to_the_tolerance():
     # half the cars side-on where real ones are all end-on: fails; the 4-car band is not judged
     far = gates(_stats({30.0: [40] * 20, 70.0: [10] * 4}, view_cos=[0.95] * 10 + [0.2] * 14), real)
     assert not far["car_view"]["pass"] and set(far["car_view"]["diff_per_band"]) == {"20-40"}
+
+
+def test_view_cos_agrees_with_the_annotators_observation_angle(real_data):
+    """Through the real labels' own conversion: KITTI's alpha is the angle between the line of sight and
+    the car's heading, so a car seen end-on has |sin(alpha)| = 1, as |cos(heading - bearing)| does."""
+    from detector.kitti import KittiDataset
+    from detector.sim.realism import car_records, frame_ids, in_camera_fov
+
+    ds = KittiDataset(real_data / "kitti")
+    got, want = [], []
+    for fid in frame_ids(real_data / "kitti", "dev", 8):
+        frame = ds.read(fid)
+        got.extend(car_records(frame)["view_cos"])
+        want.extend(abs(np.sin(frame.objects[i].alpha)) for i in in_camera_fov(frame))
+    assert len(got) > 10
+    assert np.allclose(got, want, atol=0.02)  # alpha is rounded to 0.01 rad in label_2
+
+
+def test_view_gate_fails_an_empty_sim_band_and_passes_when_no_band_has_enough_real_cars():
+    from detector.sim.realism import gates
+
+    real = _stats({30.0: [40] * 20})
+    empty = gates(_stats({10.0: [400] * 20}), real)["car_view"]  # no sim car at 20-40 m
+    assert not empty["pass"] and empty["diff_per_band"] == {"20-40": None}
+    few = gates(_stats({30.0: [40] * 20}, view_cos=[0.1] * 20), _stats({30.0: [40] * 9}))["car_view"]
+    assert few["pass"] and few["diff_per_band"] == {}  # 9 real cars: too few to judge the band
