@@ -66,6 +66,8 @@ class SensorProfile:
     kerb_gap: tuple[float, float] = (4.8, 9.0)
     lane_traffic: float = 6.0
     cross_cars_max: int = 4
+    # the car body stands this far (m) inside its label box on every side: annotators' boxes have slack
+    body_inset: float = 0.0
     car_length_range: tuple[float, float] = (3.2, 5.6)
     car_width_range: tuple[float, float] = (1.45, 2.1)
     car_height_range: tuple[float, float] = (1.3, 1.95)
@@ -130,6 +132,9 @@ PROFILES: dict[str, SensorProfile] = {
         kerb_gap=(4.8, 7.5),
         lane_traffic=8.0,
         cross_cars_max=2,
+        # a real car's nearest return lies 0.13-0.17 m inside its KITTI box (dev frames, reports/realism);
+        # a body filling the box put it 0.02-0.03 m inside, and taught boxes that sit on the returns
+        body_inset=0.12,
         label_min_points=10,
         # Karlsruhe's streets: narrower, buildings close to the sidewalk, more trees
         road_half_width=(3.5, 7.0),

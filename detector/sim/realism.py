@@ -19,7 +19,11 @@ Statistics (all from the LiDAR frame: x forward, y left, z up; range = horizonta
   (0/1/2/3) and truncation mix (0, (0,0.15], (0.15,0.3], (0.3,0.5], >0.5), and how each car is seen:
   ``|cos(heading - bearing)|`` (1 = its front or rear faces the sensor, 0 = its side does; it equals
   ``|sin(alpha)|`` of a KITTI label), as the share of cars seen end-on (above cos 45 deg) overall and per
-  20 m band (cars beyond 80 m count only overall). Where the points of a car lie relative to its box centre follows from that: an end-on car shows
+  20 m band (cars beyond 80 m count only overall); and how deep inside its box a car's nearest return
+  lies: the box's half-extent along the line of sight minus (range of the centre - range of the nearest
+  return at least 0.3 m above the box bottom), median per 20 m band over cars with 5 such returns or
+  more (0 = a return right on the box's near edge; a detector trained where that holds places the near
+  edge at the nearest return, so a real inset pushes its boxes away by as much). Where the points of a car lie relative to its box centre follows from that: an end-on car shows
   its near face, about l / 2 in front of the centre; a side-on one about w / 2.
 
 Gates (per sim column): reflectance median within 20 % of real; zero-reflectance fraction within 0.04
@@ -36,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..boxes import count_points_in_boxes
+from ..boxes import count_points_in_boxes, points_in_box_mask
 from ..kitti import KittiDataset, KittiFrame
 
 REFL_EDGES = np.linspace(0.0, 1.0, 51)
@@ -159,9 +163,25 @@ def in_camera_fov(frame: KittiFrame, types: tuple[str, ...] = ("Car",)) -> np.nd
     )
 
 
+NEAR_MIN_POINTS = 5  # returns above the box bottom a car needs for its near-face inset
+NEAR_ABOVE_BOTTOM = 0.3  # m: returns lower than this above the box bottom may be ground
+
+
+def near_inset(points: np.ndarray, box: np.ndarray) -> float:
+    """How deep inside ``box`` its nearest return lies along the line of sight (m); NaN when the box holds
+    fewer than ``NEAR_MIN_POINTS`` returns above its bottom."""
+    inside = points_in_box_mask(points, box) & (points[:, 2] > box[2] - box[5] / 2 + NEAR_ABOVE_BOTTOM)
+    if inside.sum() < NEAR_MIN_POINTS:
+        return float("nan")
+    rel = box[6] - np.arctan2(box[1], box[0])
+    half = abs(box[3] / 2 * np.cos(rel)) + abs(box[4] / 2 * np.sin(rel))  # the box's extent towards us
+    nearest = float(np.hypot(points[inside, 0], points[inside, 1]).min())
+    return float(half - (np.hypot(box[0], box[1]) - nearest))
+
+
 def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
     """Per-car arrays of one frame (FOV cars only): range, points inside, l, w, h, |cos(heading -
-    bearing)|, occlusion, truncation."""
+    bearing)|, near-face inset, occlusion, truncation."""
     idx = in_camera_fov(frame)
     boxes = frame.boxes[idx] if len(idx) else np.zeros((0, 7))
     counts = count_points_in_boxes(frame.points, boxes) if len(boxes) else np.zeros(0, dtype=np.int64)
@@ -172,6 +192,7 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
         "w": boxes[:, 4],
         "h": boxes[:, 5],
         "view_cos": np.abs(np.cos(boxes[:, 6] - np.arctan2(boxes[:, 1], boxes[:, 0]))),
+        "near_inset": np.array([near_inset(frame.points, b) for b in boxes], dtype=np.float64),
         "occluded": np.array([frame.objects[i].occluded for i in idx], dtype=np.int64),
         "truncated": np.array([frame.objects[i].truncated for i in idx], dtype=np.float64),
     }
@@ -212,9 +233,17 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
     end_on = cars["view_cos"] > END_ON_COS
     view_n = [int((vband == b).sum()) for b in range(len(VIEW_NAMES))]
     view_share = [_f(end_on[vband == b].mean()) if k else None for b, k in enumerate(view_n)]
+    inset = cars.get("near_inset", np.full(n, np.nan))
+    inset_n, inset_median = [], []
+    for b in range(len(VIEW_NAMES)):
+        v = inset[(vband == b) & np.isfinite(inset)]
+        inset_n.append(int(len(v)))
+        inset_median.append(_f(np.median(v)) if len(v) else None)
     return {
         "n": n,
         "per_frame": n / max(n_frames, 1),
+        "near_inset_median_per_band": inset_median,
+        "n_near_inset_per_band": inset_n,
         "view_bands": VIEW_NAMES,
         "end_on_share_per_band": view_share,
         "n_per_view_band": view_n,
@@ -270,7 +299,9 @@ def dataset_stats(root: str | Path, ids: list[str]) -> dict:
         "range_bands": range_band_stats(np.array(bands), np.array(npts)),
         "ground_fraction": float(np.sum(ground) / max(total, 1)),
         "cars": car_stats(car_arrays, len(ids)),
-        "_car_arrays": {k: v.tolist() for k, v in car_arrays.items()},
+        "_car_arrays": {  # NaN (a car too sparse for its inset) as null: strict JSON
+            k: [_f(x) for x in v] if v.dtype.kind == "f" else v.tolist() for k, v in car_arrays.items()
+        },
     }
 
 
@@ -415,6 +446,17 @@ def _rows(result: dict) -> list[tuple[str, list[str]]]:
                 f"cars seen end-on {b} m (n)",
                 [
                     f"{_fmt(c['cars']['end_on_share_per_band'][i], 2)} ({c['cars']['n_per_view_band'][i]})"
+                    for c in cols
+                ],
+            )
+        )
+    for i, b in enumerate(VIEW_NAMES):
+        rows.append(
+            (
+                f"nearest return inside the box {b} m (m, median; n)",
+                [
+                    f"{_fmt(c['cars'].get('near_inset_median_per_band', [None] * 3)[i], 2)} "
+                    f"({c['cars'].get('n_near_inset_per_band', [0] * 3)[i]})"
                     for c in cols
                 ],
             )

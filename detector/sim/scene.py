@@ -124,6 +124,8 @@ def _car(scene: Scene, rng: np.random.Generator, x, y, yaw, prof: SensorProfile)
     k = len(scene.objects) - 1
     clear = 0.18
     body_h = float(rng.uniform(0.5, 0.6)) * h
+    # the label box holds the car with some slack all round, as an annotator's box does
+    l, w = l - 2 * prof.body_inset, w - 2 * prof.body_inset
     # the body: a sloped hood in front, a shorter slope at the boot
     hood = (0.22 * l, 0.35 * (body_h - clear), 0.1 * l, 0.25 * (body_h - clear))
     obj.primitives.append(scene.add_box(x, y, z0 + clear, l, w, body_h - clear, yaw, paint, k, hood))

@@ -188,3 +188,16 @@ def test_view_gate_fails_an_empty_sim_band_and_passes_when_no_band_has_enough_re
     assert not empty["pass"] and empty["diff_per_band"] == {"20-40": None}
     few = gates(_stats({30.0: [40] * 20}, view_cos=[0.1] * 20), _stats({30.0: [40] * 9}))["car_view"]
     assert few["pass"] and few["diff_per_band"] == {}  # 9 real cars: too few to judge the band
+
+
+def test_near_inset_is_the_depth_of_the_nearest_return_inside_the_box():
+    from detector.sim.realism import near_inset
+
+    box = np.array([20.0, 0.0, -1.0, 4.0, 1.6, 1.5, 0.0])  # ahead, end-on: 2 m of box towards the sensor
+    face = np.array([[18.1, y, z, 0.0] for y in (-0.5, 0.0, 0.5) for z in (-0.9, -0.6, -0.3)])
+    ground = np.array([[18.01, 0.0, -1.7, 0.0]])  # inside the box, but at its bottom: not counted
+    assert near_inset(np.vstack([face, ground]), box) == pytest.approx(0.1)
+    side = box.copy()
+    side[6] = np.pi / 2  # broadside: 0.8 m of box towards the sensor
+    assert near_inset(face + [1.2, 0, 0, 0], side) == pytest.approx(0.8 - (20 - 19.3))
+    assert np.isnan(near_inset(face[:4], box))  # too few returns
