@@ -255,15 +255,16 @@ def _mean_band_coverage(per_draw: Sequence[dict[str, Any]]) -> dict[str, Any]:
         return out
     for lvl in per_draw[0]["bands"]:
         cells = per_draw[0]["bands"][lvl]
-        mean = {c: _finite_mean([d["bands"][lvl][c] for d in per_draw]) for c in cells}
+        mean = {c: finite_mean([d["bands"][lvl][c] for d in per_draw]) for c in cells}
         out["bands"][lvl] = mean
         finite = [abs(v - float(lvl)) for v in mean.values() if np.isfinite(v)]
         out["worst_abs_error"][lvl] = max(finite) if finite else float("nan")
-        out["mean_draw_worst"][lvl] = _finite_mean([d["worst_abs_error"][lvl] for d in per_draw])
+        out["mean_draw_worst"][lvl] = finite_mean([d["worst_abs_error"][lvl] for d in per_draw])
     return out
 
 
-def _finite_mean(values: Sequence[float]) -> float:
+def finite_mean(values: Sequence[float]) -> float:
+    """The mean of the finite values (NaN when there is none)."""
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
     return float(v.mean()) if len(v) else float("nan")

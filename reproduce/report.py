@@ -11,7 +11,7 @@ import numpy as np
 
 from calibrators.conformal import MIN_BAND
 
-from .experiments import TABLE_COLUMNS
+from .experiments import TABLE_COLUMNS, finite_mean
 
 # Feng et al. 2019, transcribed from ../shared/paper/feng2019-can-we-trust-you.tex.
 PAPER_TABLE1 = {
@@ -42,12 +42,6 @@ def _f(v: Any, nd: int = 3) -> str:
     if v is None or (isinstance(v, float) and not np.isfinite(v)):
         return "–"
     return f"{v:.{nd}f}"
-
-
-def _mean_finite(values: list[float]) -> float:
-    v = np.asarray(values, dtype=np.float64)
-    v = v[np.isfinite(v)]
-    return float(v.mean()) if v.size else float("nan")
 
 
 def _floats(values: list[Any]) -> list[float]:
@@ -168,7 +162,7 @@ def claims(res: dict[str, Any]) -> list[tuple[str, str, bool]]:
             )
         )
     sr = res.get("served_refit")
-    served = {m: _mean_finite(_floats(d["avg_ece"])) for m, d in (sr or {}).get("methods", {}).items()}
+    served = {m: finite_mean(_floats(d["avg_ece"])) for m, d in (sr or {}).get("methods", {}).items()}
     served = {m: v for m, v in served.items() if np.isfinite(v)}
     if served:
         best = min(served, key=served.__getitem__)
@@ -477,7 +471,7 @@ def _bands(res: dict[str, Any]) -> list[str]:
                     dom,
                     name,
                     *(
-                        f"{_f(b['cls'][k])} / {_f(_mean_finite([b[r][k] for r in b if r != 'cls']))}"
+                        f"{_f(b['cls'][k])} / {_f(finite_mean([b[r][k] for r in b if r != 'cls']))}"
                         for k in bands
                     ),
                 ]
@@ -613,16 +607,16 @@ def _served_refit(res: dict[str, Any]) -> list[str]:
         f"{sr.get('held_frames', '?')} frames. The paper's 1 % refit: 0.030.",
         "",
     ]
-    rows = [[name, _f(_mean_finite(_floats(v)), 4), "", "", ""] for name, v in sr.get("base", {}).items()]
+    rows = [[name, _f(finite_mean(_floats(v)), 4), "", "", ""] for name, v in sr.get("base", {}).items()]
     for m, d in sr["methods"].items():
         avg = _floats(d["avg_ece"])
         finite = [x for x in avg if np.isfinite(x)]
         sd = float(np.std(finite)) if len(finite) > 1 else float("nan")
-        secs = _mean_finite(_floats(d.get("seconds", [])))
+        secs = finite_mean(_floats(d.get("seconds", [])))
         rows.append(
             [
                 f"{m} (refit)",
-                _f(_mean_finite(avg), 4),
+                _f(finite_mean(avg), 4),
                 _f(sd, 4),
                 f"{sum(x <= 0.02 for x in finite)} of {len(avg)}",
                 f"{secs:.1f} s" if np.isfinite(secs) else "–",

@@ -68,9 +68,20 @@ class _HeadGuard:
 
     header_timer: asyncio.TimerHandle | None = None
     upgraded = False
-    max_head: int
     loop: asyncio.AbstractEventLoop
     transport: asyncio.Transport
+
+    def __init__(self, config, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(config, *args, **kwargs)  # type: ignore[call-arg]
+        self.max_head: int = config.h11_max_incomplete_event_size or DEFAULT_MAX_INCOMPLETE_EVENT_SIZE
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)  # type: ignore[misc]
+        self._arm_header_timer()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._cancel_header_timer()
+        super().connection_lost(exc)  # type: ignore[misc]
 
     def _awaiting_head(self) -> bool:
         raise NotImplementedError
@@ -132,20 +143,9 @@ class _HeadGuard:
 
 
 class GuardedH11Protocol(_HeadGuard, H11Protocol):
-    def __init__(self, config, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
-        super().__init__(config, *args, **kwargs)
-        # h11 checks its limit only while a head is incomplete: a larger head that arrives in one read
-        # would pass. The limit is checked here whenever h11 is about to parse a head from its buffer
-        # (after each read, and for a pipelined request once the previous response is done).
-        self.max_head = config.h11_max_incomplete_event_size or DEFAULT_MAX_INCOMPLETE_EVENT_SIZE
-
-    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
-        super().connection_made(transport)
-        self._arm_header_timer()
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._cancel_header_timer()
-        super().connection_lost(exc)
+    """h11 checks its limit only while a head is incomplete: a larger head that arrives in one read would
+    pass. The limit is checked here whenever h11 is about to parse a head from its buffer (after each
+    read, and for a pipelined request once the previous response is done)."""
 
     def _awaiting_head(self) -> bool:
         return self.conn.their_state is h11.IDLE and (self.cycle is None or self.cycle.response_complete)
@@ -177,18 +177,9 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
 
     def __init__(self, config, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
         super().__init__(config, *args, **kwargs)
-        self.max_head = config.h11_max_incomplete_event_size or DEFAULT_MAX_INCOMPLETE_EVENT_SIZE
         self.in_head = True  # the parser is between messages or inside a request head
         self.head_buf = b""  # the bytes of the current, incomplete head read so far
         self.parsed_head = 0  # request line + header bytes of the head being parsed, from callbacks
-
-    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
-        super().connection_made(transport)
-        self._arm_header_timer()
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._cancel_header_timer()
-        super().connection_lost(exc)
 
     def _awaiting_head(self) -> bool:
         # the parser in a head, and no response owed: a head that arrives while a request is in the app

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..boxes import count_points_in_boxes, points_in_box_mask
+from ..boxes import points_in_box_mask
 from ..kitti import KittiDataset, KittiFrame
 
 REFL_EDGES = np.linspace(0.0, 1.0, 51)
@@ -167,10 +167,12 @@ NEAR_MIN_POINTS = 5  # returns above the box bottom a car needs for its near-fac
 NEAR_ABOVE_BOTTOM = 0.3  # m: returns lower than this above the box bottom may be ground
 
 
-def near_inset(points: np.ndarray, box: np.ndarray) -> float:
+def near_inset(points: np.ndarray, box: np.ndarray, in_box: np.ndarray | None = None) -> float:
     """How deep inside ``box`` its nearest return lies along the line of sight (m); NaN when the box holds
-    fewer than ``NEAR_MIN_POINTS`` returns above its bottom."""
-    inside = points_in_box_mask(points, box) & (points[:, 2] > box[2] - box[5] / 2 + NEAR_ABOVE_BOTTOM)
+    fewer than ``NEAR_MIN_POINTS`` returns above its bottom. ``in_box``: the box's point mask, if known."""
+    if in_box is None:
+        in_box = points_in_box_mask(points, box)
+    inside = in_box & (points[:, 2] > box[2] - box[5] / 2 + NEAR_ABOVE_BOTTOM)
     if inside.sum() < NEAR_MIN_POINTS:
         return float("nan")
     rel = box[6] - np.arctan2(box[1], box[0])
@@ -184,7 +186,8 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
     bearing)|, near-face inset, occlusion, truncation."""
     idx = in_camera_fov(frame)
     boxes = frame.boxes[idx] if len(idx) else np.zeros((0, 7))
-    counts = count_points_in_boxes(frame.points, boxes) if len(boxes) else np.zeros(0, dtype=np.int64)
+    masks = [points_in_box_mask(frame.points, b) for b in boxes]  # one pass per box: counts and insets
+    counts = np.array([int(m.sum()) for m in masks], dtype=np.int64)
     return {
         "range": np.hypot(boxes[:, 0], boxes[:, 1]),
         "points": counts.astype(np.int64),
@@ -192,7 +195,9 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
         "w": boxes[:, 4],
         "h": boxes[:, 5],
         "view_cos": np.abs(np.cos(boxes[:, 6] - np.arctan2(boxes[:, 1], boxes[:, 0]))),
-        "near_inset": np.array([near_inset(frame.points, b) for b in boxes], dtype=np.float64),
+        "near_inset": np.array(
+            [near_inset(frame.points, b, m) for b, m in zip(boxes, masks, strict=True)], dtype=np.float64
+        ),
         "occluded": np.array([frame.objects[i].occluded for i in idx], dtype=np.int64),
         "truncated": np.array([frame.objects[i].truncated for i in idx], dtype=np.float64),
     }
