@@ -24,7 +24,9 @@ Statistics (all from the LiDAR frame: x forward, y left, z up; range = horizonta
   return at least 0.3 m above the box bottom), median per 20 m band over cars with 5 such returns or
   more (0 = a return right on the box's near edge; a detector trained where that holds places the near
   edge at the nearest return, so a real inset pushes its boxes away by as much). Where the points of a car lie relative to its box centre follows from that: an end-on car shows
-  its near face, about l / 2 in front of the centre; a side-on one about w / 2.
+  its near face, about l / 2 in front of the centre; a side-on one about w / 2. And how high on a car its
+  returns lie: the median of ``(z - box bottom) / h`` over the car's returns (0 = the box bottom, 1 = its
+  top), median per 20 m band over cars with 10 returns or more.
 
 Gates (per sim column): reflectance median within 20 % of real; zero-reflectance fraction within 0.04
 absolute; elevation median within 1 deg; median points per car within 25 % of real in every 10 m band
@@ -181,9 +183,21 @@ def near_inset(points: np.ndarray, box: np.ndarray, in_box: np.ndarray | None = 
     return float(half - (np.hypot(box[0], box[1]) - nearest))
 
 
+HEIGHT_MIN_POINTS = 10  # returns a car needs for the height of its returns in the box
+
+
+def height_in_box(points: np.ndarray, box: np.ndarray, in_box: np.ndarray) -> float:
+    """Median height of a car's returns in its box as a fraction of the box height (0 = bottom, 1 = top);
+    NaN with fewer than ``HEIGHT_MIN_POINTS`` returns. Shows which surfaces the sensor sees: a car seen
+    mostly on its roof and bonnet sits high, one seen on its sides and bumper low."""
+    if in_box.sum() < HEIGHT_MIN_POINTS:
+        return float("nan")
+    return float(np.median((points[in_box, 2] - (box[2] - box[5] / 2)) / box[5]))
+
+
 def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
     """Per-car arrays of one frame (FOV cars only): range, points inside, l, w, h, |cos(heading -
-    bearing)|, near-face inset, occlusion, truncation."""
+    bearing)|, near-face inset, height of the returns in the box, occlusion, truncation."""
     idx = in_camera_fov(frame)
     boxes = frame.boxes[idx] if len(idx) else np.zeros((0, 7))
     masks = [points_in_box_mask(frame.points, b) for b in boxes]  # one pass per box: counts and insets
@@ -197,6 +211,9 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
         "view_cos": np.abs(np.cos(boxes[:, 6] - np.arctan2(boxes[:, 1], boxes[:, 0]))),
         "near_inset": np.array(
             [near_inset(frame.points, b, m) for b, m in zip(boxes, masks, strict=True)], dtype=np.float64
+        ),
+        "height_in_box": np.array(
+            [height_in_box(frame.points, b, m) for b, m in zip(boxes, masks, strict=True)], dtype=np.float64
         ),
         "occluded": np.array([frame.objects[i].occluded for i in idx], dtype=np.int64),
         "truncated": np.array([frame.objects[i].truncated for i in idx], dtype=np.float64),
@@ -244,9 +261,17 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
         v = inset[(vband == b) & np.isfinite(inset)]
         inset_n.append(int(len(v)))
         inset_median.append(_f(np.median(v)) if len(v) else None)
+    height = cars.get("height_in_box", np.full(n, np.nan))
+    height_n, height_median = [], []
+    for b in range(len(VIEW_NAMES)):
+        v = height[(vband == b) & np.isfinite(height)]
+        height_n.append(int(len(v)))
+        height_median.append(_f(np.median(v)) if len(v) else None)
     return {
         "n": n,
         "per_frame": n / max(n_frames, 1),
+        "height_in_box_median_per_band": height_median,
+        "n_height_in_box_per_band": height_n,
         "near_inset_median_per_band": inset_median,
         "n_near_inset_per_band": inset_n,
         "view_bands": VIEW_NAMES,
@@ -462,6 +487,17 @@ def _rows(result: dict) -> list[tuple[str, list[str]]]:
                 [
                     f"{_fmt(c['cars'].get('near_inset_median_per_band', [None] * 3)[i], 2)} "
                     f"({c['cars'].get('n_near_inset_per_band', [0] * 3)[i]})"
+                    for c in cols
+                ],
+            )
+        )
+    for i, b in enumerate(VIEW_NAMES):
+        rows.append(
+            (
+                f"returns' height in the box {b} m (of h, median; n)",
+                [
+                    f"{_fmt(c['cars'].get('height_in_box_median_per_band', [None] * 3)[i], 2)} "
+                    f"({c['cars'].get('n_height_in_box_per_band', [0] * 3)[i]})"
                     for c in cols
                 ],
             )

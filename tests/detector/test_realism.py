@@ -201,3 +201,17 @@ def test_near_inset_is_the_depth_of_the_nearest_return_inside_the_box():
     side[6] = np.pi / 2  # broadside: 0.8 m of box towards the sensor
     assert near_inset(face + [1.2, 0, 0, 0], side) == pytest.approx(0.8 - (20 - 19.3))
     assert np.isnan(near_inset(face[:4], box))  # too few returns
+
+
+def test_height_in_box_is_the_median_return_height_as_a_fraction_of_the_box():
+    from detector.boxes import points_in_box_mask
+    from detector.sim.realism import height_in_box
+
+    box = np.array([20.0, 0.0, -1.0, 4.0, 1.6, 1.5, 0.0])  # bottom at z = -1.75, top at -0.25
+    low = np.array([[18.5, y, -1.45, 0.0] for y in np.linspace(-0.5, 0.5, 8)])  # 0.2 of h
+    roof = np.array([[20.0, y, -0.4, 0.0] for y in np.linspace(-0.5, 0.5, 5)])  # 0.9 of h
+    pts = np.vstack([low, roof])
+    assert height_in_box(pts, box, points_in_box_mask(pts, box)) == pytest.approx(0.2)
+    pts = np.vstack([low[:3], roof, roof + [0.5, 0, 0, 0]])
+    assert height_in_box(pts, box, points_in_box_mask(pts, box)) == pytest.approx(0.9)
+    assert np.isnan(height_in_box(low, box, points_in_box_mask(low, box)))  # 8 returns: too few
