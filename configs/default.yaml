@@ -3,7 +3,7 @@
 # frames (configs/finetune-real.yaml). Sized for this 2-core CPU: 0.2 m grid, 70.4 m x 64 m, half width, a
 # shallower backbone than the published (3, 6, 6, 3): 0.25 s per training frame on one thread on an idle
 # machine, 0.55 s on a busy one (measured), so the 19.5 k frame-iterations below take 1.5 to 3 h here
-# (1 torch thread + 1 loader worker). Validation AP still rose 7 points from epoch 5 to 6, hence 13 epochs.
+# (1 torch thread; 2 threads since 12-13 14:15: ~0.29 s per batch of 2). Validation AP still rose 7 points from epoch 5 to 6, hence 13 epochs.
 # Data: calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 (train: 1500 frames)
 # Input: the last channel is point density, not reflectance: simulated reflectance matches the real
 # histogram only in the aggregate (reports/realism), and a user's sensor may report another scale.
@@ -26,5 +26,5 @@ augment: {rotation: 0.39, scale: [0.95, 1.05], point_dropout: 0.1, beam_dropout:
           reflectance_gain: 0.1, reflectance_noise: 0.02}
 val_frames: 100
 workers: 1
-threads: 1  # one core for the network, one for the augmenting loader worker
+threads: 2  # the loader worker takes ~7 % of a core: 2 torch threads train 1.45x faster here (1.18 -> 1.72 it/s)
 seed: 0

@@ -34,5 +34,5 @@ augment: {rotation: 0.39, scale: [0.9, 1.1], point_dropout: 0.2, beam_dropout: 6
 mix_split: train
 mix_ratio: 2.0  # 0.5 cost 7 points of kitti64 AP after the 3 + 10-epoch pre-training (reports/default-mix05)
 workers: 1
-threads: 1
+threads: 2  # as configs/default.yaml
 seed: 0
