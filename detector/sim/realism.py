@@ -255,18 +255,14 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
     end_on = cars["view_cos"] > END_ON_COS
     view_n = [int((vband == b).sum()) for b in range(len(VIEW_NAMES))]
     view_share = [_f(end_on[vband == b].mean()) if k else None for b, k in enumerate(view_n)]
-    inset = cars.get("near_inset", np.full(n, np.nan))
-    inset_n, inset_median = [], []
-    for b in range(len(VIEW_NAMES)):
-        v = inset[(vband == b) & np.isfinite(inset)]
-        inset_n.append(int(len(v)))
-        inset_median.append(_f(np.median(v)) if len(v) else None)
-    height = cars.get("height_in_box", np.full(n, np.nan))
-    height_n, height_median = [], []
-    for b in range(len(VIEW_NAMES)):
-        v = height[(vband == b) & np.isfinite(height)]
-        height_n.append(int(len(v)))
-        height_median.append(_f(np.median(v)) if len(v) else None)
+
+    def view_band_medians(key: str) -> tuple[list[float | None], list[int]]:
+        values = cars.get(key, np.full(n, np.nan))
+        finite = [values[(vband == b) & np.isfinite(values)] for b in range(len(VIEW_NAMES))]
+        return [_f(np.median(v)) if len(v) else None for v in finite], [int(len(v)) for v in finite]
+
+    inset_median, inset_n = view_band_medians("near_inset")
+    height_median, height_n = view_band_medians("height_in_box")
     return {
         "n": n,
         "per_frame": n / max(n_frames, 1),
@@ -480,28 +476,17 @@ def _rows(result: dict) -> list[tuple[str, list[str]]]:
                 ],
             )
         )
-    for i, b in enumerate(VIEW_NAMES):
-        rows.append(
-            (
-                f"nearest return inside the box {b} m (m, median; n)",
-                [
-                    f"{_fmt(c['cars'].get('near_inset_median_per_band', [None] * 3)[i], 2)} "
-                    f"({c['cars'].get('n_near_inset_per_band', [0] * 3)[i]})"
-                    for c in cols
-                ],
-            )
-        )
-    for i, b in enumerate(VIEW_NAMES):
-        rows.append(
-            (
-                f"returns' height in the box {b} m (of h, median; n)",
-                [
-                    f"{_fmt(c['cars'].get('height_in_box_median_per_band', [None] * 3)[i], 2)} "
-                    f"({c['cars'].get('n_height_in_box_per_band', [0] * 3)[i]})"
-                    for c in cols
-                ],
-            )
-        )
+    for key, title in (
+        ("near_inset", "nearest return inside the box {} m (m, median; n)"),
+        ("height_in_box", "returns' height in the box {} m (of h, median; n)"),
+    ):
+        for i, b in enumerate(VIEW_NAMES):
+            cells = [
+                f"{_fmt(c['cars'].get(f'{key}_median_per_band', [None] * 3)[i], 2)} "
+                f"({c['cars'].get(f'n_{key}_per_band', [0] * 3)[i]})"
+                for c in cols
+            ]
+            rows.append((title.format(b), cells))
     for j in range(4):
         add(f"occlusion {j} fraction", lambda c, j=j: c["cars"]["occlusion_mix"][j])
     for j, b in enumerate(TRUNC_BINS):
