@@ -77,6 +77,7 @@ class FileStore:
         self.reload_interval = reload_interval
         self._mutex = threading.Lock()
         self._checked = 0.0
+        self._ready = False  # _active is loaded
         self._pointer_raw: bytes | None = None
         self._failed: tuple | None = (
             None  # the pointer (and file state) last refused: retried when it changes
@@ -96,6 +97,7 @@ class FileStore:
         if self.read_only_reason is not None:
             log.error("calibration store is read-only: %s", self.read_only_reason)
         self._active = self._load_active_or_fallback()
+        self._ready = True
 
     # -- writability and locking ------------------------------------------------------------------
     def _probe(self) -> str | None:
@@ -125,6 +127,9 @@ class FileStore:
             with fh:
                 fcntl.flock(fh, fcntl.LOCK_EX)
                 try:
+                    if self._ready:  # under the lock: the version another worker just activated
+                        self._checked = time.monotonic()
+                        self._refresh()
                     yield
                 finally:
                     fcntl.flock(fh, fcntl.LOCK_UN)

@@ -215,3 +215,18 @@ def test_a_failed_activation_is_not_logged_as_one(store, tmp_path, monkeypatch):
         store.activate(0, "rollback")
     assert (store.root / "activations.jsonl").read_bytes() == log_before
     assert store.active().version == v and _reopen(tmp_path).active().version == v
+
+
+def test_a_transaction_builds_on_the_version_another_worker_just_activated(tmp_path):
+    cs = CalibratorSet("temperature").fit(miscalibrated_samples(500, 0), model_sha256=SHA)
+    cs.save(tmp_path / "bundle_calibrators.json")
+
+    def worker():  # each worker caches the active set for 60 s between reads
+        return FileStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json", reload_interval=60.0)
+
+    a, b = worker(), worker()
+    assert b.active().version == 0  # b's cache is fresh
+    first = _new(a, 1)  # a recalibration on worker a activates version 1
+    assert first == 1 and b.active().version == 0  # b's reads may lag by up to the interval ...
+    second = _new(b, 2)  # ... but under the writers' lock b builds on version 1, not on its cached 0
+    assert second == 2 and b.lineage(2) == [1, 0] and b.active().version == 2
