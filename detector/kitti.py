@@ -176,7 +176,11 @@ _CALIB_SHAPES = {
 }
 
 
+_MAX_CONDITION = 1e12  # a calib transform's 3x3 part beyond this condition number is singular
+
+
 def parse_calib(text: str, where: str = "calib") -> KittiCalib:
+    """The calib file's matrices; DataFormatError when one is missing, malformed or singular."""
     values: dict[str, np.ndarray] = {}
     for i, line in enumerate(text.splitlines()):
         if not line.strip():
@@ -200,6 +204,9 @@ def parse_calib(text: str, where: str = "calib") -> KittiCalib:
     missing = [k for k in _CALIB_SHAPES if k not in values]
     if missing:
         raise DataFormatError(f"{where}: missing {', '.join(missing)}")
+    for key in ("R0_rect", "Tr_velo_to_cam", "P2"):  # the transforms boxes and points go through
+        if not np.linalg.cond(values[key][:, :3]) < _MAX_CONDITION:
+            raise DataFormatError(f"{where}: {key} is singular (its 3x3 part cannot be inverted)")
     return KittiCalib(
         P=[values[f"P{i}"] for i in range(4)],
         R0_rect=values["R0_rect"],

@@ -154,6 +154,8 @@ def _pcd_header(data: bytes, where: str) -> tuple[list[str], int]:
             continue
         lines.append(line)
         if line.startswith("DATA"):  # as pypcd4 ends the header
+            if line.split()[0] != "DATA":
+                raise DataFormatError(f"{where}: header ends on {line.split()[0]!r}, not on a DATA line")
             return lines, offset
         if len(lines) >= _PCD_HEADER_LINES:
             raise DataFormatError(
@@ -422,7 +424,8 @@ def parse_pointcloud2(
             f"point_step {point_step}) need {row_step * (height - 1) + width * point_step}"
         )
     record = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
-    rec = np.ndarray((height, width), record, buffer=buf, strides=(row_step, point_step)).reshape(-1)
+    stride = row_step if height > 1 else width * point_step  # one row: its stride is never taken
+    rec = np.ndarray((height, width), record, buffer=buf, strides=(stride, point_step)).reshape(-1)
     cols = [rec[n].astype(np.float32) for n in ("x", "y", "z")]
     value = rec[inten].astype(np.float32) if inten else np.zeros(len(rec), np.float32)
     pts = np.column_stack([*cols, value])

@@ -170,7 +170,7 @@ def parse_infer_request(body: bytes, header_length: str | None, max_points: int)
             raise ProtocolError(f"input {name!r}: no binary_data_size, so 'data' must be a list of numbers")
         try:
             arr = np.asarray(data, dtype=np.float32)
-        except (ValueError, TypeError):
+        except (ValueError, TypeError, OverflowError):
             raise ProtocolError(f"input {name!r}: data must be numbers (a flat or nested list)") from None
         if arr.size != n * k:
             raise ProtocolError(f"input {name!r}: data holds {arr.size} values, shape {shape} needs {n * k}")
@@ -193,7 +193,7 @@ def _requested_outputs(doc: dict[str, Any], binary_default: bool) -> tuple[list[
     names, binary = [], {}
     for o in wanted:
         name = o.get("name")
-        if name not in OUTPUTS:
+        if not isinstance(name, str) or name not in OUTPUTS:
             raise ProtocolError(f"unknown output {name!r}: expected some of {', '.join(OUTPUTS)}")
         params = o.get("parameters") or {}
         names.append(name)
@@ -213,7 +213,10 @@ def request_options(parameters: dict[str, Any]) -> tuple[float | None, str | Non
     if isinstance(levels, list):
         if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in levels):
             raise ProtocolError("parameter levels must be numbers")
-        levels = ",".join(repr(float(v)) for v in levels)
+        try:
+            levels = ",".join(repr(float(v)) for v in levels)
+        except OverflowError:
+            raise ProtocolError("parameter levels must be numbers in (0, 1)") from None
     elif levels is not None and not isinstance(levels, str):
         raise ProtocolError("parameter levels must be a string '0.68,0.95' or a list of numbers")
     calibrated = parameters.get("calibrated", True)

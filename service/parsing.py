@@ -63,6 +63,7 @@ async def receive_frames(
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
     settings = getattr(request.app.state, "settings", None)
     max_bytes = settings.max_body_bytes if settings is not None else None
+    labels_bytes = settings.max_labels_bytes if settings is not None else DEFAULT_MAX_LABELS_BYTES
     if fmt == POINTCLOUD2 or ctype == "application/json":
         if fmt != POINTCLOUD2 or ctype != "application/json":
             raise APIError(
@@ -76,8 +77,11 @@ async def receive_frames(
             raise bad_request(f"unknown format {fmt!r}: expected one of {', '.join(RAW_FORMATS)}")
         return ReceivedFrames(fmt or "kitti", body=await request.body(), max_bytes=max_bytes)
     if ctype == "multipart/form-data":
+        # a text part (JSON labels sent as a field) may be as large as the body: _part_texts holds
+        # labels to their own limit (413 labels_too_large), not Starlette's 1 MB part default
+        part = max(max_bytes or 0, labels_bytes + 1, 1 << 20)
         try:
-            form = await request.form(max_files=max_frames * 3 + 4, max_fields=64)
+            form = await request.form(max_files=max_frames * 3 + 4, max_fields=64, max_part_size=part)
         except (BodyError, ClientDisconnect):
             raise  # 413 / 408 (service.body_limit), a client gone: not a malformed body
         except Exception as exc:  # noqa: BLE001 - starlette raises several kinds on broken multipart
@@ -88,7 +92,15 @@ async def receive_frames(
             if isinstance(v, UploadFile) and (k == field if field else k in ("file", "files", "frames"))
         ]
         if not uploads:
-            raise bad_request("multipart body holds no point file (use the field 'file', one per frame)")
+            names = (field,) if field else ("file", "files", "frames")
+            if any(k in names for k in form.keys()):
+                raise bad_request(
+                    f"the field {names[0]!r} came as a text field: send each frame as a file part "
+                    "(a filename in its Content-Disposition)"
+                )
+            raise bad_request(
+                f"multipart body holds no point file (use the field {names[0]!r}, one per frame)"
+            )
         if len(uploads) > max_frames:
             raise APIError(413, "too_many_frames", f"{len(uploads)} frames, the limit is {max_frames}")
         return ReceivedFrames(fmt, uploads=uploads, form=form, max_bytes=max_bytes)
@@ -194,7 +206,7 @@ def read_calibs(form: FormData | None, n_frames: int, max_bytes: int) -> list[Ki
     if len(items) != n_frames:
         raise APIError(422, "invalid_calib", f"{n_frames} frames need as many calib files; got {len(items)}")
     out = []
-    for i, text in enumerate(_part_texts(items, max_bytes)):
+    for i, text in enumerate(_part_texts(items, max_bytes, "invalid_calib", "calib files")):
         try:
             out.append(parse_calib(text, f"calib #{i}"))
         except DataFormatError as exc:
@@ -307,9 +319,12 @@ def labels_from_kitti(
     return out
 
 
-def _part_texts(items: list[Any], max_bytes: int) -> list[str]:
+def _part_texts(
+    items: list[Any], max_bytes: int, error: str = "invalid_labels", what: str = "label files"
+) -> list[str]:
     """The text of form parts (uploads or fields), their sizes checked against ``max_bytes`` together
-    before any is read (blocking: run it in a worker thread)."""
+    before any is read (blocking: run it in a worker thread); ``error`` and ``what`` name a part that is
+    not UTF-8."""
     size = sum(it.size or 0 if isinstance(it, UploadFile) else len(str(it)) for it in items)
     if size > max_bytes:
         raise _labels_too_large(size, max_bytes)
@@ -323,7 +338,7 @@ def _part_texts(items: list[Any], max_bytes: int) -> list[str]:
         try:
             out.append(raw.decode("utf-8"))
         except UnicodeDecodeError:
-            raise APIError(422, "invalid_labels", "label files must be UTF-8 text") from None
+            raise APIError(422, error, f"{what} must be UTF-8 text") from None
     return out
 
 

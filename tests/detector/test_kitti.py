@@ -55,6 +55,15 @@ def test_calib_missing_and_short_rows():
         parse_calib(text.replace("Tr_velo_to_cam:", "Tr_velo_to_cam: 1 2 3\nX:"))
 
 
+@pytest.mark.parametrize("key", ["R0_rect", "Tr_velo_to_cam", "P2"])
+def test_a_singular_calib_transform_is_refused(key):
+    calib = synthetic_calib()
+    zero = " ".join(["0"] * (9 if key == "R0_rect" else 12))
+    lines = [f"{key}: {zero}" if ln.startswith(f"{key}:") else ln for ln in calib.to_text().splitlines()]
+    with pytest.raises(DataFormatError, match=f"{key} is singular"):
+        parse_calib("\n".join(lines))
+
+
 def test_box_transform_roundtrip():
     calib = synthetic_calib()
     rng = np.random.default_rng(0)

@@ -83,6 +83,10 @@ def test_empty_file():
             b"VERSION 0.7\nFIELDS x y z x\nSIZE 4 4 4 4\nTYPE F F F F\nPOINTS 1\nDATA binary\n" + b"\0" * 16,
             "x more than once",
         ),
+        (  # a line that only starts like DATA ends the header too (a KeyError: a 500)
+            b"VERSION 0.7\nFIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATAX ascii\n1 2 3\n",
+            "'DATAX', not on a DATA line",
+        ),
     ],
 )
 def test_broken_pcd_headers(header, message):

@@ -266,6 +266,21 @@ def test_deep_or_huge_labels_are_4xx(svc):
     many = b'{"frames": [' + b",".join([b'{"boxes": []}'] * 50_000) + b"]}"  # under the 1 MB limit
     r = _recalibrate(svc, many)
     assert r.status_code == 422 and r.json()["error"] == "labels_mismatch", r.text
+    # as a plain form field, labels are held to the labels limit, not to Starlette's 1 MB part size
+    point = np.array([[10.0, 0.0, 0.0, 0.5]], np.float32).tobytes()
+    for text, status, error in ((many, 422, "labels_mismatch"), (many * 2, 413, "labels_too_large")):
+        files = [("frames", ("0.bin", point))]
+        r = httpx.post(
+            svc.url + "/v1/recalibrate", files=files, data={"labels": text.decode()}, headers=AUTH, timeout=30
+        )
+        assert r.status_code == status and r.json()["error"] == error, r.text
+    # a frame sent as a text field (no filename) is named as such
+    r = httpx.post(
+        svc.url + "/v1/detect",
+        files=[("file", (None, b"1.0 2.0"))],
+        timeout=30,
+    )
+    assert r.status_code == 400 and "came as a text field" in r.json()["detail"], r.text
 
 
 # 8. 413 for chunked multipart, 413s in the metrics, aborted uploads are not 500s -------------------------

@@ -88,6 +88,15 @@ def test_kitti_lines_map_back_to_the_boxes(service, points):
     assert [o.to_line() for o in parse_labels(body["frames"][1]["kitti"])] == [o.to_line() for o in objs]
     r = httpx.post(service.url + "/v1/detect", files=files[:3], params={"output": "kitti"})
     assert r.status_code == 422 and r.json()["error"] == "invalid_calib", r.text
+    zero = calib.replace(calib.split(b"\n")[2].split(b":")[1], b" 0" * 12)  # P2 all zeros
+    for bad, needle in ((zero, "P2 is singular"), (b"\xff\xfe", "calib files must be UTF-8")):
+        r = httpx.post(
+            service.url + "/v1/detect",
+            files=[files[0], ("calib", ("a.txt", bad))],
+            params={"output": "kitti"},
+        )
+        assert r.status_code == 422 and r.json()["error"] == "invalid_calib", r.text
+        assert needle in r.json()["detail"], r.text
 
 
 def test_nuscenes_document_in_lidar_top_axes(service, points):

@@ -140,6 +140,10 @@ def test_bad_pointcloud2_bodies_are_named(service, points):
         r = _pc2(service, msg)
         assert r.status_code == status, (text, r.text)
         assert text in r.json()["detail"], r.text
+    huge = 10**30  # numpy refuses such a stride (it was a 500); one row never takes it
+    assert _pc2(service, {**good, "row_step": huge}).status_code == 200
+    r = _pc2(service, {**good, "width": 50, "height": 2, "row_step": huge})
+    assert r.status_code == 422 and "data holds 3200 bytes" in r.json()["detail"], r.text
     r = httpx.post(service.url + "/v1/detect", json=good)  # JSON without ?format=pointcloud2
     assert r.status_code == 415 and "format=pointcloud2" in r.json()["detail"]
     r = httpx.post(

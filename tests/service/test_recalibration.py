@@ -288,6 +288,16 @@ def test_bad_labels_refused_and_state_untouched(default_bundle, tmp_path, nus_fr
         ]
         r = httpx.post(svc.url + "/v1/recalibrate", files=bad_kitti, headers=AUTH, timeout=60)
         assert r.status_code == 422 and "15 or 16 fields" in r.text
+        kitti, _ = recal_payload(nus_frames[:1], kitti_labels=True)
+        zero_calib = "".join(
+            f"{k}: {' '.join(['0'] * n)}\n"
+            for k, n in [*[(f"P{i}", 12) for i in range(4)], ("R0_rect", 9), ("Tr_velo_to_cam", 12)]
+        )
+        singular = [*kitti[:2], ("calib", ("a.txt", zero_calib.encode()))]  # was a 500 (LinAlgError)
+        r = httpx.post(svc.url + "/v1/recalibrate", files=singular, headers=AUTH, timeout=60)
+        assert r.status_code == 422 and "singular" in r.json()["detail"], r.text
+        r = httpx.post(svc.url + "/v1/recalibrate", files=kitti[1:], headers=AUTH, timeout=60)  # no frames
+        assert r.status_code == 400 and "'frames'" in r.json()["detail"], r.text
         r = httpx.post(
             svc.url + "/v1/recalibrate",
             content=b"\0" * 16,

@@ -162,6 +162,10 @@ def _post(service, doc=None, raw: bytes | None = None, headers=None, path="/v2/m
         ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1, 2, 3, 4]}], "outputs": [{"name": "masks"}]}, 400, "unknown output"),
         ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1, 2, 3, 4]}], "parameters": {"levels": "2"}}, 400, "levels"),
         ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1, 2, 3, 4]}], "parameters": {"score_threshold": 3}}, 400, "score_threshold"),
+        # integers too large for a float (each was a 500)
+        ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [10**400, 0, -1, 0.5]}]}, 400, "numbers"),
+        ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1, 2, 3, 4]}], "parameters": {"levels": [10**400]}}, 400, "levels"),
+        ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1, 2, 3, 4]}], "outputs": [{"name": []}]}, 400, "unknown output"),
     ],
 )  # fmt: skip
 def test_bad_infer_requests_get_v2_errors(service, doc, status, message):
