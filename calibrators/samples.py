@@ -113,13 +113,18 @@ def samples_from_frame(
     gt_ignore: np.ndarray | None = None,
     cls_iou: float = 0.7,
     reg_iou: float = 0.5,
+    det_ignore: np.ndarray | None = None,
 ) -> CalibrationSamples:
     """Samples of one frame: classification at ``cls_iou``, regression for matches at ``reg_iou``.
 
     Regression targets are the matched GT boxes encoded relative to each detection's own pixel centre.
+    ``det_ignore`` marks detections where nothing is labelled (outside the camera image of a real KITTI
+    frame): whether they are right is unknown, so they give no classification sample.
     """
     m_cls = match_detections(det_boxes, det_scores, gt_boxes, gt_ignore, cls_iou)
     keep = ~m_cls.ignored
+    if det_ignore is not None:
+        keep &= ~np.asarray(det_ignore, dtype=bool)
     dist = np.hypot(det_boxes[:, 0], det_boxes[:, 1]) if len(det_boxes) else np.zeros(0)
     m_reg = match_detections(det_boxes, det_scores, gt_boxes, gt_ignore, reg_iou)
     tp = m_reg.gt_index >= 0
@@ -137,9 +142,23 @@ def samples_from_frame(
 
 
 def samples_from_detections(
-    det, gt_boxes: np.ndarray, gt_ignore: np.ndarray | None = None, cls_iou: float = 0.7, reg_iou: float = 0.5
+    det,
+    gt_boxes: np.ndarray,
+    gt_ignore: np.ndarray | None = None,
+    cls_iou: float = 0.7,
+    reg_iou: float = 0.5,
+    det_ignore: np.ndarray | None = None,
 ) -> CalibrationSamples:
     """:func:`samples_from_frame` for a decoded :class:`detector.decode.Detections`."""
     return samples_from_frame(
-        det.boxes, det.scores, det.mean, det.variance, det.pixel_xy, gt_boxes, gt_ignore, cls_iou, reg_iou
+        det.boxes,
+        det.scores,
+        det.mean,
+        det.variance,
+        det.pixel_xy,
+        gt_boxes,
+        gt_ignore,
+        cls_iou,
+        reg_iou,
+        det_ignore,
     )

@@ -46,7 +46,7 @@ LiDAR-frame box per label object, ``calib`` the frame's :class:`KittiCalib`.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -496,6 +496,25 @@ def kitti_official(
     if geom is not None:
         out["ap_bev_in_range"] = kitti_ap(frames, "bev", 0.7, geom, in_range=True)
     return out
+
+
+# One frame's labels for calibration samples: GT boxes (LiDAR frame), which of them are ignored, and the
+# frame's calib when its labels cover only the camera image (real KITTI label_2 files): detections outside
+# the image then give no classification sample. None: labelled 360 deg.
+FrameGT = tuple[np.ndarray, np.ndarray, KittiCalib | None]
+
+
+def labels_camera_only(frames_objects: Iterable[list[KittiObject]]) -> bool:
+    """True when no labelled object of these frames lies outside the camera image, as in real KITTI (whose
+    labels exist only there); calidet's simulator labels 360 deg. Decided over a whole set of frames."""
+    return all(o.in_image for objs in frames_objects for o in objs if not o.is_dontcare)
+
+
+def outside_image(boxes: np.ndarray, calib: KittiCalib) -> np.ndarray:
+    """Boxes (LiDAR frame) whose projection misses the camera image (an empty 2D box): where a real
+    KITTI frame has no labels, so a detection there is neither right nor wrong."""
+    b2d = project_boxes_to_image(boxes, calib)
+    return (b2d[:, 3] - b2d[:, 1]) <= 0
 
 
 def calibration_gt(

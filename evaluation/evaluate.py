@@ -19,7 +19,7 @@ import numpy as np
 
 from calibrators import CalibrationSamples, CalibratorSet, samples_from_detections
 from detector.bundle import Bundle, load_bundle
-from detector.evaluation import calibration_gt, kitti_official
+from detector.evaluation import calibration_gt, kitti_official, labels_camera_only, outside_image
 from detector.kitti import KittiDataset, detections_to_objects, write_labels
 from detector.runtime import DetectorRuntime
 
@@ -44,18 +44,24 @@ def collect(
     if limit:
         ids = ids[:limit]
     rt = DetectorRuntime(bundle, threads=threads)
-    results, parts = [], []
+    results, dets_all = [], []
     t0 = time.time()
     for i in tqdm(range(0, len(ids), batch), desc=f"evaluate {split}", disable=not progress, file=sys.stderr):
         frames = [ds.read(fid) for fid in ids[i : i + batch]]
         dets, _ = rt.detect_batch([f.points for f in frames])
         for f, det in zip(frames, dets, strict=True):
             results.append((det.boxes, det.scores, f.objects, f.boxes, f.calib))
-            gt_b, gt_i = calibration_gt(f.objects, f.boxes)
-            parts.append(samples_from_detections(det, gt_b, gt_i))
+            dets_all.append(det)
+    camera = labels_camera_only(r[2] for r in results)  # real KITTI: nothing is labelled outside the image
+    parts = []
+    for det, (_, _, objects, boxes, calib) in zip(dets_all, results, strict=True):
+        gt_b, gt_i = calibration_gt(objects, boxes)
+        off = outside_image(det.boxes, calib) if camera else None
+        parts.append(samples_from_detections(det, gt_b, gt_i, det_ignore=off))
     return {
         "results": results,
         "ids": ids,
+        "label_region": "camera" if camera else "all",
         "samples": CalibrationSamples.concat(parts),
         "parts": parts,
         "frames": len(ids),
@@ -87,6 +93,9 @@ def evaluate_bundle(
         "frames": got["frames"],
         "seconds": got["seconds"],
         "ap_protocol": "KITTI devkit (kitti_object_eval_python), Car; ap_bev_in_range is not official",
+        # camera: the labels cover only the camera image (real KITTI), so detections outside it give no
+        # classification sample; all: labelled 360 deg (the simulator)
+        "calibration_label_region": got["label_region"],
         **kitti_official(got["results"], bundle.geometry),
         "uncalibrated": CalibratorSet.identity().evaluate(samples),
         "calibrated": cs.evaluate(samples),

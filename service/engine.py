@@ -18,6 +18,7 @@ from calibrators.covariance import VARIABLES as METRIC_VARIABLES
 from detector.bundle import Bundle
 from detector.codec import REGRESSORS
 from detector.decode import Detections
+from detector.evaluation import FrameGT, outside_image
 from detector.runtime import DetectorRuntime
 
 from .store import ActiveCalibration, CalibrationStore
@@ -214,19 +215,23 @@ class Engine:
         return out, t_build
 
     # -- recalibrate ------------------------------------------------------------------------------
-    def samples(
-        self, clouds: list[np.ndarray], labels: list[tuple[np.ndarray, np.ndarray]]
-    ) -> list[CalibrationSamples]:
-        """Calibration samples per frame; inference in batches of four to bound memory."""
+    def samples(self, clouds: list[np.ndarray], labels: list[FrameGT]) -> list[CalibrationSamples]:
+        """Calibration samples per frame; inference in batches of four to bound memory. A frame labelled
+        only inside its camera image (a calib given) takes no classification sample outside it."""
         dets: list[Detections] = []
         for i in range(0, len(clouds), 4):
             dets.extend(self.runtime.detect_batch(clouds[i : i + 4])[0])
-        return [samples_from_detections(d, gb, gi) for d, (gb, gi) in zip(dets, labels, strict=True)]
+        return [
+            samples_from_detections(
+                d, gb, gi, det_ignore=None if cal is None else outside_image(d.boxes, cal)
+            )
+            for d, (gb, gi, cal) in zip(dets, labels, strict=True)
+        ]
 
     def recalibrate(
         self,
         clouds: list[np.ndarray],
-        labels: list[tuple[np.ndarray, np.ndarray]],
+        labels: list[FrameGT],
         method: str,
         holdout: float,
         force: bool,

@@ -23,7 +23,7 @@ from starlette.requests import ClientDisconnect
 
 from calibrators.regression import interval_quantiles
 from detector.errors import DataFormatError, PointLimitExceeded
-from detector.evaluation import calibration_gt, calibration_gt_by_class
+from detector.evaluation import FrameGT, calibration_gt, calibration_gt_by_class, labels_camera_only
 from detector.kitti import KittiCalib, camera_to_lidar_boxes, parse_calib, parse_labels
 from detector.pointio import RAW_FORMATS, parse_pointcloud2, parse_points_file, parse_raw
 
@@ -261,10 +261,9 @@ def _labels_too_large(size: int, max_bytes: int) -> APIError:
     )
 
 
-def labels_from_json(
-    text: str, n_frames: int, max_bytes: int = DEFAULT_MAX_LABELS_BYTES
-) -> list[tuple[np.ndarray, np.ndarray]]:
-    """JSON labels ``{"frames": [{"boxes": [{"class": "Car", "box": [...]}]}]}`` -> (boxes, ignore) per frame.
+def labels_from_json(text: str, n_frames: int, max_bytes: int = DEFAULT_MAX_LABELS_BYTES) -> list[FrameGT]:
+    """JSON labels ``{"frames": [{"boxes": [{"class": "Car", "box": [...]}]}]}`` -> (boxes, ignore, None)
+    per frame (LiDAR-frame boxes: taken as labelling the whole scan).
 
     Cars count; Vans and DontCare boxes (a car too small or sparse to label, given with its 3D box) are
     ignored (a detection matching one at the IoU rule is neither true nor false positive); other classes
@@ -292,13 +291,15 @@ def labels_from_json(
     out = []
     for fr in doc.frames:
         boxes = np.array([b.box for b in fr.boxes], dtype=np.float64).reshape(-1, 7)
-        out.append(calibration_gt_by_class([b.cls for b in fr.boxes], boxes))
+        out.append((*calibration_gt_by_class([b.cls for b in fr.boxes], boxes), None))
     return out
 
 
 def labels_from_kitti(
     labels: list[str], calibs: list[str], n_frames: int, max_bytes: int = DEFAULT_MAX_LABELS_BYTES
-) -> list[tuple[np.ndarray, np.ndarray]]:
+) -> list[FrameGT]:
+    """KITTI label_2 + calib files -> (boxes, ignore, calib) per frame; the calib is kept when no label
+    of the batch lies outside the camera image (real KITTI's labels), else None (labelled 360 deg)."""
     if len(labels) != n_frames or len(calibs) != n_frames:
         raise APIError(
             422,
@@ -308,15 +309,17 @@ def labels_from_kitti(
     size = sum(len(t) for t in labels) + sum(len(t) for t in calibs)
     if size > max_bytes:
         raise _labels_too_large(size, max_bytes)
-    out = []
+    parsed = []
     for i, (lt, ct) in enumerate(zip(labels, calibs, strict=True)):
         try:
-            objs = parse_labels(lt, f"label_2 #{i}")
-            calib = parse_calib(ct, f"calib #{i}")
+            parsed.append((parse_labels(lt, f"label_2 #{i}"), parse_calib(ct, f"calib #{i}")))
         except DataFormatError as exc:
             raise APIError(422, "invalid_labels", str(exc)) from None
-        out.append(calibration_gt(objs, camera_to_lidar_boxes(objs, calib)))
-    return out
+    camera = labels_camera_only(objs for objs, _ in parsed)
+    return [
+        (*calibration_gt(objs, camera_to_lidar_boxes(objs, calib)), calib if camera else None)
+        for objs, calib in parsed
+    ]
 
 
 def _part_texts(
@@ -342,7 +345,7 @@ def _part_texts(
     return out
 
 
-def _labels_of_form(form: FormData, n_frames: int, max_bytes: int) -> list[tuple[np.ndarray, np.ndarray]]:
+def _labels_of_form(form: FormData, n_frames: int, max_bytes: int) -> list[FrameGT]:
     if form.get("labels") is not None:
         (text,) = _part_texts([form.get("labels")], max_bytes)
         return labels_from_json(text, n_frames, max_bytes)
@@ -353,7 +356,7 @@ def _labels_of_form(form: FormData, n_frames: int, max_bytes: int) -> list[tuple
     raise APIError(422, "invalid_labels", "send labels (JSON) or label_2 + calib files with the frames")
 
 
-async def read_labels(form: FormData, n_frames: int, max_bytes: int) -> list[tuple[np.ndarray, np.ndarray]]:
+async def read_labels(form: FormData, n_frames: int, max_bytes: int) -> list[FrameGT]:
     """The labels of a /v1/recalibrate form, JSON ``labels`` or KITTI ``label_2`` + ``calib`` files:
     sizes checked before the parts are read (413 over ``max_bytes``), read and parsed in a worker thread."""
     return await run_in_threadpool(_labels_of_form, form, n_frames, max_bytes)

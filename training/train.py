@@ -18,7 +18,7 @@ from torch.utils.data import ConcatDataset, DataLoader, Dataset, DistributedSamp
 
 from calibrators import CalibrationSamples, CalibratorSet, samples_from_detections
 from detector.decode import Normalisation
-from detector.evaluation import calibration_gt, kitti_bev_ap
+from detector.evaluation import calibration_gt, kitti_bev_ap, outside_image
 from detector.kitti import KittiDataset
 
 from .config import CHECKPOINT, TrainConfig
@@ -50,7 +50,8 @@ def validate(model: PIXOR, cfg: TrainConfig, data_root: str, norm: Normalisation
         det = torch_detect(model, f.points, cfg.geometry, norm, cfg.decode)
         results.append((det.boxes, det.scores, f.objects, f.boxes, f.calib))  # official protocol
         gt_b, gt_i = calibration_gt(f.objects, f.boxes)
-        s = samples_from_detections(det, gt_b, gt_i)
+        off = outside_image(det.boxes, f.calib) if cfg.label_fov == "camera" else None
+        s = samples_from_detections(det, gt_b, gt_i, det_ignore=off)
         parts.append(s)
         dy_sq.append((s.target[:, 3] - s.mean[:, 3]) ** 2)
     samples = CalibrationSamples.concat(parts)

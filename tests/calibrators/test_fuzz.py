@@ -186,8 +186,8 @@ def test_label_json(text, n_frames):
         assert exc.status == 422 and exc.detail
     else:
         assert len(out) == n_frames
-        for boxes, ignore in out:
-            assert boxes.shape[1] == 7 and len(ignore) == len(boxes)
+        for boxes, ignore, calib in out:
+            assert boxes.shape[1] == 7 and len(ignore) == len(boxes) and calib is None
             assert np.isfinite(boxes).all() and (boxes[:, 3:6] > 0).all()
 
 

@@ -21,6 +21,8 @@ from detector.evaluation import (
     kitti_ap,
     kitti_bev_ap,
     kitti_official,
+    labels_camera_only,
+    outside_image,
     prepare,
 )
 from detector.geometry import BEVGeometry
@@ -163,6 +165,44 @@ def test_calibration_samples_leave_out_detections_on_simulated_dontcare_boxes():
         det, np.array([0.9, 0.8, 0.7, 0.6]), np.zeros((n, 6)), np.ones((n, 6)), det[:, :2], gt_b, gt_i
     )
     assert s.n_cls == 4 and s.correct.tolist() == [True, True, True, False]
+
+
+def test_detections_outside_a_camera_labelled_image_give_no_classification_sample():
+    """Real KITTI labels exist only inside the camera image: a detection beside the car (empty 2D box) is
+    neither right nor wrong there, so it gives no classification sample; one inside the image that
+    matches nothing stays a false positive. Regression samples (matches) are unaffected."""
+    calib = synthetic_calib()
+    beside = np.array([[10, 25, -1, 4, 1.7, 1.5, 0.0]])  # 68 deg to the left: outside the image
+    det = np.concatenate([CARS, beside, [[15, -2, -1, 4, 1.7, 1.5, 0.0]]])  # the last: a false positive
+    n = len(det)
+    assert outside_image(det, calib).tolist() == [False, False, False, True, False]
+    objects = [_obj(), _obj(), _obj()]
+    gt_b, gt_i = calibration_gt(objects, CARS)
+    args = (
+        det,
+        np.array([0.9, 0.8, 0.7, 0.6, 0.5]),
+        np.zeros((n, 6)),
+        np.ones((n, 6)),
+        det[:, :2],
+        gt_b,
+        gt_i,
+    )
+    s = samples_from_frame(*args, det_ignore=outside_image(det, calib))
+    assert s.scores.tolist() == [0.9, 0.8, 0.7, 0.5] and s.correct.tolist() == [True, True, True, False]
+    assert s.n_reg == samples_from_frame(*args).n_reg == 3
+    assert samples_from_frame(*args).n_cls == 5  # 360 deg labels: the car beside is a false positive
+    # which kind of labels a set of frames has: real KITTI's lie in the image, the simulator's all around
+    assert labels_camera_only([objects, objects[:1]])
+    around = make_label("Car", beside[0], calib, 0)
+    assert not around.in_image and not labels_camera_only([objects, [around]])
+    assert labels_camera_only(
+        [
+            [
+                *objects,
+                KittiObject("DontCare", -1, -1, -10, (0, 0, 0, 0), (-1, -1, -1), (-1000, -1000, -1000), -10),
+            ]
+        ]
+    )
 
 
 def test_gt_height_at_min_height_is_not_counted():

@@ -1,0 +1,52 @@
+"""Which labels cover only the camera image: KITTI label_2 files of real frames do, the simulator's do
+not; a camera-only batch keeps its calibs, so that detections outside the image give no classification
+sample (through /v1/recalibrate's parsing and `calidet evaluate`'s sample collection alike)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from detector.kitti import KittiDataset
+from detector.sim.generate import simulate_frame
+from evaluation.evaluate import collect
+from service.parsing import labels_from_json, labels_from_kitti
+
+
+def _texts(frames):
+    return (
+        ["".join(o.to_line() + "\n" for o in f.objects) for f in frames],
+        [f.calib.to_text() for f in frames],
+    )
+
+
+def test_real_label_2_files_keep_their_calibs_and_simulated_ones_do_not(real_data):
+    ds = KittiDataset(real_data / "kitti")
+    real = [ds.read(i) for i in ds.frame_ids("dev")[:3]]
+    out = labels_from_kitti(*_texts(real), 3)
+    assert all(cal is not None for _, _, cal in out)
+    assert sum(len(b) for b, _, _ in out) > 0
+    sim = simulate_frame("kitti64", 7, 0)
+    objs = "".join(o.to_line() + "\n" for o in sim.labels)
+    assert not all(o.in_image for o in sim.labels)  # the simulator labels around the car
+    assert labels_from_kitti([objs], [sim.calib.to_text()], 1)[0][2] is None
+    assert labels_from_json('{"frames": [{"boxes": []}]}', 1)[0][2] is None
+
+
+def test_evaluate_leaves_detections_outside_the_image_out_of_real_classification_samples(
+    real_data, default_bundle
+):
+    from detector.bundle import load_bundle
+    from detector.evaluation import outside_image
+
+    ids = KittiDataset(real_data / "kitti").frame_ids("dev")[:4]
+    got = collect(load_bundle(default_bundle), real_data / "kitti", None, ids=ids, progress=False)
+    assert got["label_region"] == "camera"
+    n_out = n_kept = 0
+    for (boxes, scores, _, _, calib), part in zip(got["results"], got["parts"], strict=True):
+        off = outside_image(boxes, calib)
+        n_out += int(off.sum())
+        assert part.n_cls <= int((~off).sum())  # no sample from outside the image ...
+        assert not np.isin(scores[off], scores[~off]).any()  # (scores tell the detections apart)
+        assert not np.isin(scores[off], part.scores).any()  # ... not even as a false positive
+        n_kept += part.n_cls
+    assert n_out > 0 and n_kept > 0  # the shipped model does fire beside the car on these frames
