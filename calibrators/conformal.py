@@ -73,7 +73,9 @@ class ConformalRegressorCalibrator:
         self.group_ = band_groups(self.n_band_, self.min_band)
         self.quantiles_ = np.empty((n_bands, len(GRID)))
         for g in np.unique(self.group_):
-            self.quantiles_[self.group_ == g] = conformal_quantiles(a[self.group_[band] == g])
+            self.quantiles_[self.group_ == g] = np.minimum(
+                conformal_quantiles(a[self.group_[band] == g]), _BIG
+            )
         self.n_samples_ = len(m)
         self._moments()
         return self

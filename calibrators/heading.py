@@ -78,7 +78,7 @@ class HeadingCalibrator:
             raise ValueError("heading calibration needs at least 2 matched boxes")
         self.flip_ = self.flip().fit(p_raw, flipped.astype(np.float64))
         z = np.abs(err[~flipped]) / np.maximum(sd[~flipped], 1e-12)
-        self.z_quantiles_ = conformal_quantiles(z) if len(z) >= 2 else None
+        self.z_quantiles_ = np.minimum(conformal_quantiles(z), _BIG) if len(z) >= 2 else None  # as loaded
         self.scale_ = float(np.clip(np.sqrt(np.mean(z * z)), 1e-3, 1e3)) if len(z) else 1.0
         self.n_samples_ = int(len(err))
         self.flip_rate_ = float(flipped.mean())

@@ -47,12 +47,11 @@ def _arrays(mean, variance, target=None):
 
 
 def temperature_closed_form(mean, variance, target) -> float:
-    """NLL-optimal T for sigma^2 <- sigma^2 / T: ``T = N / sum(r^2 / sigma^2)``."""
+    """NLL-optimal T for sigma^2 <- sigma^2 / T: ``T = N / sum(r^2 / sigma^2)``; inf when every residual
+    is zero (a fit then shrinks the variance to the smallest a calibrator holds, ``SCALE_RANGE``)."""
     m, v, y = _arrays(mean, variance, target)
     z2 = float(np.sum((y - m) ** 2 / v))
-    if z2 <= 0:
-        raise ValueError("temperature scaling needs at least one non-zero residual")
-    return len(m) / z2
+    return len(m) / z2 if z2 > 0 else math.inf
 
 
 def shift_scale_fit(z: np.ndarray) -> tuple[float, float]:

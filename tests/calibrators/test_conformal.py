@@ -134,3 +134,20 @@ def _gaussian_bands(n: int, seed: int) -> CalibrationSamples:
     return CalibrationSamples(
         scores, rng.random(n) < scores, dist, mean, sigma**2, target, dist, np.zeros((n, 2))
     )
+
+
+def test_a_fitted_set_equals_its_stored_copy_even_with_tiny_variances():
+    """Quantiles past the storable cap (``_BIG``: tiny variances give z in the 1e100s) are capped at fit
+    time as on load, so a set serves the same intervals before and after a save (review finding)."""
+    rng = np.random.default_rng(0)
+    m, y = np.zeros(300), rng.normal(size=300)
+    c = ConformalRegressorCalibrator().fit(m, np.full(300, 1e-200), y, np.full(300, 10.0))
+    back = ConformalRegressorCalibrator.from_dict(json.loads(json.dumps(c.to_dict())))
+    np.testing.assert_array_equal(c.quantiles_, back.quantiles_)
+
+
+def test_temperature_on_all_zero_residuals_shrinks_the_variance_instead_of_failing():
+    from calibrators.regression import SCALE_RANGE, RegressorCalibrator
+
+    c = RegressorCalibrator("temperature").fit(np.zeros(50), np.ones(50), np.zeros(50))
+    assert c.scale_ == SCALE_RANGE[0]
