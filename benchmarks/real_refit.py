@@ -64,7 +64,8 @@ def main() -> int:
         md += "\n" + pooled_markdown(
             out["pooled_coverage95"], sum(r["eval_samples"]["matched"] for r in runs)
         )
-    (args.out / "README.md").write_text(f"bundle: `{args.bundle}`\n\n" + md)
+    command = " ".join(["python", "benchmarks/real_refit.py", *sys.argv[1:]])
+    (args.out / "README.md").write_text(f"bundle: `{args.bundle}` (command: `{command}`)\n\n" + md)
     print(md)
     return 0
 

@@ -40,7 +40,7 @@ $CAL modelcard --bundle models/default \
   --report "kitti64 held-out=reports/default/kitti64_eval/metrics.json" \
   --report "nuscenes32 (domain shift)=reports/default/nuscenes32_eval/metrics.json" \
   --report "real KITTI dev frames (seen in fine-tuning: in-sample)=reports/default/real_dev_seen/metrics.json" \
-  --calibration-note "calibrators fitted on the out-of-fold samples of the 24 real dev frames (calidet adapt)" \
+  --calibration-note "calibrators fitted on the out-of-fold samples of the 24 real dev frames (calidet adapt; score samples inside the camera image only, where real labels exist)" \
   --command "calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64" \
   --command "calidet simulate --profile nuscenes32 --frames 2000 --seed 0 --out data/nuscenes32" \
   --command "calidet train --config configs/default.yaml --data data/kitti64 --out runs/default" \
