@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from detector.boxes import bev_iou_matrix
 from detector.codec import N_REG, REGRESSORS, encode_boxes
 from detector.matching import match_detections
 
@@ -119,12 +120,16 @@ def samples_from_frame(
 
     Regression targets are the matched GT boxes encoded relative to each detection's own pixel centre.
     ``det_ignore`` marks detections where nothing is labelled (outside the camera image of a real KITTI
-    frame): whether they are right is unknown, so they give no classification sample.
+    frame): one that overlaps no GT box there is neither right nor wrong, so it gives no classification
+    sample; one on a labelled car (a truncated one beside the sensor) keeps its verdict.
     """
     m_cls = match_detections(det_boxes, det_scores, gt_boxes, gt_ignore, cls_iou)
     keep = ~m_cls.ignored
     if det_ignore is not None:
-        keep &= ~np.asarray(det_ignore, dtype=bool)
+        unknown = np.asarray(det_ignore, dtype=bool).copy()
+        if unknown.any() and len(gt_boxes):
+            unknown[unknown] = bev_iou_matrix(det_boxes[unknown], gt_boxes).max(axis=1) <= 0
+        keep &= ~unknown
     dist = np.hypot(det_boxes[:, 0], det_boxes[:, 1]) if len(det_boxes) else np.zeros(0)
     m_reg = match_detections(det_boxes, det_scores, gt_boxes, gt_ignore, reg_iou)
     tp = m_reg.gt_index >= 0

@@ -504,10 +504,27 @@ def kitti_official(
 FrameGT = tuple[np.ndarray, np.ndarray, KittiCalib | None]
 
 
-def labels_camera_only(frames_objects: Iterable[list[KittiObject]]) -> bool:
-    """True when no labelled object of these frames lies outside the camera image, as in real KITTI (whose
-    labels exist only there); calidet's simulator labels 360 deg. Decided over a whole set of frames."""
-    return all(o.in_image for objs in frames_objects for o in objs if not o.is_dontcare)
+LABEL_REGIONS = ("auto", "camera", "all")
+MIN_REGION_LABELS = 20  # labelled objects, all in the image, before "auto" calls a set camera-only
+
+
+def labels_camera_only(
+    frames_objects: Iterable[list[KittiObject]], min_labels: int = MIN_REGION_LABELS
+) -> bool:
+    """True when these frames hold at least ``min_labels`` labelled objects and none lies outside the
+    camera image, as in real KITTI (whose labels exist only there); calidet's simulator labels 360 deg, but
+    a third of its frames hold only objects in view, so one or two frames prove nothing."""
+    labelled = [o.in_image for objs in frames_objects for o in objs if not o.is_dontcare]
+    return len(labelled) >= min_labels and all(labelled)
+
+
+def label_region(region: str, frames_objects: Iterable[list[KittiObject]]) -> str:
+    """``camera`` or ``all``: ``region`` itself unless ``auto``, which asks :func:`labels_camera_only`."""
+    if region not in LABEL_REGIONS:
+        raise ValueError(f"label region must be one of {', '.join(LABEL_REGIONS)}, got {region!r}")
+    if region != "auto":
+        return region
+    return "camera" if labels_camera_only(frames_objects) else "all"
 
 
 def outside_image(boxes: np.ndarray, calib: KittiCalib) -> np.ndarray:

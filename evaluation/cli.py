@@ -10,7 +10,9 @@ from pathlib import Path
 def _evaluate(args: argparse.Namespace) -> int:
     from .evaluate import evaluate_bundle, summary_line
 
-    report = evaluate_bundle(args.bundle, args.data, args.split, args.out, args.limit, args.calibrators)
+    report = evaluate_bundle(
+        args.bundle, args.data, args.split, args.out, args.limit, args.calibrators, args.label_region
+    )
     print(json.dumps(summary_line(report), indent=1, default=float))
     return 0
 
@@ -56,6 +58,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=None, help="report directory (metrics.json, results/)")
     p.add_argument("--limit", type=int, default=None, help="only the first N frames")
     p.add_argument("--calibrators", type=Path, default=None, help="another calibrators.json for this model")
+    p.add_argument(
+        "--label-region",
+        choices=("auto", "camera", "all"),
+        default="auto",
+        help="where the labels exist: camera (real KITTI: detections outside the image give no score "
+        "sample), all, or auto (camera when >= 20 labels and none outside the image)",
+    )
     p.set_defaults(func=_evaluate)
 
     p = sub.add_parser("modelcard", help="write a bundle's README.md from its manifest and evaluate reports")

@@ -19,7 +19,7 @@ import numpy as np
 
 from calibrators import CalibrationSamples, CalibratorSet, samples_from_detections
 from detector.bundle import Bundle, load_bundle
-from detector.evaluation import calibration_gt, kitti_official, labels_camera_only, outside_image
+from detector.evaluation import calibration_gt, kitti_official, label_region, outside_image
 from detector.kitti import KittiDataset, detections_to_objects, write_labels
 from detector.runtime import DetectorRuntime
 
@@ -33,10 +33,12 @@ def collect(
     batch: int = 1,
     progress: bool = True,
     ids: list[str] | None = None,
+    region: str = "auto",
 ) -> dict[str, Any]:
     """Run the bundle over a split (or the given frame ids): per-frame detections for AP
     (``(det_boxes, det_scores, objects, gt_boxes, calib)``, in ``ids`` order), and calibration
-    samples, concatenated and per frame."""
+    samples, concatenated and per frame. ``region``: where the labels exist (``camera``: only in the
+    camera image, as real KITTI; ``all``; ``auto``: decided from the labels, :func:`label_region`)."""
     from tqdm import tqdm
 
     ds = KittiDataset(data_root)
@@ -52,7 +54,7 @@ def collect(
         for f, det in zip(frames, dets, strict=True):
             results.append((det.boxes, det.scores, f.objects, f.boxes, f.calib))
             dets_all.append(det)
-    camera = labels_camera_only(r[2] for r in results)  # real KITTI: nothing is labelled outside the image
+    camera = label_region(region, (r[2] for r in results)) == "camera"  # real KITTI: labels in the image
     parts = []
     for det, (_, _, objects, boxes, calib) in zip(dets_all, results, strict=True):
         gt_b, gt_i = calibration_gt(objects, boxes)
@@ -76,11 +78,12 @@ def evaluate_bundle(
     out: str | Path | None,
     limit: int | None = None,
     calibrators: str | Path | None = None,
+    region: str = "auto",
 ) -> dict[str, Any]:
     from calibrators.plots import reliability_png
 
     bundle = load_bundle(bundle_dir)
-    got = collect(bundle, data_root, split, limit)
+    got = collect(bundle, data_root, split, limit, region=region)
     samples = got["samples"]
     cal_path = Path(calibrators) if calibrators else bundle.calibrators_path
     cs = CalibratorSet.load(cal_path, expected_model_sha256=bundle.onnx_sha256)

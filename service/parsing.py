@@ -19,11 +19,12 @@ from fastapi import Request
 from pydantic import BaseModel, Field, ValidationError, field_validator
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import FormData, UploadFile
+from starlette.formparsers import MultiPartException
 from starlette.requests import ClientDisconnect
 
 from calibrators.regression import interval_quantiles
 from detector.errors import DataFormatError, PointLimitExceeded
-from detector.evaluation import FrameGT, calibration_gt, calibration_gt_by_class, labels_camera_only
+from detector.evaluation import FrameGT, calibration_gt, calibration_gt_by_class, label_region
 from detector.kitti import KittiCalib, camera_to_lidar_boxes, parse_calib, parse_labels
 from detector.pointio import RAW_FORMATS, parse_pointcloud2, parse_points_file, parse_raw
 
@@ -77,13 +78,21 @@ async def receive_frames(
             raise bad_request(f"unknown format {fmt!r}: expected one of {', '.join(RAW_FORMATS)}")
         return ReceivedFrames(fmt or "kitti", body=await request.body(), max_bytes=max_bytes)
     if ctype == "multipart/form-data":
-        # a text part (JSON labels sent as a field) may be as large as the body: _part_texts holds
-        # labels to their own limit (413 labels_too_large), not Starlette's 1 MB part default
-        part = max(max_bytes or 0, labels_bytes + 1, 1 << 20)
+        # a text part (JSON labels sent as a field) may be as large as the labels limit, not Starlette's
+        # 1 MB default; a larger one is refused as labels too large (413), before it is held in memory
+        part = max(labels_bytes, 1 << 20) + 1
         try:
             form = await request.form(max_files=max_frames * 3 + 4, max_fields=64, max_part_size=part)
         except (BodyError, ClientDisconnect):
             raise  # 413 / 408 (service.body_limit), a client gone: not a malformed body
+        except MultiPartException as exc:
+            if "exceeded maximum size" in str(exc):
+                raise APIError(
+                    413,
+                    "labels_too_large",
+                    f"a form field exceeds {labels_bytes} bytes, the labels limit (CALIDET_MAX_LABELS_MB)",
+                ) from None
+            raise bad_request(f"malformed multipart body ({exc})") from None
         except Exception as exc:  # noqa: BLE001 - starlette raises several kinds on broken multipart
             raise bad_request(f"malformed multipart body ({exc})") from None
         uploads = [
@@ -93,9 +102,10 @@ async def receive_frames(
         ]
         if not uploads:
             names = (field,) if field else ("file", "files", "frames")
-            if any(k in names for k in form.keys()):
+            texts = [k for k in form.keys() if k in names]
+            if texts:
                 raise bad_request(
-                    f"the field {names[0]!r} came as a text field: send each frame as a file part "
+                    f"the field {texts[0]!r} came as a text field: send each frame as a file part "
                     "(a filename in its Content-Disposition)"
                 )
             raise bad_request(
@@ -271,8 +281,9 @@ def labels_from_json(text: str, n_frames: int, max_bytes: int = DEFAULT_MAX_LABE
     over ``max_bytes`` is refused before parsing (413); the parser (pydantic's, in Rust) refuses nesting
     deeper than a few hundred levels; the frame count is compared before the frames are validated, so a
     document of millions of frames costs one parse, not millions of models."""
-    if len(text) > max_bytes:
-        raise _labels_too_large(len(text), max_bytes)
+    size = len(text.encode("utf-8"))
+    if size > max_bytes:
+        raise _labels_too_large(size, max_bytes)
     try:
         raw = pydantic_core.from_json(text)
     except ValueError as exc:
@@ -296,17 +307,22 @@ def labels_from_json(text: str, n_frames: int, max_bytes: int = DEFAULT_MAX_LABE
 
 
 def labels_from_kitti(
-    labels: list[str], calibs: list[str], n_frames: int, max_bytes: int = DEFAULT_MAX_LABELS_BYTES
+    labels: list[str],
+    calibs: list[str],
+    n_frames: int,
+    max_bytes: int = DEFAULT_MAX_LABELS_BYTES,
+    region: str = "auto",
 ) -> list[FrameGT]:
-    """KITTI label_2 + calib files -> (boxes, ignore, calib) per frame; the calib is kept when no label
-    of the batch lies outside the camera image (real KITTI's labels), else None (labelled 360 deg)."""
+    """KITTI label_2 + calib files -> (boxes, ignore, calib) per frame; the calib is kept when the labels
+    cover only the camera image (``region`` camera, or auto deciding so: :func:`label_region`), else
+    None (labelled 360 deg)."""
     if len(labels) != n_frames or len(calibs) != n_frames:
         raise APIError(
             422,
             "labels_mismatch",
             f"{n_frames} frames need as many label_2 and calib files; got {len(labels)} and {len(calibs)}",
         )
-    size = sum(len(t) for t in labels) + sum(len(t) for t in calibs)
+    size = sum(len(t.encode("utf-8")) for t in [*labels, *calibs])
     if size > max_bytes:
         raise _labels_too_large(size, max_bytes)
     parsed = []
@@ -315,11 +331,16 @@ def labels_from_kitti(
             parsed.append((parse_labels(lt, f"label_2 #{i}"), parse_calib(ct, f"calib #{i}")))
         except DataFormatError as exc:
             raise APIError(422, "invalid_labels", str(exc)) from None
-    camera = labels_camera_only(objs for objs, _ in parsed)
+    camera = label_region(region, (objs for objs, _ in parsed)) == "camera"
     return [
         (*calibration_gt(objs, camera_to_lidar_boxes(objs, calib)), calib if camera else None)
         for objs, calib in parsed
     ]
+
+
+def _parts_size(items: list[Any]) -> int:
+    """Bytes of form parts (uploads by their size, text fields UTF-8 encoded), none read."""
+    return sum(it.size or 0 if isinstance(it, UploadFile) else len(str(it).encode("utf-8")) for it in items)
 
 
 def _part_texts(
@@ -328,7 +349,7 @@ def _part_texts(
     """The text of form parts (uploads or fields), their sizes checked against ``max_bytes`` together
     before any is read (blocking: run it in a worker thread); ``error`` and ``what`` name a part that is
     not UTF-8."""
-    size = sum(it.size or 0 if isinstance(it, UploadFile) else len(str(it)) for it in items)
+    size = _parts_size(items)
     if size > max_bytes:
         raise _labels_too_large(size, max_bytes)
     out = []
@@ -345,18 +366,27 @@ def _part_texts(
     return out
 
 
-def _labels_of_form(form: FormData, n_frames: int, max_bytes: int) -> list[FrameGT]:
+def _labels_of_form(form: FormData, n_frames: int, max_bytes: int, region: str = "auto") -> list[FrameGT]:
     if form.get("labels") is not None:
+        if region == "camera":
+            raise APIError(
+                422, "invalid_labels", "label_region camera needs label_2 + calib files, not JSON labels"
+            )
         (text,) = _part_texts([form.get("labels")], max_bytes)
         return labels_from_json(text, n_frames, max_bytes)
     if form.getlist("label_2"):
         label_2, calib = form.getlist("label_2"), form.getlist("calib")
-        texts = _part_texts([*label_2, *calib], max_bytes)
-        return labels_from_kitti(texts[: len(label_2)], texts[len(label_2) :], n_frames, max_bytes)
+        size = _parts_size([*label_2, *calib])  # the label_2 and calib parts together
+        if size > max_bytes:
+            raise _labels_too_large(size, max_bytes)
+        texts = _part_texts(label_2, max_bytes) + _part_texts(
+            calib, max_bytes, "invalid_calib", "calib files"
+        )
+        return labels_from_kitti(texts[: len(label_2)], texts[len(label_2) :], n_frames, max_bytes, region)
     raise APIError(422, "invalid_labels", "send labels (JSON) or label_2 + calib files with the frames")
 
 
-async def read_labels(form: FormData, n_frames: int, max_bytes: int) -> list[FrameGT]:
+async def read_labels(form: FormData, n_frames: int, max_bytes: int, region: str = "auto") -> list[FrameGT]:
     """The labels of a /v1/recalibrate form, JSON ``labels`` or KITTI ``label_2`` + ``calib`` files:
     sizes checked before the parts are read (413 over ``max_bytes``), read and parsed in a worker thread."""
-    return await run_in_threadpool(_labels_of_form, form, n_frames, max_bytes)
+    return await run_in_threadpool(_labels_of_form, form, n_frames, max_bytes, region)

@@ -171,6 +171,12 @@ class RecalibrateForm(BaseModel):
     holdout: float = Field(0.5, ge=0.0, lt=1.0, description="fraction of frames held out to judge the refit")
     force: bool = Field(False, description="store and activate the refit whole, whatever the hold-out says")
     seed: int = Field(0, ge=0, le=2**32 - 1, description="seed of the fit / hold-out split")
+    label_region: Literal["auto", "camera", "all"] = Field(
+        "auto",
+        description="where label_2 files label cars: camera (only in the camera image, as real KITTI: a "
+        "detection outside it gives no score sample), all, or auto (camera when the batch holds >= 20 "
+        "labels and none outside the image); JSON labels count everywhere",
+    )
 
 
 class RecalibrateResponse(BaseModel):
@@ -186,6 +192,7 @@ class RecalibrateResponse(BaseModel):
     ece_before: dict[str, float | None] | None
     ece_refit: dict[str, float | None] | None
     ece_after: dict[str, float | None] | None
+    label_region: Literal["camera", "all"]
     holdout_frames: int
     fit_frames: int
     n_fit: dict[str, int]

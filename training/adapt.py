@@ -62,10 +62,13 @@ def _fine_tune(
     return out / "last.pt"
 
 
-def _predict(checkpoint: Path, out: Path, real_root: str, ids: list[str], progress: bool) -> dict[str, Any]:
-    """Out-of-fold detections and calibration samples of ``ids`` through the onnxruntime path."""
+def _predict(
+    checkpoint: Path, out: Path, real_root: str, ids: list[str], progress: bool, region: str = "camera"
+) -> dict[str, Any]:
+    """Out-of-fold detections and calibration samples of ``ids`` through the onnxruntime path; real
+    KITTI labels exist only in the camera image (``region``)."""
     export_bundle(checkpoint, out)  # identity calibrators: only the detector is used here
-    return collect(load_bundle(out), real_root, None, ids=ids, progress=progress)
+    return collect(load_bundle(out), real_root, None, ids=ids, progress=progress, region=region)
 
 
 def cross_fit(parts: list[list[CalibrationSamples]], method: str) -> dict[str, Any]:
@@ -112,7 +115,8 @@ def adapt(
     for fold in make_folds(ids, folds):
         where = out / f"fold{fold.index}"
         ckpt = _fine_tune(cfg, real_root, where, str(init), fold.train_spec, fold.held_spec, progress)
-        got = _predict(ckpt, where / "bundle", real_root, fold.held, progress)
+        region = "camera" if cfg.label_fov == "camera" else "auto"
+        got = _predict(ckpt, where / "bundle", real_root, fold.held, progress, region)
         results.extend(got["results"])
         parts.append(got["parts"])
         per_fold.append(

@@ -154,7 +154,7 @@ async def recalibrate(request: Request, state: State, _: Admin) -> dict:
         )
     opts = _form(form)
 
-    labels = await read_labels(form, len(clouds), s.max_labels_bytes)
+    labels = await read_labels(form, len(clouds), s.max_labels_bytes, opts.label_region)
     async with state.limiter.slot():
         try:
             result = await run_in_threadpool(
@@ -163,4 +163,5 @@ async def recalibrate(request: Request, state: State, _: Admin) -> dict:
         except ValueError as exc:
             raise APIError(422, "recalibration_failed", str(exc)) from None
     state.metrics.recalibrations.labels(str(result["activated"]).lower()).inc()
-    return {"frames": len(names), **result}
+    region = "camera" if any(cal is not None for _, _, cal in labels) else "all"
+    return {"frames": len(names), "label_region": region, **result}

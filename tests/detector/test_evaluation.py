@@ -191,17 +191,26 @@ def test_detections_outside_a_camera_labelled_image_give_no_classification_sampl
     assert s.scores.tolist() == [0.9, 0.8, 0.7, 0.5] and s.correct.tolist() == [True, True, True, False]
     assert s.n_reg == samples_from_frame(*args).n_reg == 3
     assert samples_from_frame(*args).n_cls == 5  # 360 deg labels: the car beside is a false positive
+    # a labelled car right beside the sensor has a corner behind the camera (an empty 2D box): a
+    # detection on it keeps its verdict, since the label is known
+    side = np.array([[1.0, -3.0, -1, 4, 1.7, 1.5, 0.0]])
+    assert outside_image(side, calib)[0]
+    one = (np.array([0.9]), np.zeros((1, 6)), np.ones((1, 6)), side[:, :2])
+    s = samples_from_frame(side, *one, side, det_ignore=outside_image(side, calib))
+    assert s.n_cls == 1 and s.correct.tolist() == [True]
     # which kind of labels a set of frames has: real KITTI's lie in the image, the simulator's all around
-    assert labels_camera_only([objects, objects[:1]])
+    assert labels_camera_only([objects, objects[:1]], min_labels=4)
+    assert not labels_camera_only([objects, objects[:1]])  # 4 labels: too few to tell (20)
     around = make_label("Car", beside[0], calib, 0)
-    assert not around.in_image and not labels_camera_only([objects, [around]])
+    assert not around.in_image and not labels_camera_only([objects, [around]], min_labels=1)
     assert labels_camera_only(
         [
             [
                 *objects,
                 KittiObject("DontCare", -1, -1, -10, (0, 0, 0, 0), (-1, -1, -1), (-1000, -1000, -1000), -10),
             ]
-        ]
+        ],
+        min_labels=3,
     )
 
 

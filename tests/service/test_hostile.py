@@ -280,7 +280,9 @@ def test_deep_or_huge_labels_are_4xx(svc):
         files=[("file", (None, b"1.0 2.0"))],
         timeout=30,
     )
-    assert r.status_code == 400 and "came as a text field" in r.json()["detail"], r.text
+    assert r.status_code == 400 and "'file' came as a text field" in r.json()["detail"], r.text
+    r = httpx.post(svc.url + "/v1/detect", files=[("frames", (None, b"1.0 2.0"))], timeout=30)
+    assert r.status_code == 400 and "'frames' came as a text field" in r.json()["detail"], r.text
 
 
 # 8. 413 for chunked multipart, 413s in the metrics, aborted uploads are not 500s -------------------------

@@ -12,6 +12,13 @@ from evaluation.evaluate import collect
 from service.parsing import labels_from_json, labels_from_kitti
 
 
+def _texts_sim(frames):
+    return (
+        ["".join(o.to_line() + "\n" for o in f.labels) for f in frames],
+        [f.calib.to_text() for f in frames],
+    )
+
+
 def _texts(frames):
     return (
         ["".join(o.to_line() + "\n" for o in f.objects) for f in frames],
@@ -21,14 +28,25 @@ def _texts(frames):
 
 def test_real_label_2_files_keep_their_calibs_and_simulated_ones_do_not(real_data):
     ds = KittiDataset(real_data / "kitti")
-    real = [ds.read(i) for i in ds.frame_ids("dev")[:3]]
-    out = labels_from_kitti(*_texts(real), 3)
-    assert all(cal is not None for _, _, cal in out)
-    assert sum(len(b) for b, _, _ in out) > 0
+    real = [ds.read(i) for i in ds.frame_ids("dev")]
+    out = labels_from_kitti(*_texts(real), len(real))
+    assert all(cal is not None for _, _, cal in out) and sum(len(b) for b, _, _ in out) > 0
+    few = labels_from_kitti(*_texts(real[:2]), 2)  # a handful of labels all in view proves nothing ...
+    assert all(cal is None for _, _, cal in few)
+    told = labels_from_kitti(*_texts(real[:2]), 2, region="camera")  # ... unless the client says so
+    assert all(cal is not None for _, _, cal in told)
     sim = simulate_frame("kitti64", 7, 0)
     objs = "".join(o.to_line() + "\n" for o in sim.labels)
     assert not all(o.in_image for o in sim.labels)  # the simulator labels around the car
     assert labels_from_kitti([objs], [sim.calib.to_text()], 1)[0][2] is None
+    # simulated frames whose labels all happen to lie in view (a third of kitti64's): too few labels
+    # for auto to call them camera-only, and region "all" says so outright for any batch
+    frames = [simulate_frame("kitti64", 7, i) for i in range(12)]
+    in_view = [f for f in frames if all(o.in_image for o in f.labels if not o.is_dontcare)]
+    assert len(in_view) >= 3
+    assert all(cal is None for _, _, cal in labels_from_kitti(*_texts_sim(in_view[:3]), 3))
+    told = labels_from_kitti(*_texts_sim(in_view), len(in_view), region="all")
+    assert all(cal is None for _, _, cal in told)
     assert labels_from_json('{"frames": [{"boxes": []}]}', 1)[0][2] is None
 
 
@@ -38,7 +56,7 @@ def test_evaluate_leaves_detections_outside_the_image_out_of_real_classification
     from detector.bundle import load_bundle
     from detector.evaluation import outside_image
 
-    ids = KittiDataset(real_data / "kitti").frame_ids("dev")[:4]
+    ids = KittiDataset(real_data / "kitti").frame_ids("dev")  # 24 frames, 103 cars: auto can tell
     got = collect(load_bundle(default_bundle), real_data / "kitti", None, ids=ids, progress=False)
     assert got["label_region"] == "camera"
     n_out = n_kept = 0

@@ -49,6 +49,7 @@ def test_recalibrate_version_rollback_restart(default_bundle, tmp_path, nus_fram
         assert r.status_code == 200, r.text
         assert r.json()["version"] == 2 and r.json()["activated"] and r.json()["reason"] == "forced"
         assert r.json()["decision"] == "forced" and r.json()["ece_before"] is not None
+        assert body["label_region"] == "all" and r.json()["label_region"] == "all"  # simulated: 360 deg
         cur = httpx.get(svc.url + "/v1/calibration").json()
         assert cur["version"] == 2 and cur["lineage"] == ([1, 0] if body["activated"] else [0])
         vers = httpx.get(svc.url + "/v1/calibration/versions").json()["versions"]
@@ -298,6 +299,20 @@ def test_bad_labels_refused_and_state_untouched(default_bundle, tmp_path, nus_fr
         assert r.status_code == 422 and "singular" in r.json()["detail"], r.text
         r = httpx.post(svc.url + "/v1/recalibrate", files=kitti[1:], headers=AUTH, timeout=60)  # no frames
         assert r.status_code == 400 and "'frames'" in r.json()["detail"], r.text
+        not_utf8 = [*kitti[:2], ("calib", ("a.txt", b"\xff\xfe"))]
+        r = httpx.post(svc.url + "/v1/recalibrate", files=not_utf8, headers=AUTH, timeout=60)
+        assert r.status_code == 422 and r.json()["error"] == "invalid_calib", r.text
+        form = {"labels": labels, "label_region": "camera"}  # JSON boxes carry no camera
+        r = httpx.post(svc.url + "/v1/recalibrate", files=files, data=form, headers=AUTH, timeout=60)
+        assert r.status_code == 422 and "label_2 + calib" in r.json()["detail"], r.text
+        r = httpx.post(
+            svc.url + "/v1/recalibrate",
+            files=files,
+            data={"labels": labels, "label_region": "x"},
+            headers=AUTH,
+            timeout=60,
+        )
+        assert r.status_code == 400 and "label_region" in r.json()["detail"], r.text
         r = httpx.post(
             svc.url + "/v1/recalibrate",
             content=b"\0" * 16,
