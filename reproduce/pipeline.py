@@ -131,10 +131,15 @@ def _served_bundle(bundle_dir: Path, calset: CalibratorSet, dest: Path) -> Path:
 
 
 def _recalibrate_over_http(
-    bundle_dir: Path, data_root: Path, fit_ids: list[str], methods: tuple[str, ...], threads: int
+    bundle_dir: Path,
+    data_root: Path,
+    fit_ids: list[str],
+    methods: tuple[str, ...],
+    threads: int,
+    region: str = "auto",
 ) -> dict[str, Any]:
     """Start ``calidet serve``, POST the frames + KITTI labels to /v1/recalibrate once per method and
-    download each new version's calibrators over HTTP."""
+    download each new version's calibrators over HTTP; ``region``: the form's label_region."""
     from service.launch import ServiceProcess, kitti_recalibration_files
 
     files = kitti_recalibration_files(Path(data_root), fit_ids)
@@ -153,7 +158,7 @@ def _recalibrate_over_http(
                     r = client.post(
                         "/v1/recalibrate",
                         files=files,
-                        data={"method": method, "holdout": "0", "force": "true"},
+                        data={"method": method, "holdout": "0", "force": "true", "label_region": region},
                         headers={"Authorization": f"Bearer {token}"},
                     )
                     seconds = time.perf_counter() - t
@@ -544,9 +549,9 @@ def real_refit_over_http(
     ids = sorted(KittiDataset(root).frame_ids())
     half = len(ids) // 2
     fit_ids, eval_ids = (ids[:half], ids[half:]) if fit_half == 0 else (ids[half:], ids[:half])
-    http = _recalibrate_over_http(Path(bundle_dir), Path(root), fit_ids, methods, threads)
+    http = _recalibrate_over_http(Path(bundle_dir), Path(root), fit_ids, methods, threads, "camera")
     bundle = load_bundle(bundle_dir)
-    got = collect(bundle, root, None, threads=threads, progress=False, ids=eval_ids)
+    got = collect(bundle, root, None, threads=threads, progress=False, ids=eval_ids, region="camera")
     smp: CalibrationSamples = got["samples"]
     rows = {
         "uncalibrated": CalibratorSet.identity(),
@@ -569,7 +574,7 @@ def real_refit_over_http(
 
 def _real_frames(bundle, root: Path, served: CalibratorSet, threads: int) -> dict[str, Any]:
     """The same measurements on the real labelled frames: too few cars for an ECE, so per car too."""
-    got = collect(bundle, root, None, threads=threads, progress=False)
+    got = collect(bundle, root, None, threads=threads, progress=False, region="camera")
     smp: CalibrationSamples = got["samples"]
     ident = CalibratorSet.identity()
     cars = []
