@@ -19,7 +19,6 @@ from fastapi import Request
 from pydantic import BaseModel, Field, ValidationError, field_validator
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import FormData, UploadFile
-from starlette.formparsers import MultiPartException
 from starlette.requests import ClientDisconnect
 
 from calibrators.regression import interval_quantiles
@@ -85,15 +84,14 @@ async def receive_frames(
             form = await request.form(max_files=max_frames * 3 + 4, max_fields=64, max_part_size=part)
         except (BodyError, ClientDisconnect):
             raise  # 413 / 408 (service.body_limit), a client gone: not a malformed body
-        except MultiPartException as exc:
-            if "exceeded maximum size" in str(exc):
+        except Exception as exc:  # noqa: BLE001 - starlette raises several kinds on broken multipart
+            why = str(getattr(exc, "detail", "") or exc)  # MultiPartException, or it as an HTTPException
+            if "exceeded maximum size" in why:  # a text part over max_part_size
                 raise APIError(
                     413,
                     "labels_too_large",
                     f"a form field exceeds {labels_bytes} bytes, the labels limit (CALIDET_MAX_LABELS_MB)",
                 ) from None
-            raise bad_request(f"malformed multipart body ({exc})") from None
-        except Exception as exc:  # noqa: BLE001 - starlette raises several kinds on broken multipart
             raise bad_request(f"malformed multipart body ({exc})") from None
         uploads = [
             v
