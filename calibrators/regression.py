@@ -20,7 +20,7 @@ from scipy.special import ndtr, ndtri
 from .methods import METHODS, method
 from .validation import SCALE_RANGE, CalibratorFormatError, count, finite_array, monotone_knots, scale
 
-_U_EPS = 1e-7
+_U_EPS = 1e-15  # PIT values this close to 0 or 1 are clipped: quantiles reach 7.9 raw sigmas (ndtr saturates at 8.3)
 _GRID = (np.arange(4000) + 0.5) / 4000
 _CENTRAL = 0.05  # the shift and scale fit the empirical CDF of z between its 5 % and 95 % points
 _Z_KNOTS = np.linspace(-8.0, 8.0, 321)  # where a smoothed PIT map is tabulated (standardised units)

@@ -390,3 +390,16 @@ def test_the_method_registry_feeds_fit_auto_and_validation():
             assert (reg.scale_ != 1.0) == spec.scale and (reg.u_knots_ is not None) == spec.pit_map
     with pytest.raises(ValueError, match="expected one of auto"):
         check_fit_method("magic")
+
+
+def test_isotonic_intervals_reach_past_five_raw_sigmas_when_the_variance_is_four_times_too_small():
+    """The isotonic map works on PIT values; its inverse was clipped at 1e-7 from 0 and 1, which capped
+    every quantile at 5.2 raw sigmas: with sigma 4x too small the 95 % interval covered 0.81 (review)."""
+    from calibrators.regression import RegressorCalibrator
+
+    rng = np.random.default_rng(3)
+    m, v = np.zeros(22000), np.full(22000, 1 / 16)  # true variance 1, claimed 1/16
+    y = rng.normal(size=22000)
+    c = RegressorCalibrator("isotonic").fit(m[:2000], v[:2000], y[:2000])
+    lo, hi = c.interval(m[2000:], v[2000:], 0.95)
+    assert abs(np.mean((y[2000:] >= lo) & (y[2000:] <= hi)) - 0.95) < 0.01
