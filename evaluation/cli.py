@@ -51,6 +51,8 @@ def _quantize(args: argparse.Namespace) -> int:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from detector.evaluation import LABEL_REGIONS
+
     p = sub.add_parser("evaluate", help="BEV AP and calibration of a bundle on a split (onnxruntime)")
     p.add_argument("--bundle", type=Path, required=True, help="model bundle")
     p.add_argument("--data", type=Path, required=True, help="a KITTI-format dataset root")
@@ -60,7 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--calibrators", type=Path, default=None, help="another calibrators.json for this model")
     p.add_argument(
         "--label-region",
-        choices=("auto", "camera", "all"),
+        choices=LABEL_REGIONS,
         default="auto",
         help="where the labels exist: camera (real KITTI: detections outside the image give no score "
         "sample), all, or auto (camera when >= 20 labels and none outside the image)",

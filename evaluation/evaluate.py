@@ -54,16 +54,16 @@ def collect(
         for f, det in zip(frames, dets, strict=True):
             results.append((det.boxes, det.scores, f.objects, f.boxes, f.calib))
             dets_all.append(det)
-    camera = label_region(region, (r[2] for r in results)) == "camera"  # real KITTI: labels in the image
+    used = label_region(region, (r[2] for r in results))  # real KITTI: labels only in the image
     parts = []
     for det, (_, _, objects, boxes, calib) in zip(dets_all, results, strict=True):
         gt_b, gt_i = calibration_gt(objects, boxes)
-        off = outside_image(det.boxes, calib) if camera else None
+        off = outside_image(det.boxes, calib) if used == "camera" else None
         parts.append(samples_from_detections(det, gt_b, gt_i, det_ignore=off))
     return {
         "results": results,
         "ids": ids,
-        "label_region": "camera" if camera else "all",
+        "label_region": used,
         "samples": CalibrationSamples.concat(parts),
         "parts": parts,
         "frames": len(ids),

@@ -377,10 +377,9 @@ def _labels_of_form(form: FormData, n_frames: int, max_bytes: int, region: str =
         size = _parts_size([*label_2, *calib])  # the label_2 and calib parts together
         if size > max_bytes:
             raise _labels_too_large(size, max_bytes)
-        texts = _part_texts(label_2, max_bytes) + _part_texts(
-            calib, max_bytes, "invalid_calib", "calib files"
-        )
-        return labels_from_kitti(texts[: len(label_2)], texts[len(label_2) :], n_frames, max_bytes, region)
+        label_texts = _part_texts(label_2, max_bytes)
+        calib_texts = _part_texts(calib, max_bytes, "invalid_calib", "calib files")
+        return labels_from_kitti(label_texts, calib_texts, n_frames, max_bytes, region)
     raise APIError(422, "invalid_labels", "send labels (JSON) or label_2 + calib files with the frames")
 
 
