@@ -60,6 +60,7 @@ VIEW_EDGES = np.array([0.0, 20.0, 40.0, 80.0])  # bands of the view-angle statis
 VIEW_NAMES = [f"{int(a)}-{int(b)}" for a, b in zip(VIEW_EDGES[:-1], VIEW_EDGES[1:], strict=True)]
 END_ON_COS = float(np.cos(np.pi / 4))  # |cos(heading - bearing)| above this: seen end-on
 END_ON_TOL = 0.15
+NORM_RANGE = 30.0  # metres: fully visible cars' point counts are scaled to this range
 BOOTSTRAP = 2000  # resamples for the interval of a band's median
 
 GATES = {
@@ -263,12 +264,26 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
 
     inset_median, inset_n = view_band_medians("near_inset")
     height_median, height_n = view_band_medians("height_in_box")
+    # occlusion per band: the layout's share of the points-per-car gap, apart from the sensor's
+    known = (occ >= 0) & (occ <= 3)
+    occ_n = [int((known & (vband == b)).sum()) for b in range(len(VIEW_NAMES))]
+    occ_share = [
+        _f(((occ == 1) | (occ == 2))[known & (vband == b)].mean()) if k else None for b, k in enumerate(occ_n)
+    ]
+    # a fully visible car's returns scaled to 30 m (x (r / 30 m)^2): the sensor's density on a car, free of
+    # where in its band the cars stand and of how many are hidden
+    scaled = cars["points"] * (cars["range"] / NORM_RANGE) ** 2
+    visible = [scaled[(occ == 0) & (vband == b)] for b in range(len(VIEW_NAMES))]
     return {
         "n": n,
         "per_frame": n / max(n_frames, 1),
         "height_in_box_median_per_band": height_median,
         "n_height_in_box_per_band": height_n,
         "near_inset_median_per_band": inset_median,
+        "occluded_share_per_band": occ_share,
+        "n_occlusion_per_band": occ_n,
+        "visible_points_30m_median_per_band": [_f(np.median(v)) if len(v) else None for v in visible],
+        "n_visible_per_band": [int(len(v)) for v in visible],
         "n_near_inset_per_band": inset_n,
         "view_bands": VIEW_NAMES,
         "end_on_share_per_band": view_share,
@@ -487,6 +502,28 @@ def _rows(result: dict) -> list[tuple[str, list[str]]]:
                 for c in cols
             ]
             rows.append((title.format(b), cells))
+    for i, b in enumerate(VIEW_NAMES):
+        rows.append(
+            (
+                f"cars partly or largely occluded (level 1-2) {b} m (share; n)",
+                [
+                    f"{_fmt(c['cars'].get('occluded_share_per_band', [None] * 3)[i], 2)} "
+                    f"({c['cars'].get('n_occlusion_per_band', [0] * 3)[i]})"
+                    for c in cols
+                ],
+            )
+        )
+    for i, b in enumerate(VIEW_NAMES):
+        rows.append(
+            (
+                f"points/car x (r / 30 m)^2 median, fully visible cars (level 0) {b} m (n)",
+                [
+                    f"{_fmt(c['cars'].get('visible_points_30m_median_per_band', [None] * 3)[i], 1)} "
+                    f"({c['cars'].get('n_visible_per_band', [0] * 3)[i]})"
+                    for c in cols
+                ],
+            )
+        )
     for j in range(4):
         add(f"occlusion {j} fraction", lambda c, j=j: c["cars"]["occlusion_mix"][j])
     for j, b in enumerate(TRUNC_BINS):

@@ -215,3 +215,28 @@ def test_height_in_box_is_the_median_return_height_as_a_fraction_of_the_box():
     pts = np.vstack([low[:3], roof, roof + [0.5, 0, 0, 0]])
     assert height_in_box(pts, box, points_in_box_mask(pts, box)) == pytest.approx(0.9)
     assert np.isnan(height_in_box(low, box, points_in_box_mask(low, box)))  # 8 returns: too few
+
+
+def test_occlusion_per_band_counts_levels_1_and_2_and_visible_cars_keep_their_own_median():
+    from detector.sim.realism import car_stats
+
+    # 0-20 m: two visible cars (100 points at 5 m, 300 at 8 m) and one partly occluded (10); 20-40 m: one largely
+    # occluded and one of unknown occlusion (level 3, not occluded by this measure); nothing beyond 40 m
+    n = 5
+    cars = {
+        "range": np.array([5.0, 8.0, 12.0, 25.0, 30.0]),
+        "points": np.array([100, 300, 10, 7, 3]),
+        "occluded": np.array([0, 0, 1, 2, 3]),
+        "l": np.full(n, 4.0),
+        "w": np.full(n, 1.6),
+        "h": np.full(n, 1.5),
+        "truncated": np.zeros(n),
+        "view_cos": np.ones(n),
+    }
+    got = car_stats(cars, 1)
+    assert got["occluded_share_per_band"] == [pytest.approx(1 / 3), 0.5, None]
+    assert got["n_occlusion_per_band"] == [3, 2, 0]
+    # scaled to 30 m: 100 (5/30)^2 and 300 (8/30)^2, their median
+    want = (100 * (5 / 30) ** 2 + 300 * (8 / 30) ** 2) / 2
+    assert got["visible_points_30m_median_per_band"] == [pytest.approx(want), None, None]
+    assert got["n_visible_per_band"] == [2, 0, 0]
