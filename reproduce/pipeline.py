@@ -540,13 +540,19 @@ def real_refit_over_http(
     threads: int = 1,
     methods: tuple[str, ...] = ("temperature", "isotonic", "conformal", "auto"),
     fit_half: int = 0,
+    ids: list[str] | None = None,
+    keep_calibrated: bool = False,
 ) -> dict[str, Any]:
     """The real frames before and after a refit on half of them through the running service's
     /v1/recalibrate: AP (official protocol), ECE, 95 % coverage per variable and ECE per distance band on
-    the other half (ids sorted; ``fit_half`` 0 fits the first half, 1 the second)."""
+    the other half (``ids``, all frames by default, sorted; ``fit_half`` 0 fits the first half, 1 the
+    second). ``keep_calibrated`` adds ``calibrated``: per row, the held-out calibrated scores, their
+    correctness and the regressors' PIT values (arrays, for pooling several runs' held-out frames)."""
     if fit_half not in (0, 1):
         raise ValueError(f"fit_half must be 0 (the first half fits) or 1 (the second), got {fit_half!r}")
-    ids = sorted(KittiDataset(root).frame_ids())
+    ids = sorted(KittiDataset(root).frame_ids() if ids is None else ids)
+    if len(ids) < 2:
+        raise ValueError(f"a refit and a judgement need at least 2 frames, got {len(ids)}")
     half = len(ids) // 2
     fit_ids, eval_ids = (ids[:half], ids[half:]) if fit_half == 0 else (ids[half:], ids[:half])
     http = _recalibrate_over_http(Path(bundle_dir), Path(root), fit_ids, methods, threads, "camera")
@@ -560,7 +566,16 @@ def real_refit_over_http(
             f"{m} refit on {len(fit_ids)} real frames (HTTP)": d["calset"] for m, d in http["methods"].items()
         },
     }
+    calibrated = {
+        name: {
+            "scores": cs.calibrate_scores(smp.scores),
+            "correct": smp.correct,
+            "pit": cs.pit(smp.mean, smp.variance, smp.target, smp.reg_distance),
+        }
+        for name, cs in rows.items()
+    }
     return {
+        **({"calibrated": calibrated} if keep_calibrated else {}),
         "fit_frames": fit_ids,
         "eval_frames": eval_ids,
         "eval_samples": {"scored": smp.n_cls, "matched": smp.n_reg},

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,3 +40,44 @@ def test_real_refit_pools_coverage_by_held_out_cars():
     assert "yaw|heading" not in pooled["none"]  # another denominator (unflipped cars): not pooled
     assert pooled["none"]["x"] == pytest.approx(0.9) and pooled["fit on 12 real"]["x"] == pytest.approx(0.8)
     assert "over 40 held-out cars" in mod.pooled_markdown(pooled, 40)
+
+
+def test_real_refit_pools_ece_over_every_runs_held_out_samples():
+    """--unseen's pooled ECE is one Table II row over all runs' samples, each calibrated by its own run.
+    Two runs whose held-out PITs each lie on one side pool to a calibrated whole (the cancellation the
+    report warns of), so the runs' own mean is printed beside it."""
+    import importlib.util
+
+    from calibrators.metrics import calibration_table
+    from detector.codec import REGRESSORS
+
+    spec = importlib.util.spec_from_file_location("real_refit", ROOT / "benchmarks" / "real_refit.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    rng = np.random.default_rng(0)
+    pit = np.sort(rng.uniform(size=(400, 6)), axis=0)  # each column's lower half in run 0, upper in run 1
+    scores = rng.uniform(size=600)
+    correct = rng.uniform(size=600) < scores
+    parts = [
+        {"scores": scores[:300], "correct": correct[:300], "pit": pit[:200]},
+        {"scores": scores[300:], "correct": correct[300:], "pit": pit[200:]},
+    ]
+    runs = [{"calibrated": {"refit on 6 real frames": parts[0]}}, {"calibrated": {"refit on 5": parts[1]}}]
+    pooled = mod.pooled_ece(runs)
+    assert list(pooled) == ["refit on 6 real frames"]  # rows matched by position, named by the first run
+    assert pooled["refit on 6 real frames"] == pytest.approx(
+        calibration_table(scores, correct, pit, REGRESSORS)
+    )
+    alone = calibration_table(parts[0]["scores"], parts[0]["correct"], parts[0]["pit"], REGRESSORS)
+    assert pooled["refit on 6 real frames"]["dx"] < 0.05 < alone["dx"]
+    other = calibration_table(parts[1]["scores"], parts[1]["correct"], parts[1]["pit"], REGRESSORS)
+    runs[0]["ece"], runs[1]["ece"] = {"refit on 6 real frames": alone}, {"refit on 5": other}
+    mean = mod.runs_mean_ece(runs)["refit on 6 real frames"]
+    assert mean == pytest.approx((alone["avg"] + other["avg"]) / 2)
+    assert mean > pooled["refit on 6 real frames"]["avg"]
+    md = mod.pooled_ece_markdown(
+        pooled, 600, 400, mod.runs_mean_ece(runs), mod.noise_floor([10, 30], draws=50)
+    )
+    assert "over 600 held-out detections, 400 cars" in md and f"{mean:.3f}" in md
+    # a perfectly calibrated regressor's ECE on 10 cars is far above that on 1000
+    assert mod.noise_floor([10], draws=200) > 2 * mod.noise_floor([1000], draws=200)
