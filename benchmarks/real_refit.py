@@ -27,6 +27,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from calibrators.methods import RECOMMENDED  # noqa: E402
 from calibrators.metrics import calibration_table, pit_ece  # noqa: E402
 from detector.codec import REGRESSORS  # noqa: E402
 from reproduce.pipeline import real_refit_over_http  # noqa: E402
@@ -131,19 +132,31 @@ def main() -> int:
         default=None,
         help="calidet adapt's --out: its fold models on their unseen frames",
     )
+    ap.add_argument(
+        "--methods",
+        default="temperature,isotonic,conformal,auto",
+        help=f"refit methods, comma-separated (e.g. add {RECOMMENDED})",
+    )
     args = ap.parse_args()
+    methods = tuple(m for m in args.methods.split(",") if m)
     if args.unseen is not None:
         runs = []
         for fold in json.loads((args.unseen / "adapt.json").read_text())["folds"]:
             bundle = args.unseen / f"fold{fold['fold']}" / "bundle"
             for h in (0, 1):
                 run = real_refit_over_http(
-                    bundle, args.real, args.threads, fit_half=h, ids=fold["held_out"], keep_calibrated=True
+                    bundle,
+                    args.real,
+                    args.threads,
+                    methods,
+                    fit_half=h,
+                    ids=fold["held_out"],
+                    keep_calibrated=True,
                 )
                 runs.append({"fold": fold["fold"], "fine_tuned_on": fold["fine_tuned_on"], **run})
     else:
         runs = [
-            real_refit_over_http(args.bundle, args.real, args.threads, fit_half=h)
+            real_refit_over_http(args.bundle, args.real, args.threads, methods, fit_half=h)
             for h in range(2 if args.both_halves else 1)
         ]
     args.out.mkdir(parents=True, exist_ok=True)
