@@ -7,7 +7,8 @@ A bundle fine-tuned on these frames (the shipped default saw all 24) is judged i
 residuals are those of frames it trained on. ``--unseen ADAPT_DIR`` measures what a user with new frames
 gets instead: each fold model of ``calidet adapt`` (``ADAPT_DIR/fold<k>/bundle``, uncalibrated) serves,
 is refitted on half of the frames it never saw and judged on the other half, both ways (4 runs, each
-real car judged once per fold it is held out of).
+real car judged once, by the fold model that never saw its frame). A run whose fit half the service
+refuses (too few cars) is recorded as skipped.
 
     python benchmarks/real_refit.py --unseen runs/real --out reports/default/real_refit_unseen
 
@@ -34,11 +35,17 @@ from reproduce.pipeline import real_refit_over_http  # noqa: E402
 from reproduce.report import _table, real_refit_section  # noqa: E402
 
 
+def _counted(runs: list[dict]) -> list[dict]:
+    """The runs with at least one matched car held out (a run without any has no coverage or ECE)."""
+    return [r for r in runs if r["eval_samples"]["matched"] > 0]
+
+
 def pooled_coverage(runs: list[dict]) -> dict[str, dict[str, float]]:
     """Each calibrator row's 95 % coverage over the cars of every run's held-out half together, weighted
     by each half's matched cars (rows matched by position: every run lists the same calibrators in the
     same order). Conditional columns (``yaw|heading``: unflipped cars only) have other denominators and
-    are left out."""
+    are left out, and so are runs without a matched car."""
+    runs = _counted(runs)
     n = np.array([r["eval_samples"]["matched"] for r in runs], dtype=float)
     tables = [list(r["coverage95"].values()) for r in runs]
     out = {}
@@ -48,49 +55,77 @@ def pooled_coverage(runs: list[dict]) -> dict[str, dict[str, float]]:
     return out
 
 
-def pooled_markdown(pooled: dict[str, dict[str, float]], cars: int) -> str:
+def pooled_markdown(pooled: dict[str, dict[str, float]], cars: int, what: str = "Both halves") -> str:
     cols = list(next(iter(pooled.values())))
     rows = [[n, *(f"{v[c]:.2f}" for c in cols)] for n, v in pooled.items()]
-    head = [f"### Both halves pooled: 95 % coverage over {cars} held-out cars (nominal 0.95)", ""]
+    head = [f"### {what} pooled: 95 % coverage over {cars} held-out cars (nominal 0.95)", ""]
     return "\n".join(head + _table(["calibrators", *cols], rows)) + "\n"
 
 
 def _heading(run: dict) -> str:
     if "fold" not in run:
         return ""
-    return f"## Fold {run['fold']} model (fine-tuned on {run['fine_tuned_on']}), on frames it never saw\n\n"
+    half = "first" if run["fit_half"] == 0 else "second"
+    return (
+        f"## Fold {run['fold']} model (fine-tuned on {run['fine_tuned_on']}), on frames it never saw: "
+        f"refit on the {half} half\n\n"
+    )
+
+
+def _row_key(name: str) -> str:
+    """A calibrator row's name without its frame count, which differs between runs of odd halves."""
+    return name.split(" on ")[0] if " refit on " in name else name
+
+
+def check_calibrated(run: dict) -> None:
+    """The arrays kept for pooling give each row the ECE the run itself reported (else pooling them
+    would pool something else)."""
+    for name, part in run["calibrated"].items():
+        got = calibration_table(part["scores"], part["correct"], part["pit"], REGRESSORS)
+        want = run["ece"][name]
+        if not all(np.isclose(got[c], want[c], equal_nan=True) for c in want):
+            raise RuntimeError(f"row {name!r}: kept samples give ECE {got} but the run reported {want}")
 
 
 def pooled_ece(runs: list[dict]) -> dict[str, dict[str, float]]:
     """Each calibrator row's Table II ECE over every run's held-out samples together, each sample
-    calibrated by its own run's set (rows matched by position, as in :func:`pooled_coverage`). It escapes
-    the upward bias of a 10-30-car ECE, but runs whose sets are off in opposite directions cancel in it,
-    so :func:`pooled_ece_markdown` prints the runs' own mean beside it."""
+    calibrated by its own run's set (rows matched by position, as in :func:`pooled_coverage`). Its
+    small-sample bias is that of all the cars together (see :func:`noise_floor`), not of one run's; but
+    runs whose sets are off in opposite directions cancel in it, so the report prints the runs' own
+    mean beside it."""
     out = {}
     names = [list(r["calibrated"]) for r in runs]
     for i, name in enumerate(names[0]):
         parts = [r["calibrated"][n[i]] for r, n in zip(runs, names, strict=True)]
-        out[name] = calibration_table(
+        out[_row_key(name)] = calibration_table(
             np.concatenate([p["scores"] for p in parts]),
             np.concatenate([p["correct"] for p in parts]),
-            np.concatenate([p["pit"] for p in parts]),
+            np.concatenate([p["pit"] for p in parts]).reshape(-1, len(REGRESSORS)),
             REGRESSORS,
         )
     return out
 
 
-def runs_mean_ece(runs: list[dict]) -> dict[str, float]:
-    """Each calibrator row's avg ECE, as measured within each run, averaged over the runs."""
+def runs_mean_ece(runs: list[dict], columns: tuple[str, ...] | None = None) -> dict[str, float]:
+    """Each calibrator row's ECE as measured within each run (over ``columns``: the regressors' mean if
+    given, else the avg column), averaged over the runs with a matched car."""
+    runs = _counted(runs)
     names = [list(r["ece"]) for r in runs]
+
+    def one(row: dict) -> float:
+        return float(np.mean([row[c] for c in columns])) if columns else float(row["avg"])
+
     return {
-        name: float(np.mean([r["ece"][n[i]]["avg"] for r, n in zip(runs, names, strict=True)]))
+        _row_key(name): float(np.mean([one(r["ece"][n[i]]) for r, n in zip(runs, names, strict=True)]))
         for i, name in enumerate(names[0])
     }
 
 
 def noise_floor(cars: list[int], draws: int = 500, seed: int = 0) -> float:
-    """The mean regressor ECE a perfectly calibrated regressor scores on runs of these many cars."""
+    """The regressor ECE a perfectly calibrated regressor scores on ``n`` cars (uniform PITs), averaged
+    over draws and over the runs' car counts (runs without a car left out)."""
     rng = np.random.default_rng(seed)
+    cars = [n for n in cars if n > 0]
     return float(np.mean([np.mean([pit_ece(rng.uniform(size=n)) for _ in range(draws)]) for n in cars]))
 
 
@@ -99,24 +134,55 @@ def pooled_ece_markdown(
     scored: int,
     cars: int,
     per_run: dict[str, float] | None = None,
-    floor: float | None = None,
+    floors: tuple[float, float] | None = None,
 ) -> str:
+    """The pooled table, with the runs' own regressor ECE mean beside it (``per_run``) and the noise
+    floors of a perfectly calibrated regressor within one run and over the pool (``floors``)."""
     cols = list(next(iter(pooled.values())))
+    reg = [c for c in cols if c in REGRESSORS]
     rows = [
-        [n, *(f"{v[c]:.3f}" for c in cols), *([f"{per_run[n]:.3f}"] if per_run else [])]
+        [
+            n,
+            *(f"{v[c]:.3f}" for c in cols),
+            f"{np.mean([v[c] for c in reg]):.3f}",
+            *([f"{per_run[n]:.3f}"] if per_run else []),
+        ]
         for n, v in pooled.items()
     ]
-    extra = ["avg, mean of the runs' own"] if per_run else []
+    extra = ["regressors' mean", *(["regressors' mean within each run, averaged"] if per_run else [])]
     head = [f"### All runs pooled: ECE over {scored} held-out detections, {cars} cars", ""]
     lines = head + _table(["calibrators", *cols, *extra], rows)
-    if floor is not None:
+    if floors is not None:
         lines += [
             "",
-            f"A perfectly calibrated regressor scores ECE {floor:.3f} on average within one of these runs "
-            "(its few cars alone), which the runs' own mean carries; the pooled row does not, but runs off "
-            "in opposite directions cancel in it.",
+            f"A perfectly calibrated regressor scores ECE {floors[0]:.3f} within one of these runs on "
+            f"average and {floors[1]:.3f} over the pool, from its few cars alone: read the last two columns "
+            "against those. Runs whose calibrators are off in opposite directions cancel in the pooled "
+            "figures, not in the runs' own.",
         ]
     return "\n".join(lines) + "\n"
+
+
+def unseen_runs(adapt_dir: Path, real: Path, threads: int, methods: tuple[str, ...]) -> list[dict]:
+    """Each fold model of ``adapt_dir`` refitted on one half of the frames it never saw (its
+    ``held_out``) and judged on the other, both ways; a run the service refuses is recorded as skipped."""
+    runs = []
+    for fold in json.loads((adapt_dir / "adapt.json").read_text())["folds"]:
+        bundle = adapt_dir / f"fold{fold['fold']}" / "bundle"
+        for h in (0, 1):
+            about = {"fold": fold["fold"], "fine_tuned_on": fold["fine_tuned_on"], "fit_half": h}
+            try:
+                run = real_refit_over_http(
+                    bundle, real, threads, methods, fit_half=h, ids=fold["held_out"], keep_calibrated=True
+                )
+            except RuntimeError as exc:
+                if "answered 422" not in str(exc):  # only the service refusing the fit half is a skip
+                    raise
+                runs.append({**about, "skipped": str(exc)})
+                continue
+            check_calibrated(run)
+            runs.append({**about, **run})
+    return runs
 
 
 def main() -> int:
@@ -138,24 +204,14 @@ def main() -> int:
         help=f"refit methods, comma-separated (e.g. add {RECOMMENDED})",
     )
     args = ap.parse_args()
-    methods = tuple(m for m in args.methods.split(",") if m)
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
     if args.unseen is not None:
-        runs = []
-        for fold in json.loads((args.unseen / "adapt.json").read_text())["folds"]:
-            bundle = args.unseen / f"fold{fold['fold']}" / "bundle"
-            for h in (0, 1):
-                run = real_refit_over_http(
-                    bundle,
-                    args.real,
-                    args.threads,
-                    methods,
-                    fit_half=h,
-                    ids=fold["held_out"],
-                    keep_calibrated=True,
-                )
-                runs.append({"fold": fold["fold"], "fine_tuned_on": fold["fine_tuned_on"], **run})
+        every = unseen_runs(args.unseen, args.real, args.threads, methods)
+        runs = [r for r in every if "skipped" not in r]
+        if not runs:
+            raise SystemExit(f"every run was skipped: {[r['skipped'] for r in every]}")
     else:
-        runs = [
+        every = runs = [
             real_refit_over_http(args.bundle, args.real, args.threads, methods, fit_half=h)
             for h in range(2 if args.both_halves else 1)
         ]
@@ -163,24 +219,30 @@ def main() -> int:
     ece = pooled_ece(runs) if args.unseen is not None else None
     for r in runs:
         r.pop("calibrated", None)
-    out = runs[0] if len(runs) == 1 else {"halves": runs, "pooled_coverage95": pooled_coverage(runs)}
+    matched = [r["eval_samples"]["matched"] for r in runs]
+    out = runs[0] if len(every) == 1 else {"halves": every, "pooled_coverage95": pooled_coverage(runs)}
     if ece is not None:
         out["pooled_ece"] = ece
-        out["runs_mean_avg_ece"] = runs_mean_ece(runs)
-        out["noise_floor_regressor_ece"] = noise_floor([r["eval_samples"]["matched"] for r in runs])
+        out["runs_mean_regressor_ece"] = runs_mean_ece(runs, REGRESSORS)
+        out["noise_floor_regressor_ece"] = {
+            "per_run": noise_floor(matched),
+            "pooled": noise_floor([sum(matched)]),
+        }
     (args.out / "real_refit.json").write_text(json.dumps(out, indent=1, default=float))
     md = "\n\n".join(_heading(r) + "\n".join(real_refit_section(r)).strip() for r in runs) + "\n"
+    for r in every:
+        if "skipped" in r:
+            md += f"\nFold {r['fold']}, refit on half {r['fit_half']}: skipped ({r['skipped']})\n"
     if len(runs) > 1:
-        md += "\n" + pooled_markdown(
-            out["pooled_coverage95"], sum(r["eval_samples"]["matched"] for r in runs)
-        )
+        what = "All runs" if args.unseen is not None else "Both halves"
+        md += "\n" + pooled_markdown(out["pooled_coverage95"], sum(matched), what)
     if ece is not None:
         md += "\n" + pooled_ece_markdown(
             ece,
             sum(r["eval_samples"]["scored"] for r in runs),
-            sum(r["eval_samples"]["matched"] for r in runs),
-            runs_mean_ece(runs),
-            noise_floor([r["eval_samples"]["matched"] for r in runs]),
+            sum(matched),
+            out["runs_mean_regressor_ece"],
+            (out["noise_floor_regressor_ece"]["per_run"], out["noise_floor_regressor_ece"]["pooled"]),
         )
     command = " ".join(["python", "benchmarks/real_refit.py", *sys.argv[1:]])
     served = f"the fold models of `{args.unseen}`" if args.unseen is not None else f"`{args.bundle}`"

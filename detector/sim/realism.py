@@ -26,7 +26,11 @@ Statistics (all from the LiDAR frame: x forward, y left, z up; range = horizonta
   edge at the nearest return, so a real inset pushes its boxes away by as much). Where the points of a car lie relative to its box centre follows from that: an end-on car shows
   its near face, about l / 2 in front of the centre; a side-on one about w / 2. And how high on a car its
   returns lie: the median of ``(z - box bottom) / h`` over the car's returns (0 = the box bottom, 1 = its
-  top), median per 20 m band over cars with 10 returns or more.
+  top), median per 20 m band over cars with 10 returns or more. Per 20 m band also: the share of cars
+  partly or largely occluded (levels 1-2, of cars at levels 0-2; note that the simulator's level is a
+  LiDAR ray fraction, KITTI's an annotator's judgement in the image), and the median point count of the
+  fully visible cars (level 0) scaled to 30 m by ``(r / 30 m)^2``, so that neither where in its band a
+  car stands nor how many cars are hidden moves it.
 
 Gates (per sim column): reflectance median within 20 % of real; zero-reflectance fraction within 0.04
 absolute; elevation median within 1 deg; median points per car within 25 % of real in every 10 m band
@@ -265,10 +269,11 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
     inset_median, inset_n = view_band_medians("near_inset")
     height_median, height_n = view_band_medians("height_in_box")
     # occlusion per band: the layout's share of the points-per-car gap, apart from the sensor's
-    known = (occ >= 0) & (occ <= 3)
-    occ_n = [int((known & (vband == b)).sum()) for b in range(len(VIEW_NAMES))]
+    judged = (occ >= 0) & (occ <= 2)  # level 3 is "unknown": neither visible nor occluded
+    occ_n = [int((judged & (vband == b)).sum()) for b in range(len(VIEW_NAMES))]
     occ_share = [
-        _f(((occ == 1) | (occ == 2))[known & (vband == b)].mean()) if k else None for b, k in enumerate(occ_n)
+        _f(((occ == 1) | (occ == 2))[judged & (vband == b)].mean()) if k else None
+        for b, k in enumerate(occ_n)
     ]
     # a fully visible car's returns scaled to 30 m (x (r / 30 m)^2): the sensor's density on a car, free of
     # where in its band the cars stand and of how many are hidden

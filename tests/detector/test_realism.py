@@ -221,7 +221,7 @@ def test_occlusion_per_band_counts_levels_1_and_2_and_visible_cars_keep_their_ow
     from detector.sim.realism import car_stats
 
     # 0-20 m: two visible cars (100 points at 5 m, 300 at 8 m) and one partly occluded (10); 20-40 m: one largely
-    # occluded and one of unknown occlusion (level 3, not occluded by this measure); nothing beyond 40 m
+    # occluded and one of unknown occlusion (level 3: left out of the share); nothing beyond 40 m
     n = 5
     cars = {
         "range": np.array([5.0, 8.0, 12.0, 25.0, 30.0]),
@@ -234,8 +234,8 @@ def test_occlusion_per_band_counts_levels_1_and_2_and_visible_cars_keep_their_ow
         "view_cos": np.ones(n),
     }
     got = car_stats(cars, 1)
-    assert got["occluded_share_per_band"] == [pytest.approx(1 / 3), 0.5, None]
-    assert got["n_occlusion_per_band"] == [3, 2, 0]
+    assert got["occluded_share_per_band"] == [pytest.approx(1 / 3), 1.0, None]
+    assert got["n_occlusion_per_band"] == [3, 1, 0]
     # scaled to 30 m: 100 (5/30)^2 and 300 (8/30)^2, their median
     want = (100 * (5 / 30) ** 2 + 300 * (8 / 30) ** 2) / 2
     assert got["visible_points_30m_median_per_band"] == [pytest.approx(want), None, None]
