@@ -31,12 +31,14 @@ $CAL evaluate --bundle models/default --data "$REAL" --split dev --out reports/d
 
 $CAL modelcard --bundle models/default \
   --adapt runs/real/adapt.json \
-  --stage "previous default (old simulator, reflectance input)=${OLD_REAL:-reports/previous/real_dev/metrics.json},${OLD_SIM:-reports/previous/kitti64_eval/metrics.json}" \
-  --stage "default of 12-13 02:40: 3 + 2 epochs pre-training, then the same real fine-tune (shipped; real in-sample)=reports/previous-3+2/real_dev_seen/metrics.json,reports/previous-3+2/kitti64_eval/metrics.json" \
-  --stage "pre-trained: realistic kitti64 + augmentation + density input, 3 + 10 epochs=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \
-  --stage "+ real fine-tune, simulated mix 0.5 (measured, not shipped; real in-sample)=reports/default-mix05/real_dev_seen/metrics.json,reports/default-mix05/kitti64_eval/metrics.json" \
-  --stage "+ real fine-tune, simulated mix 2.0, lr 0.001 (measured, not shipped; real in-sample)=reports/default-mix2-lr001/real_dev_seen/metrics.json,reports/default-mix2-lr001/kitti64_eval/metrics.json" \
-  --stage "+ real fine-tune, simulated mix 2.0, lr 0.0005 (shipped; real figure in-sample, see the out-of-fold section)=reports/default/real_dev_seen/metrics.json,reports/default/kitti64_eval/metrics.json" \
+  --stage "first default (first simulator, reflectance input; its own kitti64 world)=${OLD_REAL:-reports/previous/real_dev/metrics.json},${OLD_SIM:-reports/previous/kitti64_eval/metrics.json}" \
+  --stage "default of 12-13 02:40: 3 + 2 epochs on 6028e38's world, then the real fine-tune (real in-sample; 6028e38's kitti64)=reports/previous-3+2/real_dev_seen/metrics.json,reports/previous-3+2/kitti64_eval/metrics.json" \
+  --stage "661d60a9 pre-trained: 3 + 10 epochs on 6028e38's world (kitti64 of 6028e38)=reports/previous-661d60a9/pretrained_real_dev/metrics.json,reports/previous-661d60a9/pretrained_kitti64_eval/metrics.json" \
+  --stage "661d60a9 + the real fine-tune, simulated mix 0.5 (not shipped; real in-sample; kitti64 of 6028e38)=reports/default-mix05/real_dev_seen/metrics.json,reports/default-mix05/kitti64_eval/metrics.json" \
+  --stage "661d60a9 + the real fine-tune, mix 2.0, lr 0.0005 (the previous default; real in-sample; today's kitti64, not trained on)=reports/previous-661d60a9/real_dev_seen/metrics.json,reports/previous-661d60a9/kitti64_eval_1f78af7/metrics.json" \
+  --stage "d387d7f5: the same recipe on 0c0d0d7's world (dark vehicles; not shipped; real in-sample; its own kitti64)=reports/candidate-newworld/real_dev_seen/metrics.json,reports/candidate-newworld/kitti64_eval/metrics.json" \
+  --stage "pre-trained on today's world (+ KITTI-like layout, car body inset), 3 + 10 epochs: no real frame seen=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \
+  --stage "+ the real fine-tune, mix 2.0, lr 0.0005 (shipped; real figure in-sample, see the out-of-fold section)=reports/default/real_dev_seen/metrics.json,reports/default/kitti64_eval/metrics.json" \
   --report "kitti64 held-out=reports/default/kitti64_eval/metrics.json" \
   --report "nuscenes32 (domain shift)=reports/default/nuscenes32_eval/metrics.json" \
   --report "real KITTI dev frames (seen in fine-tuning: in-sample)=reports/default/real_dev_seen/metrics.json" \
@@ -51,4 +53,4 @@ $CAL modelcard --bundle models/default \
   --command "calidet evaluate --bundle models/default --data data/nuscenes32 --split eval --limit 500 --out reports/default/nuscenes32_eval" \
   --command "calidet evaluate --bundle models/default --data ../shared/data/real/kitti --split dev --out reports/default/real_dev_seen" \
   --command "# or all of it: bash scripts/make_default_model.sh" \
-  --note "${CARD_NOTE:-The epoch times above include whatever else the machine ran meanwhile.}"
+  --note "${CARD_NOTE:-Pre-trained on the kitti64 world of commit 1f78af7 (the simulator of today's main: KITTI-like layout, car body inset, 0c0d0d7's sensor model), 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads; calidet simulate rebuilds that world byte for byte. The epoch times include whatever else the machine ran meanwhile.}"
