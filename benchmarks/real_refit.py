@@ -1,7 +1,8 @@
 """The real KITTI frames before and after a refit on half of them through the running service's
 /v1/recalibrate (httpx, label_2 + calib files): AP, ECE, 95 % coverage per variable and ECE per distance
 band on the other half. The same section `calidet reproduce` writes, for any bundle. ``--both-halves``
-also fits the second half and judges the first, and pools the two coverages (twice the cars per figure).
+also fits the second half and judges the first, and pools the two coverages and ECEs (twice the cars
+per figure).
 
 A bundle fine-tuned on these frames (the shipped default saw all 24) is judged in-sample there: its
 residuals are those of frames it trained on. ``--unseen ADAPT_DIR`` measures what a user with new frames
@@ -212,11 +213,15 @@ def main() -> int:
             raise SystemExit(f"every run was skipped: {[r['skipped'] for r in every]}")
     else:
         every = runs = [
-            real_refit_over_http(args.bundle, args.real, args.threads, methods, fit_half=h)
+            real_refit_over_http(
+                args.bundle, args.real, args.threads, methods, fit_half=h, keep_calibrated=True
+            )
             for h in range(2 if args.both_halves else 1)
         ]
+        for r in runs:
+            check_calibrated(r)
     args.out.mkdir(parents=True, exist_ok=True)
-    ece = pooled_ece(runs) if args.unseen is not None else None
+    ece = pooled_ece(runs) if len(runs) > 1 else None
     for r in runs:
         r.pop("calibrated", None)
     matched = [r["eval_samples"]["matched"] for r in runs]
