@@ -143,15 +143,15 @@ def bentoml_service(python: str, bundle: Path, state: Path, workers: int, thread
         "PEER_THREADS": str(threads),
     }
     cmd = [python, "-m", "bentoml", "serve", "bento_calidet:Calidet", "--port", str(port)]
-    proc = subprocess.Popen(
-        cmd, cwd=work, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
-    )
+    log = (work / "bentoml.log").open("wb")
+    proc = subprocess.Popen(cmd, cwd=work, env=env, stdout=log, stderr=log, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.time() + 120
         while True:
             if proc.poll() is not None or time.time() > deadline:
-                raise RuntimeError("bentoml serve did not start")
+                tail = (work / "bentoml.log").read_text(errors="replace")[-2000:]
+                raise RuntimeError(f"bentoml serve did not start; its log ends:\n{tail}")
             try:
                 if httpx.get(url + "/readyz", timeout=1).status_code == 200:
                     break
@@ -160,7 +160,11 @@ def bentoml_service(python: str, bundle: Path, state: Path, workers: int, thread
             time.sleep(0.5)
         yield url
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            os.killpg(proc.pid, signal.SIGTERM)
+        except ProcessLookupError:  # it exited on its own (a failed start): nothing to stop
+            pass
+        log.close()
         try:
             proc.wait(20)
         except subprocess.TimeoutExpired:
