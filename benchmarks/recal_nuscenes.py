@@ -1,7 +1,7 @@
 """The 1 % nuscenes32 refit over HTTP: 20 frames (1 % of trainval) with their KITTI label_2 and calib
 files posted to a real service's /v1/recalibrate, once per method and draw; each stored version is read
 back over HTTP (``/v1/calibration/versions/{v}/calibrators``) and judged on the other 1980 frames against
-the uncalibrated detector and the bundle's kitti64 calibrators (version 0).
+the uncalibrated detector and the bundle's own calibrators (version 0: kitti64 recal or real frames, whatever the bundle shipped with).
 
     python benchmarks/recal_nuscenes.py --data data/nuscenes32 [--methods affine+smoothed-isotonic,auto]
         [--draws 20] [--seed 0]
@@ -69,7 +69,7 @@ def main() -> int:
     rng = np.random.default_rng(args.seed)
     draws = [rng.permutation(len(ids)) for _ in range(args.draws)]
     rows: dict[str, list[dict]] = {m: [] for m in methods}
-    base: dict[str, list[float]] = {"uncalibrated": [], "kitti64 calibrators (version 0)": []}
+    base: dict[str, list[float]] = {"uncalibrated": [], "bundle calibrators (version 0)": []}
     seconds: dict[str, list[float]] = {m: [] for m in methods}
     with tempfile.TemporaryDirectory() as state:
         with ServiceProcess(args.bundle, Path(state), threads="2") as svc:
@@ -79,7 +79,7 @@ def main() -> int:
                 held = CalibrationSamples.concat([parts[i] for i in rest])
                 fit_cached = CalibrationSamples.concat([parts[i] for i in fit_idx])
                 base["uncalibrated"].append(CalibratorSet.identity().evaluate(held)["table"]["avg"])
-                base["kitti64 calibrators (version 0)"].append(v0.evaluate(held)["table"]["avg"])
+                base["bundle calibrators (version 0)"].append(v0.evaluate(held)["table"]["avg"])
                 files = kitti_recalibration_files(ds.root, [ids[i] for i in fit_idx])
                 for method in methods:
                     t = time.perf_counter()
