@@ -41,6 +41,13 @@ def _counted(runs: list[dict]) -> list[dict]:
     return [r for r in runs if r["eval_samples"]["matched"] > 0]
 
 
+def _by_position(runs: list[dict], key: str) -> list[tuple[str, list[dict]]]:
+    """Each calibrator row of ``run[key]``, matched across the runs by position (every run lists the same
+    calibrators in the same order; names may differ in their frame counts): (run 0's name, each run's)."""
+    tables = [list(r[key].values()) for r in runs]
+    return [(name, [t[i] for t in tables]) for i, name in enumerate(runs[0][key])]
+
+
 def pooled_coverage(runs: list[dict]) -> dict[str, dict[str, float]]:
     """Each calibrator row's 95 % coverage over the cars of every run's held-out half together, weighted
     by each half's matched cars (rows matched by position: every run lists the same calibrators in the
@@ -48,11 +55,10 @@ def pooled_coverage(runs: list[dict]) -> dict[str, dict[str, float]]:
     are left out, and so are runs without a matched car."""
     runs = _counted(runs)
     n = np.array([r["eval_samples"]["matched"] for r in runs], dtype=float)
-    tables = [list(r["coverage95"].values()) for r in runs]
     out = {}
-    for i, name in enumerate(runs[0]["coverage95"]):
-        cols = [c for c in tables[0][i] if "|" not in c]
-        out[name] = {c: float(np.dot(n, [t[i][c] for t in tables]) / n.sum()) for c in cols}
+    for name, per_run in _by_position(runs, "coverage95"):
+        cols = [c for c in per_run[0] if "|" not in c]
+        out[name] = {c: float(np.dot(n, [t[c] for t in per_run]) / n.sum()) for c in cols}
     return out
 
 
@@ -95,9 +101,7 @@ def pooled_ece(runs: list[dict]) -> dict[str, dict[str, float]]:
     runs whose sets are off in opposite directions cancel in it, so the report prints the runs' own
     mean beside it."""
     out = {}
-    names = [list(r["calibrated"]) for r in runs]
-    for i, name in enumerate(names[0]):
-        parts = [r["calibrated"][n[i]] for r, n in zip(runs, names, strict=True)]
+    for name, parts in _by_position(runs, "calibrated"):
         out[_row_key(name)] = calibration_table(
             np.concatenate([p["scores"] for p in parts]),
             np.concatenate([p["correct"] for p in parts]),
@@ -110,15 +114,13 @@ def pooled_ece(runs: list[dict]) -> dict[str, dict[str, float]]:
 def runs_mean_ece(runs: list[dict], columns: tuple[str, ...] | None = None) -> dict[str, float]:
     """Each calibrator row's ECE as measured within each run (over ``columns``: the regressors' mean if
     given, else the avg column), averaged over the runs with a matched car."""
-    runs = _counted(runs)
-    names = [list(r["ece"]) for r in runs]
 
     def one(row: dict) -> float:
         return float(np.mean([row[c] for c in columns])) if columns else float(row["avg"])
 
     return {
-        _row_key(name): float(np.mean([one(r["ece"][n[i]]) for r, n in zip(runs, names, strict=True)]))
-        for i, name in enumerate(names[0])
+        _row_key(name): float(np.mean([one(row) for row in per_run]))
+        for name, per_run in _by_position(_counted(runs), "ece")
     }
 
 

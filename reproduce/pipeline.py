@@ -566,16 +566,20 @@ def real_refit_over_http(
             f"{m} refit on {len(fit_ids)} real frames (HTTP)": d["calset"] for m, d in http["methods"].items()
         },
     }
-    calibrated = {
-        name: {
-            "scores": cs.calibrate_scores(smp.scores),
-            "correct": smp.correct,
-            "pit": cs.pit(smp.mean, smp.variance, smp.target, smp.reg_distance),
+    calibrated = (
+        {
+            name: {
+                "scores": cs.calibrate_scores(smp.scores),
+                "correct": smp.correct,
+                "pit": cs.pit(smp.mean, smp.variance, smp.target, smp.reg_distance),
+            }
+            for name, cs in rows.items()
         }
-        for name, cs in rows.items()
-    }
+        if keep_calibrated
+        else None
+    )
     return {
-        **({"calibrated": calibrated} if keep_calibrated else {}),
+        **({"calibrated": calibrated} if calibrated is not None else {}),
         "fit_frames": fit_ids,
         "eval_frames": eval_ids,
         "eval_samples": {"scored": smp.n_cls, "matched": smp.n_reg},

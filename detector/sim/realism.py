@@ -496,39 +496,39 @@ def _rows(result: dict) -> list[tuple[str, list[str]]]:
                 ],
             )
         )
-    for key, title in (
-        ("near_inset", "nearest return inside the box {} m (m, median; n)"),
-        ("height_in_box", "returns' height in the box {} m (of h, median; n)"),
+    # per view band: a median (or share) and its count, as "value (n)"
+    for value, count, title, nd in (
+        (
+            "near_inset_median_per_band",
+            "n_near_inset_per_band",
+            "nearest return inside the box {} m (m, median; n)",
+            2,
+        ),
+        (
+            "height_in_box_median_per_band",
+            "n_height_in_box_per_band",
+            "returns' height in the box {} m (of h, median; n)",
+            2,
+        ),
+        (
+            "occluded_share_per_band",
+            "n_occlusion_per_band",
+            "cars partly or largely occluded (level 1-2) {} m (share; n)",
+            2,
+        ),
+        (
+            "visible_points_30m_median_per_band",
+            "n_visible_per_band",
+            "points/car x (r / 30 m)^2 median, fully visible cars (level 0) {} m (n)",
+            1,
+        ),
     ):
         for i, b in enumerate(VIEW_NAMES):
             cells = [
-                f"{_fmt(c['cars'].get(f'{key}_median_per_band', [None] * 3)[i], 2)} "
-                f"({c['cars'].get(f'n_{key}_per_band', [0] * 3)[i]})"
+                f"{_fmt(c['cars'].get(value, [None] * 3)[i], nd)} ({c['cars'].get(count, [0] * 3)[i]})"
                 for c in cols
             ]
             rows.append((title.format(b), cells))
-    for i, b in enumerate(VIEW_NAMES):
-        rows.append(
-            (
-                f"cars partly or largely occluded (level 1-2) {b} m (share; n)",
-                [
-                    f"{_fmt(c['cars'].get('occluded_share_per_band', [None] * 3)[i], 2)} "
-                    f"({c['cars'].get('n_occlusion_per_band', [0] * 3)[i]})"
-                    for c in cols
-                ],
-            )
-        )
-    for i, b in enumerate(VIEW_NAMES):
-        rows.append(
-            (
-                f"points/car x (r / 30 m)^2 median, fully visible cars (level 0) {b} m (n)",
-                [
-                    f"{_fmt(c['cars'].get('visible_points_30m_median_per_band', [None] * 3)[i], 1)} "
-                    f"({c['cars'].get('n_visible_per_band', [0] * 3)[i]})"
-                    for c in cols
-                ],
-            )
-        )
     for j in range(4):
         add(f"occlusion {j} fraction", lambda c, j=j: c["cars"]["occlusion_mix"][j])
     for j, b in enumerate(TRUNC_BINS):
