@@ -77,7 +77,7 @@ def main() -> int:
     draws = [rng.permutation(len(parts)) for _ in range(args.draws)]
     out: dict[str, dict] = {}
     for method in ["identity", *args.methods.split(",")]:
-        eces, cls, n_reg, cols = [], [], [], []
+        eces, cls, n_reg, cols, cover = [], [], [], [], []
         for order in draws:
             fit = CalibrationSamples.concat([parts[i] for i in order[: args.frames]])
             held = CalibrationSamples.concat([parts[i] for i in order[args.frames :]])
@@ -85,7 +85,9 @@ def main() -> int:
                 cs = CalibratorSet.identity() if method == "identity" else CalibratorSet(method).fit(fit)
             except ValueError:
                 continue  # a draw with too few matched cars for this method
-            t = cs.evaluate(held)["table"]
+            ev = cs.evaluate(held)
+            t = ev["table"]
+            cover.append([ev["coverage"]["0.95"][c] for c in COLUMNS[1:]])
             eces.append(t["avg"])
             cls.append(t["cls"])
             cols.append([t[c] for c in COLUMNS])
@@ -98,12 +100,21 @@ def main() -> int:
             "draws": len(eces),
             "matched_cars_per_draw": float(np.mean(n_reg)),
             "ece_mean_per_variable": dict(zip(COLUMNS, np.mean(cols, axis=0).tolist(), strict=True)),
+            # 95 % intervals on the held-out frames, mean and worst over the draws
+            "coverage95_mean": dict(zip(COLUMNS[1:], np.mean(cover, axis=0).tolist(), strict=True)),
+            "coverage95_min": dict(zip(COLUMNS[1:], np.min(cover, axis=0).tolist(), strict=True)),
         }
         r = out[method]
         print(
             f"{method:<22} avg ECE {r['avg_ece_mean']:.4f} +- {r['avg_ece_sd']:.4f} (median {r['avg_ece_median']:.4f}), "
             f"score ECE {r['score_ece_mean']:.4f}, {r['draws']} draws of {args.frames} frames "
             f"({r['matched_cars_per_draw']:.0f} matched cars each)"
+        )
+        print(
+            "    95 % coverage, mean (worst) over the draws: "
+            + ", ".join(
+                f"{c} {v:.3f} ({r['coverage95_min'][c]:.3f})" for c, v in r["coverage95_mean"].items()
+            )
         )
         if args.per_variable:
             print("    " + " ".join(f"{c} {v:.4f}" for c, v in r["ece_mean_per_variable"].items()))

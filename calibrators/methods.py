@@ -51,6 +51,9 @@ class Method:
     shift: bool = False
     smooth: bool = False  # with ``pit_map``: the isotonic map kernel-smoothed (a smoothed ECDF)
     shrink: float = 0.0  # with ``pit_map``: prior count n0, the map weighted n / (n + n0) against u
+    # a central level whose interval is widened, where needed, to what split conformal prediction gives
+    # on the fit samples (calibrators.regression.conformal_central_level); 0: no guard
+    guard_level: float = 0.0
 
     def score_calibrator(self) -> ScoreCalibrator:
         return self.score()
@@ -119,6 +122,22 @@ METHODS: dict[str, Method] = {
             smooth=True,
             shrink=SHRINK,
         ),
+        # the same map, its 95 % intervals never narrower than split conformal's on the fit samples: a
+        # small batch's map under-covers in the tails it cannot see (ECE levels and PIT values within
+        # [0.05, 0.95] unchanged)
+        Method(
+            "affine+smoothed-isotonic+conformal",
+            PlattScoreCalibrator,
+            True,
+            True,
+            False,
+            False,
+            "shift and scale, smoothed isotonic shrunk towards it, conformal 95 % intervals",
+            shift=True,
+            smooth=True,
+            shrink=SHRINK,
+            guard_level=0.95,
+        ),
         Method(
             "temperature+shrunk-isotonic",
             IsotonicScoreCalibrator,
@@ -132,9 +151,10 @@ METHODS: dict[str, Method] = {
     )
 }
 AUTO = "auto"  # per variable, the candidate with the lowest cross-validated log-loss / CRPS
-# for a small batch (the 1 % refit): the lowest held-out avg ECE of benchmarks/one_percent.py on both sets
-# of draws (BENCHMARKS.md, "Calibration on new domains")
-RECOMMENDED = "affine+smoothed-isotonic"
+# for a small batch (the 1 % refit): the map with the lowest held-out avg ECE of benchmarks/one_percent.py on
+# both sets of draws (BENCHMARKS.md, "Calibration on new domains"), with the conformal guard on its 95 %
+# intervals (the same ECE; 95 % coverage 0.95-0.96 against 0.90-0.96 unguarded, same draws)
+RECOMMENDED = "affine+smoothed-isotonic+conformal"
 AUTO_FALLBACK = "temperature"  # what ``auto`` takes with too few samples for isotonic regression
 FIT_METHODS: tuple[str, ...] = (AUTO, *METHODS)
 

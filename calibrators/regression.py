@@ -5,7 +5,9 @@ calibrated CDF is ``F'(y) = g(Phi((z - b) / s))`` with a scale ``s = 1 / sqrt(T)
 sigma^2 <- sigma^2 / T) or a shift and scale ``(b, s)`` fitted together, and an optional monotone map
 ``g`` on the PIT value: isotonic regression, or its kernel-smoothed version, optionally shrunk towards
 the identity, ``g <- w g + (1 - w) u`` with ``w = n / (n + n0)``. With ``g`` or a shift present the
-calibrated distribution is no longer the Gaussian ``N(mu, variance)``.
+calibrated distribution is no longer the Gaussian ``N(mu, variance)``. A guarded method then widens
+its central 95 % interval where split conformal prediction on the fit samples says it is too narrow
+(:func:`widen_central_level`), leaving the map between the PIT values 0.05 and 0.95 as it was.
 """
 
 from __future__ import annotations
@@ -17,13 +19,16 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.special import ndtr, ndtri
 
-from .methods import METHODS, method
+from .methods import METHODS, Method, method
 from .validation import SCALE_RANGE, CalibratorFormatError, count, finite_array, monotone_knots, scale
 
 _U_EPS = 1e-15  # PIT values this close to 0 or 1 are clipped: quantiles reach 7.9 raw sigmas (ndtr saturates at 8.3)
 _GRID = (np.arange(4000) + 0.5) / 4000
 _CENTRAL = 0.05  # the shift and scale fit the empirical CDF of z between its 5 % and 95 % points
 _Z_KNOTS = np.linspace(-8.0, 8.0, 321)  # where a smoothed PIT map is tabulated (standardised units)
+GUARD_FOLDS = 5  # cross-fitted conformity scores of a guarded method (Method.guard_level)
+GUARD_KNEE = 0.9  # the guard reshapes central levels above this only: PIT values outside [0.05, 0.95]
+GUARD_EDGE = 1e-6  # too few samples for a finite bound: the guard takes the map's 1 - 1e-6 interval
 # What a calibrated distribution is, as served (``distribution`` of /v1/detect's encoding entries):
 # N(mean, variance_calibrated); a Gaussian whose centre is moved off the predicted mean (a shift, the
 # centre is then the midpoint of every central interval); reshaped by a (possibly smoothed) isotonic
@@ -107,6 +112,82 @@ def interval_quantiles(level: float) -> tuple[float, float]:
     return lo, hi
 
 
+def location_scale_map(
+    spec: Method, z: np.ndarray
+) -> tuple[float, float, np.ndarray | None, np.ndarray | None]:
+    """``(shift, scale, u_knots, g_knots)`` of ``spec``'s map fitted to standardised residuals ``z`` (the
+    knots are None without a PIT map); the guard of :func:`widen_central_level` is not applied here."""
+    shift, s = 0.0, 1.0
+    if spec.scale and spec.shift:
+        shift, s = shift_scale_fit(z)
+    elif spec.scale:
+        # T = n / sum(z^2), clipped to what a stored calibrator may hold, so every fit can be read back
+        z2 = float(np.sum(z**2))
+        temperature = len(z) / z2 if z2 > 0 else math.inf
+        s = float(np.clip(1.0 / np.sqrt(temperature), *SCALE_RANGE))
+    if not spec.pit_map:
+        return shift, s, None, None
+    t = (z - shift) / s
+    if spec.smooth:
+        x, g = smoothed_ecdf_knots(t)
+    else:
+        from sklearn.isotonic import IsotonicRegression
+
+        u = ndtr(t)
+        iso = IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip").fit(u, empirical_cdf(u))
+        x = np.r_[0.0, np.asarray(iso.X_thresholds_, float), 1.0]
+        g = np.r_[0.0, np.asarray(iso.y_thresholds_, float), 1.0]
+    if spec.shrink > 0:  # towards the identity: the pre-map alone, trusted more at small n
+        w = len(z) / (len(z) + spec.shrink)
+        g = w * g + (1.0 - w) * x
+    return shift, s, x, np.maximum.accumulate(np.clip(g, 0, 1))
+
+
+def conformal_central_level(spec: Method, z: np.ndarray) -> float:
+    """The central level whose interval, under ``spec``'s map, split conformal prediction takes for a
+    ``spec.guard_level`` interval: the ``ceil((n + 1) level)``-th smallest conformity score ``|2 F(z) - 1|``,
+    each score from the map fitted without its fold (:data:`GUARD_FOLDS`, interleaved), never below the
+    level itself; ``1 - GUARD_EDGE`` where ``n`` is too small for any finite bound."""
+    n, level = len(z), spec.guard_level
+    k = math.ceil((n + 1) * level)
+    if k > n or n < 2 * GUARD_FOLDS:
+        return 1.0 - GUARD_EDGE
+    fold = np.arange(n) % GUARD_FOLDS
+    p = np.empty(n)
+    for f in range(GUARD_FOLDS):
+        out = fold == f
+        shift, s, x, g = location_scale_map(spec, z[~out])
+        u = ndtr((z[out] - shift) / s)
+        p[out] = u if x is None else np.interp(u, x, g)
+    score = np.sort(np.abs(2.0 * p - 1.0))
+    return float(np.clip(score[k - 1], level, 1.0 - GUARD_EDGE))
+
+
+def widen_central_level(
+    u_knots: np.ndarray | None, g_knots: np.ndarray | None, wide: float, level: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The PIT map whose central ``level`` interval is the map's central ``wide`` interval (``wide >=
+    level``): central levels ``c = |2 g - 1|`` are remapped piecewise linearly through ``(GUARD_KNEE,
+    GUARD_KNEE)``, ``(wide, level)`` and ``(1, 1)``, so PIT values between ``(1 - GUARD_KNEE) / 2`` and
+    ``(1 + GUARD_KNEE) / 2`` (and every ECE level, 0.05 ... 0.95) keep their values. Knots are added where
+    the remap bends, so the result is exactly the composition."""
+    if u_knots is None or g_knots is None:
+        u_knots, g_knots = np.array([0.0, 1.0]), np.array([0.0, 1.0])
+    if not GUARD_KNEE < level <= wide < 1.0:
+        raise ValueError(f"guard: need {GUARD_KNEE} < level <= wide < 1, got level {level}, wide {wide}")
+    bends = np.array([(1 - wide) / 2, (1 - GUARD_KNEE) / 2, (1 + GUARD_KNEE) / 2, (1 + wide) / 2])
+    j = np.searchsorted(g_knots, bends, side="left")  # g[j - 1] < p <= g[j]
+    new = bends[g_knots[j] != bends]  # a bend that is already a knot's value needs no knot
+    j = np.searchsorted(g_knots, new, side="left")
+    g0, g1, u0, u1 = g_knots[j - 1], g_knots[j], u_knots[j - 1], u_knots[j]
+    u_new = u0 + (new - g0) / (g1 - g0) * (u1 - u0)
+    u_all, g_all = np.r_[u_knots, u_new], np.r_[g_knots, new]
+    order = np.lexsort((g_all, u_all))  # by u, then by g where a step map jumps at one u
+    u, g = u_all[order], g_all[order]
+    c = np.interp(np.abs(2.0 * g - 1.0), [0.0, GUARD_KNEE, wide, 1.0], [0.0, GUARD_KNEE, level, 1.0])
+    return u, np.maximum.accumulate(np.clip(0.5 + 0.5 * np.sign(g - 0.5) * c, 0.0, 1.0))
+
+
 class RegressorCalibrator:
     """Recalibrates one Gaussian regressor; ``method`` names an entry of ``calibrators.methods.METHODS``."""
 
@@ -124,30 +205,13 @@ class RegressorCalibrator:
         m, v, y = _arrays(mean, variance, target)
         if len(m) < 2:
             raise ValueError("regression calibration needs at least 2 samples")
-        self.scale_, self.shift_ = 1.0, 0.0
-        self.u_knots_: np.ndarray | None = None
-        self.g_knots_: np.ndarray | None = None
         z = (y - m) / np.sqrt(v)
-        if spec.scale and spec.shift:
-            self.shift_, self.scale_ = shift_scale_fit(z)
-        elif spec.scale:
-            # clipped to what a stored calibrator may hold, so every fitted set can be read back
-            self.scale_ = float(np.clip(1.0 / np.sqrt(temperature_closed_form(m, v, y)), *SCALE_RANGE))
-        if spec.pit_map:
-            t = (z - self.shift_) / self.scale_
-            if spec.smooth:
-                x, g = smoothed_ecdf_knots(t)
-            else:
-                from sklearn.isotonic import IsotonicRegression
-
-                u = ndtr(t)
-                iso = IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip").fit(u, empirical_cdf(u))
-                x = np.r_[0.0, np.asarray(iso.X_thresholds_, float), 1.0]
-                g = np.r_[0.0, np.asarray(iso.y_thresholds_, float), 1.0]
-            if spec.shrink > 0:  # towards the identity: the pre-map alone, trusted more at small n
-                w = len(m) / (len(m) + spec.shrink)
-                g = w * g + (1.0 - w) * x
-            self.u_knots_, self.g_knots_ = x, np.maximum.accumulate(np.clip(g, 0, 1))
+        self.shift_, self.scale_, self.u_knots_, self.g_knots_ = location_scale_map(spec, z)
+        if spec.guard_level:
+            self.guard_level_ = conformal_central_level(spec, z)
+            self.u_knots_, self.g_knots_ = widen_central_level(
+                self.u_knots_, self.g_knots_, self.guard_level_, spec.guard_level
+            )
         self.n_samples_ = len(m)
         self._moments()
         return self

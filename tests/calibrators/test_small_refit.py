@@ -242,3 +242,82 @@ def test_each_fitted_map_names_its_distribution():
     np.testing.assert_allclose((lo + hi) / 2, m + aff.shift_ * np.sqrt(v), atol=1e-9)
     np.testing.assert_allclose(aff.calibrated_variance(v), v * aff.scale_**2)
     assert RegressorCalibrator.from_dict(aff.to_dict()).distribution == "gaussian (shifted)"
+
+
+# --- the conformal guard on the 95 % interval ----------------------------------------------------------
+
+GUARDED = "affine+smoothed-isotonic+conformal"
+
+
+def _heavy_tailed(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predictions N(0, 1) of a target whose residual is 0.8 t(3) + 0.2: shifted and heavy-tailed."""
+    y = 0.8 * rng.standard_t(3, n) + 0.2
+    return np.zeros(n), np.ones(n), y
+
+
+def test_the_guard_leaves_pit_values_within_005_095_and_so_the_ece_unchanged():
+    from calibrators.metrics import pit_ece
+
+    rng = np.random.default_rng(5)
+    m, v, y = _heavy_tailed(60, rng)
+    mh, vh, yh = _heavy_tailed(4000, rng)
+    plain = RegressorCalibrator("affine+smoothed-isotonic").fit(m, v, y)
+    guarded = RegressorCalibrator(GUARDED).fit(m, v, y)
+    assert guarded.guard_level_ > 0.95  # this batch's map is too narrow in the tails
+    p0, p1 = plain.cdf(mh, vh, yh), guarded.cdf(mh, vh, yh)
+    body = (p0 >= 0.05) & (p0 <= 0.95)
+    np.testing.assert_allclose(p1[body], p0[body], atol=1e-12)
+    assert pit_ece(p1) == pytest.approx(pit_ece(p0), abs=1e-12)
+    lo0, hi0 = plain.interval(mh[:1], vh[:1], 0.95)
+    lo1, hi1 = guarded.interval(mh[:1], vh[:1], 0.95)
+    assert lo1[0] < lo0[0] and hi1[0] > hi0[0]
+    # the guarded 95 % interval is the plain map's central guard_level_ interval
+    lo_w, hi_w = plain.interval(mh[:1], vh[:1], guarded.guard_level_)
+    assert (lo1[0], hi1[0]) == pytest.approx((lo_w[0], hi_w[0]), rel=1e-6)
+    again = RegressorCalibrator.from_dict(json.loads(json.dumps(guarded.to_dict())))
+    np.testing.assert_allclose(again.cdf(mh, vh, yh), p1)
+
+
+def test_the_guard_brings_95_coverage_back_on_small_heavy_tailed_batches():
+    """Unguarded, a 40-sample map under-covers t(3) residuals (~0.89); split conformal's level gives at
+    least 0.95 on average over batches, and not the 0.99+ of an interval that says nothing."""
+    rng = np.random.default_rng(11)
+    cover: dict[str, list[float]] = {"affine+smoothed-isotonic": [], GUARDED: []}
+    for _ in range(60):
+        m, v, y = _heavy_tailed(40, rng)
+        mh, vh, yh = _heavy_tailed(2000, rng)
+        for name, out in cover.items():
+            lo, hi = RegressorCalibrator(name).fit(m, v, y).interval(mh, vh, 0.95)
+            out.append(float(np.mean((yh >= lo) & (yh <= hi))))
+    assert np.mean(cover["affine+smoothed-isotonic"]) < 0.92, cover
+    assert 0.95 <= np.mean(cover[GUARDED]) <= 0.985, cover
+
+
+def test_the_guard_widens_to_its_edge_when_the_batch_is_too_small_for_a_bound():
+    from calibrators.regression import GUARD_EDGE
+
+    rng = np.random.default_rng(2)
+    m, v, y = _heavy_tailed(12, rng)  # ceil(13 * 0.95) = 13 > 12: no order statistic bounds it
+    c = RegressorCalibrator(GUARDED).fit(m, v, y)
+    assert c.guard_level_ == 1.0 - GUARD_EDGE
+    lo, hi = c.interval(m[:1], v[:1], 0.95)
+    assert np.isfinite(lo[0]) and np.isfinite(hi[0]) and hi[0] - lo[0] > 2 * 1.96 * 0.8 * 1.5
+    assert np.isfinite(c.calibrated_variance(v[:1])[0])
+
+
+def test_widen_central_level_is_the_composition_of_the_two_maps():
+    from calibrators.regression import GUARD_KNEE, widen_central_level
+
+    rng = np.random.default_rng(4)
+    u = np.r_[0.0, np.sort(rng.random(30)), 1.0]
+    g = np.r_[0.0, np.sort(rng.random(30)), 1.0]
+    wide, level = 0.985, 0.95
+    u2, g2 = widen_central_level(u, g, wide, level)
+    assert np.all(np.diff(u2) >= 0) and np.all(np.diff(g2) >= 0) and g2[0] == 0 and g2[-1] == 1
+    grid = np.linspace(0, 1, 5001)
+    a = np.abs(2 * np.interp(grid, u, g) - 1)
+    c = np.interp(a, [0, GUARD_KNEE, wide, 1], [0, GUARD_KNEE, level, 1])
+    expect = 0.5 + 0.5 * np.sign(np.interp(grid, u, g) - 0.5) * c
+    np.testing.assert_allclose(np.interp(grid, u2, g2), expect, atol=1e-12)
+    with pytest.raises(ValueError, match="guard"):
+        widen_central_level(u, g, 0.9, 0.95)  # narrower than the level: not a guard
