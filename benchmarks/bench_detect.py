@@ -78,8 +78,13 @@ def main() -> None:
     trees = [Path(t).resolve() for t in args.trees.split(",")]
     names = [t.name if t != ROOT else "this tree" for t in trees]
     rt = DetectorRuntime(bundle, threads=args.threads)  # as onnxruntime comes: its threads spin
-    rt_still = DetectorRuntime(bundle, threads=args.threads, spinning=False)
-    lat: dict[str, list[float]] = {"bare inference": [], "bare inference, no spinning": []}
+    rt_still = DetectorRuntime(bundle, threads=args.threads, spinning="off")
+    rt_run = DetectorRuntime(bundle, threads=args.threads, spinning="run")  # the service's default
+    lat: dict[str, list[float]] = {
+        "bare inference": [],
+        "bare inference, no spinning": [],
+        "bare inference, spinning only in a run": [],
+    }
     stages: dict[str, dict[str, list[float]]] = {}
     answers: dict[str, str] = {}
     with tempfile.TemporaryDirectory() as state:
@@ -94,9 +99,8 @@ def main() -> None:
             from service.store import open_store
 
             settings = Settings(bundle=args.bundle, state_dir=Path(state) / "inproc")
-            engine = Engine(
-                bundle, DetectorRuntime(bundle, threads=args.threads), open_store(settings, bundle)
-            )
+            runtime = DetectorRuntime(bundle, threads=args.threads, spinning=settings.onnx_spinning)
+            engine = Engine(bundle, runtime, open_store(settings, bundle))
             lat["in-process pipeline"] = []
         try:
             for s in services:
@@ -113,6 +117,7 @@ def main() -> None:
             arms: list[tuple[str, object]] = [
                 ("bare inference", lambda: rt.infer(bev)),
                 ("bare inference, no spinning", lambda: rt_still.infer(bev)),
+                ("bare inference, spinning only in a run", lambda: rt_run.infer(bev)),
             ]
             if engine is not None:
                 from detector.pointio import parse_raw

@@ -56,6 +56,24 @@ def parse_providers(spec: str | Sequence[str]) -> list[str]:
     return [*out, CPU] if CPU not in out else out
 
 
+SPINNING = ("run", "on", "off")
+_TRUE, _FALSE = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+
+
+def spinning_mode(value: object) -> str:
+    """onnxruntime thread spinning as one of :data:`SPINNING`: ``run`` (spin while a run is active, stop
+    when it returns), ``on`` (onnxruntime's default: go on spinning after it), ``off`` (never); booleans
+    and their usual spellings mean ``on`` / ``off``. ValueError otherwise."""
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    v = str(value).strip().lower() if isinstance(value, str | int) else None
+    if v in SPINNING:
+        return v
+    if v in _TRUE or v in _FALSE:
+        return "on" if v in _TRUE else "off"
+    raise ValueError(f"onnx spinning {value!r}: expected one of {', '.join(SPINNING)} (or true / false)")
+
+
 @dataclass
 class Timing:
     bev_ms: float = 0.0
@@ -73,17 +91,22 @@ class DetectorRuntime:
         threads: int = 2,
         optimization: str = "all",
         providers: str | Sequence[str] = ("cpu",),
-        spinning: bool = True,
+        spinning: str | bool = "on",
     ) -> None:
         import onnxruntime as ort
 
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
-        # onnxruntime's pool threads spin (busy-wait) for work after each run by default; "0" makes them
-        # block instead, leaving the core to the rest of the request and to concurrent requests
+        # onnxruntime's pool threads spin (busy-wait) for work, and go on spinning after each run by
+        # default ("on"); "run" stops them as soon as a run returns, "off" makes them block always
+        self.spinning = spinning_mode(spinning)
         for pool in ("intra_op", "inter_op"):
-            opts.add_session_config_entry(f"session.{pool}.allow_spinning", "1" if spinning else "0")
+            opts.add_session_config_entry(
+                f"session.{pool}.allow_spinning", "0" if self.spinning == "off" else "1"
+            )
+        if self.spinning == "run":
+            opts.add_session_config_entry("session.force_spinning_stop", "1")
         opts.graph_optimization_level = {
             "disable": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
             "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,

@@ -36,10 +36,11 @@ class Settings(BaseSettings):
     # 21-22 for 1 x 2; 1 x 2 answers a lone client sooner (38 vs 61 ms p50). Throughput wins the default.
     workers: int = Field(2, ge=1, le=64, description="uvicorn worker processes (calidet serve)")
     threads: int = Field(0, ge=0, le=64, description="onnxruntime threads per worker; 0 = cores / workers")
-    onnx_spinning: bool = Field(
-        False,
-        description="let onnxruntime's threads busy-wait for work after each run (its own default); off, "
-        "they block and leave the core to parsing, decoding and other requests (BENCHMARKS.md)",
+    onnx_spinning: Literal["run", "on", "off"] = Field(
+        "run",
+        description="onnxruntime's pool threads: 'run' busy-wait for work only while a run is active and "
+        "stop at its end (session.force_spinning_stop), 'on' keep spinning after each run (onnxruntime's "
+        "default), 'off' never spin; true / false mean on / off (BENCHMARKS.md)",
     )
     providers: str = Field(
         "cpu",
@@ -101,6 +102,13 @@ class Settings(BaseSettings):
         ge=0,
         description="on SIGTERM, requests in flight get this many seconds to finish before they are cut",
     )
+
+    @field_validator("onnx_spinning", mode="before")
+    @classmethod
+    def _spinning(cls, v: object) -> str:
+        from detector.runtime import spinning_mode
+
+        return spinning_mode(v)  # ValueError names the accepted values
 
     @field_validator("providers")
     @classmethod

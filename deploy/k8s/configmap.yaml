@@ -15,7 +15,7 @@ data:
   CALIDET_WORKERS: "2"
   CALIDET_THREADS: "1"
   # onnxruntime's threads block between runs instead of busy-waiting (BENCHMARKS.md)
-  CALIDET_ONNX_SPINNING: "false"
+  CALIDET_ONNX_SPINNING: "run"
   # onnxruntime execution providers, best first (cuda,cpu needs an image with the gpu extra and a GPU)
   CALIDET_PROVIDERS: cpu
   CALIDET_MAX_BODY_MB: "64"

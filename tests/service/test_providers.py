@@ -120,3 +120,61 @@ def test_the_service_reports_the_providers_in_use(default_bundle, tmp_path):
     )
     log = svc.proc.stdout.read().decode(errors="replace")
     assert f"{CUDA} is not available in this onnxruntime build" in log, log[-2000:]
+
+
+# --- onnxruntime thread spinning (CALIDET_ONNX_SPINNING) --------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("value", "mode"),
+    [
+        ("run", "run"),
+        ("on", "on"),
+        ("off", "off"),
+        (" RUN ", "run"),
+        ("true", "on"),
+        ("0", "off"),
+        (False, "off"),
+    ],
+)
+def test_spinning_settings_accept_the_three_modes_and_booleans(monkeypatch, value, mode):
+    from detector.runtime import spinning_mode
+
+    assert spinning_mode(value) == mode
+    monkeypatch.setenv("CALIDET_ONNX_SPINNING", str(value))
+    assert Settings().onnx_spinning == mode
+
+
+def test_spinning_defaults_to_run_and_refuses_other_values(monkeypatch):
+    monkeypatch.delenv("CALIDET_ONNX_SPINNING", raising=False)
+    assert Settings().onnx_spinning == "run"
+    monkeypatch.setenv("CALIDET_ONNX_SPINNING", "sometimes")
+    with pytest.raises(ValidationError, match="expected one of run, on, off"):
+        Settings()
+
+
+def test_spinning_run_spins_only_inside_a_run(default_bundle):
+    """``run``: the pool threads may spin while a run is active (allow_spinning 1) and stop when it returns
+    (force_spinning_stop 1), so an idle service burns no CPU after a request; ``on`` goes on spinning."""
+    import time
+
+    bundle = load_bundle(default_bundle)
+    frame = simulate_frame("kitti64", 0, 0)
+    bev = encode_bev(frame.scan.points, bundle.geometry)[None]
+    burnt = {}
+    for mode in ("run", "on"):
+        rt = DetectorRuntime(bundle, threads=2, spinning=mode)
+        opts = rt.session.get_session_options()
+        assert opts.get_session_config_entry("session.intra_op.allow_spinning") == "1"
+        if mode == "run":
+            assert opts.get_session_config_entry("session.force_spinning_stop") == "1"
+        else:
+            with pytest.raises(RuntimeError, match="does not have"):
+                opts.get_session_config_entry("session.force_spinning_stop")
+        rt.infer(bev)
+        cpu = time.process_time()
+        time.sleep(0.3)
+        burnt[mode] = (time.process_time() - cpu) * 1e3
+        del rt
+    assert burnt["run"] < 5.0, burnt
+    assert burnt["on"] > burnt["run"], burnt
