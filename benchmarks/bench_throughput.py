@@ -2,14 +2,14 @@
 and onnxruntime threads on this machine, with p50 / p99 latency, 503s shed, and the service's resident
 memory (all its processes). Each client sends a ~120 k-point kitti64 frame back to back.
 
-``--spinning 1,0`` runs every split with onnxruntime's thread spinning on and off (CALIDET_ONNX_SPINNING),
+``--spinning run,off,on`` runs every split with each onnxruntime spinning mode (CALIDET_ONNX_SPINNING),
 both services up at once and their cells interleaved (``--reps`` times each, in a shuffled order), and
 reports the CPU time the idle service burns in the half second after one request.
 
 ``--trees A,B`` does the same with the service served from several source trees (before / after a
 change: ``git worktree add /tmp/before <commit>``).
 
-    python benchmarks/bench_throughput.py [--seconds 10] [--splits 1x2,2x1,1x1,2x2] [--spinning 1,0]
+    python benchmarks/bench_throughput.py [--seconds 10] [--splits 1x2,2x1,1x1,2x2] [--spinning run,off,on]
         [--trees .,/tmp/before] [--reps 2]
 """
 
@@ -96,7 +96,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--clients", default="1,2,4,8")
     ap.add_argument("--splits", default="1x2,2x1,1x1,2x2", help="WORKERSxTHREADS, comma-separated")
-    ap.add_argument("--spinning", default="", help="onnxruntime spinning values to compare, e.g. 1,0")
+    ap.add_argument("--spinning", default="", help="onnxruntime spinning modes to compare, e.g. run,off,on")
     ap.add_argument("--trees", default="", help="source trees to compare (git worktrees), comma-separated")
     ap.add_argument("--reps", type=int, default=1, help="cells per variant and client count (interleaved)")
     ap.add_argument("--seed", type=int, default=0)

@@ -28,6 +28,7 @@ _CENTRAL = 0.05  # the shift and scale fit the empirical CDF of z between its 5 
 _Z_KNOTS = np.linspace(-8.0, 8.0, 321)  # where a smoothed PIT map is tabulated (standardised units)
 GUARD_FOLDS = 5  # cross-fitted conformity scores of a guarded method (Method.guard_level)
 GUARD_KNEE = 0.9  # the guard reshapes central levels above this only: PIT values outside [0.05, 0.95]
+GUARD_TOP = 0.99  # ... and below this (or halfway from the widened level to 1, if that is higher)
 GUARD_EDGE = 1e-6  # too few samples for a finite bound: the guard takes the map's 1 - 1e-6 interval
 # What a calibrated distribution is, as served (``distribution`` of /v1/detect's encoding entries):
 # N(mean, variance_calibrated); a Gaussian whose centre is moved off the predicted mean (a shift, the
@@ -168,14 +169,19 @@ def widen_central_level(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The PIT map whose central ``level`` interval is the map's central ``wide`` interval (``wide >=
     level``): central levels ``c = |2 g - 1|`` are remapped piecewise linearly through ``(GUARD_KNEE,
-    GUARD_KNEE)``, ``(wide, level)`` and ``(1, 1)``, so PIT values between ``(1 - GUARD_KNEE) / 2`` and
-    ``(1 + GUARD_KNEE) / 2`` (and every ECE level, 0.05 ... 0.95) keep their values. Knots are added where
-    the remap bends, so the result is exactly the composition."""
+    GUARD_KNEE)``, ``(wide, level)`` and ``(top, top)``, ``top = max(GUARD_TOP, (1 + wide) / 2)``. PIT
+    values between ``(1 - GUARD_KNEE) / 2`` and ``(1 + GUARD_KNEE) / 2`` (so every ECE level, 0.05 ...
+    0.95) keep their values, and so do central levels from ``top`` up: only the intervals between the
+    two move. Knots are added where the remap bends, so the result is exactly the composition."""
     if u_knots is None or g_knots is None:
         u_knots, g_knots = np.array([0.0, 1.0]), np.array([0.0, 1.0])
     if not GUARD_KNEE < level <= wide < 1.0:
         raise ValueError(f"guard: need {GUARD_KNEE} < level <= wide < 1, got level {level}, wide {wide}")
-    bends = np.array([(1 - wide) / 2, (1 - GUARD_KNEE) / 2, (1 + GUARD_KNEE) / 2, (1 + wide) / 2])
+    if wide == level:
+        return u_knots, g_knots
+    top = max(GUARD_TOP, (1.0 + wide) / 2.0)
+    central = np.array([GUARD_KNEE, wide, top])
+    bends = np.r_[(1 - central) / 2, (1 + central) / 2]
     j = np.searchsorted(g_knots, bends, side="left")  # g[j - 1] < p <= g[j]
     new = bends[g_knots[j] != bends]  # a bend that is already a knot's value needs no knot
     j = np.searchsorted(g_knots, new, side="left")
@@ -184,7 +190,9 @@ def widen_central_level(
     u_all, g_all = np.r_[u_knots, u_new], np.r_[g_knots, new]
     order = np.lexsort((g_all, u_all))  # by u, then by g where a step map jumps at one u
     u, g = u_all[order], g_all[order]
-    c = np.interp(np.abs(2.0 * g - 1.0), [0.0, GUARD_KNEE, wide, 1.0], [0.0, GUARD_KNEE, level, 1.0])
+    c = np.interp(
+        np.abs(2.0 * g - 1.0), [0.0, GUARD_KNEE, wide, top, 1.0], [0.0, GUARD_KNEE, level, top, 1.0]
+    )
     return u, np.maximum.accumulate(np.clip(0.5 + 0.5 * np.sign(g - 0.5) * c, 0.0, 1.0))
 
 
@@ -290,6 +298,8 @@ class RegressorCalibrator:
         if self.u_knots_ is not None:
             d["u_knots"] = self.u_knots_.tolist()
             d["g_knots"] = self.g_knots_.tolist()
+        if METHODS[self.method].guard_level:
+            d["guard_level"] = self.guard_level_  # what the knots already hold: for a reader of the file
         return d
 
     @classmethod
@@ -320,6 +330,19 @@ class RegressorCalibrator:
             self.u_knots_, self.g_knots_ = u, g
         elif "u_knots" in d:
             raise CalibratorFormatError(f"{name}: method {d['method']} carries no isotonic knots")
+        if spec.guard_level:
+            level = d.get("guard_level")
+            if not (
+                isinstance(level, int | float)
+                and not isinstance(level, bool)
+                and spec.guard_level <= level < 1.0
+            ):
+                raise CalibratorFormatError(
+                    f"{name}: guard_level must lie in [{spec.guard_level}, 1), got {level!r}"
+                )
+            self.guard_level_ = float(level)
+        elif "guard_level" in d:
+            raise CalibratorFormatError(f"{name}: method {d['method']} carries no guard_level")
         if not spec.scale and self.scale_ != 1.0:
             raise CalibratorFormatError(f"{name}: method {d['method']} must have scale 1")
         self._moments()

@@ -108,7 +108,12 @@ def local_detector(
     b = load_bundle(bundle)
     engine = Engine(
         b,
-        DetectorRuntime(b, settings.onnx_threads, providers=settings.execution_providers),
+        DetectorRuntime(
+            b,
+            settings.onnx_threads,
+            providers=settings.execution_providers,
+            spinning=settings.onnx_spinning,
+        ),
         open_store(settings, b),
     )
     thr = settings.default_score_threshold if score_threshold is None else score_threshold

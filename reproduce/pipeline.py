@@ -187,7 +187,7 @@ TABLE3_ROWS = (
     ("ts_nuscenes32", "Temp. Scaling (nuscenes32 {pct}, HTTP)", "nuscenes32"),
     ("ir_nuscenes32", "Isotonic Regr. (nuscenes32 {pct}, HTTP)", "nuscenes32"),
     ("auto_nuscenes32", "auto (nuscenes32 {pct}, HTTP)", "nuscenes32"),
-    ("asi_nuscenes32", "affine+smoothed-isotonic (nuscenes32 {pct}, HTTP; recommended)", "nuscenes32"),
+    ("asi_nuscenes32", RECOMMENDED + " (nuscenes32 {pct}, HTTP; recommended)", "nuscenes32"),
     ("cp_nuscenes32", "conformal (nuscenes32 {pct}, HTTP)", "nuscenes32"),
 )
 HTTP_METHODS = ("temperature", "isotonic", "auto", RECOMMENDED, "conformal")

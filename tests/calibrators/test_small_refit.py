@@ -274,8 +274,23 @@ def test_the_guard_leaves_pit_values_within_005_095_and_so_the_ece_unchanged():
     # the guarded 95 % interval is the plain map's central guard_level_ interval
     lo_w, hi_w = plain.interval(mh[:1], vh[:1], guarded.guard_level_)
     assert (lo1[0], hi1[0]) == pytest.approx((lo_w[0], hi_w[0]), rel=1e-6)
-    again = RegressorCalibrator.from_dict(json.loads(json.dumps(guarded.to_dict())))
+    # from GUARD_TOP up the map is its own again: a larger batch's 99 % interval is the unguarded one
+    m3, v3, y3 = _heavy_tailed(300, rng)
+    plain3 = RegressorCalibrator("affine+smoothed-isotonic").fit(m3, v3, y3)
+    guarded3 = RegressorCalibrator(GUARDED).fit(m3, v3, y3)
+    assert 0.95 < guarded3.guard_level_ < 0.99
+    np.testing.assert_allclose(guarded3.interval(mh[:1], vh[:1], 0.99), plain3.interval(mh[:1], vh[:1], 0.99))
+    lo3, hi3 = guarded3.interval(mh[:1], vh[:1], 0.95)
+    assert hi3[0] - lo3[0] > np.subtract(*plain3.interval(mh[:1], vh[:1], 0.95)[::-1])[0]
+    doc = json.loads(json.dumps(guarded.to_dict()))
+    again = RegressorCalibrator.from_dict(doc)
     np.testing.assert_allclose(again.cdf(mh, vh, yh), p1)
+    assert again.guard_level_ == doc["guard_level"] == guarded.guard_level_
+    for bad in (0.5, 1.0, "x", None):  # the stored level is checked like every other field
+        with pytest.raises(CalibratorFormatError, match="guard_level"):
+            RegressorCalibrator.from_dict({**doc, "guard_level": bad})
+    with pytest.raises(CalibratorFormatError, match="guard_level"):
+        RegressorCalibrator.from_dict({**plain.to_dict(), "guard_level": 0.97})
 
 
 def test_the_guard_brings_95_coverage_back_on_small_heavy_tailed_batches():
@@ -306,7 +321,7 @@ def test_the_guard_widens_to_its_edge_when_the_batch_is_too_small_for_a_bound():
 
 
 def test_widen_central_level_is_the_composition_of_the_two_maps():
-    from calibrators.regression import GUARD_KNEE, widen_central_level
+    from calibrators.regression import GUARD_KNEE, GUARD_TOP, widen_central_level
 
     rng = np.random.default_rng(4)
     u = np.r_[0.0, np.sort(rng.random(30)), 1.0]
@@ -316,7 +331,8 @@ def test_widen_central_level_is_the_composition_of_the_two_maps():
     assert np.all(np.diff(u2) >= 0) and np.all(np.diff(g2) >= 0) and g2[0] == 0 and g2[-1] == 1
     grid = np.linspace(0, 1, 5001)
     a = np.abs(2 * np.interp(grid, u, g) - 1)
-    c = np.interp(a, [0, GUARD_KNEE, wide, 1], [0, GUARD_KNEE, level, 1])
+    top = max(GUARD_TOP, (1 + wide) / 2)
+    c = np.interp(a, [0, GUARD_KNEE, wide, top, 1], [0, GUARD_KNEE, level, top, 1])
     expect = 0.5 + 0.5 * np.sign(np.interp(grid, u, g) - 0.5) * c
     np.testing.assert_allclose(np.interp(grid, u2, g2), expect, atol=1e-12)
     with pytest.raises(ValueError, match="guard"):

@@ -15,6 +15,7 @@ import pytest
 pytest.importorskip("torch")
 
 from calibrators import CalibrationSamples, CalibratorSet  # noqa: E402
+from calibrators.methods import RECOMMENDED  # noqa: E402
 from calibrators.metrics import interval_coverage  # noqa: E402
 from calibrators.synthetic import miscalibrated_samples  # noqa: E402
 from reproduce import experiments as ex  # noqa: E402
@@ -252,12 +253,16 @@ def test_quick_reproduce_refits_through_the_service(quick):
     _, _, res, _ = quick
     info = res["table3_info"]
     # five refits, five new versions on top of version 0, and version 0 is the kitti64 fit served
-    methods = ("temperature", "isotonic", "auto", "affine+smoothed-isotonic", "conformal")
+    from reproduce.pipeline import HTTP_METHODS
+
+    methods = ("temperature", "isotonic", "auto", RECOMMENDED, "conformal")
+    assert HTTP_METHODS == methods
     assert [info["recalibrate"][m]["version"] for m in methods] == [1, 2, 3, 4, 5]
     assert info["version0_matches_kitti_fit"] is True
     assert info["fit_frames"] + info["eval_frames"] == 40
     t3 = res["table3"]
     assert len(t3) == 9
+    assert t3["asi_nuscenes32"]["label"].startswith(f"{RECOMMENDED} (nuscenes32")
     assert t3["cp_nuscenes32"]["label"].startswith("conformal (nuscenes32")
     bc = res["band_coverage"]
     assert set(bc) == {"kitti64 eval", "nuscenes32 rest (50% refit, HTTP)"}
