@@ -200,6 +200,33 @@ def height_in_box(points: np.ndarray, box: np.ndarray, in_box: np.ndarray) -> fl
     return float(np.median((points[in_box, 2] - (box[2] - box[5] / 2)) / box[5]))
 
 
+BLOCK_BIN_DEG = 0.2  # azimuth bins of the blocked share, about the HDL-64E's horizontal step (0.17 deg)
+BLOCK_CLEAR = 0.3  # m: a blocking return lies at least this much closer than the box's nearest corner
+
+
+def blocked_share(r: np.ndarray, az: np.ndarray, el: np.ndarray, box: np.ndarray) -> float:
+    """Share of a box's azimuth span (:data:`BLOCK_BIN_DEG` bins) in which some return lies between the
+    sensor and the box, inside the box's elevation window (0.3 m above its bottom up to its top, seen at
+    its nearest corner): occlusion as the scan itself shows it, measured alike on real and simulated
+    frames (KITTI's occlusion levels are an annotator's judgement, the simulator's a ray fraction).
+
+    ``r``, ``az``, ``el``: every return's horizontal range, azimuth and elevation (radians)."""
+    c, s = np.cos(box[6]), np.sin(box[6])
+    dx = np.array([1.0, 1.0, -1.0, -1.0]) * box[3] / 2
+    dy = np.array([1.0, -1.0, 1.0, -1.0]) * box[4] / 2
+    xs, ys = box[0] + dx * c - dy * s, box[1] + dx * s + dy * c
+    a = np.arctan2(ys, xs)
+    a0, a1 = float(a.min()), float(a.max())
+    near = float(np.hypot(xs, ys).min())
+    bottom, top = box[2] - box[5] / 2 + NEAR_ABOVE_BOTTOM, box[2] + box[5] / 2
+    e0, e1 = np.arctan2(bottom, near), np.arctan2(top, near)
+    closer = (r < near - BLOCK_CLEAR) & (az >= a0) & (az <= a1) & (el >= e0) & (el <= e1)
+    n_bins = max(1, int(np.ceil((a1 - a0) / np.radians(BLOCK_BIN_DEG))))
+    hit = np.zeros(n_bins, dtype=bool)
+    hit[np.minimum(((az[closer] - a0) / (a1 - a0 or 1.0) * n_bins).astype(int), n_bins - 1)] = True
+    return float(hit.mean())
+
+
 def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
     """Per-car arrays of one frame (FOV cars only): range, points inside, l, w, h, |cos(heading -
     bearing)|, near-face inset, height of the returns in the box, occlusion, truncation."""
@@ -207,6 +234,11 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
     boxes = frame.boxes[idx] if len(idx) else np.zeros((0, 7))
     masks = [points_in_box_mask(frame.points, b) for b in boxes]  # one pass per box: counts and insets
     counts = np.array([int(m.sum()) for m in masks], dtype=np.int64)
+    p = frame.points[:, :3].astype(np.float64)
+    r = np.hypot(p[:, 0], p[:, 1])
+    az, el = np.arctan2(p[:, 1], p[:, 0]), np.arctan2(p[:, 2], r)
+    keep = r > 1.5  # the sensor's own mount and the car carrying it are not occluders
+    r, az, el = r[keep], az[keep], el[keep]
     return {
         "range": np.hypot(boxes[:, 0], boxes[:, 1]),
         "points": counts.astype(np.int64),
@@ -220,6 +252,7 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
         "height_in_box": np.array(
             [height_in_box(frame.points, b, m) for b, m in zip(boxes, masks, strict=True)], dtype=np.float64
         ),
+        "blocked": np.array([blocked_share(r, az, el, b) for b in boxes], dtype=np.float64),
         "occluded": np.array([frame.objects[i].occluded for i in idx], dtype=np.int64),
         "truncated": np.array([frame.objects[i].truncated for i in idx], dtype=np.float64),
     }
@@ -275,6 +308,12 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
         _f(((occ == 1) | (occ == 2))[judged & (vband == b)].mean()) if k else None
         for b, k in enumerate(occ_n)
     ]
+    # occlusion as the scan shows it, the same measure for both (blocked_share)
+    blocked = cars.get("blocked", np.full(n, np.nan))
+    blocked_n = [int(((vband == b) & np.isfinite(blocked)).sum()) for b in range(len(VIEW_NAMES))]
+    sel = [(vband == b) & np.isfinite(blocked) for b in range(len(VIEW_NAMES))]
+    blocked_mean = [_f(blocked[m].mean()) if k else None for m, k in zip(sel, blocked_n, strict=True)]
+    blocked_half = [_f((blocked[m] > 0.5).mean()) if k else None for m, k in zip(sel, blocked_n, strict=True)]
     # a fully visible car's returns scaled to 30 m (x (r / 30 m)^2): the sensor's density on a car, free of
     # where in its band the cars stand and of how many are hidden
     scaled = cars["points"] * (cars["range"] / NORM_RANGE) ** 2
@@ -286,6 +325,9 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
         "n_height_in_box_per_band": height_n,
         "near_inset_median_per_band": inset_median,
         "occluded_share_per_band": occ_share,
+        "blocked_share_mean_per_band": blocked_mean,
+        "blocked_half_share_per_band": blocked_half,
+        "n_blocked_per_band": blocked_n,
         "n_occlusion_per_band": occ_n,
         "visible_points_30m_median_per_band": [_f(np.median(v)) if len(v) else None for v in visible],
         "n_visible_per_band": [int(len(v)) for v in visible],
@@ -434,6 +476,9 @@ def compare(
             "cars": "Car labels inside the camera field of view only (2D bbox height > 0, in front), "
             "real and sim alike: real KITTI labels exist only inside the image, sim labels are 360 deg.",
             "range": "horizontal range hypot(x, y) in the LiDAR frame",
+            "blocked": " ".join(blocked_share.__doc__.split("\n\n")[0].split()).replace(
+                ":data:`BLOCK_BIN_DEG` bins", f"{BLOCK_BIN_DEG} deg bins"
+            ),
             "ground": ground_mask.__doc__.split("\n\n")[1].strip().replace("\n    ", " "),
             "real_split": "dev if ImageSets/dev.txt exists, else all frames",
             "sim_split": f"first {frames} frames of train if ImageSets/train.txt exists, else of all",
@@ -514,6 +559,18 @@ def _rows(result: dict) -> list[tuple[str, list[str]]]:
             "occluded_share_per_band",
             "n_occlusion_per_band",
             "cars partly or largely occluded (level 1-2) {} m (share; n)",
+            2,
+        ),
+        (
+            "blocked_share_mean_per_band",
+            "n_blocked_per_band",
+            "share of a car's azimuth span blocked by closer returns {} m (mean; n)",
+            2,
+        ),
+        (
+            "blocked_half_share_per_band",
+            "n_blocked_per_band",
+            "cars more than half blocked by closer returns {} m (share; n)",
             2,
         ),
         (

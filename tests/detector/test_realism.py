@@ -240,3 +240,46 @@ def test_occlusion_per_band_counts_levels_1_and_2_and_visible_cars_keep_their_ow
     want = (100 * (5 / 30) ** 2 + 300 * (8 / 30) ** 2) / 2
     assert got["visible_points_30m_median_per_band"] == [pytest.approx(want), None, None]
     assert got["n_visible_per_band"] == [2, 0, 0]
+
+
+def test_blocked_share_counts_the_azimuth_bins_where_a_closer_return_hides_the_car():
+    from detector.sim.realism import blocked_share
+
+    box = np.array([30.0, 0.0, -1.0, 4.0, 1.6, 1.5, 0.0])  # end-on at 30 m: 1.6 m wide, ~3.1 deg of azimuth
+
+    def polar(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        r = np.hypot(p[:, 0], p[:, 1])
+        return r, np.arctan2(p[:, 1], p[:, 0]), np.arctan2(p[:, 2], r)
+
+    assert blocked_share(*polar(np.zeros((0, 3))), box) == 0.0
+    # a wall of returns at 20 m covering the left half of the car's azimuth span, at its height
+    ys = np.linspace(0.0, 0.8 * 20 / 28, 40)
+    wall = np.array([[20.0, y, z] for y in ys for z in (-1.2, -0.6)])
+    assert blocked_share(*polar(wall), box) == pytest.approx(0.5, abs=0.1)
+    # the same returns on the ground (below the car's elevation window), or behind the car: nothing hidden
+    assert blocked_share(*polar(wall * [1, 1, 0] + [0, 0, -1.73]), box) == 0.0
+    assert blocked_share(*polar(wall * [2, 2, 1]), box) == 0.0
+    # the whole span blocked
+    full = np.array([[20.0, y, -0.8] for y in np.linspace(-0.6, 0.6, 80)])
+    assert blocked_share(*polar(full), box) == 1.0
+
+
+def test_car_stats_report_the_blocked_share_per_view_band():
+    from detector.sim.realism import car_stats
+
+    n = 4
+    cars = {
+        "range": np.array([5.0, 8.0, 25.0, 45.0]),
+        "points": np.array([100, 300, 10, 7]),
+        "occluded": np.zeros(n, dtype=int),
+        "blocked": np.array([0.0, 0.6, 0.2, 0.9]),
+        "l": np.full(n, 4.0),
+        "w": np.full(n, 1.6),
+        "h": np.full(n, 1.5),
+        "truncated": np.zeros(n),
+        "view_cos": np.ones(n),
+    }
+    got = car_stats(cars, 1)
+    assert got["blocked_share_mean_per_band"] == [pytest.approx(0.3), pytest.approx(0.2), pytest.approx(0.9)]
+    assert got["blocked_half_share_per_band"] == [0.5, 0.0, 1.0]
+    assert got["n_blocked_per_band"] == [2, 1, 1]
