@@ -37,6 +37,7 @@ def _modelcard(args: argparse.Namespace) -> int:
             adapt_report=args.adapt,
             stages=stages,
             calibration_note=args.calibration_note,
+            refits=dict(item.split("=", 1) for item in args.refit),
         )
     )
     return 0
@@ -86,6 +87,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--calibration-note",
         default="calibrators fitted on the kitti64 recal split",
         help="what data fitted the shipped calibrators",
+    )
+    p.add_argument(
+        "--refit",
+        action="append",
+        default=[],
+        help="NAME=real_refit.json of benchmarks/real_refit.py: a refit on real frames (repeatable)",
     )
     p.set_defaults(func=_modelcard)
 

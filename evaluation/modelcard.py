@@ -106,6 +106,30 @@ def _adapt_section(a: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def _refit_section(name: str, doc: dict[str, Any]) -> list[str]:
+    """A refit over /v1/recalibrate on real frames, judged on others (``benchmarks/real_refit.py``'s JSON):
+    avg ECE and 95 % coverage pooled over its runs, rows in the order the runs list them."""
+    runs = doc["halves"]
+    cars = sum(r["eval_samples"]["matched"] for r in runs)
+    floor = doc.get("noise_floor_regressor_ece", {})
+    within = doc.get("runs_mean_regressor_ece", {})
+    lines = [
+        f"## A refit on real frames: {name}",
+        "",
+        f"{len(runs)} runs, {cars} held-out cars in all; each run refitted over `/v1/recalibrate` on"
+        f" {len(runs[0]['fit_frames'])} real frames and judged on {len(runs[0]['eval_frames'])} others."
+        f" A perfectly calibrated regressor scores {_f(floor.get('per_run'))} within a run and"
+        f" {_f(floor.get('pooled'))} pooled, from the few cars alone.",
+        "",
+        "| calibrators | avg ECE, pooled | regressors' ECE within a run | 95 % coverage x / y / l / w, pooled |",
+        "|---|---|---|---|",
+    ]
+    for (label, ece), cover in zip(doc["pooled_ece"].items(), doc["pooled_coverage95"].values(), strict=True):
+        cov = " / ".join(_f(cover.get(k), 2) for k in ("x", "y", "l", "w"))
+        lines.append(f"| {label} | {_f(ece.get('avg'))} | {_f(within.get(label))} | {cov} |")
+    return [*lines, ""]
+
+
 def write_model_card(
     bundle: str | Path,
     reports: dict[str, str | Path],
@@ -115,6 +139,7 @@ def write_model_card(
     adapt_report: str | Path | None = None,
     stages: dict[str, tuple[str | Path, str | Path]] | None = None,
     calibration_note: str = "calibrators fitted on the kitti64 recal split",
+    refits: dict[str, str | Path] | None = None,
 ) -> Path:
     bundle = Path(bundle)
     m = json.loads((bundle / "manifest.json").read_text())
@@ -165,6 +190,8 @@ def write_model_card(
         lines += ["## The recipe, stage by stage", "", *_stage_rows(stages)]
     if adapt_report:
         lines += _adapt_section(json.loads(Path(adapt_report).read_text()))
+    for name, path in (refits or {}).items():
+        lines += _refit_section(name, json.loads(Path(path).read_text()))
     for name, path in reports.items():
         r = json.loads(Path(path).read_text())
         ap = r["ap_bev"]

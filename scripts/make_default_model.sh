@@ -29,6 +29,12 @@ $CAL evaluate --bundle models/default --data data/kitti64 --split eval --out rep
 $CAL evaluate --bundle models/default --data data/nuscenes32 --split eval --limit 500 --out reports/default/nuscenes32_eval
 $CAL evaluate --bundle models/default --data "$REAL" --split dev --out reports/default/real_dev_seen
 
+# 4. a user's refit on real frames over /v1/recalibrate, judged on frames neither the model nor the refit saw
+M=temperature,isotonic,conformal,auto,affine+smoothed-isotonic,affine+smoothed-isotonic+conformal
+PY=${PY:-.venv/bin/python}
+$PY benchmarks/real_refit.py --bundle runs/pretrained --real "$REAL/training" --both-halves --methods "$M" --out reports/default/real_refit_pretrained
+$PY benchmarks/real_refit.py --unseen runs/real --real "$REAL/training" --methods "$M" --out reports/default/real_refit_unseen
+
 $CAL modelcard --bundle models/default \
   --adapt runs/real/adapt.json \
   --stage "first default (first simulator, reflectance input; its own kitti64 world)=${OLD_REAL:-reports/previous/real_dev/metrics.json},${OLD_SIM:-reports/previous/kitti64_eval/metrics.json}" \
@@ -52,5 +58,9 @@ $CAL modelcard --bundle models/default \
   --command "calidet evaluate --bundle models/default --data data/kitti64 --split eval --out reports/default/kitti64_eval" \
   --command "calidet evaluate --bundle models/default --data data/nuscenes32 --split eval --limit 500 --out reports/default/nuscenes32_eval" \
   --command "calidet evaluate --bundle models/default --data ../shared/data/real/kitti --split dev --out reports/default/real_dev_seen" \
+  --command "python benchmarks/real_refit.py --bundle runs/pretrained --both-halves --methods $M --out reports/default/real_refit_pretrained" \
+  --command "python benchmarks/real_refit.py --unseen runs/real --methods $M --out reports/default/real_refit_unseen" \
   --command "# or all of it: bash scripts/make_default_model.sh" \
+  --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
+  --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
   --note "${CARD_NOTE:-Pre-trained on the kitti64 world of commit 1f78af7 (the simulator of today's main: KITTI-like layout, car body inset, 0c0d0d7's sensor model), 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads; calidet simulate rebuilds that world byte for byte. The epoch times include whatever else the machine ran meanwhile.}"

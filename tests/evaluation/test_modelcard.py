@@ -70,3 +70,25 @@ def test_model_card_from_manifest_reports_and_adapt(tmp_path):
     first = hist[0]
     row = f"| {first['epoch']} | {first['phase']} | {first['train_loss']['total']:.3f} |"
     assert text.count(row) >= 2  # in the given pre-training history and in the bundle's own
+
+
+def test_model_card_renders_a_real_refit_report(tmp_path):
+    """``--refit``: benchmarks/real_refit.py's pooled figures, one row per calibrator, in the order the
+    report lists them (the ECE and coverage tables name their rows differently)."""
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    shutil.copy(ROOT / "models" / "default" / "manifest.json", bundle / "manifest.json")
+    source = ROOT / "reports" / "default" / "real_refit_pretrained" / "real_refit.json"
+    doc = json.loads(source.read_text())
+    path = write_model_card(bundle, {}, {}, refits={"the pre-trained checkpoint": source})
+    text = path.read_text()
+    assert "## A refit on real frames: the pre-trained checkpoint" in text
+    cars = sum(r["eval_samples"]["matched"] for r in doc["halves"])
+    assert f"{len(doc['halves'])} runs, {cars} held-out cars" in text
+    label = "affine+smoothed-isotonic+conformal refit"
+    ece = doc["pooled_ece"][label]["avg"]
+    cover = list(doc["pooled_coverage95"].values())[list(doc["pooled_ece"]).index(label)]
+    row = f"| {label} | {ece:.3f} | {doc['runs_mean_regressor_ece'][label]:.3f} | " + " / ".join(
+        f"{cover[k]:.2f}" for k in ("x", "y", "l", "w")
+    )
+    assert row in text
