@@ -4,6 +4,8 @@
 # the real-domain calibrators, evaluation on held-out kitti64, nuscenes32 and the real frames, the model card.
 # Run from the repository root in the .venv; rerun after an interruption: every step resumes or is skipped.
 # REAL points at the real KITTI root (read in place, never copied).
+# The shipped models/default (ONNX 12aace8d) was made by this recipe on 1f78af7's simulator (any commit up to
+# aab605f); at a later commit the same script pre-trains on that commit's simulator (front yards since then).
 set -euo pipefail
 CAL=${CAL:-.venv/bin/calidet}
 REAL=${REAL:-../shared/data/real/kitti}
@@ -63,4 +65,4 @@ $CAL modelcard --bundle models/default \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
   --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
-  --note "${CARD_NOTE:-Pre-trained on the kitti64 world of commit 1f78af7 (the simulator of today's main: KITTI-like layout, car body inset, 0c0d0d7's sensor model), 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads; calidet simulate rebuilds that world byte for byte. The epoch times include whatever else the machine ran meanwhile.}"
+  --note "${CARD_NOTE:-Pre-trained on the kitti64 world of commit 1f78af7's simulator (KITTI-like layout, car body inset, 0c0d0d7's sensor model), 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads; calidet simulate at any commit from 1f78af7 to aab605f rebuilds that world byte for byte (later commits add front yards). The epoch times include whatever else the machine ran meanwhile.}"

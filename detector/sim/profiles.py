@@ -58,6 +58,11 @@ class SensorProfile:
     road_half_width: tuple[float, float] = (4.5, 8.5)
     building_setback: tuple[float, float] = (0.5, 6.0)
     vegetation_per_side: tuple[int, int] = (0, 6)
+    # front yards of buildings set back from the sidewalk: a fence or hedge along the property line (chance,
+    # height range, m) and bushes in the yard (count range); none by default
+    yard_fence: float = 0.0
+    yard_fence_height: tuple[float, float] = (0.8, 1.6)
+    yard_bushes: tuple[int, int] = (0, 0)
     # the layout: a lot of cars parked across the street on this share of roadside stretches; parked cars
     # along each kerb (chance per slot, times ``traffic``; metres between slots); moving vehicles in the
     # lanes (Poisson mean, times ``traffic``); cars on a cross street (0 .. this many)
@@ -102,7 +107,8 @@ PROFILES: dict[str, SensorProfile] = {
         car_length=(3.88, 0.40),
         car_width=(1.63, 0.10),
         car_height=(1.52, 0.14),
-        traffic=0.7,  # real KITTI frames hold ~4 labelled cars in the camera view; 1.0 gave ~23
+        traffic=0.5,  # ~4.7 labelled cars in the camera view (real KITTI: 4.3); 0.7 did it while buildings
+        # stood at the sidewalk and their reserved ground kept cars off the kerb beside them; 1.0 gave ~23
         # HDL-64E: two laser blocks of 32, the upper one denser. Nominal +2.0 .. -8.33 and -8.83 .. -24.33
         # deg; the returns of real KITTI scans (8-40 m) put the upper block at about +3.0 .. -8.4 deg
         # (0.37 deg apart) and the lower one at -8.9 .. -24.4 (0.5 deg): the sensor as mounted, measured.
@@ -136,9 +142,15 @@ PROFILES: dict[str, SensorProfile] = {
         # a body filling the box put it 0.02-0.03 m inside, and taught boxes that sit on the returns
         body_inset=0.12,
         label_min_points=10,
-        # Karlsruhe's streets: narrower, buildings close to the sidewalk, more trees
+        # Karlsruhe's streets: narrower, more trees; front yards before the buildings. The structure 2-3 m
+        # above the ground beside the sensor starts at a median 15.4 m to the side in the real dev frames
+        # (reports/realism, p10 / p90 8.8 / 20.1); buildings 0-3 m behind the sidewalk put it at 9.1 m and
+        # left real frames with twice the simulated returns at 20-70 m. 5-11 m: 14.7 m (9.2 / 18.0)
         road_half_width=(3.5, 7.0),
-        building_setback=(0.0, 3.0),
+        building_setback=(5.0, 11.0),
+        # front yards: open ground raised the ground fraction to 0.68 (real 0.63); fences and bushes: 0.65
+        yard_fence=0.6,
+        yard_bushes=(0, 3),
         vegetation_per_side=(2, 9),
         car_length_range=(3.0, 5.8),
         car_width_range=(1.4, 2.1),

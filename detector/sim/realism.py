@@ -141,6 +141,45 @@ def range_band_stats(per_frame_bands: np.ndarray, per_frame_points: np.ndarray) 
     }
 
 
+STRUCTURE_BAND = (2.0, 3.0)  # m above the frame's ground level: facades, walls, canopies; above most cars
+STRUCTURE_X = 15.0  # m: beside the sensor, |x| below this
+STRUCTURE_MIN_Y = 2.5  # m: the sensor's own car left out
+STRUCTURE_MIN_POINTS = 20
+STRUCTURE_PCT = 20  # the near edge of a side's structure: this percentile of its returns' |y|
+
+
+def _cell_minima(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Each point's 2 m cell, each cell's lowest z, and the frame's ground level (their median)."""
+    ij = np.floor(points[:, :2] / GROUND_CELL).astype(np.int64)
+    ij -= ij.min(0)
+    inv = ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1]  # one cell key per point
+    cell_min = np.full(inv.max() + 1, np.inf)
+    np.minimum.at(cell_min, inv, points[:, 2].astype(np.float64))
+    return inv, cell_min, float(np.median(cell_min[np.isfinite(cell_min)]))
+
+
+def ground_level(points: np.ndarray) -> float:
+    """The frame's ground level: the median of the lowest z of each 2 m cell (see :func:`ground_mask`)."""
+    return _cell_minima(points)[2]
+
+
+def structure_offsets(points: np.ndarray) -> list[float]:
+    """How far beside the sensor the street's structure stands, left then right: the 20th percentile of
+    ``|y|`` of the returns 2-3 m above the ground within 15 m ahead or behind (NaN for a side with
+    fewer than 20 such returns). Both sensors see that height band from 5 m out, so a real and a
+    simulated scan measure the same thing."""
+    if len(points) == 0:
+        return [float("nan"), float("nan")]
+    h = points[:, 2] - ground_level(points)
+    near = (np.abs(points[:, 0]) < STRUCTURE_X) & (h > STRUCTURE_BAND[0]) & (h < STRUCTURE_BAND[1])
+    out = []
+    for side in (1.0, -1.0):
+        y = points[near, 1] * side
+        y = y[y > STRUCTURE_MIN_Y]
+        out.append(float(np.percentile(y, STRUCTURE_PCT)) if len(y) >= STRUCTURE_MIN_POINTS else float("nan"))
+    return out
+
+
 def ground_mask(points: np.ndarray) -> np.ndarray:
     """Which points of one frame are ground, by a per-frame robust ground estimate.
 
@@ -151,13 +190,8 @@ def ground_mask(points: np.ndarray) -> np.ndarray:
     """
     if len(points) == 0:
         return np.zeros(0, dtype=bool)
-    ij = np.floor(points[:, :2] / GROUND_CELL).astype(np.int64)
-    ij -= ij.min(0)
-    inv = ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1]  # one cell key per point
+    inv, cell_min, level = _cell_minima(points)
     z = points[:, 2].astype(np.float64)
-    cell_min = np.full(inv.max() + 1, np.inf)
-    np.minimum.at(cell_min, inv, z)
-    level = float(np.median(cell_min[np.isfinite(cell_min)]))
     cell_min = np.where(cell_min > level + GROUND_MAX_STEP, level, cell_min)
     return z < cell_min[inv] + GROUND_TOL
 
@@ -360,10 +394,24 @@ def frame_ids(root: str | Path, split: str, limit: int | None = None) -> list[st
     return ids[:limit] if limit is not None else ids
 
 
+STRUCTURE_QUANTILES = (10, 25, 50, 75, 90)
+
+
+def structure_stats(offsets: np.ndarray) -> dict:
+    """Quantiles over the frames' sides of :func:`structure_offsets`, and the share of sides without."""
+    ok = offsets[np.isfinite(offsets)]
+    return {
+        "quantiles": list(STRUCTURE_QUANTILES),
+        "values": [_f(v) for v in np.percentile(ok, STRUCTURE_QUANTILES)] if len(ok) else None,
+        "sides": int(len(offsets)),
+        "none_share": _f(1.0 - len(ok) / len(offsets)) if len(offsets) else None,
+    }
+
+
 def dataset_stats(root: str | Path, ids: list[str]) -> dict:
     """All the statistics of the frames ``ids`` of a KITTI root."""
     ds = KittiDataset(root)
-    refl, elev, bands, npts, ground = [], [], [], [], []
+    refl, elev, bands, npts, ground, sides = [], [], [], [], [], []
     cars: dict[str, list[np.ndarray]] = {}
     for fid in ids:
         frame = ds.read(fid)
@@ -373,6 +421,7 @@ def dataset_stats(root: str | Path, ids: list[str]) -> dict:
         bands.append(range_band_counts(p))
         npts.append(len(p))
         ground.append(int(ground_mask(p).sum()))
+        sides.extend(structure_offsets(p))
         for k, v in car_records(frame).items():
             cars.setdefault(k, []).append(v)
     if not ids:
@@ -386,6 +435,7 @@ def dataset_stats(root: str | Path, ids: list[str]) -> dict:
         "elevation": elevation_stats(np.concatenate(elev)),
         "range_bands": range_band_stats(np.array(bands), np.array(npts)),
         "ground_fraction": float(np.sum(ground) / max(total, 1)),
+        "structure_offset": structure_stats(np.array(sides, dtype=np.float64)),
         "cars": car_stats(car_arrays, len(ids)),
         "_car_arrays": {  # NaN (a car too sparse for its inset) as null: strict JSON
             k: [_f(x) for x in v] if v.dtype.kind == "f" else v.tolist() for k, v in car_arrays.items()
@@ -476,6 +526,7 @@ def compare(
             "cars": "Car labels inside the camera field of view only (2D bbox height > 0, in front), "
             "real and sim alike: real KITTI labels exist only inside the image, sim labels are 360 deg.",
             "range": "horizontal range hypot(x, y) in the LiDAR frame",
+            "structure": " ".join(structure_offsets.__doc__.split()),
             "blocked": " ".join(blocked_share.__doc__.split("\n\n")[0].split()).replace(
                 ":data:`BLOCK_BIN_DEG` bins", f"{BLOCK_BIN_DEG} deg bins"
             ),
@@ -517,6 +568,12 @@ def _rows(result: dict) -> list[tuple[str, list[str]]]:
     for i, b in enumerate(BAND_NAMES):
         add(f"returns/frame {b} m", lambda c, i=i: c["range_bands"]["mean_per_frame"][i], 0)
     add("ground fraction", lambda c: c["ground_fraction"])
+    for j, q in enumerate(STRUCTURE_QUANTILES):
+        add(
+            f"structure 2-3 m above ground beside the sensor, lateral distance p{q} over sides (m)",
+            lambda c, j=j: (c.get("structure_offset", {}).get("values") or [None] * 5)[j],
+            1,
+        )
     add("FOV cars per frame", lambda c: c["cars"]["per_frame"], 2)
     add("FOV cars (total)", lambda c: c["cars"]["n"])
 

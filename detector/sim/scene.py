@@ -326,6 +326,7 @@ def _frontage(scene: Scene, rng, prof: SensorProfile, side: int, a: float, b: fl
                 float(rng.uniform(0.25, 0.6)),
             )
             scene.reserve(float(bx), float(by), 0.5 * float(np.hypot(e - pos, depth)))
+            _front_yard(scene, rng, prof, side, pos, e, t_b, setback)
         else:  # a wall with vegetation behind it
             wx, wy = road.to_world((pos + e) / 2, t_b + side * setback)
             scene.add_box(
@@ -335,6 +336,30 @@ def _frontage(scene: Scene, rng, prof: SensorProfile, side: int, a: float, b: fl
                 tx, ty = road.to_world(rng.uniform(pos, e), t_b + side * (setback + rng.uniform(1.5, 6)))
                 _tree(scene, rng, float(tx), float(ty))
         pos = e + gap
+
+
+def _front_yard(
+    scene: Scene, rng, prof: SensorProfile, side: int, a: float, b: float, t_b: float, setback: float
+) -> None:
+    """What stands between the sidewalk and a building set back from it: a fence or hedge along the
+    property line (chance ``yard_fence``), bushes in the yard. Nothing is drawn from ``rng`` for a
+    profile without yards, so its scenes stay as they were."""
+    if prof.yard_fence <= 0 and prof.yard_bushes[1] <= 0:
+        return
+    road, ground = scene.road, scene.ground
+    if rng.random() < prof.yard_fence:
+        fx, fy = road.to_world((a + b) / 2, t_b + side * 0.15)
+        z0 = float(ground.height(np.array(fx), np.array(fy)))
+        height = float(rng.uniform(*prof.yard_fence_height))
+        scene.add_box(
+            float(fx), float(fy), z0 - 0.1, b - a, 0.25, height, road.angle, float(rng.uniform(0.2, 0.45))
+        )
+    if setback > 2.0:
+        for _ in range(int(rng.integers(prof.yard_bushes[0], prof.yard_bushes[1] + 1))):
+            x, y = road.to_world(
+                float(rng.uniform(a, b)), t_b + side * float(rng.uniform(1.0, setback - 1.0))
+            )
+            _bush(scene, rng, float(x), float(y))
 
 
 def _parked_cars(rng, prof: SensorProfile, road: Road, place) -> None:

@@ -283,3 +283,18 @@ def test_car_stats_report_the_blocked_share_per_view_band():
     assert got["blocked_share_mean_per_band"] == [pytest.approx(0.3), pytest.approx(0.2), pytest.approx(0.9)]
     assert got["blocked_half_share_per_band"] == [0.5, 0.0, 1.0]
     assert got["n_blocked_per_band"] == [2, 1, 1]
+
+
+def test_structure_offsets_find_the_near_edge_of_each_side_s_structure():
+    from detector.sim.realism import structure_offsets
+
+    rng = np.random.default_rng(0)
+    ground = np.c_[rng.uniform(-30, 30, (4000, 2)), np.full(4000, -1.73), np.zeros(4000)]
+    xs = np.linspace(-14, 14, 60)
+    left = np.array([[x, 15.0 + d, -1.73 + h, 0.0] for x in xs for d in (0.0, 0.5) for h in (2.3, 2.7)])
+    right = np.array([[x, -8.0, -1.73 + h, 0.0] for x in xs for h in (2.2, 2.8)])
+    low = np.array([[x, -4.0, -1.73 + 1.2, 0.0] for x in xs])  # a parked car's height: not structure
+    got = structure_offsets(np.vstack([ground, left, right, low]))
+    assert got[0] == pytest.approx(15.0, abs=0.01) and got[1] == pytest.approx(8.0, abs=0.01)
+    only_left = structure_offsets(np.vstack([ground, left]))
+    assert only_left[0] == pytest.approx(15.0, abs=0.01) and np.isnan(only_left[1])

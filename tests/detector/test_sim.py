@@ -209,3 +209,33 @@ def test_nuscenes32_world_is_pinned(tmp_path, index, digest):
     write_labels(tmp_path / "l.txt", f.labels)
     h.update((tmp_path / "l.txt").read_bytes())
     assert h.hexdigest() == digest
+
+
+def test_front_yards_put_a_fence_on_the_property_line_and_draw_nothing_when_off(monkeypatch):
+    """kitti64's buildings stand 5-11 m behind the sidewalk with a fence or hedge on 60 % of property
+    lines; a profile without yards (nuscenes32) draws nothing for them, so its scenes are unchanged."""
+    from detector.sim import scene as scene_mod
+
+    def boxes(prof, seed: int) -> np.ndarray:
+        return scene_mod.make_scene(prof, np.random.default_rng(seed)).boxes
+
+    nus = get_profile("nuscenes32")
+    with_yards = boxes(nus, 3)
+    monkeypatch.setattr(scene_mod, "_front_yard", lambda *a, **k: None)
+    np.testing.assert_array_equal(boxes(nus, 3), with_yards)  # nothing drawn: the same scene
+    monkeypatch.undo()
+
+    prof = dataclasses.replace(
+        get_profile("kitti64"), yard_fence=1.0, yard_bushes=(0, 0), parking_lot_share=0.0
+    )
+    fences = 0
+    for seed in range(5):
+        sc = scene_mod.make_scene(prof, np.random.default_rng(seed))
+        road = sc.road
+        b = sc.boxes
+        s, t = road.to_road(b[:, 0], b[:, 1])
+        # a fence: 0.25 m thick, 0.8-1.6 m tall, on the property line (0.15 m behind the sidewalk)
+        thin = np.isclose(b[:, 4], 0.25) & (b[:, 5] >= 0.8) & (b[:, 5] <= 1.6)
+        line = np.isclose(np.abs(t), road.half_width + road.sidewalk + 0.15, atol=1e-6)
+        fences += int((thin & line).sum())
+    assert fences > 0
