@@ -109,14 +109,20 @@ def _adapt_section(a: dict[str, Any]) -> list[str]:
 def _refit_section(name: str, doc: dict[str, Any]) -> list[str]:
     """A refit over /v1/recalibrate on real frames, judged on others (``benchmarks/real_refit.py``'s JSON):
     avg ECE and 95 % coverage pooled over its runs, rows in the order the runs list them."""
-    runs = doc["halves"]
+    if "halves" not in doc or "pooled_ece" not in doc:
+        raise ValueError(
+            f"refit report {name!r}: no pooled figures (a single run; real_refit.py --both-halves or --unseen)"
+        )
+    runs = [r for r in doc["halves"] if "skipped" not in r]
+    skipped = len(doc["halves"]) - len(runs)
     cars = sum(r["eval_samples"]["matched"] for r in runs)
     floor = doc.get("noise_floor_regressor_ece", {})
     within = doc.get("runs_mean_regressor_ece", {})
     lines = [
         f"## A refit on real frames: {name}",
         "",
-        f"{len(runs)} runs, {cars} held-out cars in all; each run refitted over `/v1/recalibrate` on"
+        f"{len(runs)} runs{f' ({skipped} skipped: too few cars to fit)' if skipped else ''}, {cars} held-out"
+        " cars in all; each run refitted over `/v1/recalibrate` on"
         f" {len(runs[0]['fit_frames'])} real frames and judged on {len(runs[0]['eval_frames'])} others."
         f" A perfectly calibrated regressor scores {_f(floor.get('per_run'))} within a run and"
         f" {_f(floor.get('pooled'))} pooled, from the few cars alone.",

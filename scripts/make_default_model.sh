@@ -5,12 +5,17 @@
 # Run from the repository root in the .venv; rerun after an interruption: every step resumes or is skipped.
 # REAL points at the real KITTI root (read in place, never copied).
 # The shipped models/default (ONNX 12aace8d) was made by this recipe on 1f78af7's simulator (any commit up to
-# aab605f); at a later commit the same script pre-trains on that commit's simulator (front yards since then).
+# aab605f). Run at a later commit with no data/kitti64 yet, the script writes that commit's world (front yards
+# since a71cdf9) and records the commit in data/kitti64/SIMULATOR_COMMIT for the model card; an existing
+# data/kitti64 is kept as it is (SIM_COMMIT= names its simulator if the file is missing).
 set -euo pipefail
 CAL=${CAL:-.venv/bin/calidet}
 REAL=${REAL:-../shared/data/real/kitti}
-[ -f data/kitti64/ImageSets/eval.txt ] && [ -f data/kitti64/calib/002999.txt ] ||
+if ! { [ -f data/kitti64/ImageSets/eval.txt ] && [ -f data/kitti64/calib/002999.txt ]; }; then
   $CAL simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64
+  git rev-parse --short HEAD > data/kitti64/SIMULATOR_COMMIT  # which simulator wrote this world
+fi
+SIM_COMMIT=${SIM_COMMIT:-$(cat data/kitti64/SIMULATOR_COMMIT 2>/dev/null || echo "unrecorded")}
 [ -f data/nuscenes32/calib/001999.txt ] ||
   $CAL simulate --profile nuscenes32 --frames 2000 --seed 0 --out data/nuscenes32
 
@@ -43,9 +48,9 @@ $CAL modelcard --bundle models/default \
   --stage "default of 12-13 02:40: 3 + 2 epochs on 6028e38's world, then the real fine-tune (real in-sample; 6028e38's kitti64)=reports/previous-3+2/real_dev_seen/metrics.json,reports/previous-3+2/kitti64_eval/metrics.json" \
   --stage "661d60a9 pre-trained: 3 + 10 epochs on 6028e38's world (kitti64 of 6028e38)=reports/previous-661d60a9/pretrained_real_dev/metrics.json,reports/previous-661d60a9/pretrained_kitti64_eval/metrics.json" \
   --stage "661d60a9's pre-training + the real fine-tune, simulated mix 0.5 (not shipped; real in-sample; kitti64 of 6028e38)=reports/default-mix05/real_dev_seen/metrics.json,reports/default-mix05/kitti64_eval/metrics.json" \
-  --stage "661d60a9's pre-training + the real fine-tune, mix 2.0, lr 0.0005 (that is 661d60a9, the previous default; real in-sample; today's kitti64, not trained on)=reports/previous-661d60a9/real_dev_seen/metrics.json,reports/previous-661d60a9/kitti64_eval_1f78af7/metrics.json" \
+  --stage "661d60a9's pre-training + the real fine-tune, mix 2.0, lr 0.0005 (that is 661d60a9, the previous default; real in-sample; 1f78af7's kitti64, not trained on)=reports/previous-661d60a9/real_dev_seen/metrics.json,reports/previous-661d60a9/kitti64_eval_1f78af7/metrics.json" \
   --stage "d387d7f5: the same recipe on 0c0d0d7's world (dark vehicles; not shipped; real in-sample; its own kitti64)=reports/candidate-newworld/real_dev_seen/metrics.json,reports/candidate-newworld/kitti64_eval/metrics.json" \
-  --stage "pre-trained on today's world (+ KITTI-like layout, car body inset), 3 + 10 epochs: no real frame seen=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \
+  --stage "pre-trained on 1f78af7's world (+ KITTI-like layout, car body inset), 3 + 10 epochs: no real frame seen=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \
   --stage "+ the real fine-tune, mix 2.0, lr 0.0005 (shipped; real figure in-sample, see the out-of-fold section)=reports/default/real_dev_seen/metrics.json,reports/default/kitti64_eval/metrics.json" \
   --report "kitti64 held-out=reports/default/kitti64_eval/metrics.json" \
   --report "nuscenes32 (domain shift)=reports/default/nuscenes32_eval/metrics.json" \
@@ -65,4 +70,4 @@ $CAL modelcard --bundle models/default \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
   --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
-  --note "${CARD_NOTE:-Pre-trained on the kitti64 world of commit 1f78af7's simulator (KITTI-like layout, car body inset, 0c0d0d7's sensor model), 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads; calidet simulate at any commit from 1f78af7 to aab605f rebuilds that world byte for byte (later commits add front yards). The epoch times include whatever else the machine ran meanwhile.}"
+  --note "${CARD_NOTE:-Pre-trained on the kitti64 world in data/kitti64, written by calidet simulate at commit $SIM_COMMIT, 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads. The epoch times include whatever else the machine ran meanwhile.}"

@@ -107,7 +107,7 @@ PROFILES: dict[str, SensorProfile] = {
         car_length=(3.88, 0.40),
         car_width=(1.63, 0.10),
         car_height=(1.52, 0.14),
-        traffic=0.5,  # ~4.7 labelled cars in the camera view (real KITTI: 4.3); 0.7 did it while buildings
+        traffic=0.5,  # ~5.0 labelled cars in the camera view (real KITTI: 4.3); 0.7 gave 4.7 while buildings
         # stood at the sidewalk and their reserved ground kept cars off the kerb beside them; 1.0 gave ~23
         # HDL-64E: two laser blocks of 32, the upper one denser. Nominal +2.0 .. -8.33 and -8.83 .. -24.33
         # deg; the returns of real KITTI scans (8-40 m) put the upper block at about +3.0 .. -8.4 deg
@@ -145,7 +145,7 @@ PROFILES: dict[str, SensorProfile] = {
         # Karlsruhe's streets: narrower, more trees; front yards before the buildings. The structure 2-3 m
         # above the ground beside the sensor starts at a median 15.4 m to the side in the real dev frames
         # (reports/realism, p10 / p90 8.8 / 20.1); buildings 0-3 m behind the sidewalk put it at 9.1 m and
-        # left real frames with twice the simulated returns at 20-70 m. 5-11 m: 14.7 m (9.2 / 18.0)
+        # left real frames with twice the simulated returns at 20-70 m. 5-11 m: 15.0 m (9.8 / 18.3)
         road_half_width=(3.5, 7.0),
         building_setback=(5.0, 11.0),
         # front yards: open ground raised the ground fraction to 0.68 (real 0.63); fences and bushes: 0.65

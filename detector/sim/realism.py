@@ -238,13 +238,20 @@ BLOCK_BIN_DEG = 0.2  # azimuth bins of the blocked share, about the HDL-64E's ho
 BLOCK_CLEAR = 0.3  # m: a blocking return lies at least this much closer than the box's nearest corner
 
 
-def blocked_share(r: np.ndarray, az: np.ndarray, el: np.ndarray, box: np.ndarray) -> float:
+BLOCK_OWN_MARGIN = 0.4  # m: returns this close to the box are the car's own (mirrors, bumpers), not a blocker
+
+
+def blocked_share(
+    r: np.ndarray, az: np.ndarray, el: np.ndarray, box: np.ndarray, own: np.ndarray | None = None
+) -> float:
     """Share of a box's azimuth span (:data:`BLOCK_BIN_DEG` bins) in which some return lies between the
     sensor and the box, inside the box's elevation window (0.3 m above its bottom up to its top, seen at
     its nearest corner): occlusion as the scan itself shows it, measured alike on real and simulated
     frames (KITTI's occlusion levels are an annotator's judgement, the simulator's a ray fraction).
 
-    ``r``, ``az``, ``el``: every return's horizontal range, azimuth and elevation (radians)."""
+    ``r``, ``az``, ``el``: every return's horizontal range, azimuth and elevation (radians); ``own``: which
+    of them belong to the car itself (its box grown by :data:`BLOCK_OWN_MARGIN`), never a blocker: a car
+    seen side-on close by has its near face closer than its nearest corner."""
     c, s = np.cos(box[6]), np.sin(box[6])
     dx = np.array([1.0, 1.0, -1.0, -1.0]) * box[3] / 2
     dy = np.array([1.0, -1.0, 1.0, -1.0]) * box[4] / 2
@@ -255,6 +262,8 @@ def blocked_share(r: np.ndarray, az: np.ndarray, el: np.ndarray, box: np.ndarray
     bottom, top = box[2] - box[5] / 2 + NEAR_ABOVE_BOTTOM, box[2] + box[5] / 2
     e0, e1 = np.arctan2(bottom, near), np.arctan2(top, near)
     closer = (r < near - BLOCK_CLEAR) & (az >= a0) & (az <= a1) & (el >= e0) & (el <= e1)
+    if own is not None:
+        closer &= ~own
     n_bins = max(1, int(np.ceil((a1 - a0) / np.radians(BLOCK_BIN_DEG))))
     hit = np.zeros(n_bins, dtype=bool)
     hit[np.minimum(((az[closer] - a0) / (a1 - a0 or 1.0) * n_bins).astype(int), n_bins - 1)] = True
@@ -286,7 +295,10 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
         "height_in_box": np.array(
             [height_in_box(frame.points, b, m) for b, m in zip(boxes, masks, strict=True)], dtype=np.float64
         ),
-        "blocked": np.array([blocked_share(r, az, el, b) for b in boxes], dtype=np.float64),
+        "blocked": np.array(
+            [blocked_share(r, az, el, b, points_in_box_mask(p[keep], b, BLOCK_OWN_MARGIN)) for b in boxes],
+            dtype=np.float64,
+        ),
         "occluded": np.array([frame.objects[i].occluded for i in idx], dtype=np.int64),
         "truncated": np.array([frame.objects[i].truncated for i in idx], dtype=np.float64),
     }

@@ -243,6 +243,7 @@ def test_occlusion_per_band_counts_levels_1_and_2_and_visible_cars_keep_their_ow
 
 
 def test_blocked_share_counts_the_azimuth_bins_where_a_closer_return_hides_the_car():
+    from detector.boxes import points_in_box_mask
     from detector.sim.realism import blocked_share
 
     box = np.array([30.0, 0.0, -1.0, 4.0, 1.6, 1.5, 0.0])  # end-on at 30 m: 1.6 m wide, ~3.1 deg of azimuth
@@ -262,6 +263,12 @@ def test_blocked_share_counts_the_azimuth_bins_where_a_closer_return_hides_the_c
     # the whole span blocked
     full = np.array([[20.0, y, -0.8] for y in np.linspace(-0.6, 0.6, 80)])
     assert blocked_share(*polar(full), box) == 1.0
+    # a car side-on straight ahead at 6 m: its own near face lies closer than its nearest corner
+    side = np.array([6.0, 0.0, -0.97, 4.4, 1.8, 1.5, np.pi / 2])
+    face = np.array([[5.1, y, z] for y in np.linspace(-2.1, 2.1, 600) for z in (-1.2, -0.8, -0.5)])
+    assert blocked_share(*polar(face), side) > 0.5  # counted as its own blocker
+    own = points_in_box_mask(face, side, 0.4)
+    assert own.all() and blocked_share(*polar(face), side, own) == 0.0
 
 
 def test_car_stats_report_the_blocked_share_per_view_band():

@@ -92,3 +92,19 @@ def test_model_card_renders_a_real_refit_report(tmp_path):
         f"{cover[k]:.2f}" for k in ("x", "y", "l", "w")
     )
     assert row in text
+
+
+def test_model_card_refit_section_counts_skipped_runs_and_refuses_a_single_run(tmp_path):
+    import pytest
+
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    shutil.copy(ROOT / "models" / "default" / "manifest.json", bundle / "manifest.json")
+    doc = json.loads((ROOT / "reports" / "default" / "real_refit_unseen" / "real_refit.json").read_text())
+    doc["halves"].append({"fold": 1, "fine_tuned_on": "dev[:12]", "fit_half": 1, "skipped": "too few cars"})
+    (tmp_path / "skipped.json").write_text(json.dumps(doc))
+    text = write_model_card(bundle, {}, {}, refits={"unseen": tmp_path / "skipped.json"}).read_text()
+    assert f"{len(doc['halves']) - 1} runs (1 skipped: too few cars to fit)" in text
+    (tmp_path / "single.json").write_text(json.dumps(doc["halves"][0]))
+    with pytest.raises(ValueError, match="no pooled figures"):
+        write_model_card(bundle, {}, {}, refits={"single": tmp_path / "single.json"})
