@@ -217,22 +217,28 @@ def test_height_in_box_is_the_median_return_height_as_a_fraction_of_the_box():
     assert np.isnan(height_in_box(low, box, points_in_box_mask(low, box)))  # 8 returns: too few
 
 
-def test_occlusion_per_band_counts_levels_1_and_2_and_visible_cars_keep_their_own_median():
-    from detector.sim.realism import car_stats
-
-    # 0-20 m: two visible cars (100 points at 5 m, 300 at 8 m) and one partly occluded (10); 20-40 m: one largely
-    # occluded and one of unknown occlusion (level 3: left out of the share); nothing beyond 40 m
-    n = 5
+def _cars(ranges: list[float], points: list[int], **extra: np.ndarray) -> dict[str, np.ndarray]:
+    """car_stats' input for end-on 4 x 1.6 x 1.5 m cars at ``ranges`` (visible unless ``occluded`` given)."""
+    n = len(ranges)
     cars = {
-        "range": np.array([5.0, 8.0, 12.0, 25.0, 30.0]),
-        "points": np.array([100, 300, 10, 7, 3]),
-        "occluded": np.array([0, 0, 1, 2, 3]),
+        "range": np.array(ranges),
+        "points": np.array(points),
+        "occluded": np.zeros(n, dtype=int),
         "l": np.full(n, 4.0),
         "w": np.full(n, 1.6),
         "h": np.full(n, 1.5),
         "truncated": np.zeros(n),
         "view_cos": np.ones(n),
     }
+    return {**cars, **extra}
+
+
+def test_occlusion_per_band_counts_levels_1_and_2_and_visible_cars_keep_their_own_median():
+    from detector.sim.realism import car_stats
+
+    # 0-20 m: two visible cars (100 points at 5 m, 300 at 8 m) and one partly occluded (10); 20-40 m: one largely
+    # occluded and one of unknown occlusion (level 3: left out of the share); nothing beyond 40 m
+    cars = _cars([5.0, 8.0, 12.0, 25.0, 30.0], [100, 300, 10, 7, 3], occluded=np.array([0, 0, 1, 2, 3]))
     got = car_stats(cars, 1)
     assert got["occluded_share_per_band"] == [pytest.approx(1 / 3), 1.0, None]
     assert got["n_occlusion_per_band"] == [3, 1, 0]
@@ -274,18 +280,7 @@ def test_blocked_share_counts_the_azimuth_bins_where_a_closer_return_hides_the_c
 def test_car_stats_report_the_blocked_share_per_view_band():
     from detector.sim.realism import car_stats
 
-    n = 4
-    cars = {
-        "range": np.array([5.0, 8.0, 25.0, 45.0]),
-        "points": np.array([100, 300, 10, 7]),
-        "occluded": np.zeros(n, dtype=int),
-        "blocked": np.array([0.0, 0.6, 0.2, 0.9]),
-        "l": np.full(n, 4.0),
-        "w": np.full(n, 1.6),
-        "h": np.full(n, 1.5),
-        "truncated": np.zeros(n),
-        "view_cos": np.ones(n),
-    }
+    cars = _cars([5.0, 8.0, 25.0, 45.0], [100, 300, 10, 7], blocked=np.array([0.0, 0.6, 0.2, 0.9]))
     got = car_stats(cars, 1)
     assert got["blocked_share_mean_per_band"] == [pytest.approx(0.3), pytest.approx(0.2), pytest.approx(0.9)]
     assert got["blocked_half_share_per_band"] == [0.5, 0.0, 1.0]
