@@ -13,7 +13,8 @@ CAL=${CAL:-.venv/bin/calidet}
 REAL=${REAL:-../shared/data/real/kitti}
 if ! { [ -f data/kitti64/ImageSets/eval.txt ] && [ -f data/kitti64/calib/002999.txt ]; }; then
   $CAL simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64
-  git rev-parse --short HEAD > data/kitti64/SIMULATOR_COMMIT  # which simulator wrote this world
+  # which simulator wrote this world (outside a git checkout: unrecorded)
+  git rev-parse --short HEAD > data/kitti64/SIMULATOR_COMMIT 2>/dev/null || echo unrecorded > data/kitti64/SIMULATOR_COMMIT
 fi
 SIM_COMMIT=${SIM_COMMIT:-$(cat data/kitti64/SIMULATOR_COMMIT 2>/dev/null || echo "unrecorded")}
 [ -f data/nuscenes32/calib/001999.txt ] ||
