@@ -423,6 +423,17 @@ class CalibratorSet:
 
     @classmethod
     def from_dict(cls, d: Any, expected_model_sha256: str | None = None) -> CalibratorSet:
+        """A set read back from :meth:`to_dict`'s form; CalibratorFormatError (naming the problem) for
+        anything else, whatever inside the document is broken."""
+        try:
+            return cls._from_dict(d, expected_model_sha256)
+        except CalibratorFormatError:
+            raise
+        except (TypeError, ValueError, OverflowError, KeyError, IndexError, AttributeError) as exc:
+            raise CalibratorFormatError(f"calibrators: malformed ({type(exc).__name__}: {exc})") from None
+
+    @classmethod
+    def _from_dict(cls, d: Any, expected_model_sha256: str | None) -> CalibratorSet:
         if not isinstance(d, dict):
             raise CalibratorFormatError("calibrators: expected a JSON object")
         if d.get("schema") != SCHEMA:
@@ -469,9 +480,16 @@ class CalibratorSet:
         self.model_sha256_ = sha
         self.created_at_ = str(d.get("created_at", ""))
         fm = d.get("fit_metrics") or {}
-        if not isinstance(fm, dict):
-            raise CalibratorFormatError("calibrators: fit_metrics must be an object")
-        self.fit_metrics_ = fm
+        if not isinstance(fm, dict) or any(
+            v is not None and (isinstance(v, bool) or not isinstance(v, int | float)) for v in fm.values()
+        ):
+            raise CalibratorFormatError("calibrators: fit_metrics must map names to numbers or null")
+        try:  # null: a metric that was not finite when written (to_dict writes NaN as null)
+            self.fit_metrics_ = {str(k): float("nan") if v is None else float(v) for k, v in fm.items()}
+        except OverflowError:
+            raise CalibratorFormatError(
+                "calibrators: fit_metrics holds a number too large for a float"
+            ) from None
         return self
 
     def to_json(self) -> str:
@@ -499,7 +517,7 @@ def _refuse_constant(name: str):
 
 
 def _finite_or_none(d: dict[str, Any]) -> dict[str, Any]:
-    return {k: (float(v) if np.isfinite(v) else None) for k, v in d.items()}
+    return {k: (float(v) if v is not None and np.isfinite(v) else None) for k, v in d.items()}
 
 
 def atomic_write(path: str | Path, data: bytes) -> str:

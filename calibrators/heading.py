@@ -128,9 +128,12 @@ class HeadingCalibrator:
         self.scale_ = scale(d.get("scale"), "heading scale")
         self.n_samples_ = count(d.get("n_samples", 0), "heading n_samples")
         rate = d.get("flip_rate")
-        self.flip_rate_ = (
-            float(rate) if isinstance(rate, int | float) and not isinstance(rate, bool) else float("nan")
-        )
+        self.flip_rate_ = float("nan")  # informational: a missing or unreadable rate is unknown
+        if isinstance(rate, int | float) and not isinstance(rate, bool):
+            try:
+                self.flip_rate_ = float(rate)
+            except OverflowError:
+                raise CalibratorFormatError("heading flip_rate: too large for a float") from None
         self.z_quantiles_ = None
         if "z_quantiles" in d:
             try:

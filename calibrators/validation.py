@@ -15,7 +15,10 @@ class CalibratorFormatError(ValueError):
 def positive(value: Any, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise CalibratorFormatError(f"{name}: expected a number, got {type(value).__name__}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an integer too large for a float
+        raise CalibratorFormatError(f"{name}: {str(value)[:20]}... is too large") from None
     if not math.isfinite(v) or v <= 0:
         raise CalibratorFormatError(f"{name}: must be a finite positive number, got {value!r}")
     return v
@@ -44,7 +47,10 @@ def finite_array(value: Any, name: str, min_len: int = 1) -> np.ndarray:
         raise CalibratorFormatError(f"{name}: expected a list of at least {min_len} numbers")
     if any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in value):
         raise CalibratorFormatError(f"{name}: holds a non-number")
-    arr = np.asarray(value, dtype=np.float64)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except OverflowError:  # an integer too large for a float
+        raise CalibratorFormatError(f"{name}: holds a number too large for a float") from None
     if not np.all(np.isfinite(arr)):
         raise CalibratorFormatError(f"{name}: holds NaN or infinite values")
     return arr

@@ -236,6 +236,14 @@ def parse_levels(levels: str | None) -> tuple[float, ...]:
             interval_quantiles(v)
         except ValueError as exc:
             raise bad_request(f"levels: {exc}") from None
+    # answers name each interval by its level to 6 significant digits (f"{p:g}"): two levels must not
+    # share a name, and none may read as 0 or 1
+    keys = [f"{v:g}" for v in vals]
+    if len(set(keys)) != len(keys) or {"0", "1"} & set(keys):
+        raise bad_request(
+            f"levels {levels!r}: each must differ from the others, and from 0 and 1, within 6 significant "
+            f"digits (they read {', '.join(keys)})"
+        )
     return vals
 
 

@@ -56,10 +56,14 @@ def encode(record: dict[str, Any]) -> tuple[bytes, str]:
     return data, hashlib.sha256(data).hexdigest()
 
 
+def _refuse_constant(name: str) -> None:
+    raise ValueError(f"{name} is not allowed")  # NaN, Infinity: never written by encode()
+
+
 def decode(raw: bytes, version: int, model_sha256: str) -> ActiveCalibration:
     """A stored record, validated: JSON, its own version number, calibrators bound to this model."""
     try:
-        record = json.loads(raw)
+        record = json.loads(raw, parse_constant=_refuse_constant)
     except (ValueError, UnicodeDecodeError) as exc:
         raise CalibratorFormatError(f"calibration version {version}: not valid JSON ({exc})") from None
     if not isinstance(record, dict) or record.get("version") != version:

@@ -164,6 +164,9 @@ def test_uncalibrated_and_levels(service, frame):
         (b"\0" * 16, {"Content-Type": "application/json"}, None, 415, "application/json"),
         (b"\0" * 16, None, {"format": "velodyne"}, 400, "unknown format"),
         (b"\0" * 16, None, {"levels": "0.5,1.5"}, 400, "levels"),
+        # answers name intervals by 6 significant digits: two such levels would share one name
+        (b"\0" * 16, None, {"levels": "0.1234561,0.1234562"}, 400, "within 6 significant digits"),
+        (b"\0" * 16, None, {"levels": "0.68,0.9999999"}, 400, "from 0 and 1"),
         (b"\0" * 16, None, {"score_threshold": "2"}, 422, "score_threshold"),
         (np.zeros((300_001, 4), np.float32).tobytes(), None, None, 413, "300000"),
     ],

@@ -230,3 +230,45 @@ def test_a_transaction_builds_on_the_version_another_worker_just_activated(tmp_p
     assert first == 1 and b.active().version == 0  # b's reads may lag by up to the interval ...
     second = _new(b, 2)  # ... but under the writers' lock b builds on version 1, not on its cached 0
     assert second == 2 and b.lineage(2) == [1, 0] and b.active().version == 2
+
+
+def _rewrite(store, v: int, edit) -> None:
+    """Rewrite version ``v``'s file through ``edit(record)`` with a matching checksum sidecar: a file
+    that passes the checksum but holds what no fit writes."""
+    import hashlib
+
+    path = store.versions_dir / f"v{v:06d}.json"
+    text = edit(json.loads(path.read_text()))
+    path.write_text(text)
+    (store.versions_dir / f"v{v:06d}.sha256").write_text(hashlib.sha256(text.encode()).hexdigest())
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        # an integer too large for a float (OverflowError, not ValueError, in the readers)
+        lambda r: json.dumps(r).replace('"scale": ', '"scale": 1' + "0" * 400 + ', "was": ', 1),
+        lambda r: json.dumps(r).replace('"flip_rate": ', '"flip_rate": 1' + "0" * 400 + ', "was": ', 1),
+        lambda r: json.dumps({**r, "calibrators": {**r["calibrators"], "fit_metrics": {"cls": "0.1"}}}),
+        lambda r: json.dumps(r).replace('"version": ', '"version": NaN, "v": ', 1),
+    ],
+    ids=["huge-scale", "huge-flip-rate", "string-metric", "nan-constant"],
+)
+def test_a_version_file_no_fit_writes_is_refused_not_a_crash(store, tmp_path, edit):
+    v = _new(store)
+    store.activate(0, "back")
+    _rewrite(store, v, edit)
+    with pytest.raises(CalibratorFormatError):
+        store.activate(v, "tampered")
+    assert store.active().version == 0
+    store.activate(0, "again")  # the store still works
+    assert [x for x in store.version_numbers() if x == v] == [v]
+
+
+def test_a_null_fit_metric_survives_a_round_trip():
+    cs = CalibratorSet("temperature").fit(miscalibrated_samples(300, 0), model_sha256=SHA)
+    doc = json.loads(cs.to_json())
+    doc["fit_metrics"]["cls"] = None  # what to_json writes for a metric that was not finite
+    again = CalibratorSet.from_dict(doc, SHA)
+    assert again.fit_metrics_["cls"] != again.fit_metrics_["cls"]  # NaN
+    assert json.loads(again.to_json())["fit_metrics"]["cls"] is None
