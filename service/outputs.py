@@ -118,6 +118,10 @@ def ros_detection_array(detections: list[dict[str, Any]], header: dict[str, Any]
     return {"header": header, "detections": out}
 
 
+def _int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 def ros_header(given: dict[str, Any] | None, frame_id: str | None) -> dict[str, Any]:
     """The std_msgs/Header of a ROS answer: the PointCloud2's own (when one was sent), else stamp 0 and
     ``frame_id`` (default ``lidar``)."""
@@ -127,7 +131,8 @@ def ros_header(given: dict[str, Any] | None, frame_id: str | None) -> dict[str, 
         s = given.get("stamp")
         if isinstance(s, dict):
             sec, ns = s.get("sec", s.get("secs", 0)), s.get("nanosec", s.get("nsecs", 0))
-            if isinstance(sec, int) and isinstance(ns, int):
+            # builtin_interfaces/Time: int32 sec, uint32 nanosec below 1e9; anything else is not a stamp
+            if _int(sec) and _int(ns) and -(2**31) <= sec < 2**31 and 0 <= ns < 1_000_000_000:
                 stamp = {"sec": sec, "nanosec": ns}
         if frame_id is None and isinstance(given.get("frame_id"), str):
             fid = given["frame_id"]

@@ -172,3 +172,22 @@ def test_ros_detection_array_with_calibrated_covariances(service, points):
 def test_unknown_output_is_a_400(service, points):
     r = _detect(service, points, output="coco")
     assert r.status_code == 400 and "unknown output 'coco'" in r.json()["detail"]
+
+
+@pytest.mark.parametrize(
+    ("stamp", "kept"),
+    [
+        ({"sec": 12, "nanosec": 5}, True),
+        ({"secs": 12, "nsecs": 5}, True),  # ROS 1 names
+        ({"sec": True, "nanosec": 5}, False),  # a bool is not a time
+        ({"sec": 12, "nanosec": 10**30}, False),  # uint32 nanosec below 1e9
+        ({"sec": 2**31, "nanosec": 0}, False),  # int32 sec
+        ({"sec": 1.5, "nanosec": 0}, False),
+    ],
+)
+def test_a_ros_answer_keeps_the_pointcloud2_stamp_only_when_it_is_a_ros_time(stamp, kept):
+    from service.outputs import ros_header
+
+    got = ros_header({"stamp": stamp, "frame_id": "velo"}, None)
+    want = {"sec": 12, "nanosec": 5} if kept else {"sec": 0, "nanosec": 0}
+    assert got == {"stamp": want, "frame_id": "velo"}
