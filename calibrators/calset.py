@@ -33,7 +33,7 @@ from .methods import AUTO, AUTO_FALLBACK, METHODS, auto_candidates, check_fit_me
 from .regression import RegressorCalibrator
 from .samples import CalibrationSamples
 from .score import score_calibrator_from_dict
-from .validation import CalibratorFormatError, count
+from .validation import CalibratorFormatError, count, number, refuse_json_constant
 
 SCHEMA = "calidet.calibrators"
 SCHEMA_VERSION = 1
@@ -480,16 +480,13 @@ class CalibratorSet:
         self.model_sha256_ = sha
         self.created_at_ = str(d.get("created_at", ""))
         fm = d.get("fit_metrics") or {}
-        if not isinstance(fm, dict) or any(
-            v is not None and (isinstance(v, bool) or not isinstance(v, int | float)) for v in fm.values()
-        ):
+        if not isinstance(fm, dict):
             raise CalibratorFormatError("calibrators: fit_metrics must map names to numbers or null")
-        try:  # null: a metric that was not finite when written (to_dict writes NaN as null)
-            self.fit_metrics_ = {str(k): float("nan") if v is None else float(v) for k, v in fm.items()}
-        except OverflowError:
-            raise CalibratorFormatError(
-                "calibrators: fit_metrics holds a number too large for a float"
-            ) from None
+        # null: a metric that was not finite when written (to_dict writes NaN as null)
+        self.fit_metrics_ = {
+            str(k): float("nan") if v is None else number(v, f"calibrators: fit_metrics.{k}")
+            for k, v in fm.items()
+        }
         return self
 
     def to_json(self) -> str:
@@ -498,7 +495,7 @@ class CalibratorSet:
     @classmethod
     def from_json(cls, text: str | bytes, expected_model_sha256: str | None = None) -> CalibratorSet:
         try:
-            data = json.loads(text, parse_constant=_refuse_constant)
+            data = json.loads(text, parse_constant=refuse_json_constant)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise CalibratorFormatError(f"calibrators: not valid JSON ({exc})") from None
         return cls.from_dict(data, expected_model_sha256)
@@ -510,10 +507,6 @@ class CalibratorSet:
     @classmethod
     def load(cls, path: str | Path, expected_model_sha256: str | None = None) -> CalibratorSet:
         return cls.from_json(Path(path).read_bytes(), expected_model_sha256)
-
-
-def _refuse_constant(name: str):
-    raise CalibratorFormatError(f"calibrators: {name} is not allowed")
 
 
 def _finite_or_none(d: dict[str, Any]) -> dict[str, Any]:

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.special import ndtr, ndtri
 
 from .score import IdentityScoreCalibrator, score_calibrator_from_dict
-from .validation import CalibratorFormatError, count, scale
+from .validation import CalibratorFormatError, count, number, scale
 
 GRID = np.arange(1, 200) / 200.0  # levels at which the quantiles of |error| / sd are kept
 _BIG = 1e6  # "no finite quantile at this level": the half width is then pi
@@ -130,10 +130,7 @@ class HeadingCalibrator:
         rate = d.get("flip_rate")
         self.flip_rate_ = float("nan")  # informational: a missing or unreadable rate is unknown
         if isinstance(rate, int | float) and not isinstance(rate, bool):
-            try:
-                self.flip_rate_ = float(rate)
-            except OverflowError:
-                raise CalibratorFormatError("heading flip_rate: too large for a float") from None
+            self.flip_rate_ = number(rate, "heading flip_rate")
         self.z_quantiles_ = None
         if "z_quantiles" in d:
             try:

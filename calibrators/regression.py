@@ -56,8 +56,13 @@ def temperature_closed_form(mean, variance, target) -> float:
     """NLL-optimal T for sigma^2 <- sigma^2 / T: ``T = N / sum(r^2 / sigma^2)``; inf when every residual
     is zero (a fit then shrinks the variance to the smallest a calibrator holds, ``SCALE_RANGE``)."""
     m, v, y = _arrays(mean, variance, target)
-    z2 = float(np.sum((y - m) ** 2 / v))
-    return len(m) / z2 if z2 > 0 else math.inf
+    return _temperature((y - m) / np.sqrt(v))
+
+
+def _temperature(z: np.ndarray) -> float:
+    """``T = N / sum(z^2)`` of standardised residuals ``z`` (inf when all are zero)."""
+    z2 = float(np.sum(z**2))
+    return len(z) / z2 if z2 > 0 else math.inf
 
 
 def shift_scale_fit(z: np.ndarray) -> tuple[float, float]:
@@ -122,10 +127,8 @@ def location_scale_map(
     if spec.scale and spec.shift:
         shift, s = shift_scale_fit(z)
     elif spec.scale:
-        # T = n / sum(z^2), clipped to what a stored calibrator may hold, so every fit can be read back
-        z2 = float(np.sum(z**2))
-        temperature = len(z) / z2 if z2 > 0 else math.inf
-        s = float(np.clip(1.0 / np.sqrt(temperature), *SCALE_RANGE))
+        # clipped to what a stored calibrator may hold, so every fit can be read back
+        s = float(np.clip(1.0 / np.sqrt(_temperature(z)), *SCALE_RANGE))
     if not spec.pit_map:
         return shift, s, None, None
     t = (z - shift) / s
@@ -183,8 +186,8 @@ def widen_central_level(
     central = np.array([GUARD_KNEE, wide, top])
     bends = np.r_[(1 - central) / 2, (1 + central) / 2]
     j = np.searchsorted(g_knots, bends, side="left")  # g[j - 1] < p <= g[j]
-    new = bends[g_knots[j] != bends]  # a bend that is already a knot's value needs no knot
-    j = np.searchsorted(g_knots, new, side="left")
+    missing = g_knots[j] != bends  # a bend that is already a knot's value needs no knot
+    new, j = bends[missing], j[missing]
     g0, g1, u0, u1 = g_knots[j - 1], g_knots[j], u_knots[j - 1], u_knots[j]
     u_new = u0 + (new - g0) / (g1 - g0) * (u1 - u0)
     u_all, g_all = np.r_[u_knots, u_new], np.r_[g_knots, new]

@@ -12,13 +12,23 @@ class CalibratorFormatError(ValueError):
     """A calibrator file or dict is malformed; the message names what is wrong."""
 
 
-def positive(value: Any, name: str) -> float:
+def refuse_json_constant(name: str) -> None:
+    """``parse_constant`` of ``json.loads`` for stored state: NaN and Infinity are never written."""
+    raise CalibratorFormatError(f"{name} is not allowed")
+
+
+def number(value: Any, name: str) -> float:
+    """A JSON number as a float: bools, other types and integers too large for a float refused."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise CalibratorFormatError(f"{name}: expected a number, got {type(value).__name__}")
     try:
-        v = float(value)
+        return float(value)
     except OverflowError:  # an integer too large for a float
         raise CalibratorFormatError(f"{name}: {str(value)[:20]}... is too large") from None
+
+
+def positive(value: Any, name: str) -> float:
+    v = number(value, name)
     if not math.isfinite(v) or v <= 0:
         raise CalibratorFormatError(f"{name}: must be a finite positive number, got {value!r}")
     return v

@@ -281,7 +281,7 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
     r = np.hypot(p[:, 0], p[:, 1])
     az, el = np.arctan2(p[:, 1], p[:, 0]), np.arctan2(p[:, 2], r)
     keep = r > 1.5  # the sensor's own mount and the car carrying it are not occluders
-    r, az, el = r[keep], az[keep], el[keep]
+    p, r, az, el = p[keep], r[keep], az[keep], el[keep]
     return {
         "range": np.hypot(boxes[:, 0], boxes[:, 1]),
         "points": counts.astype(np.int64),
@@ -296,7 +296,7 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
             [height_in_box(frame.points, b, m) for b, m in zip(boxes, masks, strict=True)], dtype=np.float64
         ),
         "blocked": np.array(
-            [blocked_share(r, az, el, b, points_in_box_mask(p[keep], b, BLOCK_OWN_MARGIN)) for b in boxes],
+            [blocked_share(r, az, el, b, points_in_box_mask(p, b, BLOCK_OWN_MARGIN)) for b in boxes],
             dtype=np.float64,
         ),
         "occluded": np.array([frame.objects[i].occluded for i in idx], dtype=np.int64),
@@ -356,8 +356,8 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
     ]
     # occlusion as the scan shows it, the same measure for both (blocked_share)
     blocked = cars.get("blocked", np.full(n, np.nan))
-    blocked_n = [int(((vband == b) & np.isfinite(blocked)).sum()) for b in range(len(VIEW_NAMES))]
     sel = [(vband == b) & np.isfinite(blocked) for b in range(len(VIEW_NAMES))]
+    blocked_n = [int(m.sum()) for m in sel]
     blocked_mean = [_f(blocked[m].mean()) if k else None for m, k in zip(sel, blocked_n, strict=True)]
     blocked_half = [_f((blocked[m] > 0.5).mean()) if k else None for m, k in zip(sel, blocked_n, strict=True)]
     # a fully visible car's returns scaled to 30 m (x (r / 30 m)^2): the sensor's density on a car, free of

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from calibrators import CalibratorFormatError, CalibratorSet
+from calibrators.validation import refuse_json_constant
 
 from .base import ActiveCalibration
 
@@ -56,14 +57,10 @@ def encode(record: dict[str, Any]) -> tuple[bytes, str]:
     return data, hashlib.sha256(data).hexdigest()
 
 
-def _refuse_constant(name: str) -> None:
-    raise ValueError(f"{name} is not allowed")  # NaN, Infinity: never written by encode()
-
-
 def decode(raw: bytes, version: int, model_sha256: str) -> ActiveCalibration:
     """A stored record, validated: JSON, its own version number, calibrators bound to this model."""
     try:
-        record = json.loads(raw, parse_constant=_refuse_constant)
+        record = json.loads(raw, parse_constant=refuse_json_constant)
     except (ValueError, UnicodeDecodeError) as exc:
         raise CalibratorFormatError(f"calibration version {version}: not valid JSON ({exc})") from None
     if not isinstance(record, dict) or record.get("version") != version:
