@@ -99,11 +99,13 @@ def adapt(
     folds: int = 2,
     method: str = "auto",
     progress: bool = True,
+    final: bool = True,
 ) -> dict[str, Any]:
     """Cross-fitted fine-tunes and measurement, then the fine-tune on every real frame.
 
     Writes ``OUT/adapt.json`` and ``OUT/oof_samples.npz`` (the out-of-fold samples the shipped
-    calibrators are fitted on); the shipped checkpoint is ``OUT/all/last.pt``. Each run resumes."""
+    calibrators are fitted on); the shipped checkpoint is ``OUT/all/last.pt``. Each run resumes.
+    ``final=False`` stops after the folds (an ablation needs only the out-of-fold figures)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = TrainConfig.from_yaml(finetune_config)
@@ -129,7 +131,7 @@ def adapt(
         )
     oof = CalibrationSamples.concat([s for p in parts for s in p])
     oof.save(out / "oof_samples.npz")
-    final = _fine_tune(cfg, real_root, out / "all", str(init), SPLIT, SPLIT, progress)
+    final = _fine_tune(cfg, real_root, out / "all", str(init), SPLIT, SPLIT, progress) if final else None
     report = {
         "real_root": str(real_root),
         "frames": ids,
@@ -140,8 +142,8 @@ def adapt(
             "uncalibrated": CalibratorSet.identity().evaluate(oof),
         },
         "cross_fitted_calibration": cross_fit(parts, method),
-        "shipped_checkpoint": str(final),
-        "shipped_model_saw": ids,
+        "shipped_checkpoint": str(final) if final else None,
+        "shipped_model_saw": ids if final else None,
         "config": cfg.to_dict(),
     }
     (out / "adapt.json").write_text(json.dumps(report, indent=1, default=float))

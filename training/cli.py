@@ -68,6 +68,7 @@ def _adapt(args: argparse.Namespace) -> int:
         mix_data=str(args.mix_data) if args.mix_data else None,
         method=args.method,
         progress=not args.quiet,
+        final=not args.folds_only,
     )
     oof = report["out_of_fold"]
     print(
@@ -138,4 +139,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--mix-data", type=Path, default=None, help="simulated frames mixed into each epoch")
     p.add_argument("--method", default="auto", help="calibration method of the cross-fit")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--folds-only",
+        action="store_true",
+        help="stop after the cross-fitted folds (no fine-tune on all frames)",
+    )
     p.set_defaults(func=_adapt)

@@ -51,7 +51,16 @@ def test_adapt_end_to_end_on_real_frames(sim_kitti, real_data, tmp_path):
     cfg_path.write_text(yaml.safe_dump(ft))
 
     real = str(real_data / "kitti")
+    # an ablation's run: the folds and their out-of-fold figures, no fine-tune on all frames
+    folds_only = adapt(
+        cfg_path, tmp_path / "pre" / "last.pt", real, tmp_path / "adapt", progress=False, final=False
+    )
+    assert folds_only["shipped_checkpoint"] is None and folds_only["shipped_model_saw"] is None
+    assert not (tmp_path / "adapt" / "all").exists()
+    assert folds_only["out_of_fold"]["ap_bev"]["moderate"]["n_gt"] > 0
+    # the full run resumes the finished folds and adds the shipped fine-tune
     report = adapt(cfg_path, tmp_path / "pre" / "last.pt", real, tmp_path / "adapt", progress=False)
+    assert report["out_of_fold"]["ap_bev"] == folds_only["out_of_fold"]["ap_bev"]
 
     ids = report["frames"]
     assert len(ids) == 24
