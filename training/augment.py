@@ -181,9 +181,15 @@ class CarDatabase:
 
 
 def paste_cars(
-    pts: np.ndarray, occupied: np.ndarray, db: CarDatabase, k: int, rng: np.random.Generator
+    pts: np.ndarray,
+    occupied: np.ndarray,
+    db: CarDatabase,
+    k: int,
+    rng: np.random.Generator,
+    max_structure_points: int = 5,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Paste up to ``k`` random database cars that overlap (BEV) no box of ``occupied`` nor each other.
+    """Paste up to ``k`` random database cars that overlap (BEV) no box of ``occupied`` nor each other, nor
+    stand where the scene has more than ``max_structure_points`` returns in the box above its lowest 0.3 m.
     The scene's points inside a pasted box are removed. Returns the points and the pasted boxes."""
     if k <= 0 or len(db) == 0:
         return pts, np.zeros((0, 7))
@@ -196,11 +202,19 @@ def paste_cars(
     for i in range(len(cand)):  # greedy over at most k candidates: the first of two that overlap wins
         if keep[i]:
             keep[i + 1 :] &= iou[i, i + 1 :] <= 0
+    # free space: a car pasted into a wall, a hedge or a hillside (unlabelled structure standing in its
+    # box above the lowest 0.3 m, where ground and kerb lie) makes an input no sensor could record
+    inside = np.zeros(len(pts), bool)
+    for i, b in enumerate(boxes):
+        if not keep[i]:
+            continue
+        mask = points_in_box_mask(pts, b, margin=0.1)
+        if int((pts[mask, 2] > b[2] - b[5] / 2 + 0.3).sum()) > max_structure_points:
+            keep[i] = False
+        else:
+            inside |= mask
     cand, boxes = cand[keep], boxes[keep]
     if not len(cand):
         return pts, boxes
-    inside = np.zeros(len(pts), bool)
-    for b in boxes:
-        inside |= points_in_box_mask(pts, b, margin=0.1)
     pasted = [db.points[db.offsets[c] : db.offsets[c + 1]].astype(pts.dtype) for c in cand]
     return np.concatenate([pts[~inside], *pasted]), boxes

@@ -115,11 +115,19 @@ class BEVDataset(Dataset):
         if self.aug.enabled and self.aug.gt_sampling > 0:
             self.cars = CarDatabase.build(
                 (
-                    (f.points, split_boxes(f.points, f.boxes_of("Car"))[0])
+                    (f.points, self._in_grid(split_boxes(f.points, f.boxes_of("Car"))[0]))
                     for f in (self.ds.read(fid) for fid in self.ids[: self.aug.gt_database_frames])
                 ),
                 self.aug.gt_min_points,
             )
+
+    def _in_grid(self, boxes: np.ndarray) -> np.ndarray:
+        """The boxes whose centre lies on the BEV grid: a car pasted at its recorded pose elsewhere (behind
+        the sensor, in a 360-degree simulated frame) would never reach the loss."""
+        g = self.geom
+        b = np.asarray(boxes).reshape(-1, 7)
+        on = (b[:, 0] >= g.x_min) & (b[:, 0] < g.x_max) & (b[:, 1] >= g.y_min) & (b[:, 1] < g.y_max)
+        return b[on]
 
     def __len__(self) -> int:
         return len(self.ids)

@@ -259,6 +259,31 @@ def test_paste_cars_avoids_collisions_and_brings_their_points():
     assert paste_cars(scene, occupied, db, 0, rng)[0] is scene
 
 
+def test_paste_cars_needs_free_space_not_only_free_labels():
+    """A car is not pasted where the scene stands in its box above the ground (a wall, a hedge): only
+    labelled boxes would not stop it there."""
+    rng = np.random.default_rng(3)
+    pts, boxes = _scene(rng)
+    db = CarDatabase.build([(pts, boxes)], min_points=20)
+    n_ground = 20000
+    ground = np.column_stack(
+        [rng.uniform(0, 70, n_ground), rng.uniform(-35, 35, n_ground), np.full(n_ground, -1.65)]
+    )
+    ground = np.column_stack([ground, np.full(n_ground, 0.3)])
+    _, on_ground = paste_cars(ground, np.zeros((0, 7)), db, 6, np.random.default_rng(0))
+    assert len(on_ground) >= 2  # ground returns alone do not block a car
+    wall_box = on_ground[0]
+    local = rng.uniform(-0.5, 0.5, (300, 3)) * [wall_box[3], 0.1, wall_box[5]]
+    c, s_ = np.cos(wall_box[6]), np.sin(wall_box[6])
+    wall = np.column_stack(
+        [c * local[:, 0] - s_ * local[:, 1], s_ * local[:, 0] + c * local[:, 1], local[:, 2]]
+    )
+    scene = np.vstack([ground, np.column_stack([wall + wall_box[:3], np.full(300, 0.3)])])
+    _, beside_wall = paste_cars(scene, np.zeros((0, 7)), db, 6, np.random.default_rng(0))
+    assert not any(np.allclose(b, wall_box) for b in beside_wall)
+    np.testing.assert_array_equal(beside_wall, on_ground[1:])  # every other car still pasted
+
+
 def test_dataset_gt_sampling_adds_positives(real_data):
     aug = AugmentConfig.mirror_only()
     aug = AugmentConfig.from_dict(
@@ -270,6 +295,21 @@ def test_dataset_gt_sampling_adds_positives(real_data):
     plain = BEVDataset(str(real_data / "kitti"), "dev", GEOM)
     more = sum(len(ds.raw(i, rng)[1]) - len(plain.raw(i)[1]) for i in range(4))
     assert more > 0
+
+
+def test_gt_database_holds_only_cars_on_the_grid(sim_kitti):
+    """360-degree simulated labels: cars behind the sensor or beside the grid stay out of the database."""
+    aug = AugmentConfig.from_dict(
+        {**AugmentConfig.mirror_only().to_dict(), "gt_sampling": 4, "gt_min_points": 1}
+    )
+    ds = BEVDataset(str(sim_kitti), None, GEOM, augment=aug)
+    every = np.concatenate([ds.ds.read(fid).boxes_of("Car").reshape(-1, 7) for fid in ds.ids])
+    off = (every[:, 0] < GEOM.x_min) | (every[:, 0] >= GEOM.x_max) | (np.abs(every[:, 1]) >= GEOM.y_max)
+    assert off.any() and len(ds.cars) > 0
+    b = ds.cars.boxes
+    assert (
+        (b[:, 0] >= GEOM.x_min) & (b[:, 0] < GEOM.x_max) & (b[:, 1] >= GEOM.y_min) & (b[:, 1] < GEOM.y_max)
+    ).all()
 
 
 def test_normalisation_follows_the_augmented_targets(real_data):
