@@ -100,17 +100,21 @@ def adapt(
     method: str = "auto",
     progress: bool = True,
     final: bool = True,
+    seed: int | None = None,
 ) -> dict[str, Any]:
     """Cross-fitted fine-tunes and measurement, then the fine-tune on every real frame.
 
     Writes ``OUT/adapt.json`` and ``OUT/oof_samples.npz`` (the out-of-fold samples the shipped
     calibrators are fitted on); the shipped checkpoint is ``OUT/all/last.pt``. Each run resumes.
-    ``final=False`` stops after the folds (an ablation needs only the out-of-fold figures)."""
+    ``final=False`` stops after the folds (an ablation needs only the out-of-fold figures); ``seed``
+    replaces the config's (a repeat of the same recipe measures the fine-tune's own noise)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     cfg = TrainConfig.from_yaml(finetune_config)
     if mix_data:
         cfg.mix_data = mix_data
+    if seed is not None:
+        cfg.seed = seed
     ids = sorted(KittiDataset(real_root).frame_ids(SPLIT))
     geom = cfg.geometry
     results, parts, per_fold = [], [], []

@@ -69,6 +69,7 @@ def _adapt(args: argparse.Namespace) -> int:
         method=args.method,
         progress=not args.quiet,
         final=not args.folds_only,
+        seed=args.seed,
     )
     oof = report["out_of_fold"]
     print(
@@ -143,5 +144,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--folds-only",
         action="store_true",
         help="stop after the cross-fitted folds (no fine-tune on all frames)",
+    )
+    p.add_argument(
+        "--seed", type=int, default=None, help="replace the config's seed (a repeat measures noise)"
     )
     p.set_defaults(func=_adapt)
