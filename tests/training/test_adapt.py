@@ -53,9 +53,10 @@ def test_adapt_end_to_end_on_real_frames(sim_kitti, real_data, tmp_path):
     real = str(real_data / "kitti")
     # an ablation's run: the folds and their out-of-fold figures, no fine-tune on all frames
     folds_only = adapt(
-        cfg_path, tmp_path / "pre" / "last.pt", real, tmp_path / "adapt", progress=False, final=False
+        cfg_path, tmp_path / "pre" / "last.pt", real, tmp_path / "adapt", progress=False, final=False, seed=3
     )
     assert folds_only["shipped_checkpoint"] is None and folds_only["shipped_model_saw"] is None
+    assert folds_only["config"]["seed"] == 3
     assert not (tmp_path / "adapt" / "all").exists()
     assert folds_only["out_of_fold"]["ap_bev"]["moderate"]["n_gt"] > 0
     # the full run resumes the finished folds and adds the shipped fine-tune
