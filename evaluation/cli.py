@@ -38,6 +38,7 @@ def _modelcard(args: argparse.Namespace) -> int:
             stages=stages,
             calibration_note=args.calibration_note,
             refits=dict(item.split("=", 1) for item in args.refit),
+            ablations=dict(item.split("=", 1) for item in args.fine_tune_ablation),
         )
     )
     return 0
@@ -93,6 +94,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="append",
         default=[],
         help="NAME=real_refit.json of benchmarks/real_refit.py: a refit on real frames (repeatable)",
+    )
+    p.add_argument(
+        "--fine-tune-ablation",
+        action="append",
+        default=[],
+        help="NAME=adapt.json of calidet adapt: a row of the out-of-fold fine-tune table (repeatable)",
     )
     p.set_defaults(func=_modelcard)
 

@@ -106,6 +106,34 @@ def _adapt_section(a: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def _ablation_rows(ablations: dict[str, str | Path]) -> list[str]:
+    """Fine-tune recipes side by side, each by its ``calidet adapt`` report: out-of-fold official AP on the
+    real frames and the cross-fitted calibration (the same measurement for every row)."""
+    lines = [
+        "## The real fine-tune, piece by piece (out of fold)",
+        "",
+        "Each row is a `calidet adapt` run (two cross-fitted folds) from the same pre-trained checkpoint: its"
+        " pooled out-of-fold detections by the official protocol, and each fold's calibrators judged on the"
+        " other fold. One run per row: the fine-tune's own seed noise is not in it.",
+        "",
+        "| fine-tune | BEV AP@0.7 R40 easy / mod. / hard | mod. per fold | BEV AP@0.5 mod. | cross-fitted avg ECE per fold |",
+        "|---|---|---|---|---|",
+    ]
+    for name, path in ablations.items():
+        a = json.loads(Path(path).read_text())
+        oof = a["out_of_fold"]
+        ap = " / ".join(_f(oof["ap_bev"][d]["ap40"], 2) for d in ("easy", "moderate", "hard"))
+        folds = " / ".join(_f(f["ap_bev"]["moderate"]["ap40"], 2) for f in a["folds"])
+        ece = " / ".join(
+            "skipped" if "skipped" in c else _f(c["calibrated"]["table"]["avg"])
+            for c in a["cross_fitted_calibration"].values()
+        )
+        lines.append(
+            f"| {name} | {ap} | {folds} | {_f(oof['ap_bev_iou05']['moderate']['ap40'], 2)} | {ece} |"
+        )
+    return [*lines, ""]
+
+
 def _refit_section(name: str, doc: dict[str, Any]) -> list[str]:
     """A refit over /v1/recalibrate on real frames, judged on others (``benchmarks/real_refit.py``'s JSON):
     avg ECE and 95 % coverage pooled over its runs, rows in the order the runs list them."""
@@ -146,6 +174,7 @@ def write_model_card(
     stages: dict[str, tuple[str | Path, str | Path]] | None = None,
     calibration_note: str = "calibrators fitted on the kitti64 recal split",
     refits: dict[str, str | Path] | None = None,
+    ablations: dict[str, str | Path] | None = None,
 ) -> Path:
     bundle = Path(bundle)
     m = json.loads((bundle / "manifest.json").read_text())
@@ -196,6 +225,8 @@ def write_model_card(
         lines += ["## The recipe, stage by stage", "", *_stage_rows(stages)]
     if adapt_report:
         lines += _adapt_section(json.loads(Path(adapt_report).read_text()))
+    if ablations:
+        lines += _ablation_rows(ablations)
     for name, path in (refits or {}).items():
         lines += _refit_section(name, json.loads(Path(path).read_text()))
     for name, path in reports.items():

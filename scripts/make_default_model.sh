@@ -71,4 +71,6 @@ $CAL modelcard --bundle models/default \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
   --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
+  --fine-tune-ablation "the shipped fine-tune on 12aace8d's pre-training (1f78af7's world)=reports/ablation-gtsample-finetune/baseline_adapt.json" \
+  --fine-tune-ablation "the same + ground-truth sampling (configs/finetune-real-gtsample.yaml)=reports/ablation-gtsample-finetune/adapt.json" \
   --note "${CARD_NOTE:-Pre-trained on the kitti64 world in data/kitti64, written by calidet simulate at commit $SIM_COMMIT, 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads. The epoch times include whatever else the machine ran meanwhile.}"

@@ -108,3 +108,25 @@ def test_model_card_refit_section_counts_skipped_runs_and_refuses_a_single_run(t
     (tmp_path / "single.json").write_text(json.dumps(doc["halves"][0]))
     with pytest.raises(ValueError, match="no pooled figures"):
         write_model_card(bundle, {}, {}, refits={"single": tmp_path / "single.json"})
+
+
+def test_model_card_lays_fine_tune_ablations_side_by_side(tmp_path):
+    """``--fine-tune-ablation``: one row per calidet adapt report, from its own out-of-fold figures."""
+    bundle = tmp_path / "bundle"
+    bundle.mkdir()
+    shutil.copy(ROOT / "models" / "default" / "manifest.json", bundle / "manifest.json")
+    runs = ROOT / "reports" / "ablation-gtsample-finetune"
+    text = write_model_card(
+        bundle,
+        {},
+        {},
+        ablations={"shipped recipe": runs / "baseline_adapt.json", "+ gt sampling": runs / "adapt.json"},
+    ).read_text()
+    assert "## The real fine-tune, piece by piece (out of fold)" in text
+    for name, file in (("shipped recipe", "baseline_adapt.json"), ("+ gt sampling", "adapt.json")):
+        a = json.loads((runs / file).read_text())
+        ap = a["out_of_fold"]["ap_bev"]
+        folds = " / ".join(f"{f['ap_bev']['moderate']['ap40']:.2f}" for f in a["folds"])
+        easy, mod, hard = (f"{ap[d]['ap40']:.2f}" for d in ("easy", "moderate", "hard"))
+        assert f"| {name} | {easy} / {mod} / {hard} | {folds} |" in text
+    assert text.index("| shipped recipe |") < text.index("| + gt sampling |")
