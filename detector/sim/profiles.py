@@ -71,6 +71,10 @@ class SensorProfile:
     kerb_gap: tuple[float, float] = (4.8, 9.0)
     lane_traffic: float = 6.0
     cross_cars_max: int = 4
+    # kerbside cars face their own lane's direction of travel (right-hand traffic: the right kerb's along
+    # the sensor's road direction, the left kerb's against it) with this chance; None: 70 % face along the
+    # road on either kerb (the older rule, nuscenes32's)
+    parked_with_traffic: float | None = None
     # the car body stands this far (m) inside its label box on every side: annotators' boxes have slack
     body_inset: float = 0.0
     car_length_range: tuple[float, float] = (3.2, 5.6)
@@ -138,6 +142,9 @@ PROFILES: dict[str, SensorProfile] = {
         kerb_gap=(4.8, 7.5),
         lane_traffic=8.0,
         cross_cars_max=2,
+        # real KITTI's kerbside rows face their lane's traffic: left of the sensor 82 of 86 cars face it,
+        # right of it 9 of 10 face away (dev frames, reports/realism); 90 %: the rest one-way streets
+        parked_with_traffic=0.9,
         # a real car's nearest return lies 0.13-0.17 m inside its KITTI box (dev frames, reports/realism);
         # a body filling the box put it 0.02-0.03 m inside, and taught boxes that sit on the returns
         body_inset=0.12,

@@ -64,6 +64,7 @@ VIEW_EDGES = np.array([0.0, 20.0, 40.0, 80.0])  # bands of the view-angle statis
 VIEW_NAMES = [f"{int(a)}-{int(b)}" for a, b in zip(VIEW_EDGES[:-1], VIEW_EDGES[1:], strict=True)]
 END_ON_COS = float(np.cos(np.pi / 4))  # |cos(heading - bearing)| above this: seen end-on
 END_ON_TOL = 0.15
+SIDE_Y = 2.5  # |y| beyond this (m, LiDAR frame): a car stands left or right of the sensor, not ahead
 NORM_RANGE = 30.0  # metres: fully visible cars' point counts are scaled to this range
 BOOTSTRAP = 2000  # resamples for the interval of a band's median
 
@@ -289,6 +290,8 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
         "w": boxes[:, 4],
         "h": boxes[:, 5],
         "view_cos": np.abs(np.cos(boxes[:, 6] - np.arctan2(boxes[:, 1], boxes[:, 0]))),
+        "y": boxes[:, 1],
+        "facing_sensor": (np.cos(boxes[:, 6]) < 0).astype(np.int64),  # heading against the sensor's +x
         "near_inset": np.array(
             [near_inset(frame.points, b, m) for b, m in zip(boxes, masks, strict=True)], dtype=np.float64
         ),
@@ -364,9 +367,19 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
     # where in its band the cars stand and of how many are hidden
     scaled = cars["points"] * (cars["range"] / NORM_RANGE) ** 2
     visible = [scaled[(occ == 0) & (vband == b)] for b in range(len(VIEW_NAMES))]
+    # which way the cars face, by side of the sensor (kerbside rows face their lane's traffic)
+    facing = cars.get("facing_sensor")
+    side_y = cars.get("y")
+    facing_share, facing_n = {}, {}
+    if facing is not None and side_y is not None:
+        for name, on in (("left", side_y > SIDE_Y), ("right", side_y < -SIDE_Y)):
+            facing_n[name] = int(on.sum())
+            facing_share[name] = _f(facing[on].mean()) if on.any() else None
     return {
         "n": n,
         "per_frame": n / max(n_frames, 1),
+        "facing_sensor_share_by_side": facing_share,
+        "n_by_side": facing_n,
         "height_in_box_median_per_band": height_median,
         "n_height_in_box_per_band": height_n,
         "near_inset_median_per_band": inset_median,
@@ -600,6 +613,17 @@ def _rows(result: dict) -> list[tuple[str, list[str]]]:
         add(f"car {k} mean (m)", lambda c, k=k: c["cars"][f"{k}_mean"])
         add(f"car {k} std (m)", lambda c, k=k: c["cars"][f"{k}_std"])
     add("cars seen end-on (share)", lambda c: c["cars"]["end_on_share"], 2)
+    for side in ("left", "right"):
+        rows.append(
+            (
+                f"cars facing the sensor (heading against its +x), {side} of it, |y| > {SIDE_Y:g} m (share; n)",
+                [
+                    f"{_fmt(c['cars'].get('facing_sensor_share_by_side', {}).get(side), 2)}"
+                    f" ({c['cars'].get('n_by_side', {}).get(side, 0)})"
+                    for c in cols
+                ],
+            )
+        )
     for i, b in enumerate(VIEW_NAMES):
         rows.append(
             (

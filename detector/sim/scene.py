@@ -368,7 +368,12 @@ def _parked_cars(rng, prof: SensorProfile, road: Road, place) -> None:
         pos = S_MIN + float(rng.uniform(0, 6))
         while pos < S_MAX:
             if rng.random() < prof.kerb_parking * prof.traffic:
-                heading = road.angle + (0.0 if rng.random() < 0.7 else np.pi) + float(rng.normal(0, 0.04))
+                u = rng.random()
+                if prof.parked_with_traffic is None:
+                    turned = u >= 0.7
+                else:  # right-hand traffic: the lane beside the kerb at t < 0 runs along the road
+                    turned = (u < prof.parked_with_traffic) == (side > 0)
+                heading = road.angle + (np.pi if turned else 0.0) + float(rng.normal(0, 0.04))
                 t_pos = side * (road.half_width - 1.1 - rng.uniform(0, 0.3))
                 if rng.random() < 0.1:
                     place(_van, pos, t_pos, heading, 3.0)

@@ -300,3 +300,34 @@ def test_structure_offsets_find_the_near_edge_of_each_side_s_structure():
     assert got[0] == pytest.approx(15.0, abs=0.01) and got[1] == pytest.approx(8.0, abs=0.01)
     only_left = structure_offsets(np.vstack([ground, left]))
     assert only_left[0] == pytest.approx(15.0, abs=0.01) and np.isnan(only_left[1])
+
+
+def test_car_stats_report_which_way_the_cars_face_on_each_side():
+    """Left (y > 2.5 m) and right (y < -2.5 m) of the sensor, the share of cars heading against its +x;
+    cars ahead (|y| <= 2.5 m) count on neither side."""
+    from detector.sim.realism import car_stats
+
+    cars = _cars(
+        [10.0, 12.0, 15.0, 20.0, 25.0, 30.0],
+        [100] * 6,
+        y=np.array([6.0, 7.0, 8.0, -6.0, -7.0, 1.0]),
+        facing_sensor=np.array([1, 1, 0, 0, 0, 1]),
+    )
+    got = car_stats(cars, 1)
+    assert got["facing_sensor_share_by_side"] == {"left": pytest.approx(2 / 3), "right": 0.0}
+    assert got["n_by_side"] == {"left": 3, "right": 2}
+    no_side = car_stats(_cars([10.0], [100]), 1)  # records of an older report: no side figures
+    assert no_side["facing_sensor_share_by_side"] == {}
+
+
+def test_car_records_mark_a_car_heading_against_the_sensor_as_facing_it(real_data):
+    from detector.kitti import KittiDataset
+    from detector.sim.realism import car_records, in_camera_fov
+
+    frame = KittiDataset(real_data / "kitti").read("000129")  # a row parked on the left, facing the camera
+    rec = car_records(frame)
+    boxes = frame.boxes[in_camera_fov(frame)]
+    np.testing.assert_array_equal(rec["facing_sensor"], (np.cos(boxes[:, 6]) < 0).astype(int))
+    np.testing.assert_array_equal(rec["y"], boxes[:, 1])
+    ry = np.array([o.rotation_y for o in frame.objects if o.type == "Car"])
+    assert (ry > 0).all() and rec["facing_sensor"].all()  # KITTI's rotation_y > 0: facing the camera

@@ -239,3 +239,35 @@ def test_front_yards_put_a_fence_on_the_property_line_and_draw_nothing_when_off(
         line = np.isclose(np.abs(t), road.half_width + road.sidewalk + 0.15, atol=1e-6)
         fences += int((thin & line).sum())
     assert fences > 0
+
+
+def test_kerbside_cars_face_their_lanes_traffic():
+    """kitti64's kerbside rows face their lane's direction of travel (right-hand traffic: along the road on
+    the right kerb, against it on the left) 90 % of the time; the older rule, 70 % along the road on
+    either kerb, stays where the profile leaves the field unset."""
+    from detector.sim import scene as scene_mod
+
+    def kerbside(prof) -> tuple[list[bool], list[bool]]:
+        left, right = [], []
+        for seed in range(12):
+            sc = scene_mod.make_scene(prof, np.random.default_rng(seed))
+            road = sc.road
+            for o in sc.objects:
+                if o.cls != "Car":
+                    continue
+                s, t = road.to_road(np.array(o.box[0]), np.array(o.box[1]))
+                kerb = road.half_width - 1.45 <= abs(float(t)) <= road.half_width - 1.05
+                if not kerb:
+                    continue
+                along = np.cos(o.box[6] - road.angle) > 0.9
+                (left if t > 0 else right).append(bool(along))
+        return left, right
+
+    base = dataclasses.replace(
+        get_profile("kitti64"), parking_lot_share=0.0, lane_traffic=0.0, cross_cars_max=0
+    )
+    left, right = kerbside(base)
+    assert len(left) > 40 and len(right) > 40
+    assert np.mean(left) < 0.2 and np.mean(right) > 0.8  # the left kerb's face the sensor's way back
+    left, right = kerbside(dataclasses.replace(base, parked_with_traffic=None))
+    assert 0.55 < np.mean(left) < 0.85 and 0.55 < np.mean(right) < 0.85
