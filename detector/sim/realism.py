@@ -551,6 +551,9 @@ def compare(
             "cars": "Car labels inside the camera field of view only (2D bbox height > 0, in front), "
             "real and sim alike: real KITTI labels exist only inside the image, sim labels are 360 deg.",
             "range": "horizontal range hypot(x, y) in the LiDAR frame",
+            "facing": f"a car faces the sensor when its heading points against the sensor's +x (cos(yaw) < 0;"
+            f" KITTI rotation_y > 0); left / right of the sensor: y > {SIDE_Y:g} m / y < -{SIDE_Y:g} m. Kerbside"
+            " rows face their lane's traffic, so with right-hand traffic the left kerb's cars face the sensor.",
             "structure": " ".join(structure_offsets.__doc__.split()),
             "blocked": " ".join(blocked_share.__doc__.split("\n\n")[0].split()).replace(
                 ":data:`BLOCK_BIN_DEG` bins", f"{BLOCK_BIN_DEG} deg bins"
