@@ -12,6 +12,7 @@ on frames it has not seen behaves like the shipped one on a user's frames, not l
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -54,10 +55,39 @@ def make_folds(ids: list[str], folds: int) -> list[Fold]:
     ]
 
 
+# what may differ when a fine-tune resumes: decoding comes from the checkpoint, threads and loader
+# workers change the speed only
+RESUME_FREE = frozenset({"decode", "threads", "workers"})
+
+
+def check_resumable(run: TrainConfig, out: Path, init: str) -> None:
+    """Refuse to resume ``OUT/last.pt`` when it was started under another config or init: a repeat with
+    another seed or an ablation in the same directory would silently return the old run's figures."""
+    import torch
+
+    path = out / "last.pt"
+    if not path.is_file():
+        return
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)  # our own checkpoint
+    stored, want = json.loads(ckpt["config"]), run.to_dict()
+    differ = sorted(
+        k for k in set(stored) | set(want) if k not in RESUME_FREE and stored.get(k) != want.get(k)
+    )
+    lineage = json.loads(ckpt.get("pretrained", "[]"))
+    if lineage and lineage[0].get("checkpoint") != str(init):
+        differ.append(f"init ({lineage[0].get('checkpoint')})")
+    if differ:
+        raise ValueError(
+            f"{path} was trained with another {', '.join(differ)}: resuming it would report that run's "
+            "figures; give this run its own --out"
+        )
+
+
 def _fine_tune(
     cfg: TrainConfig, real_root: str, out: Path, init: str, train_spec: str, val_spec: str, progress: bool
 ) -> Path:
     run = replace(cfg, train_split=train_spec, val_split=val_spec, recal_split=val_spec)
+    check_resumable(run, out, init)
     train(run, real_root, out, resume=True, progress=progress, init=init)
     return out / "last.pt"
 
@@ -135,7 +165,7 @@ def adapt(
         )
     oof = CalibrationSamples.concat([s for p in parts for s in p])
     oof.save(out / "oof_samples.npz")
-    final = _fine_tune(cfg, real_root, out / "all", str(init), SPLIT, SPLIT, progress) if final else None
+    shipped = _fine_tune(cfg, real_root, out / "all", str(init), SPLIT, SPLIT, progress) if final else None
     report = {
         "real_root": str(real_root),
         "frames": ids,
@@ -146,8 +176,10 @@ def adapt(
             "uncalibrated": CalibratorSet.identity().evaluate(oof),
         },
         "cross_fitted_calibration": cross_fit(parts, method),
-        "shipped_checkpoint": str(final) if final else None,
-        "shipped_model_saw": ids if final else None,
+        "init": str(init),
+        "init_sha256": hashlib.sha256(Path(init).read_bytes()).hexdigest(),
+        "shipped_checkpoint": str(shipped) if shipped else None,
+        "shipped_model_saw": ids if shipped else None,
         "config": cfg.to_dict(),
     }
     (out / "adapt.json").write_text(json.dumps(report, indent=1, default=float))

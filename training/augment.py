@@ -198,21 +198,20 @@ def paste_cars(
     keep = np.ones(len(cand), bool)
     if len(occupied):
         keep &= bev_iou_matrix(boxes, np.asarray(occupied).reshape(-1, 7)).max(axis=1) <= 0
-    iou = bev_iou_matrix(boxes, boxes)
-    for i in range(len(cand)):  # greedy over at most k candidates: the first of two that overlap wins
-        if keep[i]:
-            keep[i + 1 :] &= iou[i, i + 1 :] <= 0
     # free space: a car pasted into a wall, a hedge or a hillside (unlabelled structure standing in its
     # box above the lowest 0.3 m, where ground and kerb lie) makes an input no sensor could record
-    inside = np.zeros(len(pts), bool)
+    masks: dict[int, np.ndarray] = {}
     for i, b in enumerate(boxes):
-        if not keep[i]:
-            continue
-        mask = points_in_box_mask(pts, b, margin=0.1)
-        if int((pts[mask, 2] > b[2] - b[5] / 2 + 0.3).sum()) > max_structure_points:
-            keep[i] = False
-        else:
-            inside |= mask
+        if keep[i]:
+            masks[i] = points_in_box_mask(pts, b, margin=0.1)
+            keep[i] = int((pts[masks[i], 2] > b[2] - b[5] / 2 + 0.3).sum()) <= max_structure_points
+    iou = bev_iou_matrix(boxes, boxes)
+    for i in range(len(cand)):  # greedy over the placeable candidates: the first of two that overlap wins
+        if keep[i]:
+            keep[i + 1 :] &= iou[i, i + 1 :] <= 0
+    inside = np.zeros(len(pts), bool)
+    for i in np.flatnonzero(keep):
+        inside |= masks[int(i)]
     cand, boxes = cand[keep], boxes[keep]
     if not len(cand):
         return pts, boxes

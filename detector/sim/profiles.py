@@ -81,6 +81,10 @@ class SensorProfile:
     car_width_range: tuple[float, float] = (1.45, 2.1)
     car_height_range: tuple[float, float] = (1.3, 1.95)
 
+    def __post_init__(self) -> None:
+        if self.parked_with_traffic is not None and not 0.0 <= self.parked_with_traffic <= 1.0:
+            raise ValueError(f"parked_with_traffic must be None or in [0, 1], got {self.parked_with_traffic}")
+
     def elevations_deg(self) -> list[float]:
         """Beam elevation angles, top to bottom (degrees)."""
         if not self.elevation_blocks:

@@ -271,3 +271,8 @@ def test_kerbside_cars_face_their_lanes_traffic():
     assert np.mean(left) < 0.2 and np.mean(right) > 0.8  # the left kerb's face the sensor's way back
     left, right = kerbside(dataclasses.replace(base, parked_with_traffic=None))
     assert 0.55 < np.mean(left) < 0.85 and 0.55 < np.mean(right) < 0.85
+
+
+def test_parked_with_traffic_must_be_a_probability():
+    with pytest.raises(ValueError, match="parked_with_traffic"):
+        dataclasses.replace(get_profile("kitti64"), parked_with_traffic=1.5)

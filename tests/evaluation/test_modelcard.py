@@ -128,5 +128,9 @@ def test_model_card_lays_fine_tune_ablations_side_by_side(tmp_path):
         ap = a["out_of_fold"]["ap_bev"]
         folds = " / ".join(f"{f['ap_bev']['moderate']['ap40']:.2f}" for f in a["folds"])
         easy, mod, hard = (f"{ap[d]['ap40']:.2f}" for d in ("easy", "moderate", "hard"))
-        assert f"| {name} | {easy} / {mod} / {hard} | {folds} |" in text
+        iou05 = f"{a['out_of_fold']['ap_bev_iou05']['moderate']['ap40']:.2f}"
+        ece = " / ".join(
+            f"{c['calibrated']['table']['avg']:.3f}" for c in a["cross_fitted_calibration"].values()
+        )
+        assert f"| {name} | {easy} / {mod} / {hard} | {folds} | {iou05} | {ece} |" in text
     assert text.index("| shipped recipe |") < text.index("| + gt sampling |")

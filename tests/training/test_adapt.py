@@ -59,8 +59,12 @@ def test_adapt_end_to_end_on_real_frames(sim_kitti, real_data, tmp_path):
     assert folds_only["config"]["seed"] == 3
     assert not (tmp_path / "adapt" / "all").exists()
     assert folds_only["out_of_fold"]["ap_bev"]["moderate"]["n_gt"] > 0
-    # the full run resumes the finished folds and adds the shipped fine-tune
-    report = adapt(cfg_path, tmp_path / "pre" / "last.pt", real, tmp_path / "adapt", progress=False)
+    # the same folds under another seed are not resumed: they would report the seed-3 run's figures
+    with pytest.raises(ValueError, match="another seed"):
+        adapt(cfg_path, tmp_path / "pre" / "last.pt", real, tmp_path / "adapt", progress=False)
+    # the full run under the same config resumes the finished folds and adds the shipped fine-tune
+    report = adapt(cfg_path, tmp_path / "pre" / "last.pt", real, tmp_path / "adapt", progress=False, seed=3)
+    assert report["init"] == str(tmp_path / "pre" / "last.pt") and len(report["init_sha256"]) == 64
     assert report["out_of_fold"]["ap_bev"] == folds_only["out_of_fold"]["ap_bev"]
 
     ids = report["frames"]

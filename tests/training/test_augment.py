@@ -297,6 +297,28 @@ def test_dataset_gt_sampling_adds_positives(real_data):
     assert more > 0
 
 
+def test_a_car_blocked_by_structure_does_not_keep_out_the_car_overlapping_it():
+    """Free space is checked before overlaps are resolved: a candidate that cannot be placed (a wall in
+    its box) must not suppress an overlapping candidate that can."""
+    rng = np.random.default_rng(0)
+    a = np.array([20.0, 0.0, -0.9, 4.0, 1.7, 1.5, 0.0])
+    b = np.array([21.0, 0.8, -0.9, 4.0, 1.7, 1.5, 0.0])  # overlaps a in BEV
+    cluster = [box[:3] + rng.uniform(-0.4, 0.4, (60, 3)) * box[3:6] for box in (a, b)]
+    db = CarDatabase.build([(np.column_stack([np.vstack(cluster), np.full(120, 0.3)]), np.stack([a, b]))])
+    ground = np.column_stack(
+        [rng.uniform(0, 60, (20000, 2)) - [0, 30], np.full(20000, -1.65), np.full(20000, 0.3)]
+    )
+    # a wall in a's box only, beyond b's footprint
+    wall = np.column_stack(
+        [np.full(200, 18.6), rng.uniform(-0.8, -0.2, 200), rng.uniform(-1.2, -0.3, 200), np.full(200, 0.3)]
+    )
+    assert count_points_in_boxes(wall, b[None])[0] == 0 and count_points_in_boxes(wall, a[None])[0] == 200
+    scene = np.vstack([ground, wall])
+    for seed in range(6):  # either order of the two candidates
+        _, pasted = paste_cars(scene, np.zeros((0, 7)), db, 2, np.random.default_rng(seed))
+        np.testing.assert_allclose(pasted, b[None])
+
+
 def test_gt_database_holds_only_cars_on_the_grid(sim_kitti):
     """360-degree simulated labels: cars behind the sensor or beside the grid stay out of the database."""
     aug = AugmentConfig.from_dict(
