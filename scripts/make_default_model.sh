@@ -6,8 +6,9 @@
 # REAL points at the real KITTI root (read in place, never copied).
 # The shipped models/default (ONNX 12aace8d) was made by this recipe on 1f78af7's simulator (any commit up to
 # aab605f). Run at a later commit with no data/kitti64 yet, the script writes that commit's world (front yards
-# since a71cdf9) and records the commit in data/kitti64/SIMULATOR_COMMIT for the model card; an existing
-# data/kitti64 is kept as it is (SIM_COMMIT= names its simulator if the file is missing).
+# since a71cdf9, kerbside cars facing their lane's traffic since 660d7a5) and records the commit in
+# data/kitti64/SIMULATOR_COMMIT for the model card; an existing data/kitti64 is kept as it is (SIM_COMMIT=
+# names its simulator if the file is missing).
 set -euo pipefail
 CAL=${CAL:-.venv/bin/calidet}
 REAL=${REAL:-../shared/data/real/kitti}
