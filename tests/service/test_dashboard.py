@@ -88,6 +88,8 @@ def test_dashboard_in_headless_chromium(service, browser, tmp_path):
     assert "lineage: 1 \u2190 0" in browser.find_element(By.ID, "lineage").text
     assert _canvas_pixels(browser, "reliability", BLUE) > 50  # the "after" curve
 
+    gray = "r > 60 && r === g && g === b"
+    blank = _canvas_pixels(browser, "bev", gray)
     browser.find_element(By.ID, "scan").send_keys(str(scan))
     scan_status = browser.find_element(By.ID, "scan-status")
     wait.until(lambda _: scan_status.get_attribute("data-detections") is not None)
@@ -100,7 +102,9 @@ def test_dashboard_in_headless_chromium(service, browser, tmp_path):
     ).json()["frames"][0]["detections"]
     assert n == len(want) >= 3 and f"{n} detections" in scan_status.text
     assert _canvas_pixels(browser, "bev", RED) > 40 * n  # box outlines
-    assert _canvas_pixels(browser, "bev", "r > 60 && r === g && g === b") > 10_000  # the points
+    # the points: thousands of gray pixels where the empty canvas had next to none (the count depends on
+    # the scene, ~10 k for this frame)
+    assert _canvas_pixels(browser, "bev", gray) > max(5_000, 50 * blank)
     assert _canvas_pixels(browser, "bev", "b > 200 && r < 120 && g > 150") > 10 * n  # 95 % ellipses
 
     shot = tmp_path / "ui.png"
