@@ -118,3 +118,25 @@ def test_cross_fit_choice_keeps_a_fit_only_where_it_beat_none_on_held_out_frames
     assert got["score"] is True  # better in both folds
     assert got["dx"] is False  # better in one, much worse in the other: the mean decides
     assert not any(got[p] for p in PARTS if p not in ("score", "dx"))  # ties keep none
+
+
+def test_check_resumable_names_what_differs_and_lets_speed_settings_differ(tmp_path):
+    import dataclasses
+
+    import torch
+
+    from training.adapt import check_resumable
+    from training.config import TrainConfig
+
+    cfg = TrainConfig.from_yaml(ROOT / "configs" / "finetune-real.yaml")
+    lineage = [{"checkpoint": "runs/default/last.pt", "config": {}, "history": []}]
+    torch.save({"config": json.dumps(cfg.to_dict()), "pretrained": json.dumps(lineage)}, tmp_path / "last.pt")
+    check_resumable(cfg, tmp_path, "runs/default/last.pt")  # the same run
+    check_resumable(dataclasses.replace(cfg, threads=8, workers=0), tmp_path, "runs/default/last.pt")
+    check_resumable(cfg, tmp_path / "fresh", "elsewhere.pt")  # nothing on disk: nothing to check
+    with pytest.raises(ValueError, match=r"init \(runs/default/last.pt\)"):
+        check_resumable(cfg, tmp_path, "runs/other/last.pt")
+    with pytest.raises(ValueError, match="another lr_attenuated, seed"):
+        check_resumable(
+            dataclasses.replace(cfg, seed=1, lr_attenuated=0.001), tmp_path, "runs/default/last.pt"
+        )
