@@ -294,14 +294,9 @@ class _Frame:
 
 
 def _in_geom(boxes: np.ndarray, geom: BEVGeometry | None) -> np.ndarray:
-    if geom is None or len(boxes) == 0:
+    if geom is None:
         return np.ones(len(boxes), dtype=bool)
-    return (
-        (geom.x_min <= boxes[:, 0])
-        & (boxes[:, 0] < geom.x_max)
-        & (geom.y_min <= boxes[:, 1])
-        & (boxes[:, 1] < geom.y_max)
-    )
+    return geom.holds_centres(np.asarray(boxes).reshape(-1, 7))
 
 
 def prepare(

@@ -99,6 +99,12 @@ class BEVGeometry:
             [self.x_min + (np.asarray(ix) + 0.5) * r, self.y_min + (np.asarray(iy) + 0.5) * r], axis=-1
         )
 
+    def holds_centres(self, boxes: np.ndarray) -> np.ndarray:
+        """Which of ``boxes`` (N, >= 2; x, y first) have their centre on the grid's x / y range."""
+        b = np.asarray(boxes, dtype=np.float64)
+        x, y = b[..., 0], b[..., 1]
+        return (self.x_min <= x) & (x < self.x_max) & (self.y_min <= y) & (y < self.y_max)
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 

@@ -86,6 +86,13 @@ def dontcare_boxes(frame: KittiFrame) -> np.ndarray:
     return boxes[has_box3d(boxes)]
 
 
+def on_grid(boxes: np.ndarray, geom: BEVGeometry) -> np.ndarray:
+    """The boxes whose centre lies on the BEV grid: a database car pasted at its recorded pose elsewhere
+    (behind the sensor, in a 360-degree simulated frame) would never reach the loss."""
+    b = np.asarray(boxes).reshape(-1, 7)
+    return b[geom.holds_centres(b)]
+
+
 class BEVDataset(Dataset):
     def __init__(
         self,
@@ -115,19 +122,11 @@ class BEVDataset(Dataset):
         if self.aug.enabled and self.aug.gt_sampling > 0:
             self.cars = CarDatabase.build(
                 (
-                    (f.points, self._in_grid(split_boxes(f.points, f.boxes_of("Car"))[0]))
+                    (f.points, on_grid(split_boxes(f.points, f.boxes_of("Car"))[0], geom))
                     for f in (self.ds.read(fid) for fid in self.ids[: self.aug.gt_database_frames])
                 ),
                 self.aug.gt_min_points,
             )
-
-    def _in_grid(self, boxes: np.ndarray) -> np.ndarray:
-        """The boxes whose centre lies on the BEV grid: a car pasted at its recorded pose elsewhere (behind
-        the sensor, in a 360-degree simulated frame) would never reach the loss."""
-        g = self.geom
-        b = np.asarray(boxes).reshape(-1, 7)
-        on = (b[:, 0] >= g.x_min) & (b[:, 0] < g.x_max) & (b[:, 1] >= g.y_min) & (b[:, 1] < g.y_max)
-        return b[on]
 
     def __len__(self) -> int:
         return len(self.ids)
