@@ -75,6 +75,9 @@ class SensorProfile:
     # the sensor's road direction, the left kerb's against it) with this chance; None: 70 % face along the
     # road on either kerb (the older rule, nuscenes32's)
     parked_with_traffic: float | None = None
+    # the chance that a ray meeting a car's windows (the greenhouse's sides, windscreen and rear window;
+    # not its roof) passes through without a return, as near-infrared light passes through clear glass
+    glass_transmit: float = 0.0
     # the car body stands this far (m) inside its label box on every side: annotators' boxes have slack
     body_inset: float = 0.0
     car_length_range: tuple[float, float] = (3.2, 5.6)
@@ -84,6 +87,8 @@ class SensorProfile:
     def __post_init__(self) -> None:
         if self.parked_with_traffic is not None and not 0.0 <= self.parked_with_traffic <= 1.0:
             raise ValueError(f"parked_with_traffic must be None or in [0, 1], got {self.parked_with_traffic}")
+        if not 0.0 <= self.glass_transmit <= 1.0:
+            raise ValueError(f"glass_transmit must be in [0, 1], got {self.glass_transmit}")
 
     def elevations_deg(self) -> list[float]:
         """Beam elevation angles, top to bottom (degrees)."""
@@ -152,6 +157,12 @@ PROFILES: dict[str, SensorProfile] = {
         # a real car's nearest return lies 0.13-0.17 m inside its KITTI box (dev frames, reports/realism);
         # a body filling the box put it 0.02-0.03 m inside, and taught boxes that sit on the returns
         body_inset=0.12,
+        # real cars' returns lie low on the body: the share above 0.8 of the box height is 0.11 / 0.10 /
+        # 0.00 at 0-20 / 20-40 / 40-80 m in the dev frames against the simulator's 0.15 / 0.16 / 0.09 with
+        # opaque glass, and real windows return little (near-infrared light passes through clear glass).
+        # 40 % of the rays meeting a window pass (reports/realism, column "glass"; 60 % thinned the cars
+        # at 10-30 m to 0.81-0.84x the real median)
+        glass_transmit=0.4,
         label_min_points=10,
         # Karlsruhe's streets: narrower, more trees; front yards before the buildings. The structure 2-3 m
         # above the ground beside the sensor starts at a median 15.4 m to the side in the real dev frames

@@ -66,17 +66,33 @@ def cast(scene: Scene, prof: SensorProfile, rng: np.random.Generator) -> Scan:
     n_obj = len(scene.objects)
     alone: list[list[np.ndarray]] = [[] for _ in range(n_obj)]
 
-    def update(bi, ai, t, alb, cosi, own):
-        better = t < t_best[bi, ai]
+    # the nearest surface whatever it returns (glass included) is what a camera sees, for the labels'
+    # occlusion; t_best / owner keep the nearest surface that returns the ray. Tracked only with glass.
+    seen = (
+        (np.full((n_b, n_a), np.inf), np.full((n_b, n_a), -1, dtype=np.int64))
+        if (scene.transmits > 0).any()
+        else None
+    )
+
+    def update(bi, ai, t, alb, cosi, own, through=None):
         if own >= 0:
             alone[own].append(bi * n_a + ai)
+        if seen is not None:
+            nearer = t < seen[0][bi, ai]
+            seen[0][bi[nearer], ai[nearer]] = t[nearer]
+            seen[1][bi[nearer], ai[nearer]] = own
+        if through is not None:
+            stop = ~through
+            bi, ai, t, cosi = bi[stop], ai[stop], t[stop], cosi[stop]
+        better = t < t_best[bi, ai]
         bi, ai = bi[better], ai[better]
         t_best[bi, ai] = t[better]
         albedo[bi, ai] = alb
         cos_inc[bi, ai] = cosi[better]
         owner[bi, ai] = own
 
-    for (cx, cy, cz, l, w, h, yaw, alb, own), cham in zip(scene.boxes, scene.chamfers, strict=True):
+    boxes = zip(scene.boxes, scene.chamfers, scene.transmits, strict=True)
+    for (cx, cy, cz, l, w, h, yaw, alb, own), cham, transmit in boxes:
         radius = 0.5 * float(np.hypot(l, w))
         ai = _azimuth_window(cx, cy, radius, n_a)
         bi = _elevation_window(elev, float(np.hypot(cx, cy)), radius, cz - h / 2, cz + h / 2)
@@ -93,7 +109,13 @@ def cast(scene: Scene, prof: SensorProfile, rng: np.random.Generator) -> Scan:
         hit = (t_far >= t_near) & (t_near > 0.05)
         if not hit.any():
             continue
-        update(bb[hit], aa[hit], t_near[hit], alb, cosi[hit], int(own))
+        through = None
+        if transmit > 0:
+            # entering through the top face (the roof) stops the ray; any other face may let it pass
+            z_entry = o[2] + t_near[hit] * dl[hit, 2]
+            roof = np.abs(z_entry - h / 2) < 1e-6 * max(1.0, h)
+            through = ~roof & (rng.random(len(z_entry)) < transmit)
+        update(bb[hit], aa[hit], t_near[hit], alb, cosi[hit], int(own), through)
 
     for cx, cy, cz, rx, ry, rz, alb, own in scene.ellipsoids:
         radius = float(max(rx, ry))
@@ -120,7 +142,7 @@ def cast(scene: Scene, prof: SensorProfile, rng: np.random.Generator) -> Scan:
         cosi = np.abs((normal * d[bb[hit], aa[hit]]).sum(1))
         update(bb[hit], aa[hit], t[hit], alb, cosi, int(own))
 
-    _cast_ground(scene, d, t_best, albedo, cos_inc, owner, prof)
+    _cast_ground(scene, d, t_best, albedo, cos_inc, owner, seen)
 
     # sensor effects: range limit, range noise, dropout (worse for far, dark returns)
     t_meas = t_best + prof.range_noise * rng.standard_normal(t_best.shape)
@@ -137,7 +159,8 @@ def cast(scene: Scene, prof: SensorProfile, rng: np.random.Generator) -> Scan:
     rep = reported_reflectance(refl[keep], t_best[keep], prof, rng)
     points = np.column_stack([pts, rep]).astype(np.float32)
     own_kept = owner[keep]
-    visible = np.bincount(owner[np.isfinite(t_best) & (owner >= 0)], minlength=n_obj)[:n_obj]
+    t_vis, owner_vis = seen if seen is not None else (t_best, owner)
+    visible = np.bincount(owner_vis[np.isfinite(t_vis) & (owner_vis >= 0)], minlength=n_obj)[:n_obj]
     rays_alone = np.array([len(np.unique(np.concatenate(a))) if a else 0 for a in alone], dtype=np.int64)
     return Scan(points, own_kept, rays_alone, visible.astype(np.int64))
 
@@ -233,7 +256,8 @@ def reported_reflectance(
     return out
 
 
-def _cast_ground(scene, d, t_best, albedo, cos_inc, owner, prof) -> None:
+def _cast_ground(scene, d, t_best, albedo, cos_inc, owner, seen=None) -> None:
+    """Ground hits into the per-ray buffers (and into ``seen``, the nearest-surface pair, if given)."""
     down = d[..., 2] < -1e-3
     dz = d[..., 2][down]
     dx, dy = d[..., 0][down], d[..., 1][down]
@@ -249,10 +273,13 @@ def _cast_ground(scene, d, t_best, albedo, cos_inc, owner, prof) -> None:
     alb = np.where(on_road, 0.12, 0.3)
     alb = np.where(marking, 0.75, alb)
     bi, ai = np.nonzero(down)
+    if seen is not None:
+        nearer = t < seen[0][bi, ai]
+        seen[0][bi[nearer], ai[nearer]] = t[nearer]
+        seen[1][bi[nearer], ai[nearer]] = -1
     better = t < t_best[bi, ai]
     bi, ai = bi[better], ai[better]
     t_best[bi, ai] = t[better]
     albedo[bi, ai] = alb[better]
     cos_inc[bi, ai] = np.abs(dz[better])
     owner[bi, ai] = -1
-    del prof

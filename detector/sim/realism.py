@@ -851,8 +851,34 @@ def parse_sim_args(values: list[str]) -> dict[str, str]:
     return roots
 
 
+def keep_columns(result: dict, previous: dict) -> dict:
+    """``result`` with the simulated columns of an earlier report put first (their statistics as stored,
+    their gates recomputed), so that a simulator change adds its column without re-simulating the worlds
+    before it. The earlier report must have measured the same real frames with the same statistics."""
+    real, old_real = result["real"], previous.get("real", {})
+    if _strip_root(old_real) != _strip_root(real):
+        raise ValueError("the earlier report measured other real frames, or with other statistics: rerun it")
+    keys = set(next(iter(result["sim"].values())))
+    old_sims = previous.get("sim", {})
+    for label, stats in old_sims.items():
+        if set(stats) != keys:
+            raise ValueError(
+                f"the earlier report's column {label!r} lacks statistics this code measures: rerun it"
+            )
+        if label in result["sim"]:
+            raise ValueError(f"column {label!r} is both kept and measured again")
+    sims = {**old_sims, **result["sim"]}
+    return {**result, "sim": sims, "gates": {label: gates(s, real) for label, s in sims.items()}}
+
+
+def _strip_root(stats: dict) -> dict:
+    return {k: v for k, v in stats.items() if k != "root"}
+
+
 def _run(args: argparse.Namespace) -> int:
     result = compare(parse_sim_args(args.sim), args.real, args.frames)
+    if args.keep is not None:
+        result = keep_columns(result, json.loads(Path(args.keep).read_text()))
     out = write_report(result, args.out)
     summary = {label: {name: g["pass"] for name, g in gs.items()} for label, gs in result["gates"].items()}
     print(json.dumps({"out": str(out), "gates": summary}, indent=1))
@@ -865,4 +891,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--real", required=True, help="a real KITTI object root (split dev if listed)")
     p.add_argument("--out", type=Path, required=True, help="report directory (README, JSON, figures)")
     p.add_argument("--frames", type=int, default=200, help="sim frames per dataset (default 200)")
+    p.add_argument(
+        "--keep",
+        type=Path,
+        metavar="REALISM_JSON",
+        help="put the simulated columns of an earlier report (its realism.json) first, as measured then",
+    )
     p.set_defaults(func=_run)

@@ -64,6 +64,7 @@ class Scene:
         self.road = road
         self._boxes: list[tuple[float, ...]] = []  # cx cy cz l w h yaw albedo owner
         self._chamfers: list[tuple[float, float, float, float]] = []  # per box, see add_box
+        self._transmit: list[float] = []  # per box, see add_box
         self._ells: list[tuple[float, ...]] = []  # cx cy cz rx ry rz albedo owner
         self.objects: list[SceneObject] = []
         self._discs: list[tuple[float, float, float]] = []
@@ -80,11 +81,15 @@ class Scene:
     def reserve(self, x: float, y: float, r: float) -> None:
         self._discs.append((x, y, r))
 
-    def add_box(self, cx, cy, bottom, l, w, h, yaw, albedo, owner=-1, chamfer=(0.0, 0.0, 0.0, 0.0)) -> int:
+    def add_box(
+        self, cx, cy, bottom, l, w, h, yaw, albedo, owner=-1, chamfer=(0.0, 0.0, 0.0, 0.0), transmit=0.0
+    ) -> int:
         """A yaw-rotated box; ``chamfer`` = (front run, front drop, rear run, rear drop) cuts its top front
-        and top rear edges into slopes (a hood, a windscreen, a rear window)."""
+        and top rear edges into slopes (a hood, a windscreen, a rear window). ``transmit``: the chance that
+        a ray entering through any face but the top passes through the box without a return (glass)."""
         self._boxes.append((cx, cy, bottom + h / 2, l, w, h, yaw, albedo, owner))
         self._chamfers.append(tuple(float(v) for v in chamfer))
+        self._transmit.append(float(transmit))
         return len(self._boxes) - 1
 
     def add_ellipsoid(self, cx, cy, cz, rx, ry, rz, albedo, owner=-1) -> int:
@@ -103,6 +108,10 @@ class Scene:
     @property
     def chamfers(self) -> np.ndarray:
         return np.array(self._chamfers, dtype=np.float64).reshape(-1, 4)
+
+    @property
+    def transmits(self) -> np.ndarray:
+        return np.array(self._transmit, dtype=np.float64)
 
     @property
     def ellipsoids(self) -> np.ndarray:
@@ -135,13 +144,26 @@ def _car(scene: Scene, rng: np.random.Generator, x, y, yaw, prof: SensorProfile)
             wx = x + c * sl * l - s * sw * (w - 0.25)
             wy = y + s * sl * l + c * sw * (w - 0.25)
             obj.primitives.append(scene.add_box(wx, wy, z0, 0.62, 0.22, clear + 0.12, yaw, 0.05, k))
-    # the greenhouse: windscreen and rear window slopes, dark glass
+    # the greenhouse: windscreen and rear window slopes, dark glass that the laser mostly passes through
+    # (the roof, the top face, stays opaque)
     cab_l = l * float(rng.uniform(0.5, 0.65))
     shift = -l * float(rng.uniform(0.0, 0.1))
     cab_h = h - body_h
     glass = (0.4 * cab_l, 0.9 * cab_h, 0.25 * cab_l, 0.8 * cab_h)
     obj.primitives.append(
-        scene.add_box(x + c * shift, y + s * shift, z0 + body_h, cab_l, 0.86 * w, cab_h, yaw, 0.08, k, glass)
+        scene.add_box(
+            x + c * shift,
+            y + s * shift,
+            z0 + body_h,
+            cab_l,
+            0.86 * w,
+            cab_h,
+            yaw,
+            0.08,
+            k,
+            glass,
+            transmit=prof.glass_transmit,
+        )
     )
 
 

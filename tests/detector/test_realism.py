@@ -331,3 +331,32 @@ def test_car_records_mark_a_car_heading_against_the_sensor_as_facing_it(real_dat
     np.testing.assert_array_equal(rec["y"], boxes[:, 1])
     ry = np.array([o.rotation_y for o in frame.objects if o.type == "Car"])
     assert (ry > 0).all() and rec["facing_sensor"].all()  # KITTI's rotation_y > 0: facing the camera
+
+
+def test_an_earlier_reports_columns_are_kept_first_and_must_match(tiny_sim, dim_sim, tmp_path):
+    """``--keep``: an earlier report's simulated columns come first, as stored, gates recomputed; a report
+    of other real frames, or one that measured other statistics, is refused, and so is a label twice."""
+    from detector.sim.realism import keep_columns
+
+    earlier = json.loads(json.dumps(compare({"dim": str(dim_sim)}, str(tiny_sim))))  # as read back
+    res = keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), earlier)
+    assert list(res["sim"]) == ["dim", "a"] and list(res["gates"]) == ["dim", "a"]
+    assert res["sim"]["dim"] == earlier["sim"]["dim"]
+    assert (
+        not res["gates"]["dim"]["reflectance_median"]["pass"]
+        and res["gates"]["a"]["reflectance_median"]["pass"]
+    )
+    assert (
+        "| statistic | real | sim dim | sim a |"
+        in (write_report(res, tmp_path, figures=False) / "README.md").read_text()
+    )
+    with pytest.raises(ValueError, match="both kept and measured"):
+        keep_columns(compare({"dim": str(tiny_sim)}, str(tiny_sim)), earlier)
+    other_real = json.loads(json.dumps(earlier))
+    other_real["real"]["frames"] += 1
+    with pytest.raises(ValueError, match="other real frames"):
+        keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), other_real)
+    old_code = json.loads(json.dumps(earlier))
+    del old_code["sim"]["dim"]["structure_offset"]
+    with pytest.raises(ValueError, match="lacks statistics"):
+        keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), old_code)

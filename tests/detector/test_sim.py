@@ -276,3 +276,51 @@ def test_kerbside_cars_face_their_lanes_traffic():
 def test_parked_with_traffic_must_be_a_probability():
     with pytest.raises(ValueError, match="parked_with_traffic"):
         dataclasses.replace(get_profile("kitti64"), parked_with_traffic=1.5)
+
+
+def _glass_scene(transmit: float):
+    """A flat street: a 'car' whose only primitive is a glass box 10 m ahead, a wall 20 m ahead."""
+    from detector.sim.scene import Ground, Road, Scene
+
+    ground = Ground(-1.73, (0.0, 0.0), np.zeros(0), np.zeros((0, 2)), np.zeros(0))
+    scene = Scene(ground, Road(0.0, 0.0, 6.0, 2.0))
+    scene.add_object("Car", np.array([10.0, 0.0, -1.0, 2.0, 2.0, 1.46, 0.0]))
+    scene.add_box(10.0, 0.0, -1.73, 2.0, 2.0, 1.46, 0.0, 0.5, 0, transmit=transmit)
+    scene.add_box(20.0, 0.0, -1.73, 0.5, 10.0, 4.0, 0.0, 0.5)  # the wall, no owner
+    return scene
+
+
+def test_glass_lets_rays_through_its_sides_but_not_its_roof_and_still_hides_what_is_behind():
+    """A ray meeting a glass box's side passes with the box's ``transmit`` chance and returns from the
+    wall behind it; rays meeting its roof (the top face) always return; and for the labels' occlusion
+    the box is as visible as an opaque one, since a camera sees glass."""
+    from detector.sim.raycast import cast
+
+    prof = dataclasses.replace(
+        get_profile("kitti64"), dropout=0.0, far_dropout=0.0, detect_power=0.0, range_noise=0.0
+    )
+    scans = {t: cast(_glass_scene(t), prof, np.random.default_rng(0)) for t in (0.0, 0.4, 1.0)}
+    on_car = {t: s.points[s.hit_owner == 0] for t, s in scans.items()}
+    on_top = {t: np.abs(p[:, 2] + 0.27) < 1e-4 for t, p in on_car.items()}  # the top face: z = -0.27
+    side = {t: p[~on_top[t]] for t, p in on_car.items()}
+    roof = {t: p[on_top[t]] for t, p in on_car.items()}
+    assert len(side[0.0]) > 200 and len(roof[0.0]) > 20
+    assert len(side[1.0]) == 0  # every side ray went through ...
+    assert len(roof[1.0]) == len(roof[0.0])  # ... and no roof ray did
+    assert len(side[0.4]) / len(side[0.0]) == pytest.approx(0.6, abs=0.06)
+    # every ray that passed returned from farther on (the ground under and behind the box, the wall)
+    behind = {t: ((s.points[:, 0] > 9.0) & (s.hit_owner != 0)).sum() for t, s in scans.items()}
+    assert behind[1.0] - behind[0.0] == len(side[0.0])
+    assert len(scans[1.0].points) == len(scans[0.0].points)
+    seen = {t: int(s.rays_visible[0]) for t, s in scans.items()}
+    assert seen[0.4] == seen[1.0] == seen[0.0] > 0
+    assert scans[0.0].rays_alone[0] == scans[1.0].rays_alone[0]
+
+
+def test_kitti64_windows_pass_rays_and_glass_transmit_must_be_a_probability():
+    """kitti64's car windows let 40 % of the rays through (real cars' returns lie low on the body);
+    nuscenes32's cars stay opaque (its world is pinned above)."""
+    assert get_profile("kitti64").glass_transmit == pytest.approx(0.4)
+    assert get_profile("nuscenes32").glass_transmit == 0.0
+    with pytest.raises(ValueError, match="glass_transmit"):
+        dataclasses.replace(get_profile("kitti64"), glass_transmit=-0.1)
