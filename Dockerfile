@@ -20,6 +20,8 @@ COPY reproduce ./reproduce
 COPY service ./service
 COPY training ./training
 COPY models/default ./models/default
+# the int8 serving option: point CALIDET_BUNDLE at /app/models/default-int8
+COPY models/default-int8 ./models/default-int8
 # the same install step as `make serve`: a virtual environment with the serve extra (no torch), plus
 # psycopg for the PostgreSQL store that replicas share (CALIDET_STORE_URL)
 RUN python -m venv .venv-serve && .venv-serve/bin/pip install --no-cache-dir -e '.[serve,postgres]' \

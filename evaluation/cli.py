@@ -47,7 +47,14 @@ def _modelcard(args: argparse.Namespace) -> int:
 def _quantize(args: argparse.Namespace) -> int:
     from .quantize import quantize_bundle
 
-    info = quantize_bundle(args.bundle, args.out, args.data, range_frames=args.range_frames, limit=args.limit)
+    info = quantize_bundle(
+        args.bundle,
+        args.out,
+        args.data,
+        range_frames=args.range_frames,
+        limit=args.limit,
+        float_heads=not args.int8_heads,
+    )
     print(json.dumps(info, indent=1, default=float))
     return 0
 
@@ -111,4 +118,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, required=True, help="train frames set the ranges, recal refits")
     p.add_argument("--range-frames", type=int, default=32, help="train frames that set the activation ranges")
     p.add_argument("--limit", type=int, default=None, help="use only the first N recal frames")
+    p.add_argument(
+        "--int8-heads",
+        action="store_true",
+        help="quantise the output heads too (default: they stay float, as scores, boxes and variances need)",
+    )
     p.set_defaults(func=_quantize)

@@ -19,9 +19,32 @@ from detector.bundle import CALIBRATORS_NAME, ONNX_NAME, load_bundle, write_mani
 from detector.kitti import KittiDataset
 
 
-def quantize_onnx(src: str | Path, dst: str | Path, inputs: Iterable[np.ndarray]) -> None:
+def output_heads(model_path: str | Path) -> list[str]:
+    """Names of the nodes that write the graph's outputs, and of the nodes feeding an output's element-wise
+    activation (the score's logit before its sigmoid): the heads that emit scores, boxes and variances."""
+    import onnx
+
+    graph = onnx.load(str(model_path)).graph
+    outputs = {o.name for o in graph.output}
+    producer = {out: n for n in graph.node for out in n.output}
+    heads: list[str] = []
+    for name in outputs:
+        node = producer.get(name)
+        if node is None:
+            continue
+        heads.append(node.name)
+        if node.op_type in ("Sigmoid", "Tanh", "Exp", "Softplus") and node.input[0] in producer:
+            heads.append(producer[node.input[0]].name)
+    return sorted(set(heads))
+
+
+def quantize_onnx(
+    src: str | Path, dst: str | Path, inputs: Iterable[np.ndarray], float_heads: bool = True
+) -> list[str]:
     """Static QDQ int8 quantisation of an ONNX model; ``inputs`` are BEV batches that set the activation
-    ranges (consumed once)."""
+    ranges (consumed once). With ``float_heads`` the output heads stay float: quantised, the six
+    regression channels and the six log-variances would each share one uint8 range. Returns the nodes
+    kept float."""
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 
     class Frames(CalibrationDataReader):
@@ -32,6 +55,7 @@ def quantize_onnx(src: str | Path, dst: str | Path, inputs: Iterable[np.ndarray]
             x = next(self._it, None)
             return None if x is None else {"bev": x}
 
+    keep_float = output_heads(src) if float_heads else []
     with tempfile.TemporaryDirectory() as tmp:  # the quantiser writes helper files beside its input
         shutil.copy(src, Path(tmp) / "fp32.onnx")
         quantize_static(
@@ -42,7 +66,9 @@ def quantize_onnx(src: str | Path, dst: str | Path, inputs: Iterable[np.ndarray]
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
             per_channel=True,
+            nodes_to_exclude=keep_float,
         )
+    return keep_float
 
 
 def quantize_bundle(
@@ -54,6 +80,7 @@ def quantize_bundle(
     recal_split: str = "recal",
     method: str = "auto",
     limit: int | None = None,
+    float_heads: bool = True,
 ) -> dict[str, Any]:
     from .evaluate import collect
 
@@ -66,9 +93,8 @@ def quantize_bundle(
     if out.exists():
         shutil.rmtree(out)
     out.mkdir(parents=True)
-    quantize_onnx(
-        bundle.onnx_path, out / ONNX_NAME, (encode_bev(ds.read(f).points, bundle.geometry)[None] for f in ids)
-    )
+    frames = (encode_bev(ds.read(f).points, bundle.geometry)[None] for f in ids)
+    kept_float = quantize_onnx(bundle.onnx_path, out / ONNX_NAME, frames, float_heads=float_heads)
     manifest = json.loads((Path(src) / "manifest.json").read_text())
     manifest["name"] = f"{bundle.name}-int8"
     manifest["quantization"] = {
@@ -77,6 +103,7 @@ def quantize_bundle(
         "weights": "int8 per channel",
         "activations": "uint8",
         "ranges_from": f"{range_split}[:{len(ids)}]",
+        "float_nodes": kept_float,
     }
     write_manifest(out, manifest)
     q = load_bundle(out)

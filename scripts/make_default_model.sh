@@ -75,3 +75,34 @@ $CAL modelcard --bundle models/default \
   --fine-tune-ablation "the shipped fine-tune on 12aace8d's pre-training (1f78af7's world)=reports/ablation-gtsample-finetune/baseline_adapt.json" \
   --fine-tune-ablation "the same + ground-truth sampling (configs/finetune-real-gtsample.yaml)=reports/ablation-gtsample-finetune/adapt.json" \
   --note "${CARD_NOTE:-Pre-trained on the kitti64 world in data/kitti64, written by calidet simulate at commit $SIM_COMMIT, 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads. The epoch times include whatever else the machine ran meanwhile.}"
+
+# 5. the int8 serving option: an int8 copy of models/default, output heads float, calibrators refitted
+# through it on the kitti64 recal split; scored beside the fp32 model with calibrators refitted the same way
+Q=reports/default-int8-$(.venv/bin/python -c "from detector.bundle import load_bundle; print(load_bundle('models/default').onnx_sha256[:8])")
+$CAL quantize --bundle models/default --out models/default-int8 --data data/kitti64
+$CAL evaluate --bundle models/default-int8 --data "$REAL" --split dev --out "$Q/int8_float_heads_real"
+$CAL evaluate --bundle models/default-int8 --data data/kitti64 --split eval --out "$Q/int8_float_heads_k64"
+rm -rf /tmp/calidet-fp32-simcal && cp -r models/default /tmp/calidet-fp32-simcal
+$PY -c "
+from calibrators import CalibratorSet
+from detector.bundle import load_bundle
+from evaluation.evaluate import collect
+b = load_bundle('/tmp/calidet-fp32-simcal')
+s = collect(b, 'data/kitti64', 'recal', progress=False)['samples']
+CalibratorSet('auto').fit(s, model_sha256=b.onnx_sha256).save(b.calibrators_path)"
+$CAL evaluate --bundle /tmp/calidet-fp32-simcal --data "$REAL" --split dev --out "$Q/fp32_simcal_real"
+$CAL evaluate --bundle /tmp/calidet-fp32-simcal --data data/kitti64 --split eval --out "$Q/fp32_simcal_k64"
+rm -rf "$Q"/*/results "$Q"/*/samples.npz "$Q"/*/*.png  # keep metrics.json only, as the other int8 reports do
+$CAL modelcard --bundle models/default-int8 \
+  --report "kitti64 held-out=$Q/int8_float_heads_k64/metrics.json" \
+  --report "real KITTI dev frames (the fp32 model saw them in fine-tuning: in-sample)=$Q/int8_float_heads_real/metrics.json" \
+  --report "for comparison: the fp32 default with calibrators refitted the same way, kitti64 held-out=$Q/fp32_simcal_k64/metrics.json" \
+  --report "for comparison: the fp32 default with calibrators refitted the same way, real dev frames=$Q/fp32_simcal_real/metrics.json" \
+  --calibration-note "calibrators refitted on the kitti64 recal split through the model scored here (calidet quantize's fit, method auto): simulated frames only, where the fp32 default's shipped ones were fitted on out-of-fold samples of the real dev frames; refit on your own frames over /v1/recalibrate" \
+  --command "calidet quantize --bundle models/default --out models/default-int8 --data data/kitti64" \
+  --command "calidet evaluate --bundle models/default-int8 --data ../shared/data/real/kitti --split dev --out $Q/int8_float_heads_real" \
+  --command "calidet evaluate --bundle models/default-int8 --data data/kitti64 --split eval --out $Q/int8_float_heads_k64" \
+  --command "python benchmarks/bench_int8.py --int8 models/default-int8 --requests 60" \
+  --command "# or all of it: bash scripts/make_default_model.sh (step 5)" \
+  --note "The int8 copy of models/default: static QDQ quantisation, int8 per-channel weights, uint8 activations with ranges from 32 kitti64 train frames; the output heads (the score, box and log-variance convolutions) stay float32, since quantised the channels of each head would share one uint8 range. No training of its own: the training history below is the fp32 model's." \
+  --note "${INT8_NOTE:-Latency: see BENCHMARKS.md (python benchmarks/bench_int8.py).}"

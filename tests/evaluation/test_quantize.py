@@ -33,8 +33,61 @@ def test_int8_bundle(default_bundle, sim_kitti, tmp_path):
     bev = encode_bev(ds.read(ds.frame_ids("eval")[0]).points, fp.geometry)[None]
     s_fp, r_fp, _ = DetectorRuntime(fp).infer(bev)
     s_q, r_q, _ = DetectorRuntime(q).infer(bev)
-    # today's default quantises less faithfully than the previous one (max 0.24-0.27, r 0.966-0.97 on this
-    # frame, against < 0.15 and > 0.97 before): int8 is not re-validated for it (README, BENCHMARKS)
+    # loose bounds that every-layer int8 of today's default met too (max 0.24-0.27, r 0.966-0.97 on this
+    # frame); with the heads float the shipped int8 copy is held closer below
     assert np.abs(s_q - s_fp).max() < 0.3 and np.corrcoef(s_q.ravel(), s_fp.ravel())[0, 1] > 0.95
     hot = s_fp[0, 0] > 0.5  # where cars are, the int8 boxes stay close too
     assert hot.any() and np.abs(r_q[0][:, hot] - r_fp[0][:, hot]).mean() < 0.2
+
+
+def test_output_heads_stay_float(default_bundle, sim_kitti, tmp_path):
+    """The nodes that write the score, box and log-variance outputs (and the score's logit before its
+    sigmoid) keep float weights: their weight input is a float initializer, not an int8 one behind a
+    DequantizeLinear; with ``float_heads=False`` it is int8; the manifest says which nodes stayed float."""
+    import onnx
+
+    from evaluation.quantize import output_heads
+
+    heads = output_heads(load_bundle(default_bundle).onnx_path)
+    assert len(heads) == 4  # score's conv + its sigmoid, reg, logvar
+    for float_heads, out in ((True, tmp_path / "f"), (False, tmp_path / "q")):
+        quantize_bundle(default_bundle, out, sim_kitti, range_frames=2, limit=2, float_heads=float_heads)
+        graph = onnx.load(str(out / "detector.onnx")).graph
+        producer = {o: n for n in graph.node for o in n.output}
+        convs = [n for n in graph.node if n.name in heads and n.op_type == "Conv"]
+        assert len(convs) == 3
+        int8_weights = {
+            n.name
+            for n in convs
+            if n.input[1] in producer and producer[n.input[1]].op_type == "DequantizeLinear"
+        }
+        manifest = json.loads((out / "manifest.json").read_text())
+        if float_heads:
+            assert int8_weights == set() and manifest["quantization"]["float_nodes"] == heads
+        else:
+            assert int8_weights == {n.name for n in convs} and manifest["quantization"]["float_nodes"] == []
+
+
+def test_shipped_int8_bundle_is_the_int8_copy_of_the_shipped_default():
+    """models/default-int8 is quantised from today's models/default (a new default must bring a new int8
+    copy), carries calibrators bound to its own ONNX and answers close to the fp32 model."""
+    from tests.conftest import ROOT
+
+    fp, q = load_bundle(ROOT / "models" / "default"), load_bundle(ROOT / "models" / "default-int8")
+    manifest = json.loads((ROOT / "models" / "default-int8" / "manifest.json").read_text())
+    assert manifest["quantization"]["from_onnx_sha256"] == fp.onnx_sha256
+    assert (
+        manifest["quantization"]["float_nodes"]
+        and manifest["geometry"]
+        == json.loads((ROOT / "models" / "default" / "manifest.json").read_text())["geometry"]
+    )
+    CalibratorSet.load(q.calibrators_path, expected_model_sha256=q.onnx_sha256)
+    from detector.sim.generate import simulate_frame
+
+    bev = encode_bev(simulate_frame("kitti64", 0, 0).scan.points, fp.geometry)[None]
+    s_fp, r_fp, v_fp = DetectorRuntime(fp).infer(bev)
+    s_q, r_q, v_q = DetectorRuntime(q).infer(bev)
+    assert np.corrcoef(s_q.ravel(), s_fp.ravel())[0, 1] > 0.98
+    hot = s_fp[0, 0] > 0.5
+    assert hot.any() and np.abs(r_q[0][:, hot] - r_fp[0][:, hot]).mean() < 0.1
+    assert np.abs(v_q[0][:, hot] - v_fp[0][:, hot]).mean() < 0.3
