@@ -18,24 +18,34 @@ from detector.bev import encode_bev
 from detector.bundle import CALIBRATORS_NAME, ONNX_NAME, load_bundle, write_manifest
 from detector.kitti import KittiDataset
 
+# ops between a head's last linear layer and the graph output that keep its values' meaning
+_PASS_THROUGH = {"Sigmoid", "Tanh", "Exp", "Softplus", "Clip", "Identity", "Reshape", "Transpose", "Flatten",
+                 "Squeeze", "Unsqueeze"}  # fmt: skip
+_LINEAR = {"Conv", "ConvTranspose", "Gemm", "MatMul"}
+
 
 def output_heads(model_path: str | Path) -> list[str]:
-    """Names of the nodes that write the graph's outputs, and of the nodes feeding an output's element-wise
-    activation (the score's logit before its sigmoid): the heads that emit scores, boxes and variances."""
+    """Names of the nodes from each graph output back to the linear layer that computes it (through
+    activations and reshapes: the score's sigmoid, say): the heads that emit scores, boxes and
+    variances. A graph whose output reaches no such layer, or whose nodes lack unique names, is refused."""
     import onnx
 
     graph = onnx.load(str(model_path)).graph
-    outputs = {o.name for o in graph.output}
+    names = [n.name for n in graph.node]
+    if any(not n for n in names) or len(set(names)) != len(names):
+        raise ValueError(f"{model_path}: graph nodes need unique names to keep the heads float")
     producer = {out: n for n in graph.node for out in n.output}
-    heads: list[str] = []
-    for name in outputs:
-        node = producer.get(name)
-        if node is None:
-            continue
-        heads.append(node.name)
-        if node.op_type in ("Sigmoid", "Tanh", "Exp", "Softplus") and node.input[0] in producer:
-            heads.append(producer[node.input[0]].name)
-    return sorted(set(heads))
+    heads: set[str] = set()
+    for out in graph.output:
+        node = producer.get(out.name)
+        path = []
+        while node is not None and node.op_type in _PASS_THROUGH:
+            path.append(node.name)
+            node = producer.get(node.input[0])
+        if node is None or node.op_type not in _LINEAR:
+            raise ValueError(f"{model_path}: output {out.name!r} comes from no Conv / Gemm / MatMul head")
+        heads.update([*path, node.name])
+    return sorted(heads)
 
 
 def quantize_onnx(

@@ -76,9 +76,17 @@ $CAL modelcard --bundle models/default \
   --fine-tune-ablation "the same + ground-truth sampling (configs/finetune-real-gtsample.yaml)=reports/ablation-gtsample-finetune/adapt.json" \
   --note "${CARD_NOTE:-Pre-trained on the kitti64 world in data/kitti64, written by calidet simulate at commit $SIM_COMMIT, 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads. The epoch times include whatever else the machine ran meanwhile.}"
 
-# 5. the int8 serving option: an int8 copy of models/default, output heads float, calibrators refitted
-# through it on the kitti64 recal split; scored beside the fp32 model with calibrators refitted the same way
-Q=reports/default-int8-$(.venv/bin/python -c "from detector.bundle import load_bundle; print(load_bundle('models/default').onnx_sha256[:8])")
+# 5. the int8 serving option: an int8 copy of models/default, output heads float, activation ranges and
+# calibrators from data/kitti64 (so a world simulated at another commit gives another int8 copy: the card
+# names it); scored beside the fp32 model with calibrators refitted the same way. Skipped when
+# models/default-int8 is already the int8 copy of today's models/default and its reports exist.
+FP_SHA=$($PY -c "from detector.bundle import load_bundle; print(load_bundle('models/default').onnx_sha256)")
+Q=reports/default-int8-${FP_SHA:0:8}
+FROM_SHA=$($PY -c "import json; print(json.load(open('models/default-int8/manifest.json'))['quantization']['from_onnx_sha256'])" 2>/dev/null || true)
+if [ "$FROM_SHA" = "$FP_SHA" ] && [ -f "$Q/int8_float_heads_k64/metrics.json" ] && [ -f "$Q/fp32_simcal_k64/metrics.json" ]; then
+  echo "models/default-int8 is the int8 copy of models/default (${FP_SHA:0:8}): step 5 skipped"
+  exit 0
+fi
 $CAL quantize --bundle models/default --out models/default-int8 --data data/kitti64
 $CAL evaluate --bundle models/default-int8 --data "$REAL" --split dev --out "$Q/int8_float_heads_real"
 $CAL evaluate --bundle models/default-int8 --data data/kitti64 --split eval --out "$Q/int8_float_heads_k64"
@@ -105,4 +113,5 @@ $CAL modelcard --bundle models/default-int8 \
   --command "python benchmarks/bench_int8.py --int8 models/default-int8 --requests 60" \
   --command "# or all of it: bash scripts/make_default_model.sh (step 5)" \
   --note "The int8 copy of models/default: static QDQ quantisation, int8 per-channel weights, uint8 activations with ranges from 32 kitti64 train frames; the output heads (the score, box and log-variance convolutions) stay float32, since quantised the channels of each head would share one uint8 range. No training of its own: the training history below is the fp32 model's." \
+  --note "Activation ranges, the refitted calibrators and the kitti64 figures come from the kitti64 world in data/kitti64, written by calidet simulate at commit $SIM_COMMIT." \
   --note "${INT8_NOTE:-Latency: see BENCHMARKS.md (python benchmarks/bench_int8.py).}"

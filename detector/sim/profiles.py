@@ -157,11 +157,12 @@ PROFILES: dict[str, SensorProfile] = {
         # a real car's nearest return lies 0.13-0.17 m inside its KITTI box (dev frames, reports/realism);
         # a body filling the box put it 0.02-0.03 m inside, and taught boxes that sit on the returns
         body_inset=0.12,
-        # real cars' returns lie low on the body: the share above 0.8 of the box height is 0.11 / 0.10 /
-        # 0.00 at 0-20 / 20-40 / 40-80 m in the dev frames against the simulator's 0.15 / 0.16 / 0.09 with
-        # opaque glass, and real windows return little (near-infrared light passes through clear glass).
-        # 40 % of the rays meeting a window pass (reports/realism, column "glass"; 60 % thinned the cars
-        # at 10-30 m to 0.81-0.84x the real median)
+        # real cars' returns lie low on the body: of the camera-view cars' returns, pooled, 0.110 / 0.099
+        # / 0.069 lie above 0.8 of the box height at 0-20 / 20-40 / 40-80 m in the dev frames, against the
+        # simulator's 0.152 / 0.156 / 0.104 with opaque glass (0.104 / 0.105 / 0.064 now), and real windows
+        # return little (near-infrared light passes through clear glass). 40 % of the rays meeting a
+        # window pass (reports/realism, column "glass"; 60 % thinned the cars at 10-30 m to 0.81-0.84x
+        # the real median)
         glass_transmit=0.4,
         label_min_points=10,
         # Karlsruhe's streets: narrower, more trees; front yards before the buildings. The structure 2-3 m

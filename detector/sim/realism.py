@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -856,10 +857,12 @@ def keep_columns(result: dict, previous: dict) -> dict:
     their gates recomputed), so that a simulator change adds its column without re-simulating the worlds
     before it. The earlier report must have measured the same real frames with the same statistics."""
     real, old_real = result["real"], previous.get("real", {})
-    if _strip_root(old_real) != _strip_root(real):
+    if not _same(_strip_root(old_real), _strip_root(real)):
         raise ValueError("the earlier report measured other real frames, or with other statistics: rerun it")
     keys = set(next(iter(result["sim"].values())))
     old_sims = previous.get("sim", {})
+    if not old_sims:
+        raise ValueError("the earlier report holds no simulated column to keep")
     for label, stats in old_sims.items():
         if set(stats) != keys:
             raise ValueError(
@@ -869,6 +872,20 @@ def keep_columns(result: dict, previous: dict) -> dict:
             raise ValueError(f"column {label!r} is both kept and measured again")
     sims = {**old_sims, **result["sim"]}
     return {**result, "sim": sims, "gates": {label: gates(s, real) for label, s in sims.items()}}
+
+
+def _same(a, b) -> bool:
+    """Equal statistics, as stored in JSON and as measured again: numbers to 1e-9 relative (another
+    numpy may round a median's last digit otherwise), lists and tuples alike, None for a missing value."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list | tuple) and isinstance(b, list | tuple):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, bool) or isinstance(b, bool):
+        return a == b
+    if isinstance(a, int | float) and isinstance(b, int | float):
+        return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12) or (math.isnan(a) and math.isnan(b))
+    return a == b
 
 
 def _strip_root(stats: dict) -> dict:

@@ -356,6 +356,11 @@ def test_an_earlier_reports_columns_are_kept_first_and_must_match(tiny_sim, dim_
     other_real["real"]["frames"] += 1
     with pytest.raises(ValueError, match="other real frames"):
         keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), other_real)
+    nudged = json.loads(json.dumps(earlier))  # a last-digit difference in a stored median still keeps
+    nudged["real"]["reflectance"]["median"] *= 1 + 1e-12
+    assert list(keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), nudged)["sim"]) == ["dim", "a"]
+    with pytest.raises(ValueError, match="no simulated column"):
+        keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), {**earlier, "sim": {}})
     old_code = json.loads(json.dumps(earlier))
     del old_code["sim"]["dim"]["structure_offset"]
     with pytest.raises(ValueError, match="lacks statistics"):

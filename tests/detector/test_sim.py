@@ -278,14 +278,14 @@ def test_parked_with_traffic_must_be_a_probability():
         dataclasses.replace(get_profile("kitti64"), parked_with_traffic=1.5)
 
 
-def _glass_scene(transmit: float):
+def _glass_scene(transmit: float, chamfer=(0.0, 0.0, 0.0, 0.0)):
     """A flat street: a 'car' whose only primitive is a glass box 10 m ahead, a wall 20 m ahead."""
     from detector.sim.scene import Ground, Road, Scene
 
     ground = Ground(-1.73, (0.0, 0.0), np.zeros(0), np.zeros((0, 2)), np.zeros(0))
     scene = Scene(ground, Road(0.0, 0.0, 6.0, 2.0))
     scene.add_object("Car", np.array([10.0, 0.0, -1.0, 2.0, 2.0, 1.46, 0.0]))
-    scene.add_box(10.0, 0.0, -1.73, 2.0, 2.0, 1.46, 0.0, 0.5, 0, transmit=transmit)
+    scene.add_box(10.0, 0.0, -1.73, 2.0, 2.0, 1.46, 0.0, 0.5, 0, chamfer, transmit=transmit)
     scene.add_box(20.0, 0.0, -1.73, 0.5, 10.0, 4.0, 0.0, 0.5)  # the wall, no owner
     return scene
 
@@ -317,10 +317,39 @@ def test_glass_lets_rays_through_its_sides_but_not_its_roof_and_still_hides_what
     assert scans[0.0].rays_alone[0] == scans[1.0].rays_alone[0]
 
 
+def test_a_sloped_windscreen_passes_rays_too():
+    """The windscreen and rear window (the chamfer cuts) are glass like the sides: with every window
+    passing, none of them returns (this box's short roof meets no beam; the roof test is above)."""
+    from detector.sim.raycast import cast
+
+    prof = dataclasses.replace(get_profile("kitti64"), dropout=0.0, far_dropout=0.0, detect_power=0.0)
+    prof = dataclasses.replace(prof, range_noise=0.0)
+    cham = (0.6, 0.6, 0.4, 0.5)  # a windscreen facing the sensor, a rear window behind
+    opaque = cast(_glass_scene(0.0, cham), prof, np.random.default_rng(0))
+    glass = cast(_glass_scene(1.0, cham), prof, np.random.default_rng(0))
+    top = -1.73 + 1.46
+    on_slope = opaque.points[(opaque.hit_owner == 0) & (opaque.points[:, 2] > top - 0.55)]
+    on_slope = on_slope[np.abs(on_slope[:, 2] - top) > 1e-4]
+    assert len(on_slope) > 20  # the windscreen is hit when opaque
+    left = glass.points[glass.hit_owner == 0]
+    assert np.all(np.abs(left[:, 2] - top) < 1e-4)  # nothing but roof returns (none here)
+    assert len(glass.points) == len(opaque.points)  # every ray that passed returned from farther on
+
+
 def test_kitti64_windows_pass_rays_and_glass_transmit_must_be_a_probability():
-    """kitti64's car windows let 40 % of the rays through (real cars' returns lie low on the body);
-    nuscenes32's cars stay opaque (its world is pinned above)."""
+    """kitti64's car windows let 40 % of the rays through (real cars' returns lie low on the body):
+    every car's greenhouse is a glass box; nuscenes32's cars stay opaque (its world is pinned above)."""
+    from detector.sim.generate import frame_rng
+    from detector.sim.scene import make_scene
+
     assert get_profile("kitti64").glass_transmit == pytest.approx(0.4)
-    assert get_profile("nuscenes32").glass_transmit == 0.0
+    for name, expected in (("kitti64", 0.4), ("nuscenes32", 0.0)):
+        prof = get_profile(name)
+        scene = make_scene(prof, frame_rng(prof, 0, 0))
+        cars = [o for o in scene.objects if o.cls == "Car"]
+        transmits = scene.transmits
+        glass = [[transmits[p] for p in o.primitives if transmits[p] > 0] for o in cars]
+        assert cars and all(g == ([expected] if expected else []) for g in glass)
+        assert (transmits > 0).sum() == (len(cars) if expected else 0)
     with pytest.raises(ValueError, match="glass_transmit"):
         dataclasses.replace(get_profile("kitti64"), glass_transmit=-0.1)

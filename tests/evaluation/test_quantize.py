@@ -91,3 +91,39 @@ def test_shipped_int8_bundle_is_the_int8_copy_of_the_shipped_default():
     hot = s_fp[0, 0] > 0.5
     assert hot.any() and np.abs(r_q[0][:, hot] - r_fp[0][:, hot]).mean() < 0.1
     assert np.abs(v_q[0][:, hot] - v_fp[0][:, hot]).mean() < 0.3
+
+
+def test_output_heads_walk_back_to_the_linear_layer_and_refuse_what_they_cannot_keep(tmp_path):
+    """From each output back through activations and reshapes to its Conv / Gemm / MatMul; an output that
+    no linear layer computes, or a graph with unnamed nodes, is refused rather than quantised silently."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    from evaluation.quantize import output_heads
+
+    w = numpy_helper.from_array(np.ones((2, 1, 1, 1), np.float32), "w")
+    shape = numpy_helper.from_array(np.array([1, 2, 4], np.int64), "shape")
+
+    def save(nodes, outputs, name):
+        x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 1, 2, 2])
+        outs = [helper.make_tensor_value_info(o, TensorProto.FLOAT, None) for o in outputs]
+        model = helper.make_model(helper.make_graph(nodes, "g", [x], outs, [w, shape]))
+        onnx.save(model, str(tmp_path / name))
+        return tmp_path / name
+
+    conv = helper.make_node("Conv", ["x", "w"], ["c"], name="head")
+    flat = helper.make_node("Reshape", ["c", "shape"], ["r"], name="flat")
+    sig = helper.make_node("Sigmoid", ["r"], ["score"], name="sig")
+    box = helper.make_node("Conv", ["x", "w"], ["box"], name="box")
+    assert output_heads(save([conv, flat, sig, box], ["score", "box"], "ok.onnx")) == [
+        "box",
+        "flat",
+        "head",
+        "sig",
+    ]
+    add = helper.make_node("Add", ["c", "c"], ["sum"], name="add")
+    with pytest.raises(ValueError, match="no Conv"):
+        output_heads(save([conv, add], ["sum"], "add.onnx"))
+    unnamed = helper.make_node("Conv", ["x", "w"], ["box"])
+    with pytest.raises(ValueError, match="unique names"):
+        output_heads(save([unnamed], ["box"], "unnamed.onnx"))
