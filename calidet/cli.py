@@ -14,7 +14,18 @@ Handler = Callable[[argparse.Namespace], int]
 def _simulate(args: argparse.Namespace) -> int:
     from detector.sim.generate import generate_dataset
 
-    counts = generate_dataset(args.profile, args.frames, args.seed, args.out, workers=args.workers)
+    overrides = {}
+    for item in args.set or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"calidet simulate: --set {item!r}: expected FIELD=VALUE")
+        overrides[key.strip()] = value.strip()
+    try:
+        counts = generate_dataset(
+            args.profile, args.frames, args.seed, args.out, workers=args.workers, overrides=overrides
+        )
+    except ValueError as exc:
+        raise SystemExit(f"calidet simulate: {exc}") from None
     print(
         json.dumps(
             {"out": str(args.out), "frames": len(counts), "mean_points": sum(counts) / max(len(counts), 1)}
@@ -99,6 +110,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="world seed: same seed, same dataset")
     p.add_argument("--out", type=Path, required=True, help="dataset root (KITTI layout)")
     p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="FIELD=VALUE",
+        help="a profile field for this world, as a Python literal, e.g. --set glass_transmit=0 --set "
+        "building_setback='(0.5, 6.0)' (repeatable; the world's README.txt records them)",
+    )
     p.set_defaults(func=_simulate)
 
     p = sub.add_parser("show", help="render a frame in bird's-eye view to a PNG")

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..kitti import KittiCalib, KittiObject, write_labels
 from .camera import make_label, occlusion_level, synthetic_calib
-from .profiles import SensorProfile, get_profile
+from .profiles import SensorProfile, get_profile, overrides_text, with_overrides
 from .raycast import Scan, cast
 from .scene import Scene, make_scene
 
@@ -65,8 +65,9 @@ def annotated(label: KittiObject, returns: int, prof: SensorProfile) -> bool:
     return not (label.in_image and label.bbox_height < prof.label_min_height_px)
 
 
-def _write_frame(args: tuple[str, int, int, str]) -> int:
-    profile, seed, index, out = args
+def _write_frame(args: tuple[str, int, int, str, dict[str, str]]) -> int:
+    name_, seed, index, out, overrides = args
+    profile = with_overrides(get_profile(name_), overrides)
     root = Path(out)
     name = f"{index:06d}"
     velo = root / "velodyne" / f"{name}.bin"
@@ -90,16 +91,26 @@ def split_ids(n: int) -> dict[str, list[str]]:
 
 
 def generate_dataset(
-    profile: str, frames: int, seed: int, out: str | Path, workers: int | None = None, progress: bool = True
+    profile: str,
+    frames: int,
+    seed: int,
+    out: str | Path,
+    workers: int | None = None,
+    progress: bool = True,
+    overrides: dict[str, str] | None = None,
 ) -> Iterator[int] | list[int]:
-    """Write ``frames`` frames to ``out`` (velodyne/, label_2/, calib/, ImageSets/). Returns point counts."""
-    get_profile(profile)
+    """Write ``frames`` frames to ``out`` (velodyne/, label_2/, calib/, ImageSets/). Returns point counts.
+    ``overrides``: profile fields set from text (``with_overrides``); the world's stamp names them, so
+    frames of two different worlds never mix in one root."""
+    overrides = dict(overrides or {})
+    prof = with_overrides(get_profile(profile), overrides)  # refuse a bad field before writing anything
     root = Path(out)
     for sub in ("velodyne", "label_2", "calib", "ImageSets"):
         (root / sub).mkdir(parents=True, exist_ok=True)
     for name, ids in split_ids(frames).items():
         (root / "ImageSets" / f"{name}.txt").write_text("".join(i + "\n" for i in ids))
-    stamp = f"calidet synthetic LiDAR world: profile={profile} seed={seed}\n"
+    changed = f" set={overrides_text(prof, overrides)}" if overrides else ""
+    stamp = f"calidet synthetic LiDAR world: profile={profile} seed={seed}{changed}\n"
     readme = root / "README.txt"
     if readme.is_file() and not readme.read_text().startswith(stamp):
         raise ValueError(f"{root} holds another world ({readme.read_text().splitlines()[0]}); not mixing")
@@ -107,7 +118,7 @@ def generate_dataset(
         stamp + f"frames={frames}\nKITTI object format; LiDAR frame x forward, y left, z up.\n"
         "Frames already present (calib written last) are kept: rerunning resumes.\n"
     )
-    jobs = [(profile, seed, i, str(root)) for i in range(frames)]
+    jobs = [(profile, seed, i, str(root), overrides) for i in range(frames)]
     workers = workers or max(1, min(os.cpu_count() or 1, frames))
     from tqdm import tqdm
 

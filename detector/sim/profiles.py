@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ast
+import dataclasses
 from dataclasses import dataclass
 
 
@@ -205,3 +207,65 @@ def get_profile(name: str) -> SensorProfile:
         return PROFILES[name]
     except KeyError:
         raise ValueError(f"unknown sensor profile {name!r} (known: {', '.join(PROFILES)})") from None
+
+
+FIXED_FIELDS = ("name", "index")  # a profile's identity and seed stream: never overridden
+
+
+def with_overrides(prof: SensorProfile, overrides: dict[str, str]) -> SensorProfile:
+    """``prof`` with some fields set from text (``calidet simulate --set field=value``): each value is a
+    Python literal of the field's current type (a number, a tuple of the same length, or None where the
+    field allows it), so an experiment's world is one command, not a patched source tree."""
+    if not overrides:
+        return prof
+    fields = {f.name: f for f in dataclasses.fields(prof)}
+    changes: dict[str, object] = {}
+    for key, text in overrides.items():
+        if key not in fields or key in FIXED_FIELDS:
+            known = ", ".join(k for k in fields if k not in FIXED_FIELDS)
+            raise ValueError(f"--set {key}: not a settable profile field (settable: {known})")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            raise ValueError(f"--set {key}={text}: not a Python literal") from None
+        changes[key] = _coerce(key, value, getattr(prof, key), "None" in str(fields[key].type))
+    return dataclasses.replace(prof, **changes)
+
+
+def _coerce(key: str, value: object, current: object, optional: bool) -> object:
+    """``value`` in the shape and element types of ``current`` (ints stay ints, floats accept ints)."""
+    if value is None:
+        if optional:
+            return None
+        raise ValueError(f"--set {key}: None is not allowed here")
+    if current is None:  # an optional field unset today: a number
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"--set {key}: expected a number or None, got {value!r}")
+        return float(value)
+    if isinstance(current, tuple):
+        if not isinstance(value, tuple | list):
+            raise ValueError(f"--set {key}: expected a tuple like {current!r}, got {value!r}")
+        if current and not isinstance(current[0], tuple) and len(value) != len(current):
+            raise ValueError(f"--set {key}: expected {len(current)} values like {current!r}, got {value!r}")
+        if current and isinstance(current[0], tuple):  # a tuple of tuples (elevation blocks)
+            return tuple(
+                _coerce(key, tuple(v) if isinstance(v, list) else v, current[0], False) for v in value
+            )
+        return tuple(_coerce(key, v, c, False) for v, c in zip(value, current, strict=True))
+    if isinstance(current, bool) or isinstance(value, bool):
+        raise ValueError(f"--set {key}: booleans are not profile values")
+    if isinstance(current, int):
+        if not isinstance(value, int):
+            raise ValueError(f"--set {key}: expected an integer, got {value!r}")
+        return value
+    if isinstance(current, float):
+        if not isinstance(value, int | float):
+            raise ValueError(f"--set {key}: expected a number, got {value!r}")
+        return float(value)
+    raise ValueError(f"--set {key}: this field cannot be set from the command line")
+
+
+def overrides_text(prof: SensorProfile, keys: list[str] | dict[str, str]) -> str:
+    """One canonical line for a world's stamp: the set fields in name order, each with the value the
+    profile holds (``0`` and ``0.0`` name the same world)."""
+    return ",".join(f"{k}={getattr(prof, k)!r}" for k in sorted(keys))

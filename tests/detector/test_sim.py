@@ -353,3 +353,55 @@ def test_kitti64_windows_pass_rays_and_glass_transmit_must_be_a_probability():
         assert (transmits > 0).sum() == (len(cars) if expected else 0)
     with pytest.raises(ValueError, match="glass_transmit"):
         dataclasses.replace(get_profile("kitti64"), glass_transmit=-0.1)
+
+
+def test_profile_fields_set_from_text_keep_their_types_and_refuse_the_rest():
+    """``calidet simulate --set``: a field takes a literal of its own type (ints stay ints, tuples keep
+    their length, None only where allowed); unknown fields, the profile's identity and wrong types fail."""
+    from detector.sim.profiles import with_overrides
+
+    base = get_profile("kitti64")
+    p = with_overrides(
+        base,
+        {
+            "glass_transmit": "0",
+            "building_setback": "(0.5, 6)",
+            "yard_bushes": "(0, 0)",
+            "parked_with_traffic": "None",
+        },
+    )
+    assert p.glass_transmit == 0.0 and isinstance(p.glass_transmit, float)
+    assert p.building_setback == (0.5, 6.0) and p.yard_bushes == (0, 0) and p.parked_with_traffic is None
+    assert with_overrides(base, {}) is base
+    assert (
+        with_overrides(get_profile("nuscenes32"), {"parked_with_traffic": "0.8"}).parked_with_traffic == 0.8
+    )
+    for key, text, why in (
+        ("no_such_field", "1", "not a settable"),
+        ("index", "3", "not a settable"),
+        ("building_setback", "(1.0,)", "expected 2 values"),
+        ("yard_bushes", "(0.5, 2)", "expected an integer"),
+        ("glass_transmit", "None", "None is not allowed"),
+        ("glass_transmit", "abc", "not a Python literal"),
+        ("glass_transmit", "1.5", "glass_transmit must be in"),
+        ("azimuth_steps", "True", "booleans"),
+    ):
+        with pytest.raises(ValueError, match=why):
+            with_overrides(base, {key: text})
+
+
+def test_a_world_with_fields_set_is_stamped_and_never_mixed(tmp_path):
+    """The frames of ``generate_dataset(..., overrides=...)`` are the overridden profile's, the stamp names
+    the fields, and the root refuses frames of another world (the plain one, or other values)."""
+    from detector.kitti import KittiDataset
+    from detector.sim.profiles import with_overrides
+
+    over = {"glass_transmit": "0.0"}
+    generate_dataset("kitti64", 2, 4, tmp_path / "w", workers=1, progress=False, overrides=over)
+    assert "set=glass_transmit=0.0" in (tmp_path / "w" / "README.txt").read_text().splitlines()[0]
+    expected = simulate_frame(with_overrides(get_profile("kitti64"), over), 4, 1).scan.points
+    assert np.array_equal(KittiDataset(tmp_path / "w").read("000001").points, expected)
+    assert not np.array_equal(simulate_frame("kitti64", 4, 1).scan.points, expected)  # the glass mattered
+    for other in (None, {"glass_transmit": "0.2"}):
+        with pytest.raises(ValueError, match="holds another world"):
+            generate_dataset("kitti64", 2, 4, tmp_path / "w", workers=1, progress=False, overrides=other)
