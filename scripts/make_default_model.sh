@@ -4,18 +4,24 @@
 # the real-domain calibrators, evaluation on held-out kitti64, nuscenes32 and the real frames, the model card.
 # Run from the repository root in the .venv; rerun after an interruption: every step resumes or is skipped.
 # REAL points at the real KITTI root (read in place, never copied).
-# The shipped models/default (ONNX 12aace8d) was made by this recipe on 1f78af7's simulator (any commit up to
-# aab605f). Run at a later commit with no data/kitti64 yet, the script writes that commit's world (front yards
-# since a71cdf9, kerbside cars facing their lane's traffic since 660d7a5) and records the commit in
-# data/kitti64/SIMULATOR_COMMIT for the model card; an existing data/kitti64 is kept as it is (SIM_COMMIT=
-# names its simulator if the file is missing).
+# The shipped models/default (ONNX 12aace8d) was made by this recipe on 1f78af7's simulator. Today's code
+# writes that world bit for bit with the profile fields below (calidet simulate --set; frames 0-3 checked
+# against the world the default trained on), so with no data/kitti64 yet the script writes the shipped
+# default's world, not today's (front yards since a71cdf9, kerbside headings since 660d7a5, glass since
+# e04dad7). TODAYS_WORLD=1 writes today's instead. data/kitti64/SIMULATOR_COMMIT records the commit and the
+# settings for the model card; an existing data/kitti64 is kept as it is (SIM_COMMIT= names its simulator
+# if the file is missing).
 set -euo pipefail
 CAL=${CAL:-.venv/bin/calidet}
 REAL=${REAL:-../shared/data/real/kitti}
+WORLD=(--set "building_setback=(0.0, 3.0)" --set yard_fence=0 --set "yard_bushes=(0, 0)" --set traffic=0.7
+  --set parked_with_traffic=None --set glass_transmit=0)
+[ "${TODAYS_WORLD:-0}" = 1 ] && WORLD=()
 if ! { [ -f data/kitti64/ImageSets/eval.txt ] && [ -f data/kitti64/calib/002999.txt ]; }; then
-  $CAL simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64
-  # which simulator wrote this world (outside a git checkout: unrecorded)
-  git rev-parse --short HEAD > data/kitti64/SIMULATOR_COMMIT 2>/dev/null || echo unrecorded > data/kitti64/SIMULATOR_COMMIT
+  $CAL simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 "${WORLD[@]}"
+  # which simulator wrote this world (outside a git checkout: unrecorded), and with which settings
+  { git rev-parse --short HEAD 2>/dev/null || echo unrecorded; } | tr -d '\n' > data/kitti64/SIMULATOR_COMMIT
+  [ ${#WORLD[@]} -eq 0 ] || echo " with 1f78af7's world settings (${WORLD[*]})" >> data/kitti64/SIMULATOR_COMMIT
 fi
 SIM_COMMIT=${SIM_COMMIT:-$(cat data/kitti64/SIMULATOR_COMMIT 2>/dev/null || echo "unrecorded")}
 [ -f data/nuscenes32/calib/001999.txt ] ||
