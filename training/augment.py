@@ -190,14 +190,19 @@ def paste_cars(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Paste up to ``k`` random database cars that overlap (BEV) no box of ``occupied`` nor each other, nor
     stand where the scene has more than ``max_structure_points`` returns in the box above its lowest 0.3 m.
-    The scene's points inside a pasted box are removed. Returns the points and the pasted boxes."""
+    Each car is first set on the scene's ground around it (``ground_offset``), its points with it. The
+    scene's points inside a pasted box are removed. Returns the points and the pasted boxes."""
     if k <= 0 or len(db) == 0:
         return pts, np.zeros((0, 7))
     cand = rng.choice(len(db), min(k, len(db)), replace=False)
-    boxes = db.boxes[cand]
+    boxes = db.boxes[cand].copy()
     keep = np.ones(len(cand), bool)
     if len(occupied):
         keep &= bev_iou_matrix(boxes, np.asarray(occupied).reshape(-1, 7)).max(axis=1) <= 0
+    lift = np.zeros(len(cand))
+    for i in np.flatnonzero(keep):
+        lift[i] = ground_offset(pts, boxes[i])
+    boxes[:, 2] += lift
     # free space: a car pasted into a wall, a hedge or a hillside (unlabelled structure standing in its
     # box above the lowest 0.3 m, where ground and kerb lie) makes an input no sensor could record
     masks: dict[int, np.ndarray] = {}
@@ -216,4 +221,19 @@ def paste_cars(
     if not len(cand):
         return pts, boxes
     pasted = [db.points[db.offsets[c] : db.offsets[c + 1]].astype(pts.dtype) for c in cand]
+    for p, dz in zip(pasted, lift[keep], strict=True):
+        p[:, 2] += dz
     return np.concatenate([pts[~inside], *pasted]), boxes
+
+
+def ground_offset(pts: np.ndarray, box: np.ndarray, ring: float = 1.0, window: float = 0.6) -> float:
+    """How far to move a pasted car up (+) or down so that its box bottom meets the scene's ground: the
+    20th percentile of the heights of the scene's returns in a ``ring`` m band around the box, within
+    ``window`` m of its bottom (a low percentile, since kerbs, walls and other cars' bodies stand above the
+    ground there, nothing below it); 0 where fewer than 8 returns lie there (nothing to stand on is seen)."""
+    bottom = box[2] - box[5] / 2
+    around = box.copy()
+    around[2], around[3], around[4], around[5] = bottom, box[3] + 2 * ring, box[4] + 2 * ring, 2 * window
+    near = points_in_box_mask(pts, around) & ~points_in_box_mask(pts, box, margin=0.1)
+    z = pts[near, 2]
+    return float(np.percentile(z, 20) - bottom) if len(z) >= 8 else 0.0

@@ -393,3 +393,30 @@ def test_real_dontcare_regions_carry_no_3d_box(real_data):
     frames = [real.read(fid) for fid in real.frame_ids("dev")[:6]]
     assert any(o.type == "DontCare" for f in frames for o in f.objects)
     assert all(len(dontcare_boxes(f)) == 0 for f in frames)
+
+
+def test_pasted_cars_stand_on_the_scenes_ground():
+    """A car recorded on ground 0.2 m lower is lifted onto the scene's ground, its points with it; with
+    no ground seen around it, it stays at its recorded height."""
+    rng = np.random.default_rng(0)
+    car = np.array([20.0, 0.0, -0.9, 4.0, 1.7, 1.5, 0.3])  # bottom at -1.65
+    local = rng.uniform(-0.45, 0.45, (80, 3)) * car[3:6]
+    c, s_ = np.cos(car[6]), np.sin(car[6])
+    xyz = np.column_stack(
+        [c * local[:, 0] - s_ * local[:, 1], s_ * local[:, 0] + c * local[:, 1], local[:, 2]]
+    )
+    db = CarDatabase.build([(np.column_stack([xyz + car[:3], np.full(80, 0.3)]), car[None])])
+    n = 40000
+    ground = np.column_stack([rng.uniform(0, 60, (n, 2)) - [0, 30], np.full(n, -1.45), np.full(n, 0.3)])
+    ground[:, 2] += rng.normal(0, 0.02, n)
+    # a neighbour's body beside it, in the ring but above the ground: the low percentile ignores it
+    side = np.column_stack([rng.uniform(18.5, 21.5, 300), rng.uniform(1.7, 2.0, 300)])
+    bodies = np.column_stack([side, rng.uniform(-1.27, -0.9, 300), np.full(300, 0.3)])
+    out, pasted = paste_cars(np.vstack([ground, bodies]), np.zeros((0, 7)), db, 1, np.random.default_rng(0))
+    assert len(pasted) == 1 and abs(pasted[0, 2] - pasted[0, 5] / 2 - (-1.45)) < 0.05  # on the ground
+    np.testing.assert_allclose(pasted[0, [0, 1, 3, 4, 5, 6]], car[[0, 1, 3, 4, 5, 6]])
+    moved = out[-80:, 2] - (xyz[:, 2] + car[2]).astype(np.float32)
+    np.testing.assert_allclose(moved, pasted[0, 2] - car[2], atol=1e-5)  # its points moved with it
+    far = np.column_stack([rng.uniform(40, 60, (n, 2)), np.full(n, -1.45), np.full(n, 0.3)])
+    _, kept = paste_cars(far, np.zeros((0, 7)), db, 1, np.random.default_rng(0))
+    np.testing.assert_allclose(kept, car[None])  # nothing around it to stand on: unchanged
