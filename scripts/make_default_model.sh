@@ -14,6 +14,8 @@
 set -euo pipefail
 CAL=${CAL:-.venv/bin/calidet}
 REAL=${REAL:-../shared/data/real/kitti}
+# shell words, single-quoted where they hold anything but plain characters (for the card and the record)
+words() { for a in "$@"; do case $a in *[!A-Za-z0-9_=.,/:-]*) printf "'%s' " "$a" ;; *) printf '%s ' "$a" ;; esac; done; }
 WORLD=(--set "building_setback=(0.0, 3.0)" --set yard_fence=0 --set "yard_bushes=(0, 0)" --set traffic=0.7
   --set parked_with_traffic=None --set glass_transmit=0)
 [ "${TODAYS_WORLD:-0}" = 1 ] && WORLD=()
@@ -21,8 +23,9 @@ if ! { [ -f data/kitti64/ImageSets/eval.txt ] && [ -f data/kitti64/calib/002999.
   $CAL simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 "${WORLD[@]}"
   # which simulator wrote this world (outside a git checkout: unrecorded), and with which settings
   { git rev-parse --short HEAD 2>/dev/null || echo unrecorded; } | tr -d '\n' > data/kitti64/SIMULATOR_COMMIT
-  [ ${#WORLD[@]} -eq 0 ] || echo " with 1f78af7's world settings (${WORLD[*]})" >> data/kitti64/SIMULATOR_COMMIT
+  [ ${#WORLD[@]} -eq 0 ] || echo " with 1f78af7's world settings ($(words "${WORLD[@]}"))" >> data/kitti64/SIMULATOR_COMMIT
 fi
+SIM_CMD="calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 $(words "${WORLD[@]}")"
 SIM_COMMIT=${SIM_COMMIT:-$(cat data/kitti64/SIMULATOR_COMMIT 2>/dev/null || echo "unrecorded")}
 [ -f data/nuscenes32/calib/001999.txt ] ||
   $CAL simulate --profile nuscenes32 --frames 2000 --seed 0 --out data/nuscenes32
@@ -64,7 +67,7 @@ $CAL modelcard --bundle models/default \
   --report "nuscenes32 (domain shift)=reports/default/nuscenes32_eval/metrics.json" \
   --report "real KITTI dev frames (seen in fine-tuning: in-sample)=reports/default/real_dev_seen/metrics.json" \
   --calibration-note "calibrators fitted on the out-of-fold samples of the 24 real dev frames (calidet adapt; score samples inside the camera image only, where real labels exist)" \
-  --command "calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64" \
+  --command "${SIM_CMD% }" \
   --command "calidet simulate --profile nuscenes32 --frames 2000 --seed 0 --out data/nuscenes32" \
   --command "calidet train --config configs/default.yaml --data data/kitti64 --out runs/default" \
   --command "calidet export --checkpoint runs/default/last.pt --out runs/pretrained --data data/kitti64 --recal-split recal --name pretrained" \

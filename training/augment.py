@@ -227,13 +227,31 @@ def paste_cars(
 
 
 def ground_offset(pts: np.ndarray, box: np.ndarray, ring: float = 1.0, window: float = 0.6) -> float:
-    """How far to move a pasted car up (+) or down so that its box bottom meets the scene's ground: the
-    20th percentile of the heights of the scene's returns in a ``ring`` m band around the box, within
-    ``window`` m of its bottom (a low percentile, since kerbs, walls and other cars' bodies stand above the
-    ground there, nothing below it); 0 where fewer than 8 returns lie there (nothing to stand on is seen)."""
+    """How far to move a pasted car up (+) or down so that its box bottom meets the scene's ground: a
+    plane through the scene's returns in a ``ring`` m band around the box (within ``window`` m of its
+    bottom), fitted to the lower half of them and then to those within 0.08 m of that fit (kerbs, walls
+    and other cars' bodies stand above the ground there, nothing below it), evaluated at the box centre,
+    so that sloped ground lifts no car; 0 where fewer than 8 returns lie there (nothing is seen)."""
     bottom = box[2] - box[5] / 2
+    reach = 0.5 * float(np.hypot(box[3], box[4])) + ring
+    near = pts[(np.abs(pts[:, 0] - box[0]) < reach) & (np.abs(pts[:, 1] - box[1]) < reach)]
     around = box.copy()
     around[2], around[3], around[4], around[5] = bottom, box[3] + 2 * ring, box[4] + 2 * ring, 2 * window
-    near = points_in_box_mask(pts, around) & ~points_in_box_mask(pts, box, margin=0.1)
-    z = pts[near, 2]
-    return float(np.percentile(z, 20) - bottom) if len(z) >= 8 else 0.0
+    near = near[points_in_box_mask(near, around) & ~points_in_box_mask(near, box, margin=0.1)]
+    if len(near) < 8:
+        return 0.0
+    xyz = near[:, :3].astype(np.float64) - [box[0], box[1], 0.0]  # plane coefficients about the centre
+    low = xyz[xyz[:, 2] <= np.median(xyz[:, 2])]
+    coef = _plane(low)
+    resid = xyz[:, 2] - (coef[0] + xyz[:, :2] @ coef[1:])
+    fit = xyz[np.abs(resid) < 0.08]
+    if len(fit) >= 8:
+        coef = _plane(fit)
+    return float(coef[0] - bottom)
+
+
+def _plane(xyz: np.ndarray) -> np.ndarray:
+    """Least-squares z = c0 + c1 x + c2 y (a level plane at the median where the points span no area)."""
+    a = np.column_stack([np.ones(len(xyz)), xyz[:, :2]])
+    coef, _, rank, _ = np.linalg.lstsq(a, xyz[:, 2], rcond=None)
+    return coef if rank == 3 else np.array([float(np.median(xyz[:, 2])), 0.0, 0.0])

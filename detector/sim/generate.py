@@ -101,19 +101,20 @@ def generate_dataset(
 ) -> Iterator[int] | list[int]:
     """Write ``frames`` frames to ``out`` (velodyne/, label_2/, calib/, ImageSets/). Returns point counts.
     ``overrides``: profile fields set from text (``with_overrides``); the world's stamp names them, so
-    frames of two different worlds never mix in one root."""
+    that, within one simulator version, frames of two different worlds never mix in one root (the stamp
+    does not name the code that wrote the frames: resume a world with the commit that began it)."""
     overrides = dict(overrides or {})
     prof = with_overrides(get_profile(profile), overrides)  # refuse a bad field before writing anything
     root = Path(out)
+    changed = f" set={overrides_text(prof, overrides)}" if overrides else ""
+    stamp = f"calidet synthetic LiDAR world: profile={profile} seed={seed}{changed}\n"
+    readme = root / "README.txt"
+    if readme.is_file() and not readme.read_text().startswith(stamp):  # before anything is written
+        raise ValueError(f"{root} holds another world ({readme.read_text().splitlines()[0]}); not mixing")
     for sub in ("velodyne", "label_2", "calib", "ImageSets"):
         (root / sub).mkdir(parents=True, exist_ok=True)
     for name, ids in split_ids(frames).items():
         (root / "ImageSets" / f"{name}.txt").write_text("".join(i + "\n" for i in ids))
-    changed = f" set={overrides_text(prof, overrides)}" if overrides else ""
-    stamp = f"calidet synthetic LiDAR world: profile={profile} seed={seed}{changed}\n"
-    readme = root / "README.txt"
-    if readme.is_file() and not readme.read_text().startswith(stamp):
-        raise ValueError(f"{root} holds another world ({readme.read_text().splitlines()[0]}); not mixing")
     readme.write_text(
         stamp + f"frames={frames}\nKITTI object format; LiDAR frame x forward, y left, z up.\n"
         "Frames already present (calib written last) are kept: rerunning resumes.\n"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import math
 from dataclasses import dataclass
 
 
@@ -226,7 +227,7 @@ def with_overrides(prof: SensorProfile, overrides: dict[str, str]) -> SensorProf
             raise ValueError(f"--set {key}: not a settable profile field (settable: {known})")
         try:
             value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
+        except (ValueError, SyntaxError, OverflowError, MemoryError, RecursionError):
             raise ValueError(f"--set {key}={text}: not a Python literal") from None
         changes[key] = _coerce(key, value, getattr(prof, key), "None" in str(fields[key].type))
     return dataclasses.replace(prof, **changes)
@@ -239,10 +240,12 @@ def _coerce(key: str, value: object, current: object, optional: bool) -> object:
             return None
         raise ValueError(f"--set {key}: None is not allowed here")
     if current is None:  # an optional field unset today: a number
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"--set {key}: expected a number or None, got {value!r}")
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise ValueError(f"--set {key}: expected a finite number or None, got {value!r}")
         return float(value)
     if isinstance(current, tuple):
+        if not current:
+            raise ValueError(f"--set {key}: its default is empty, so its element types are unknown here")
         if not isinstance(value, tuple | list):
             raise ValueError(f"--set {key}: expected a tuple like {current!r}, got {value!r}")
         if current and not isinstance(current[0], tuple) and len(value) != len(current):
@@ -259,8 +262,8 @@ def _coerce(key: str, value: object, current: object, optional: bool) -> object:
             raise ValueError(f"--set {key}: expected an integer, got {value!r}")
         return value
     if isinstance(current, float):
-        if not isinstance(value, int | float):
-            raise ValueError(f"--set {key}: expected a number, got {value!r}")
+        if not isinstance(value, int | float) or not math.isfinite(value):
+            raise ValueError(f"--set {key}: expected a finite number, got {value!r}")
         return float(value)
     raise ValueError(f"--set {key}: this field cannot be set from the command line")
 

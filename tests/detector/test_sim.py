@@ -405,3 +405,25 @@ def test_a_world_with_fields_set_is_stamped_and_never_mixed(tmp_path):
     for other in (None, {"glass_transmit": "0.2"}):
         with pytest.raises(ValueError, match="holds another world"):
             generate_dataset("kitti64", 2, 4, tmp_path / "w", workers=1, progress=False, overrides=other)
+
+
+def test_laser_blocks_can_be_set_and_a_refused_world_keeps_its_splits(tmp_path):
+    """elevation_blocks takes a tuple of (top, bottom, lasers) blocks, their counts integers; a run refused
+    for being another world writes nothing, not even its split lists."""
+    from detector.sim.profiles import with_overrides
+
+    p = with_overrides(get_profile("kitti64"), {"elevation_blocks": "((2.0, -8.0, 32), (-8.5, -24.0, 32))"})
+    assert p.elevation_blocks == ((2.0, -8.0, 32), (-8.5, -24.0, 32)) and len(p.elevations_deg()) == 64
+    with pytest.raises(ValueError, match="expected an integer"):
+        with_overrides(get_profile("kitti64"), {"elevation_blocks": "((2.0, -8.0, 32.0),)"})
+    with pytest.raises(ValueError, match="empty"):
+        with_overrides(get_profile("nuscenes32"), {"elevation_blocks": "((2.0, -8.0, 32),)"})
+    with pytest.raises(ValueError, match="finite"):
+        with_overrides(get_profile("kitti64"), {"traffic": "1e999"})
+    generate_dataset("nuscenes32", 3, 0, tmp_path / "w", workers=1, progress=False)
+    before = (tmp_path / "w" / "ImageSets" / "trainval.txt").read_text()
+    with pytest.raises(ValueError, match="holds another world"):
+        generate_dataset(
+            "nuscenes32", 1, 0, tmp_path / "w", workers=1, progress=False, overrides={"traffic": "1.0"}
+        )
+    assert (tmp_path / "w" / "ImageSets" / "trainval.txt").read_text() == before

@@ -420,3 +420,26 @@ def test_pasted_cars_stand_on_the_scenes_ground():
     far = np.column_stack([rng.uniform(40, 60, (n, 2)), np.full(n, -1.45), np.full(n, 0.3)])
     _, kept = paste_cars(far, np.zeros((0, 7)), db, 1, np.random.default_rng(0))
     np.testing.assert_allclose(kept, car[None])  # nothing around it to stand on: unchanged
+
+
+def test_the_lift_follows_a_slope_decides_free_space_and_leaves_the_database_alone():
+    """On a 5 % slope a car recorded at the right height stays there (the plane at its centre, not the
+    downhill side's heights); ground 0.45 m higher than the recorded car is free space only for the lifted
+    box, whose scene points are removed; the database's own arrays never move."""
+    from training.augment import ground_offset
+
+    rng = np.random.default_rng(1)
+    car = np.array([20.0, 0.0, -0.9, 4.0, 1.7, 1.5, 0.0])  # bottom at -1.65
+    n = 40000
+    xy = rng.uniform(0, 60, (n, 2)) - [0, 30]
+    slope = np.column_stack([xy, -1.65 + 0.05 * (xy[:, 0] - 20.0), np.full(n, 0.3)])
+    assert abs(ground_offset(slope, car)) < 0.01
+    xyz = car[:3] + rng.uniform(-0.45, 0.45, (80, 3)) * car[3:6]
+    db = CarDatabase.build([(np.column_stack([xyz, np.full(80, 0.3)]), car[None])])
+    kept = db.points.copy(), db.boxes.copy()
+    high = np.column_stack([xy, np.full(n, -1.2) + rng.normal(0, 0.02, n), np.full(n, 0.3)])
+    out, pasted = paste_cars(high, np.zeros((0, 7)), db, 1, np.random.default_rng(0))
+    assert len(pasted) == 1 and abs(pasted[0, 2] - pasted[0, 5] / 2 - (-1.2)) < 0.05
+    assert count_points_in_boxes(out, pasted)[0] == 80  # only the car's own returns inside it
+    np.testing.assert_array_equal(db.points, kept[0])
+    np.testing.assert_array_equal(db.boxes, kept[1])
