@@ -13,7 +13,7 @@
 # only; REPORT=DIR writes them elsewhere). WORLD=DIR trains on an existing world instead of simulating one
 # (WORLD=data/kitti64: the default's own world).
 set -euo pipefail
-[ $# -ge 1 ] || { sed -n 2,15p "$0"; exit 2; }
+[ $# -ge 1 ] || { sed -n '2,/^set -euo/p' "$0" | sed '$d'; exit 2; }
 NAME=$1
 shift
 CONFIG=configs/default.yaml
