@@ -63,6 +63,8 @@ $CAL modelcard --bundle models/default \
   --stage "d387d7f5: the same recipe on 0c0d0d7's world (dark vehicles; not shipped; real in-sample; its own kitti64)=reports/candidate-newworld/real_dev_seen/metrics.json,reports/candidate-newworld/kitti64_eval/metrics.json" \
   --stage "pre-trained on 1f78af7's world (+ KITTI-like layout, car body inset), 3 + 10 epochs: no real frame seen=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \
   --stage "+ the real fine-tune, mix 2.0, lr 0.0005 (shipped; real figure in-sample, see the out-of-fold section)=reports/default/real_dev_seen/metrics.json,reports/default/kitti64_eval/metrics.json" \
+  --stage "not shipped: pre-trained on a71cdf9's world (front yards) by the same recipe: no real frame seen; its own kitti64=reports/candidate-frontyards/pretrained_real_dev/metrics.json,reports/candidate-frontyards/pretrained_kitti64_eval/metrics.json" \
+  --stage "not shipped: pre-trained on 1f78af7's world with ground-truth sampling (configs/default-gtsample.yaml, the sampler before ground alignment): no real frame seen=reports/ablation-gtsample-pretrain/pretrained_real_dev/metrics.json,reports/ablation-gtsample-pretrain/pretrained_kitti64_eval/metrics.json" \
   --report "kitti64 held-out=reports/default/kitti64_eval/metrics.json" \
   --report "nuscenes32 (domain shift)=reports/default/nuscenes32_eval/metrics.json" \
   --report "real KITTI dev frames (seen in fine-tuning: in-sample)=reports/default/real_dev_seen/metrics.json" \
@@ -78,6 +80,9 @@ $CAL modelcard --bundle models/default \
   --command "calidet evaluate --bundle models/default --data ../shared/data/real/kitti --split dev --out reports/default/real_dev_seen" \
   --command "python benchmarks/real_refit.py --bundle runs/pretrained --both-halves --methods $M --out reports/default/real_refit_pretrained" \
   --command "python benchmarks/real_refit.py --unseen runs/real --methods $M --out reports/default/real_refit_unseen" \
+  --command "# the two pre-training rows marked not shipped (not rebuilt by this script):" \
+  --command "WORLD=data/kitti64 REPORT=reports/ablation-gtsample-pretrain bash scripts/pretrain_candidate.sh gtsample configs/default-gtsample.yaml" \
+  --command "REPORT=reports/candidate-frontyards bash scripts/pretrain_candidate.sh frontyards -- --set parked_with_traffic=None --set glass_transmit=0" \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
   --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
