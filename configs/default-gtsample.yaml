@@ -1,8 +1,9 @@
-# Ablation, prepared for the next pre-training slot (not run yet): the default recipe with ground-truth
+# Ablation, measured 2026-12-14 (reports/ablation-gtsample-pretrain): the default recipe with ground-truth
 # sampling (training/augment.py: up to 8 cars from a 200-frame database pasted per frame, at their recorded
-# pose, never overlapping a box), to measure the piece issue 12 lists. Compare its pre-trained bundle's real
-# dev AP (calidet evaluate --bundle ... --data ../shared/data/real/kitti --split dev) with the default's on
-# the same world: calidet train --config configs/default-gtsample.yaml --data data/kitti64 --out runs/gtsample
+# pose, never overlapping a box; run before pasted cars were set on the scene's ground). Pre-trained on
+# 1f78af7's world it reaches real dev BEV AP@0.7 R40 moderate 50.9 with no real frame seen, against 65.5
+# without it (kitti64 eval 89.9 vs 90.2): it stays off.
+# WORLD=data/kitti64 REPORT=reports/ablation-gtsample-pretrain bash scripts/pretrain_candidate.sh gtsample configs/default-gtsample.yaml
 # The shipped default model (models/default/): PIXOR with variance heads, pre-trained on the synthetic
 # kitti64 world (the HDL-64E-like simulator measured in reports/realism), then fine-tuned on real KITTI
 # frames (configs/finetune-real.yaml). Sized for this 2-core CPU: 0.2 m grid, 70.4 m x 64 m, half width, a
