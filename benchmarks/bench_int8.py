@@ -45,8 +45,7 @@ def main() -> None:
     if args.int8_all is not None:
         bundles["int8, heads int8 too"] = args.int8_all
     loaded = {k: load_bundle(p) for k, p in bundles.items()}
-    geometries = {json_key(b.geometry) for b in loaded.values()}
-    if len(geometries) != 1:
+    if any(b.geometry != loaded["fp32"].geometry for b in loaded.values()):
         raise SystemExit("the bundles encode their input differently: not comparable")
     pts = simulate_frame("kitti64", 0, 0).scan.points
     body = pts.tobytes()
@@ -98,10 +97,6 @@ def main() -> None:
         print(f"| {name} | {p50:.1f} | {p99:.1f} | {p50 / base:.2f}x |")
     for k, b in loaded.items():
         print(f"{k}: {b.onnx_path.stat().st_size / 1e6:.2f} MB ONNX, sha256 {b.onnx_sha256[:8]}")
-
-
-def json_key(geometry: object) -> str:
-    return repr(geometry)
 
 
 if __name__ == "__main__":

@@ -65,9 +65,8 @@ def annotated(label: KittiObject, returns: int, prof: SensorProfile) -> bool:
     return not (label.in_image and label.bbox_height < prof.label_min_height_px)
 
 
-def _write_frame(args: tuple[str, int, int, str, dict[str, str]]) -> int:
-    name_, seed, index, out, overrides = args
-    profile = with_overrides(get_profile(name_), overrides)
+def _write_frame(args: tuple[SensorProfile, int, int, str]) -> int:
+    profile, seed, index, out = args
     root = Path(out)
     name = f"{index:06d}"
     velo = root / "velodyne" / f"{name}.bin"
@@ -119,7 +118,7 @@ def generate_dataset(
         stamp + f"frames={frames}\nKITTI object format; LiDAR frame x forward, y left, z up.\n"
         "Frames already present (calib written last) are kept: rerunning resumes.\n"
     )
-    jobs = [(profile, seed, i, str(root), overrides) for i in range(frames)]
+    jobs = [(prof, seed, i, str(root)) for i in range(frames)]
     workers = workers or max(1, min(os.cpu_count() or 1, frames))
     from tqdm import tqdm
 

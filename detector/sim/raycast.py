@@ -78,9 +78,7 @@ def cast(scene: Scene, prof: SensorProfile, rng: np.random.Generator) -> Scan:
         if own >= 0:
             alone[own].append(bi * n_a + ai)
         if seen is not None:
-            nearer = t < seen[0][bi, ai]
-            seen[0][bi[nearer], ai[nearer]] = t[nearer]
-            seen[1][bi[nearer], ai[nearer]] = own
+            _take_nearer(seen, bi, ai, t, own)
         if through is not None:
             stop = ~through
             bi, ai, t, cosi = bi[stop], ai[stop], t[stop], cosi[stop]
@@ -274,12 +272,17 @@ def _cast_ground(scene, d, t_best, albedo, cos_inc, owner, seen=None) -> None:
     alb = np.where(marking, 0.75, alb)
     bi, ai = np.nonzero(down)
     if seen is not None:
-        nearer = t < seen[0][bi, ai]
-        seen[0][bi[nearer], ai[nearer]] = t[nearer]
-        seen[1][bi[nearer], ai[nearer]] = -1
+        _take_nearer(seen, bi, ai, t, -1)
     better = t < t_best[bi, ai]
     bi, ai = bi[better], ai[better]
     t_best[bi, ai] = t[better]
     albedo[bi, ai] = alb[better]
     cos_inc[bi, ai] = np.abs(dz[better])
     owner[bi, ai] = -1
+
+
+def _take_nearer(seen: tuple[np.ndarray, np.ndarray], bi, ai, t, own: int) -> None:
+    """Where ``t`` is nearer than the nearest surface seen so far on its ray, it becomes that surface."""
+    nearer = t < seen[0][bi, ai]
+    seen[0][bi[nearer], ai[nearer]] = t[nearer]
+    seen[1][bi[nearer], ai[nearer]] = own

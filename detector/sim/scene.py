@@ -144,8 +144,8 @@ def _car(scene: Scene, rng: np.random.Generator, x, y, yaw, prof: SensorProfile)
             wx = x + c * sl * l - s * sw * (w - 0.25)
             wy = y + s * sl * l + c * sw * (w - 0.25)
             obj.primitives.append(scene.add_box(wx, wy, z0, 0.62, 0.22, clear + 0.12, yaw, 0.05, k))
-    # the greenhouse: windscreen and rear window slopes, dark glass that the laser mostly passes through
-    # (the roof, the top face, stays opaque)
+    # the greenhouse: windscreen and rear window slopes, dark glass that passes some of the laser's rays
+    # (``glass_transmit``; the roof, the top face, stays opaque)
     cab_l = l * float(rng.uniform(0.5, 0.65))
     shift = -l * float(rng.uniform(0.0, 0.1))
     cab_h = h - body_h
