@@ -33,8 +33,10 @@ from detector.codec import REGRESSORS  # noqa: E402
 COLUMNS = ("cls", *REGRESSORS)
 
 
-def frame_samples(bundle_dir: Path, data: Path, cache: Path, threads: int) -> list[CalibrationSamples]:
-    """Per-frame calibration samples of every trainval frame, cached with the frame boundaries."""
+def frame_samples(
+    bundle_dir: Path, data: Path, cache: Path, threads: int, split: str = "trainval"
+) -> list[CalibrationSamples]:
+    """Per-frame calibration samples of every frame of ``split``, cached with the frame boundaries."""
     if cache.is_file():
         z = np.load(cache.with_suffix(".bounds.npy"))
         allp = CalibrationSamples.load(cache)
@@ -45,11 +47,17 @@ def frame_samples(bundle_dir: Path, data: Path, cache: Path, threads: int) -> li
         return out
     from evaluation.evaluate import collect
 
-    got = collect(load_bundle(bundle_dir), data, "trainval", threads=threads, progress=True)
+    got = collect(load_bundle(bundle_dir), data, split, threads=threads, progress=True)
     parts = got["parts"]
     CalibrationSamples.concat(parts).save(cache)
     np.save(cache.with_suffix(".bounds.npy"), np.array([[p.n_cls, p.n_reg] for p in parts]))
     return parts
+
+
+def data_tag(data: Path) -> str:
+    """A cache name's part for a dataset root (its last folder name, or the one above ``training``)."""
+    data = data.resolve()
+    return data.parent.name if data.name == "training" else data.name
 
 
 def main() -> int:
@@ -59,6 +67,7 @@ def main() -> int:
     ap.add_argument(
         "--cache", type=Path, default=None, help="samples cache (.npz; default runs/one_percent-<sha>.npz)"
     )
+    ap.add_argument("--split", default="trainval", help="the frames drawn from (ImageSets/<split>.txt)")
     ap.add_argument("--frames", type=int, default=20, help="frames per draw (20 = 1 %% of 2000)")
     ap.add_argument("--draws", type=int, default=20, help="random draws per method")
     ap.add_argument(
@@ -70,9 +79,10 @@ def main() -> int:
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = ap.parse_args()
     sha = load_bundle(args.bundle).onnx_sha256[:12]
-    cache = args.cache or ROOT / "runs" / f"one_percent-{sha}.npz"
+    tag = "" if args.split == "trainval" else f"-{data_tag(args.data)}-{args.split}"
+    cache = args.cache or ROOT / "runs" / f"one_percent-{sha}{tag}.npz"
     cache.parent.mkdir(parents=True, exist_ok=True)
-    parts = frame_samples(args.bundle, args.data, cache, args.threads)
+    parts = frame_samples(args.bundle, args.data, cache, args.threads, args.split)
     rng = np.random.default_rng(args.seed)
     draws = [rng.permutation(len(parts)) for _ in range(args.draws)]
     out: dict[str, dict] = {}

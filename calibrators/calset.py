@@ -37,9 +37,10 @@ from .validation import CalibratorFormatError, count, number, refuse_json_consta
 
 SCHEMA = "calidet.calibrators"
 SCHEMA_VERSION = 1
-# Below this many samples `auto` keeps to temperature scaling (paper Fig. 6); above, cross-validation
-# decides. 200 made `auto` fall back to temperature in the 20-frame nuscenes32 draws with fewer than 200
-# matched cars, where temperature cannot undo the domain's bias (benchmarks/one_percent.py: avg ECE
+# Below this many samples `auto` compares only the small-batch maps (``Method.small_score`` /
+# ``small_regressor``: temperature scaling, the paper's Fig. 6, and a shift and scale, which a new
+# domain's location shift needs); above, the isotonic maps too. 200 here had `auto` take temperature alone
+# in 20-frame nuscenes32 draws with fewer than 200 matched cars (benchmarks/one_percent.py: avg ECE
 # 0.035 +- 0.039 at 200, 0.023 +- 0.004 at 100, 20 draws).
 MIN_ISOTONIC = 100
 PARTS = ("score", *REGRESSORS)  # the calibrators of a set, as named in ``chosen_`` (and ``combine``)
@@ -123,7 +124,7 @@ class CalibratorSet:
         self.chosen_["score"] = self._choose(
             samples.n_cls,
             lambda meth: _cv_score_logloss(s, c, meth, self.cv_folds, self.seed),
-            auto_candidates("score"),
+            "score",
         )
         self.score_ = _score_for(self.chosen_["score"]).fit(s, c)
         self.regressors_: dict[str, Regressor] = {}
@@ -133,7 +134,7 @@ class CalibratorSet:
             meth = self._choose(
                 samples.n_reg,
                 lambda meth, m=m, v=v, y=y: _cv_reg_crps(m, v, y, d, meth, self.cv_folds, self.seed),
-                auto_candidates("regressor"),
+                "regressor",
             )
             self.chosen_[name] = meth
             self.regressors_[name] = _regressor_for(meth).fit(m, v, y, d)
@@ -156,7 +157,7 @@ class CalibratorSet:
         flip_method = self._choose(
             samples.n_reg,
             lambda meth: _cv_score_logloss(p_raw, flipped, meth, self.cv_folds, self.seed),
-            auto_candidates("score"),
+            "score",
         )
         return HeadingCalibrator(type(_score_for(flip_method))).fit(samples.mean, cal_var, samples.target)
 
@@ -168,12 +169,15 @@ class CalibratorSet:
         msd = self.second_moment(samples.variance, samples.reg_distance)
         return ErrorCorrelation().fit(samples.mean, msd, samples.target, self.heading_.scale_)
 
-    def _choose(self, n: int, cv, candidates: tuple[str, ...]) -> str:
+    def _choose(self, n: int, cv, part: str) -> str:
+        """``auto``'s map for ``part`` ("score" or "regressor") on ``n`` samples: the candidate with the
+        lowest cross-validated score ``cv(method)``; below ``min_isotonic`` samples only the small-batch
+        candidates compete, and below two per fold none (:data:`AUTO_FALLBACK`)."""
         if self.method != AUTO:
             return self.method
-        if n < max(self.min_isotonic, 2 * self.cv_folds):
+        if n < 2 * self.cv_folds:
             return AUTO_FALLBACK
-        errs = {meth: cv(meth) for meth in candidates}
+        errs = {meth: cv(meth) for meth in auto_candidates(part, small=n < self.min_isotonic)}
         return min(errs, key=errs.get)
 
     @classmethod

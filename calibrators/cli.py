@@ -71,13 +71,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     f.add_argument("--out", type=Path, required=True, help="calibrators JSON to write")
     f.add_argument(
-        "--method", choices=FIT_METHODS, default="auto", help="auto: per variable by cross-validated ECE"
+        "--method",
+        choices=FIT_METHODS,
+        default="auto",
+        help="auto: per variable by cross-validated log-loss (score) or CRPS (regressors)",
     )
     f.add_argument(
         "--min-isotonic",
         type=int,
         default=MIN_ISOTONIC,
-        help="auto keeps to temperature below this many samples",
+        help="below this many samples auto compares only the small-batch maps",
     )
     f.add_argument("--model-sha256", default=None, help="bind the calibrators to this ONNX model")
     f.set_defaults(func=_fit)

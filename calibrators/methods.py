@@ -54,6 +54,10 @@ class Method:
     # a central level whose interval is widened, where needed, to what split conformal prediction gives
     # on the fit samples (calibrators.regression.conformal_central_level); 0: no guard
     guard_level: float = 0.0
+    # ``auto`` below ``MIN_ISOTONIC`` samples compares these only: maps of one or two parameters (and,
+    # for a regressor, the recommended one, whose PIT map is shrunk to almost nothing there)
+    small_score: bool = False
+    small_regressor: bool = False
 
     def score_calibrator(self) -> ScoreCalibrator:
         return self.score()
@@ -63,7 +67,17 @@ METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("identity", IdentityScoreCalibrator, False, False, False, False, "leave as predicted"),
-        Method("temperature", TemperatureScoreCalibrator, True, False, True, True, "temperature scaling"),
+        Method(
+            "temperature",
+            TemperatureScoreCalibrator,
+            True,
+            False,
+            True,
+            True,
+            "temperature scaling",
+            small_score=True,
+            small_regressor=True,
+        ),
         Method("isotonic", IsotonicScoreCalibrator, False, True, True, True, "isotonic regression"),
         # isotonic absorbs any monotone pre-map of the score, so the score part is plain isotonic
         Method(
@@ -82,7 +96,15 @@ METHODS: dict[str, Method] = {
         # two parameters per variable: Platt scaling of the score's logit, a shift and scale of each
         # regressor's standardised residual (a Gaussian, no longer centred on the prediction)
         Method(
-            "affine", PlattScoreCalibrator, True, False, True, True, "Platt / shift and scale", shift=True
+            "affine",
+            PlattScoreCalibrator,
+            True,
+            False,
+            True,
+            True,
+            "Platt / shift and scale",
+            shift=True,
+            small_score=True,
         ),
         Method("beta", BetaScoreCalibrator, True, False, True, False, "beta calibration", shift=True),
         # smoothed isotonic: centred isotonic for the score, a kernel-smoothed isotonic PIT map
@@ -137,6 +159,7 @@ METHODS: dict[str, Method] = {
             smooth=True,
             shrink=SHRINK,
             guard_level=0.95,
+            small_regressor=True,
         ),
         Method(
             "temperature+shrunk-isotonic",
@@ -174,9 +197,10 @@ def check_fit_method(name: object) -> str:
     return name
 
 
-def auto_candidates(part: str) -> tuple[str, ...]:
-    """The methods ``auto`` compares for ``part`` ("score" or "regressor")."""
+def auto_candidates(part: str, small: bool = False) -> tuple[str, ...]:
+    """The methods ``auto`` compares for ``part`` ("score" or "regressor"); ``small``: those it compares
+    on a batch too small for an isotonic map."""
     if part not in ("score", "regressor"):
         raise ValueError(f"part must be 'score' or 'regressor', got {part!r}")
-    flag = "auto_score" if part == "score" else "auto_regressor"
+    flag = ("small_" if small else "auto_") + ("score" if part == "score" else "regressor")
     return tuple(name for name, m in METHODS.items() if getattr(m, flag))

@@ -167,7 +167,9 @@ class RecalibrateForm(BaseModel):
 
     model_config = ConfigDict(extra="ignore")
 
-    method: FitMethod = Field(AUTO, description="auto: per variable by cross-validated ECE")
+    method: FitMethod = Field(
+        AUTO, description="auto: per variable by cross-validated log-loss (score) or CRPS (regressors)"
+    )
     holdout: float = Field(0.5, ge=0.0, lt=1.0, description="fraction of frames held out to judge the refit")
     force: bool = Field(False, description="store and activate the refit whole, whatever the hold-out says")
     seed: int = Field(0, ge=0, le=2**32 - 1, description="seed of the fit / hold-out split")

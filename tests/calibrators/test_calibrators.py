@@ -28,7 +28,8 @@ from calibrators import (
     reliability_curve,
     temperature_closed_form,
 )
-from calibrators.calset import PARTS, TABLE_COLUMN
+from calibrators.calset import MIN_ISOTONIC, PARTS, TABLE_COLUMN
+from calibrators.methods import AUTO_FALLBACK, RECOMMENDED, auto_candidates
 from calibrators.regression import _U_EPS
 from calibrators.synthetic import miscalibrated_samples
 from detector.codec import REGRESSORS
@@ -148,8 +149,41 @@ def test_temperature_is_more_robust_with_50_samples():
         held = miscalibrated_samples(4000, 100 + seed, distortion=((2.0, 0),) * 6)
         iso.append(_avg(CalibratorSet("isotonic").fit(s), held))
         temp.append(_avg(CalibratorSet("temperature").fit(s), held))
-        assert CalibratorSet("auto").fit(s).chosen_["dx"] == "temperature"  # too few for isotonic
+        chosen = CalibratorSet("auto").fit(s).chosen_
+        small = auto_candidates("regressor", small=True)  # too few for an isotonic map of its own
+        assert all(chosen[n] in small for n in REGRESSORS), chosen
     assert np.mean(temp) < np.mean(iso)
+
+
+def _shifted(n: int, seed: int, shift: float):
+    """Samples whose every regressor's standardised residual is moved by ``shift`` raw sds: a new
+    domain's bias, which a temperature (a scale) cannot move."""
+    s = miscalibrated_samples(n, seed, distortion=((1.0, 0),) * 6)
+    sd = np.sqrt(s.variance)
+    return CalibrationSamples(
+        s.scores, s.correct, s.cls_distance, s.mean, s.variance, s.target + shift * sd, s.reg_distance
+    )
+
+
+def test_auto_on_a_small_shifted_batch_takes_the_shift_and_beats_temperature():
+    """Below MIN_ISOTONIC samples ``auto`` still compares maps: with a location shift of 1.5 sd in 40
+    cars it takes the shifted one for every regressor (temperature, the old fallback, cannot undo it),
+    and its held-out ECE is lower than temperature's."""
+    auto_ece, temp_ece = [], []
+    for seed in range(4):
+        fit, held = _shifted(40, seed, 1.5), _shifted(4000, 100 + seed, 1.5)
+        cs = CalibratorSet("auto").fit(fit)
+        assert fit.n_reg < MIN_ISOTONIC
+        assert all(cs.chosen_[n] == RECOMMENDED for n in REGRESSORS), cs.chosen_
+        assert cs.chosen_["score"] in auto_candidates("score", small=True)
+        auto_ece.append(_avg(cs, held))
+        temp_ece.append(_avg(CalibratorSet("temperature").fit(fit), held))
+    assert np.mean(auto_ece) < np.mean(temp_ece) - 0.05, (auto_ece, temp_ece)
+
+
+def test_auto_below_two_samples_per_fold_falls_back_to_temperature():
+    fit = _shifted(8, 0, 1.5)  # 8 < 2 x 5 folds: no cross-validation is possible
+    assert set(CalibratorSet("auto").fit(fit).chosen_.values()) == {AUTO_FALLBACK}
 
 
 def test_score_temperature_is_nll_optimal_and_monotone():
