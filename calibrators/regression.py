@@ -29,7 +29,7 @@ _Z_KNOTS = np.linspace(-8.0, 8.0, 321)  # where a smoothed PIT map is tabulated 
 GUARD_FOLDS = 5  # cross-fitted conformity scores of a guarded method (Method.guard_level)
 GUARD_KNEE = 0.9  # the guard reshapes central levels above this only: PIT values outside [0.05, 0.95]
 GUARD_TOP = 0.99  # ... and below this (or halfway from the widened level to 1, if that is higher)
-GUARD_EDGE = 1e-6  # too few samples for a finite bound: the guard takes the map's 1 - 1e-6 interval
+GUARD_EDGE = 1e-6  # fewer than 2 samples per fold: the guard takes the map's 1 - 1e-6 interval
 # What a calibrated distribution is, as served (``distribution`` of /v1/detect's encoding entries):
 # N(mean, variance_calibrated); a Gaussian whose centre is moved off the predicted mean (a shift, the
 # centre is then the midpoint of every central interval); reshaped by a (possibly smoothed) isotonic
@@ -151,11 +151,14 @@ def conformal_central_level(spec: Method, z: np.ndarray) -> float:
     """The central level whose interval, under ``spec``'s map, split conformal prediction takes for a
     ``spec.guard_level`` interval: the ``ceil((n + 1) level)``-th smallest conformity score ``|2 F(z) - 1|``,
     each score from the map fitted without its fold (:data:`GUARD_FOLDS`, interleaved), never below the
-    level itself; ``1 - GUARD_EDGE`` where ``n`` is too small for any finite bound."""
+    level itself. Where that rank exceeds ``n`` (under 19 samples at 0.95) no score bounds the level and
+    the widest is taken: it covers ``n / (n + 1)`` on average (0.92 at 12), where an unbounded interval
+    would say nothing. ``1 - GUARD_EDGE`` below two samples per fold."""
     n, level = len(z), spec.guard_level
     k = math.ceil((n + 1) * level)
-    if k > n or n < 2 * GUARD_FOLDS:
+    if n < 2 * GUARD_FOLDS:
         return 1.0 - GUARD_EDGE
+    k = min(k, n)  # under ceil(1 / (1 - level)) - 1 samples: the widest score, on average n / (n + 1)
     fold = np.arange(n) % GUARD_FOLDS
     p = np.empty(n)
     for f in range(GUARD_FOLDS):

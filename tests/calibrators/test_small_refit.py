@@ -308,15 +308,35 @@ def test_the_guard_brings_95_coverage_back_on_small_heavy_tailed_batches():
     assert 0.95 <= np.mean(cover[GUARDED]) <= 0.985, cover
 
 
-def test_the_guard_widens_to_its_edge_when_the_batch_is_too_small_for_a_bound():
+def test_the_guard_takes_the_widest_score_when_no_rank_bounds_the_level():
+    """12 samples: ceil(13 x 0.95) = 13 > 12, so no order statistic bounds a 95 % interval; the guard
+    takes the widest cross-fitted score (on average 12 / 13 coverage), not an interval that says nothing
+    (the map's 1 - 1e-6 one, which covered 0.99 of these batches): over 60 heavy-tailed batches the
+    held-out coverage averages 0.92-0.975 (0.947 here), and every interval is finite."""
+
+    rng = np.random.default_rng(2)
+    cover = []
+    for _ in range(60):
+        m, v, y = _heavy_tailed(12, rng)
+        mh, vh, yh = _heavy_tailed(2000, rng)
+        c = RegressorCalibrator(GUARDED).fit(m, v, y)
+        assert 0.95 <= c.guard_level_ <= 1.0 - 1e-6
+        lo, hi = c.interval(mh, vh, 0.95)
+        assert np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))
+        cover.append(float(np.mean((yh >= lo) & (yh <= hi))))
+    assert 0.92 <= np.mean(cover) <= 0.975, np.mean(cover)
+
+
+def test_the_guard_widens_to_its_edge_below_two_samples_per_fold():
     from calibrators.regression import GUARD_EDGE
 
     rng = np.random.default_rng(2)
-    m, v, y = _heavy_tailed(12, rng)  # ceil(13 * 0.95) = 13 > 12: no order statistic bounds it
+    m, v, y = _heavy_tailed(9, rng)  # 9 < 2 x 5 folds: no cross-fitted scores
     c = RegressorCalibrator(GUARDED).fit(m, v, y)
     assert c.guard_level_ == 1.0 - GUARD_EDGE
     lo, hi = c.interval(m[:1], v[:1], 0.95)
-    assert np.isfinite(lo[0]) and np.isfinite(hi[0]) and hi[0] - lo[0] > 2 * 1.96 * 0.8 * 1.5
+    lo0, hi0 = RegressorCalibrator("affine+smoothed-isotonic").fit(m, v, y).interval(m[:1], v[:1], 0.95)
+    assert np.isfinite(lo[0]) and np.isfinite(hi[0]) and hi[0] - lo[0] > 2.0 * (hi0[0] - lo0[0])
     assert np.isfinite(c.calibrated_variance(v[:1])[0])
 
 
