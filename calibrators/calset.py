@@ -39,9 +39,9 @@ SCHEMA = "calidet.calibrators"
 SCHEMA_VERSION = 1
 # Below this many samples `auto` compares only the small-batch maps (``Method.small_score`` /
 # ``small_regressor``: temperature scaling, the paper's Fig. 6, and a shift and scale, which a new
-# domain's location shift needs); above, the isotonic maps too. 200 here had `auto` take temperature alone
-# in 20-frame nuscenes32 draws with fewer than 200 matched cars (benchmarks/one_percent.py: avg ECE
-# 0.035 +- 0.039 at 200, 0.023 +- 0.004 at 100, 20 draws).
+# domain's location shift needs); above, the isotonic maps too. The 100 was set when `auto` took
+# temperature alone below it: 200 then cost the 20-frame nuscenes32 draws with fewer than 200 matched cars
+# (benchmarks/one_percent.py: avg ECE 0.035 +- 0.039 at 200, 0.023 +- 0.004 at 100, 20 draws).
 MIN_ISOTONIC = 100
 PARTS = ("score", *REGRESSORS)  # the calibrators of a set, as named in ``chosen_`` (and ``combine``)
 TABLE_COLUMN = {"score": "cls", **{n: n for n in REGRESSORS}}  # part -> its ECE column in ``evaluate``

@@ -54,8 +54,10 @@ class Method:
     # a central level whose interval is widened, where needed, to what split conformal prediction gives
     # on the fit samples (calibrators.regression.conformal_central_level); 0: no guard
     guard_level: float = 0.0
-    # ``auto`` below ``MIN_ISOTONIC`` samples compares these only: maps of one or two parameters (and,
-    # for a regressor, the recommended one, whose PIT map is shrunk to almost nothing there)
+    # ``auto`` below ``MIN_ISOTONIC`` samples compares these only: temperature and Platt scaling for the
+    # score; temperature and the recommended map for a regressor (a shift and scale, its PIT map shrunk to
+    # weight n / (n + 300), under 0.25 there, and the conformal guard on its 95 % intervals). From 100 on the
+    # unguarded maps compete, as measured on the 1 % refits (BENCHMARKS.md)
     small_score: bool = False
     small_regressor: bool = False
 
@@ -178,7 +180,7 @@ AUTO = "auto"  # per variable, the candidate with the lowest cross-validated log
 # both sets of draws (BENCHMARKS.md, "Calibration on new domains"), with the conformal guard on its 95 %
 # intervals (the same ECE; 95 % coverage 0.95-0.96 against 0.90-0.96 unguarded, same draws)
 RECOMMENDED = "affine+smoothed-isotonic+conformal"
-AUTO_FALLBACK = "temperature"  # what ``auto`` takes with too few samples for isotonic regression
+AUTO_FALLBACK = "temperature"  # what ``auto`` takes under 2 x cv_folds samples (no cross-validation)
 FIT_METHODS: tuple[str, ...] = (AUTO, *METHODS)
 
 

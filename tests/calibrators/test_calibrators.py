@@ -149,9 +149,6 @@ def test_temperature_is_more_robust_with_50_samples():
         held = miscalibrated_samples(4000, 100 + seed, distortion=((2.0, 0),) * 6)
         iso.append(_avg(CalibratorSet("isotonic").fit(s), held))
         temp.append(_avg(CalibratorSet("temperature").fit(s), held))
-        chosen = CalibratorSet("auto").fit(s).chosen_
-        small = auto_candidates("regressor", small=True)  # too few for an isotonic map of its own
-        assert all(chosen[n] in small for n in REGRESSORS), chosen
     assert np.mean(temp) < np.mean(iso)
 
 
@@ -181,9 +178,19 @@ def test_auto_on_a_small_shifted_batch_takes_the_shift_and_beats_temperature():
     assert np.mean(auto_ece) < np.mean(temp_ece) - 0.05, (auto_ece, temp_ece)
 
 
-def test_auto_below_two_samples_per_fold_falls_back_to_temperature():
-    fit = _shifted(8, 0, 1.5)  # 8 < 2 x 5 folds: no cross-validation is possible
-    assert set(CalibratorSet("auto").fit(fit).chosen_.values()) == {AUTO_FALLBACK}
+def test_auto_cross_validates_from_two_samples_per_fold_and_falls_back_below():
+    """10 samples (2 per fold of 5): the shift is already found; 9: no cross-validation is possible, so
+    every part takes the fallback. The fitted sets round-trip through their JSON, flip map included."""
+    ten = CalibratorSet("auto").fit(_shifted(10, 0, 1.5))
+    assert all(ten.chosen_[n] == RECOMMENDED for n in REGRESSORS), ten.chosen_
+    nine = CalibratorSet("auto").fit(_shifted(9, 0, 1.5))
+    assert set(nine.chosen_.values()) == {AUTO_FALLBACK}
+    held = _shifted(500, 7, 1.5)
+    for cs in (ten, nine):
+        again = CalibratorSet.from_json(cs.to_json())
+        assert again.chosen_ == cs.chosen_
+        assert np.array_equal(again.calibrate_scores(held.scores), cs.calibrate_scores(held.scores))
+        assert again.evaluate(held)["table"] == cs.evaluate(held)["table"]
 
 
 def test_score_temperature_is_nll_optimal_and_monotone():
@@ -410,6 +417,10 @@ def test_the_method_registry_feeds_fit_auto_and_validation():
     assert FIT_METHODS[0] == "auto" and set(FIT_METHODS[1:]) == set(METHODS)
     assert set(auto_candidates("score")) | set(auto_candidates("regressor")) <= set(METHODS)
     assert "identity" not in auto_candidates("regressor")
+    for part in ("score", "regressor"):  # the small-batch candidates: registered, the fallback among them
+        small = auto_candidates(part, small=True)
+        assert AUTO_FALLBACK in small and set(small) <= set(METHODS) and "identity" not in small
+    assert all(METHODS[m].kind == "location-scale" for m in auto_candidates("regressor", small=True))
     samples = miscalibrated_samples(600, 3)
     for name, spec in METHODS.items():  # every registered method fits, round-trips and says what it is
         cs = CalibratorSet(name).fit(samples)

@@ -327,6 +327,15 @@ def test_the_guard_takes_the_widest_score_when_no_rank_bounds_the_level():
     assert 0.92 <= np.mean(cover) <= 0.975, np.mean(cover)
 
 
+def test_the_guard_is_finite_from_two_samples_per_fold():
+    from calibrators.regression import GUARD_EDGE
+
+    rng = np.random.default_rng(4)
+    y = 0.5 * rng.standard_normal(10)  # light tails: the widest cross-fitted score stays off the edge
+    c = RegressorCalibrator(GUARDED).fit(np.zeros(10), np.ones(10), y)
+    assert 0.95 <= c.guard_level_ < 1.0 - GUARD_EDGE
+
+
 def test_the_guard_widens_to_its_edge_below_two_samples_per_fold():
     from calibrators.regression import GUARD_EDGE
 
