@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor
@@ -89,6 +90,37 @@ def split_ids(n: int) -> dict[str, list[str]]:
     return {"train": train, "val": val, "recal": val[0::2], "eval": val[1::2], "trainval": ids}
 
 
+# the sources that decide a world's frames: the simulator (not its realism report) and the KITTI writer
+_WORLD_SOURCES = (
+    "sim/camera.py",
+    "sim/generate.py",
+    "sim/profiles.py",
+    "sim/raycast.py",
+    "sim/scene.py",
+    "kitti.py",
+)
+UNRECORDED = "unrecorded (the world was begun before its stamp named the simulator)"
+
+
+def simulator_digest() -> str:
+    """The first 16 hex digits of the sha256 of the sources that write a world's frames, in a fixed
+    order: a world's stamp names it, so that frames written by two versions of that code never share a
+    root. Any edit of those files changes it, a comment's too: that errs on the side of not mixing."""
+    h = hashlib.sha256()
+    base = Path(__file__).resolve().parents[1]
+    for rel in _WORLD_SOURCES:
+        h.update(rel.encode() + b"\0" + (base / rel).read_bytes() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def _recorded_simulator(readme: Path) -> str | None:
+    """The ``simulator=`` of an existing world's stamp (None: a stamp older than that line)."""
+    for line in readme.read_text().splitlines():
+        if line.startswith("simulator="):
+            return line.removeprefix("simulator=")
+    return None
+
+
 def generate_dataset(
     profile: str,
     frames: int,
@@ -99,23 +131,35 @@ def generate_dataset(
     overrides: dict[str, str] | None = None,
 ) -> Iterator[int] | list[int]:
     """Write ``frames`` frames to ``out`` (velodyne/, label_2/, calib/, ImageSets/). Returns point counts.
-    ``overrides``: profile fields set from text (``with_overrides``); the world's stamp names them, so
-    that, within one simulator version, frames of two different worlds never mix in one root (the stamp
-    does not name the code that wrote the frames: resume a world with the commit that began it)."""
+    ``overrides``: profile fields set from text (``with_overrides``). The world's stamp (README.txt)
+    names the profile, seed, fields and the simulator's digest (:func:`simulator_digest`), so that frames
+    of two different worlds, or of two versions of the simulator, never mix in one root: resuming refuses
+    either. A world stamped before the digest was recorded resumes as ``simulator=unrecorded``."""
     overrides = dict(overrides or {})
     prof = with_overrides(get_profile(profile), overrides)  # refuse a bad field before writing anything
     root = Path(out)
     changed = f" set={overrides_text(prof, overrides)}" if overrides else ""
     stamp = f"calidet synthetic LiDAR world: profile={profile} seed={seed}{changed}\n"
     readme = root / "README.txt"
-    if readme.is_file() and not readme.read_text().startswith(stamp):  # before anything is written
-        raise ValueError(f"{root} holds another world ({readme.read_text().splitlines()[0]}); not mixing")
+    simulator = simulator_digest()
+    if readme.is_file():  # refused before anything is written
+        if not readme.read_text().startswith(stamp):
+            raise ValueError(f"{root} holds another world ({readme.read_text().splitlines()[0]}); not mixing")
+        recorded = _recorded_simulator(readme)
+        if recorded is None or recorded == UNRECORDED:
+            simulator = UNRECORDED  # what wrote its first frames is not known: it stays unknown
+        elif recorded != simulator:
+            raise ValueError(
+                f"{root} was begun by simulator {recorded}, this is {simulator} (detector/sim changed); "
+                "not mixing: write the world to a new root"
+            )
     for sub in ("velodyne", "label_2", "calib", "ImageSets"):
         (root / sub).mkdir(parents=True, exist_ok=True)
     for name, ids in split_ids(frames).items():
         (root / "ImageSets" / f"{name}.txt").write_text("".join(i + "\n" for i in ids))
     readme.write_text(
-        stamp + f"frames={frames}\nKITTI object format; LiDAR frame x forward, y left, z up.\n"
+        stamp
+        + f"simulator={simulator}\nframes={frames}\nKITTI object format; LiDAR frame x forward, y left, z up.\n"
         "Frames already present (calib written last) are kept: rerunning resumes.\n"
     )
     jobs = [(prof, seed, i, str(root)) for i in range(frames)]

@@ -427,3 +427,30 @@ def test_laser_blocks_can_be_set_and_a_refused_world_keeps_its_splits(tmp_path):
             "nuscenes32", 1, 0, tmp_path / "w", workers=1, progress=False, overrides={"traffic": "1.0"}
         )
     assert (tmp_path / "w" / "ImageSets" / "trainval.txt").read_text() == before
+
+
+def test_a_world_names_its_simulator_and_refuses_another_version(tmp_path):
+    """The stamp records the digest of the simulator's sources; resuming with other sources (a README
+    that names another digest) is refused before anything is written, and a world stamped before the
+    digest existed resumes as unrecorded, never as today's."""
+    from detector.sim.generate import UNRECORDED, simulator_digest
+
+    root = tmp_path / "w"
+    generate_dataset("nuscenes32", 2, 0, root, workers=1, progress=False)
+    readme = root / "README.txt"
+    assert f"simulator={simulator_digest()}" in readme.read_text().splitlines()
+    generate_dataset("nuscenes32", 2, 0, root, workers=1, progress=False)  # the same code resumes
+    lines = readme.read_text().splitlines()
+    readme.write_text(
+        "\n".join(["simulator=0123456789abcdef" if x.startswith("simulator=") else x for x in lines])
+    )
+    before = readme.read_text(), (root / "ImageSets" / "trainval.txt").read_text()
+    with pytest.raises(ValueError, match="begun by simulator 0123456789abcdef"):
+        generate_dataset("nuscenes32", 3, 0, root, workers=1, progress=False)
+    assert (readme.read_text(), (root / "ImageSets" / "trainval.txt").read_text()) == before
+    assert not (root / "calib" / "000002.txt").exists()
+    readme.write_text("\n".join(x for x in lines if not x.startswith("simulator=")) + "\n")  # an old stamp
+    generate_dataset("nuscenes32", 3, 0, root, workers=1, progress=False)
+    assert f"simulator={UNRECORDED}" in readme.read_text().splitlines()
+    generate_dataset("nuscenes32", 3, 0, root, workers=1, progress=False)  # and stays unrecorded
+    assert f"simulator={UNRECORDED}" in readme.read_text().splitlines()
