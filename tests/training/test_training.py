@@ -231,3 +231,18 @@ def test_the_architecture_comes_from_the_registry():
     assert cfg.arch in ARCHITECTURES and type(build_model(cfg)).__name__ == "PIXOR"
     with pytest.raises(ValueError, match="unknown architecture 'voxelnet'"):
         build_model(TrainConfig.from_dict({**cfg.to_dict(), "arch": "voxelnet"}))
+
+
+def test_every_shipped_config_loads_and_the_fine_tune_ablations_differ_in_one_piece():
+    """configs/*.yaml all parse into TrainConfig (a typo fails here, not hours into a run); each fine-tune
+    ablation is configs/finetune-real.yaml with one piece changed: augmentation off, or ground-truth
+    sampling on."""
+    import dataclasses
+
+    cfgs = {p.stem: TrainConfig.from_yaml(p) for p in sorted((ROOT / "configs").glob("*.yaml"))}
+    assert {"default", "finetune-real", "finetune-real-noaug", "finetune-real-gtsample"} <= set(cfgs)
+    base = dataclasses.asdict(cfgs["finetune-real"])
+    for name, piece in (("finetune-real-noaug", "enabled"), ("finetune-real-gtsample", "gt_sampling")):
+        other = dataclasses.asdict(cfgs[name])
+        assert {k for k in base if base[k] != other[k]} == {"name", "augment"}, name
+        assert {k for k in base["augment"] if base["augment"][k] != other["augment"][k]} == {piece}, name
