@@ -4,11 +4,13 @@
 # the real-domain calibrators, evaluation on held-out kitti64, nuscenes32 and the real frames, the model card.
 # Run from the repository root in the .venv; rerun after an interruption: every step resumes or is skipped.
 # REAL points at the real KITTI root (read in place, never copied).
-# The shipped models/default (ONNX 12aace8d) was made by this recipe on 1f78af7's simulator. Today's code
-# writes that world bit for bit with the profile fields below (calidet simulate --set; frames 0-3 checked
-# against the world the default trained on), so with no data/kitti64 yet the script writes the shipped
-# default's world, not today's (front yards since a71cdf9, kerbside headings since 660d7a5, glass since
-# e04dad7). TODAYS_WORLD=1 writes today's instead. data/kitti64/SIMULATOR_COMMIT records the commit and the
+# The shipped models/default was made by this recipe on 4b92e8b's simulator with four profile fields set
+# (calidet simulate --set): 1f78af7's layout (no front yards, the traffic of then) with the kerbside
+# headings of 660d7a5 and the car windows of e04dad7, which pass 40 % of the rays. Today's code writes that
+# world bit for bit (frames 0-1 checked against the world the default trained on), so with no data/kitti64
+# yet the script writes the shipped default's world, not today's (front yards since a71cdf9).
+# TODAYS_WORLD=1 writes today's instead. The previous default (ONNX 12aace8d) trained on 1f78af7's world:
+# add --set parked_with_traffic=None --set glass_transmit=0 to the four. data/kitti64/SIMULATOR_COMMIT records the commit and the
 # settings for the model card; an existing data/kitti64 is kept as it is (SIM_COMMIT= names its simulator
 # if the file is missing).
 set -euo pipefail
@@ -16,14 +18,13 @@ CAL=${CAL:-.venv/bin/calidet}
 REAL=${REAL:-../shared/data/real/kitti}
 # shell words, single-quoted where they hold anything but plain characters (for the card and the record)
 words() { for a in "$@"; do case $a in *[!A-Za-z0-9_=.,/:-]*) printf "'%s' " "$a" ;; *) printf '%s ' "$a" ;; esac; done; }
-WORLD=(--set "building_setback=(0.0, 3.0)" --set yard_fence=0 --set "yard_bushes=(0, 0)" --set traffic=0.7
-  --set parked_with_traffic=None --set glass_transmit=0)
+WORLD=(--set "building_setback=(0.0, 3.0)" --set yard_fence=0 --set "yard_bushes=(0, 0)" --set traffic=0.7)
 [ "${TODAYS_WORLD:-0}" = 1 ] && WORLD=()
 if ! { [ -f data/kitti64/ImageSets/eval.txt ] && [ -f data/kitti64/calib/002999.txt ]; }; then
   $CAL simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 "${WORLD[@]}"
   # which simulator wrote this world (outside a git checkout: unrecorded), and with which settings
   { git rev-parse --short HEAD 2>/dev/null || echo unrecorded; } | tr -d '\n' > data/kitti64/SIMULATOR_COMMIT
-  [ ${#WORLD[@]} -eq 0 ] || echo " with 1f78af7's world settings ($(words "${WORLD[@]}"))" >> data/kitti64/SIMULATOR_COMMIT
+  [ ${#WORLD[@]} -eq 0 ] || echo " with the shipped default's world settings ($(words "${WORLD[@]}"))" >> data/kitti64/SIMULATOR_COMMIT
 fi
 SIM_CMD="calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 $(words "${WORLD[@]}")"
 SIM_COMMIT=${SIM_COMMIT:-$(cat data/kitti64/SIMULATOR_COMMIT 2>/dev/null || echo "unrecorded")}
@@ -40,6 +41,7 @@ $CAL evaluate --bundle runs/pretrained --data data/kitti64 --split eval --out re
 # 2. few-shot real adaptation: out-of-fold figures in runs/real/adapt.json, the shipped fine-tune runs/real/all
 [ -f runs/real/adapt.json ] ||
   $CAL adapt --init runs/default/last.pt --real "$REAL" --out runs/real --mix-data data/kitti64
+cp runs/real/adapt.json reports/default/adapt.json  # the out-of-fold record, kept with the reports
 
 # 3. the shipped bundle: calibrators fitted on the out-of-fold real samples (the fit /v1/recalibrate runs), each kept only where its cross-fit beat none
 $CAL export --checkpoint runs/real/all/last.pt --out models/default --samples runs/real/oof_samples.npz --cross-fit runs/real/adapt.json --name default
@@ -61,10 +63,12 @@ $CAL modelcard --bundle models/default \
   --stage "661d60a9's pre-training + the real fine-tune, simulated mix 0.5 (not shipped; real in-sample; kitti64 of 6028e38)=reports/default-mix05/real_dev_seen/metrics.json,reports/default-mix05/kitti64_eval/metrics.json" \
   --stage "661d60a9's pre-training + the real fine-tune, mix 2.0, lr 0.0005 (that is 661d60a9, the previous default; real in-sample; 1f78af7's kitti64, not trained on)=reports/previous-661d60a9/real_dev_seen/metrics.json,reports/previous-661d60a9/kitti64_eval_1f78af7/metrics.json" \
   --stage "d387d7f5: the same recipe on 0c0d0d7's world (dark vehicles; not shipped; real in-sample; its own kitti64)=reports/candidate-newworld/real_dev_seen/metrics.json,reports/candidate-newworld/kitti64_eval/metrics.json" \
-  --stage "pre-trained on 1f78af7's world (+ KITTI-like layout, car body inset), 3 + 10 epochs: no real frame seen=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \
-  --stage "+ the real fine-tune, mix 2.0, lr 0.0005 (shipped; real figure in-sample, see the out-of-fold section)=reports/default/real_dev_seen/metrics.json,reports/default/kitti64_eval/metrics.json" \
+  --stage "12aace8d pre-trained on 1f78af7's world (+ KITTI-like layout, car body inset), 3 + 10 epochs: no real frame seen=reports/previous-12aace8d/pretrained_real_dev/metrics.json,reports/previous-12aace8d/pretrained_kitti64_eval/metrics.json" \
+  --stage "+ the real fine-tune, mix 2.0, lr 0.0005 (that is 12aace8d, the previous default; real in-sample; 1f78af7's kitti64)=reports/previous-12aace8d/real_dev_seen/metrics.json,reports/previous-12aace8d/kitti64_eval/metrics.json" \
   --stage "not shipped: pre-trained on a71cdf9's world (front yards) by the same recipe: no real frame seen; its own kitti64=reports/candidate-frontyards/pretrained_real_dev/metrics.json,reports/candidate-frontyards/pretrained_kitti64_eval/metrics.json" \
   --stage "not shipped: pre-trained on 1f78af7's world with ground-truth sampling (configs/default-gtsample.yaml, the sampler before ground alignment): no real frame seen=reports/ablation-gtsample-pretrain/pretrained_real_dev/metrics.json,reports/ablation-gtsample-pretrain/pretrained_kitti64_eval/metrics.json" \
+  --stage "pre-trained on 1f78af7's world + kerbside headings + windows passing 40 % of the rays (4b92e8b, four --set values), 3 + 10 epochs: no real frame seen; its own kitti64=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \
+  --stage "+ the real fine-tune, mix 2.0, lr 0.0005 (shipped; real figure in-sample, see the out-of-fold section)=reports/default/real_dev_seen/metrics.json,reports/default/kitti64_eval/metrics.json" \
   --report "kitti64 held-out=reports/default/kitti64_eval/metrics.json" \
   --report "nuscenes32 (domain shift)=reports/default/nuscenes32_eval/metrics.json" \
   --report "real KITTI dev frames (seen in fine-tuning: in-sample)=reports/default/real_dev_seen/metrics.json" \
@@ -80,14 +84,15 @@ $CAL modelcard --bundle models/default \
   --command "calidet evaluate --bundle models/default --data ../shared/data/real/kitti --split dev --out reports/default/real_dev_seen" \
   --command "python benchmarks/real_refit.py --bundle runs/pretrained --both-halves --methods $M --out reports/default/real_refit_pretrained" \
   --command "python benchmarks/real_refit.py --unseen runs/real --methods $M --out reports/default/real_refit_unseen" \
-  --command "# the two pre-training rows marked not shipped (not rebuilt by this script):" \
+  --command "# the pre-training rows marked not shipped, and the fine-tune ablations (not rebuilt by this script):" \
   --command "WORLD=data/kitti64 REPORT=reports/ablation-gtsample-pretrain bash scripts/pretrain_candidate.sh gtsample configs/default-gtsample.yaml" \
   --command "REPORT=reports/candidate-frontyards bash scripts/pretrain_candidate.sh frontyards -- --set parked_with_traffic=None --set glass_transmit=0" \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
   --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
-  --fine-tune-ablation "the shipped fine-tune on 12aace8d's pre-training (1f78af7's world)=reports/ablation-gtsample-finetune/baseline_adapt.json" \
-  --fine-tune-ablation "the same + ground-truth sampling (configs/finetune-real-gtsample.yaml)=reports/ablation-gtsample-finetune/adapt.json" \
+  --fine-tune-ablation "12aace8d's fine-tune on its pre-training (1f78af7's world; cross-fit by auto before 2026-12-14)=reports/ablation-gtsample-finetune/baseline_adapt.json" \
+  --fine-tune-ablation "the same + ground-truth sampling (configs/finetune-real-gtsample.yaml; auto before 2026-12-14)=reports/ablation-gtsample-finetune/adapt.json" \
+  --fine-tune-ablation "the shipped fine-tune on the shipped pre-training (+ headings and windows)=reports/default/adapt.json" \
   --note "${CARD_NOTE:-Pre-trained on the kitti64 world in data/kitti64, written by calidet simulate at commit $SIM_COMMIT, 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads. The epoch times include whatever else the machine ran meanwhile.}"
 
 # 5. the int8 serving option: an int8 copy of models/default, output heads float, activation ranges and
