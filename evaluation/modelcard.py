@@ -112,9 +112,9 @@ def _ablation_rows(ablations: dict[str, str | Path]) -> list[str]:
     lines = [
         "## The real fine-tune, piece by piece (out of fold)",
         "",
-        "Each row is a `calidet adapt` run (two cross-fitted folds) from the same pre-trained checkpoint: its"
-        " pooled out-of-fold detections by the official protocol, and each fold's calibrators judged on the"
-        " other fold. One run per row: the fine-tune's own seed noise is not in it.",
+        "Each row is a `calidet adapt` run (two cross-fitted folds) from the pre-trained checkpoint its label"
+        " names: its pooled out-of-fold detections by the official protocol, and each fold's calibrators"
+        " judged on the other fold. One run per row: the fine-tune's own seed noise is not in it.",
         "",
         "| fine-tune | BEV AP@0.7 R40 easy / mod. / hard | mod. per fold | BEV AP@0.5 mod. | cross-fitted avg ECE per fold |",
         "|---|---|---|---|---|",

@@ -24,7 +24,8 @@ if ! { [ -f data/kitti64/ImageSets/eval.txt ] && [ -f data/kitti64/calib/002999.
   $CAL simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 "${WORLD[@]}"
   # which simulator wrote this world (outside a git checkout: unrecorded), and with which settings
   { git rev-parse --short HEAD 2>/dev/null || echo unrecorded; } | tr -d '\n' > data/kitti64/SIMULATOR_COMMIT
-  [ ${#WORLD[@]} -eq 0 ] || echo " with the shipped default's world settings ($(words "${WORLD[@]}"))" >> data/kitti64/SIMULATOR_COMMIT
+  W=$(words "${WORLD[@]}")
+  [ ${#WORLD[@]} -eq 0 ] || echo " with the shipped default's world settings (${W% })" >> data/kitti64/SIMULATOR_COMMIT
 fi
 SIM_CMD="calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 $(words "${WORLD[@]}")"
 SIM_COMMIT=${SIM_COMMIT:-$(cat data/kitti64/SIMULATOR_COMMIT 2>/dev/null || echo "unrecorded")}
@@ -85,14 +86,16 @@ $CAL modelcard --bundle models/default \
   --command "python benchmarks/real_refit.py --bundle runs/pretrained --both-halves --methods $M --out reports/default/real_refit_pretrained" \
   --command "python benchmarks/real_refit.py --unseen runs/real --methods $M --out reports/default/real_refit_unseen" \
   --command "# the pre-training rows marked not shipped, and the fine-tune ablations (not rebuilt by this script):" \
-  --command "WORLD=data/kitti64 REPORT=reports/ablation-gtsample-pretrain bash scripts/pretrain_candidate.sh gtsample configs/default-gtsample.yaml" \
+  --command "WORLD=data/kitti64-1f78af7 REPORT=reports/ablation-gtsample-pretrain bash scripts/pretrain_candidate.sh gtsample configs/default-gtsample.yaml  # data/kitti64-1f78af7: the world of the first command with --set parked_with_traffic=None --set glass_transmit=0 added" \
   --command "REPORT=reports/candidate-frontyards bash scripts/pretrain_candidate.sh frontyards -- --set parked_with_traffic=None --set glass_transmit=0" \
+  --command "cp -r runs/default runs/candidate-glass && CONFIG=configs/finetune-real-noaug.yaml TAG=noaug WORLD=data/kitti64 bash scripts/adapt_candidate.sh glass" \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
   --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
   --fine-tune-ablation "12aace8d's fine-tune on its pre-training (1f78af7's world; cross-fit by auto before 2026-12-14)=reports/ablation-gtsample-finetune/baseline_adapt.json" \
   --fine-tune-ablation "the same + ground-truth sampling (configs/finetune-real-gtsample.yaml; auto before 2026-12-14)=reports/ablation-gtsample-finetune/adapt.json" \
   --fine-tune-ablation "the shipped fine-tune on the shipped pre-training (+ headings and windows)=reports/default/adapt.json" \
+  --fine-tune-ablation "the same with augmentation off (configs/finetune-real-noaug.yaml)=reports/candidate-glass/noaug/adapt.json" \
   --note "${CARD_NOTE:-Pre-trained on the kitti64 world in data/kitti64, written by calidet simulate at commit $SIM_COMMIT, 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads. The epoch times include whatever else the machine ran meanwhile.}"
 
 # 5. the int8 serving option: an int8 copy of models/default, output heads float, activation ranges and
