@@ -20,14 +20,15 @@ REAL=${REAL:-../shared/data/real/kitti}
 words() { for a in "$@"; do case $a in *[!A-Za-z0-9_=.,/:-]*) printf "'%s' " "$a" ;; *) printf '%s ' "$a" ;; esac; done; }
 WORLD=(--set "building_setback=(0.0, 3.0)" --set yard_fence=0 --set "yard_bushes=(0, 0)" --set traffic=0.7)
 [ "${TODAYS_WORLD:-0}" = 1 ] && WORLD=()
+W=$(words "${WORLD[@]}")
+W=${W% }
 if ! { [ -f data/kitti64/ImageSets/eval.txt ] && [ -f data/kitti64/calib/002999.txt ]; }; then
   $CAL simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 "${WORLD[@]}"
   # which simulator wrote this world (outside a git checkout: unrecorded), and with which settings
   { git rev-parse --short HEAD 2>/dev/null || echo unrecorded; } | tr -d '\n' > data/kitti64/SIMULATOR_COMMIT
-  W=$(words "${WORLD[@]}")
-  [ ${#WORLD[@]} -eq 0 ] || echo " with the shipped default's world settings (${W% })" >> data/kitti64/SIMULATOR_COMMIT
+  [ ${#WORLD[@]} -eq 0 ] || echo " with the shipped default's world settings ($W)" >> data/kitti64/SIMULATOR_COMMIT
 fi
-SIM_CMD="calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 $(words "${WORLD[@]}")"
+SIM_CMD="calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 $W"
 SIM_COMMIT=${SIM_COMMIT:-$(cat data/kitti64/SIMULATOR_COMMIT 2>/dev/null || echo "unrecorded")}
 [ -f data/nuscenes32/calib/001999.txt ] ||
   $CAL simulate --profile nuscenes32 --frames 2000 --seed 0 --out data/nuscenes32

@@ -113,9 +113,9 @@ def simulator_digest() -> str:
     return h.hexdigest()[:16]
 
 
-def _recorded_simulator(readme: Path) -> str | None:
+def _recorded_simulator(stamp_text: str) -> str | None:
     """The ``simulator=`` of an existing world's stamp (None: a stamp older than that line)."""
-    for line in readme.read_text().splitlines():
+    for line in stamp_text.splitlines():
         if line.startswith("simulator="):
             return line.removeprefix("simulator=")
     return None
@@ -143,9 +143,10 @@ def generate_dataset(
     readme = root / "README.txt"
     simulator = simulator_digest()
     if readme.is_file():  # refused before anything is written
-        if not readme.read_text().startswith(stamp):
-            raise ValueError(f"{root} holds another world ({readme.read_text().splitlines()[0]}); not mixing")
-        recorded = _recorded_simulator(readme)
+        text = readme.read_text()
+        if not text.startswith(stamp):
+            raise ValueError(f"{root} holds another world ({text.splitlines()[0]}); not mixing")
+        recorded = _recorded_simulator(text)
         if recorded is None or recorded == UNRECORDED:
             simulator = UNRECORDED  # what wrote its first frames is not known: it stays unknown
         elif recorded != simulator:
