@@ -236,7 +236,7 @@ def test_the_architecture_comes_from_the_registry():
 def test_every_shipped_config_loads_and_the_fine_tune_ablations_differ_in_one_piece():
     """configs/*.yaml all parse into TrainConfig (a typo fails here, not hours into a run); each fine-tune
     ablation is configs/finetune-real.yaml with one piece changed: augmentation off, or ground-truth
-    sampling on."""
+    sampling on; the reflectance pair changes only the input channel."""
     import dataclasses
 
     cfgs = {p.stem: TrainConfig.from_yaml(p) for p in sorted((ROOT / "configs").glob("*.yaml"))}
@@ -246,3 +246,12 @@ def test_every_shipped_config_loads_and_the_fine_tune_ablations_differ_in_one_pi
         other = dataclasses.asdict(cfgs[name])
         assert {k for k in base if base[k] != other[k]} == {"name", "augment"}, name
         assert {k for k in base["augment"] if base["augment"][k] != other["augment"][k]} == {piece}, name
+    # the input-channel ablation: a pre-training and its fine-tune, each its base with reflectance input
+    for name, of in (("default-reflectance", "default"), ("finetune-real-reflectance", "finetune-real")):
+        a, b = dataclasses.asdict(cfgs[of]), dataclasses.asdict(cfgs[name])
+        assert {k for k in a if a[k] != b[k]} == {"name", "geometry"}, name
+        assert {k for k in a["geometry"] if a["geometry"][k] != b["geometry"][k]} == {"intensity_channel"}
+        assert (a["geometry"]["intensity_channel"], b["geometry"]["intensity_channel"]) == (
+            "density",
+            "reflectance",
+        )
