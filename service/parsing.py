@@ -92,6 +92,12 @@ async def receive_frames(
                     "labels_too_large",
                     f"a form field exceeds {labels_bytes} bytes, the labels limit (CALIDET_MAX_LABELS_MB)",
                 ) from None
+            if "Too many files" in why:  # far past the frame limit: refused before the parts are read
+                raise APIError(
+                    413,
+                    "too_many_frames",
+                    f"more than {max_frames * 3 + 4} file parts; the frame limit is {max_frames}",
+                ) from None
             raise bad_request(f"malformed multipart body ({exc})") from None
         uploads = [
             v

@@ -203,6 +203,10 @@ def test_bad_upload_and_too_many_frames(service):
     files = [("file", (f"{i}.bin", b"\0" * 16)) for i in range(5)]
     r = httpx.post(service.url + "/v1/detect", files=files, timeout=30)
     assert r.status_code == 413 and "frames" in r.text
+    # far past the limit the multipart parser itself stops: still too many frames, not a malformed body
+    files = [("file", (f"{i}.bin", b"\0" * 16)) for i in range(100)]
+    r = httpx.post(service.url + "/v1/detect", files=files, timeout=30)
+    assert r.status_code == 413 and r.json()["error"] == "too_many_frames", r.text
 
 
 def test_admin_needs_the_token(service):
