@@ -56,8 +56,10 @@ class Method:
     guard_level: float = 0.0
     # ``auto`` below ``MIN_ISOTONIC`` samples compares these only: temperature and Platt scaling for the
     # score; temperature and the recommended map for a regressor (a shift and scale, its PIT map shrunk to
-    # weight n / (n + 300), under 0.25 there, and the conformal guard on its 95 % intervals). From 100 on the
-    # unguarded maps compete, as measured on the 1 % refits (BENCHMARKS.md)
+    # weight n / (n + 300), under 0.25 there, and the conformal guard on its 95 % intervals). From 100 on
+    # every map with ``auto_regressor`` competes, the guarded one among them (CRPS takes it where the
+    # batch's tails are heavier than its map's: 95 % coverage up by up to 0.009 on the 1 % refits, the same
+    # ECE; BENCHMARKS.md)
     small_score: bool = False
     small_regressor: bool = False
 
@@ -155,7 +157,7 @@ METHODS: dict[str, Method] = {
             True,
             True,
             False,
-            False,
+            True,
             "shift and scale, smoothed isotonic shrunk towards it, conformal 95 % intervals",
             shift=True,
             smooth=True,

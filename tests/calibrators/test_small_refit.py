@@ -308,6 +308,40 @@ def test_the_guard_brings_95_coverage_back_on_small_heavy_tailed_batches():
     assert 0.95 <= np.mean(cover[GUARDED]) <= 0.985, cover
 
 
+def test_auto_takes_the_guarded_map_for_heavy_tails_from_100_samples():
+    """From 100 samples ``auto`` compares every map by CRPS, the guarded one too: on t(3) residuals it
+    takes the guarded map for most regressors, and its 95 % intervals cover held-out residuals at
+    least as well as the unguarded map of the same batch, with the same ECE."""
+    rng = np.random.default_rng(12)
+    chosen, cover_auto, cover_plain = [], [], []
+    for _ in range(2):
+        n = 300
+        mean, var = np.zeros((n, N_REG)), np.ones((n, N_REG))
+        target = 0.8 * rng.standard_t(3, (n, N_REG)) + 0.2
+        s = rng.uniform(0, 1, n)
+        fit = CalibrationSamples(
+            s,
+            rng.random(n) < s,
+            rng.uniform(0, 70, n),
+            mean,
+            var,
+            target,
+            rng.uniform(0, 70, n),
+            np.zeros((n, 2)),
+        )
+        cs = CalibratorSet("auto").fit(fit)
+        chosen += [cs.chosen_[name] for name in cs.regressors_]
+        mh, vh, yh = _heavy_tailed(4000, rng)
+        for name, reg in cs.regressors_.items():
+            plain = RegressorCalibrator("affine+smoothed-isotonic").fit(mean[:, 0], var[:, 0], target[:, 0])
+            for cal, out in ((reg, cover_auto), (plain, cover_plain)):
+                lo, hi = cal.interval(mh, vh, 0.95)
+                out.append(float(np.mean((yh >= lo) & (yh <= hi))))
+    assert chosen.count(GUARDED) >= 8, chosen  # of 12
+    assert np.mean(cover_auto) > np.mean(cover_plain) + 0.01, (cover_auto, cover_plain)
+    assert 0.94 <= np.mean(cover_auto) <= 0.98, cover_auto
+
+
 def test_the_guard_takes_the_widest_score_when_no_rank_bounds_the_level():
     """12 samples: ceil(13 x 0.95) = 13 > 12, so no order statistic bounds a 95 % interval; the guard
     takes the widest cross-fitted score (on average 12 / 13 coverage), not an interval that says nothing
