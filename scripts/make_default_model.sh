@@ -12,7 +12,8 @@
 # TODAYS_WORLD=1 writes today's instead. The previous default (ONNX 12aace8d) trained on 1f78af7's world:
 # add --set parked_with_traffic=None --set glass_transmit=0 to the four. data/kitti64/SIMULATOR_COMMIT records the commit and the
 # settings for the model card; an existing data/kitti64 is kept as it is (SIM_COMMIT= names its simulator
-# if the file is missing).
+# if the file is missing). CARD_ONLY=1 skips steps 1-4 and 5's rebuild: only the card, from the committed
+# reports (reports/default/adapt.json is the copy step 2 makes of runs/real/adapt.json).
 set -euo pipefail
 CAL=${CAL:-.venv/bin/calidet}
 REAL=${REAL:-../shared/data/real/kitti}
@@ -22,7 +23,10 @@ WORLD=(--set "building_setback=(0.0, 3.0)" --set yard_fence=0 --set "yard_bushes
 [ "${TODAYS_WORLD:-0}" = 1 ] && WORLD=()
 W=$(words "${WORLD[@]}")
 W=${W% }
-if ! { [ -f data/kitti64/ImageSets/eval.txt ] && [ -f data/kitti64/calib/002999.txt ]; }; then
+CARD_ONLY=${CARD_ONLY:-0}
+PY=${PY:-.venv/bin/python}
+M=temperature,isotonic,conformal,auto,affine+smoothed-isotonic,affine+smoothed-isotonic+conformal
+if [ "$CARD_ONLY" != 1 ] && ! { [ -f data/kitti64/ImageSets/eval.txt ] && [ -f data/kitti64/calib/002999.txt ]; }; then
   $CAL simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 "${WORLD[@]}"
   # which simulator wrote this world (outside a git checkout: unrecorded), and with which settings
   { git rev-parse --short HEAD 2>/dev/null || echo unrecorded; } | tr -d '\n' > data/kitti64/SIMULATOR_COMMIT
@@ -30,6 +34,7 @@ if ! { [ -f data/kitti64/ImageSets/eval.txt ] && [ -f data/kitti64/calib/002999.
 fi
 SIM_CMD="calidet simulate --profile kitti64 --frames 3000 --seed 0 --out data/kitti64 $W"
 SIM_COMMIT=${SIM_COMMIT:-$(cat data/kitti64/SIMULATOR_COMMIT 2>/dev/null || echo "unrecorded")}
+if [ "$CARD_ONLY" != 1 ]; then  # steps 1-4, up to the "fi" after step 4
 [ -f data/nuscenes32/calib/001999.txt ] ||
   $CAL simulate --profile nuscenes32 --frames 2000 --seed 0 --out data/nuscenes32
 
@@ -52,13 +57,12 @@ $CAL evaluate --bundle models/default --data data/nuscenes32 --split eval --limi
 $CAL evaluate --bundle models/default --data "$REAL" --split dev --out reports/default/real_dev_seen
 
 # 4. a user's refit on real frames over /v1/recalibrate, judged on frames neither the model nor the refit saw
-M=temperature,isotonic,conformal,auto,affine+smoothed-isotonic,affine+smoothed-isotonic+conformal
-PY=${PY:-.venv/bin/python}
 $PY benchmarks/real_refit.py --bundle runs/pretrained --real "$REAL/training" --both-halves --methods "$M" --out reports/default/real_refit_pretrained
 $PY benchmarks/real_refit.py --unseen runs/real --real "$REAL/training" --methods "$M" --out reports/default/real_refit_unseen
+fi
 
 $CAL modelcard --bundle models/default \
-  --adapt runs/real/adapt.json \
+  --adapt reports/default/adapt.json \
   --stage "first default (first simulator, reflectance input; its own kitti64 world)=${OLD_REAL:-reports/previous/real_dev/metrics.json},${OLD_SIM:-reports/previous/kitti64_eval/metrics.json}" \
   --stage "default of 12-13 02:40: 3 + 2 epochs on 6028e38's world, then the real fine-tune (real in-sample; 6028e38's kitti64)=reports/previous-3+2/real_dev_seen/metrics.json,reports/previous-3+2/kitti64_eval/metrics.json" \
   --stage "661d60a9 pre-trained: 3 + 10 epochs on 6028e38's world (kitti64 of 6028e38)=reports/previous-661d60a9/pretrained_real_dev/metrics.json,reports/previous-661d60a9/pretrained_kitti64_eval/metrics.json" \
@@ -70,6 +74,7 @@ $CAL modelcard --bundle models/default \
   --stage "not shipped: pre-trained on a71cdf9's world (front yards) by the same recipe: no real frame seen; its own kitti64=reports/candidate-frontyards/pretrained_real_dev/metrics.json,reports/candidate-frontyards/pretrained_kitti64_eval/metrics.json" \
   --stage "not shipped: pre-trained on 1f78af7's world with ground-truth sampling (configs/default-gtsample.yaml, the sampler before ground alignment): no real frame seen=reports/ablation-gtsample-pretrain/pretrained_real_dev/metrics.json,reports/ablation-gtsample-pretrain/pretrained_kitti64_eval/metrics.json" \
   --stage "pre-trained on 1f78af7's world + kerbside headings + windows passing 40 % of the rays (4b92e8b, four --set values), 3 + 10 epochs: no real frame seen; its own kitti64=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \
+  --stage "not shipped: the same pre-training with a reflectance input channel instead of density (configs/default-reflectance.yaml): no real frame seen; the shipped kitti64=reports/candidate-glass-refl/pretrained_real_dev/metrics.json,reports/candidate-glass-refl/pretrained_kitti64_eval/metrics.json" \
   --stage "+ the real fine-tune, mix 2.0, lr 0.0005 (shipped; real figure in-sample, see the out-of-fold section)=reports/default/real_dev_seen/metrics.json,reports/default/kitti64_eval/metrics.json" \
   --report "kitti64 held-out=reports/default/kitti64_eval/metrics.json" \
   --report "nuscenes32 (domain shift)=reports/default/nuscenes32_eval/metrics.json" \
@@ -90,6 +95,7 @@ $CAL modelcard --bundle models/default \
   --command "WORLD=data/kitti64-1f78af7 REPORT=reports/ablation-gtsample-pretrain bash scripts/pretrain_candidate.sh gtsample configs/default-gtsample.yaml  # data/kitti64-1f78af7: the world of the first command with --set parked_with_traffic=None --set glass_transmit=0 added" \
   --command "REPORT=reports/candidate-frontyards bash scripts/pretrain_candidate.sh frontyards -- --set parked_with_traffic=None --set glass_transmit=0" \
   --command "cp -r runs/default runs/candidate-glass && CONFIG=configs/finetune-real-noaug.yaml TAG=noaug WORLD=data/kitti64 bash scripts/adapt_candidate.sh glass" \
+  --command "WORLD=data/kitti64 bash scripts/pretrain_candidate.sh glass-refl configs/default-reflectance.yaml && WORLD=data/kitti64 CONFIG=configs/finetune-real-reflectance.yaml bash scripts/adapt_candidate.sh glass-refl" \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
   --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
@@ -97,6 +103,7 @@ $CAL modelcard --bundle models/default \
   --fine-tune-ablation "the same + ground-truth sampling (configs/finetune-real-gtsample.yaml; auto before 2026-12-14)=reports/ablation-gtsample-finetune/adapt.json" \
   --fine-tune-ablation "the shipped fine-tune on the shipped pre-training (+ headings and windows)=reports/default/adapt.json" \
   --fine-tune-ablation "the same with augmentation off (configs/finetune-real-noaug.yaml)=reports/candidate-glass/noaug/adapt.json" \
+  --fine-tune-ablation "the same fine-tune on the reflectance-input pre-training (configs/finetune-real-reflectance.yaml)=reports/candidate-glass-refl/adapt.json" \
   --note "${CARD_NOTE:-Pre-trained on the kitti64 world in data/kitti64, written by calidet simulate at commit $SIM_COMMIT, 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads. The epoch times include whatever else the machine ran meanwhile.}"
 
 # 5. the int8 serving option: an int8 copy of models/default, output heads float, activation ranges and
@@ -106,6 +113,10 @@ $CAL modelcard --bundle models/default \
 FP_SHA=$($PY -c "from detector.bundle import load_bundle; print(load_bundle('models/default').onnx_sha256)")
 Q=reports/default-int8-${FP_SHA:0:8}
 FROM_SHA=$($PY -c "import json; print(json.load(open('models/default-int8/manifest.json'))['quantization']['from_onnx_sha256'])" 2>/dev/null || true)
+if [ "$CARD_ONLY" = 1 ]; then
+  echo "CARD_ONLY=1: models/default/README.md written, step 5 skipped"
+  exit 0
+fi
 if [ "$FROM_SHA" = "$FP_SHA" ] && [ -f "$Q/int8_float_heads_k64/metrics.json" ] && [ -f "$Q/fp32_simcal_k64/metrics.json" ]; then
   echo "models/default-int8 is the int8 copy of models/default (${FP_SHA:0:8}): step 5 skipped"
   exit 0
