@@ -96,6 +96,7 @@ $CAL modelcard --bundle models/default \
   --command "REPORT=reports/candidate-frontyards bash scripts/pretrain_candidate.sh frontyards -- --set parked_with_traffic=None --set glass_transmit=0" \
   --command "cp -r runs/default runs/candidate-glass && CONFIG=configs/finetune-real-noaug.yaml TAG=noaug WORLD=data/kitti64 bash scripts/adapt_candidate.sh glass" \
   --command "WORLD=data/kitti64 bash scripts/pretrain_candidate.sh glass-refl configs/default-reflectance.yaml && WORLD=data/kitti64 CONFIG=configs/finetune-real-reflectance.yaml bash scripts/adapt_candidate.sh glass-refl" \
+  --command "calidet adapt --config configs/finetune-real-reflectance.yaml --init runs/candidate-glass-refl/last.pt --real ../shared/data/real/kitti --out runs/candidate-glass-refl-real-seed1 --mix-data data/kitti64 --folds-only --seed 1  # then cp its adapt.json to reports/candidate-glass-refl/seed1/" \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
   --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
@@ -104,6 +105,7 @@ $CAL modelcard --bundle models/default \
   --fine-tune-ablation "the shipped fine-tune on the shipped pre-training (+ headings and windows)=reports/default/adapt.json" \
   --fine-tune-ablation "the same with augmentation off (configs/finetune-real-noaug.yaml)=reports/candidate-glass/noaug/adapt.json" \
   --fine-tune-ablation "the same fine-tune on the reflectance-input pre-training (configs/finetune-real-reflectance.yaml)=reports/candidate-glass-refl/adapt.json" \
+  --fine-tune-ablation "the same, seed 1 (calidet adapt --seed 1: one fine-tune's seed noise)=reports/candidate-glass-refl/seed1/adapt.json" \
   --note "${CARD_NOTE:-Pre-trained on the kitti64 world in data/kitti64, written by calidet simulate at commit $SIM_COMMIT, 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads. The epoch times include whatever else the machine ran meanwhile.}"
 
 # 5. the int8 serving option: an int8 copy of models/default, output heads float, activation ranges and

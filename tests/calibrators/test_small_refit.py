@@ -332,8 +332,8 @@ def test_auto_takes_the_guarded_map_for_heavy_tails_from_100_samples():
         cs = CalibratorSet("auto").fit(fit)
         chosen += [cs.chosen_[name] for name in cs.regressors_]
         mh, vh, yh = _heavy_tailed(4000, rng)
-        for name, reg in cs.regressors_.items():
-            plain = RegressorCalibrator("affine+smoothed-isotonic").fit(mean[:, 0], var[:, 0], target[:, 0])
+        for k, reg in enumerate(cs.regressors_.values()):  # each against the plain map of its column
+            plain = RegressorCalibrator("affine+smoothed-isotonic").fit(mean[:, k], var[:, k], target[:, k])
             for cal, out in ((reg, cover_auto), (plain, cover_plain)):
                 lo, hi = cal.interval(mh, vh, 0.95)
                 out.append(float(np.mean((yh >= lo) & (yh <= hi))))
