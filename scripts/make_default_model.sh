@@ -112,13 +112,13 @@ $CAL modelcard --bundle models/default \
 # calibrators from data/kitti64 (so a world simulated at another commit gives another int8 copy: the card
 # names it); scored beside the fp32 model with calibrators refitted the same way. Skipped when
 # models/default-int8 is already the int8 copy of today's models/default and its reports exist.
-FP_SHA=$($PY -c "from detector.bundle import load_bundle; print(load_bundle('models/default').onnx_sha256)")
-Q=reports/default-int8-${FP_SHA:0:8}
-FROM_SHA=$($PY -c "import json; print(json.load(open('models/default-int8/manifest.json'))['quantization']['from_onnx_sha256'])" 2>/dev/null || true)
 if [ "$CARD_ONLY" = 1 ]; then
   echo "CARD_ONLY=1: models/default/README.md written, step 5 skipped"
   exit 0
 fi
+FP_SHA=$($PY -c "from detector.bundle import load_bundle; print(load_bundle('models/default').onnx_sha256)")
+Q=reports/default-int8-${FP_SHA:0:8}
+FROM_SHA=$($PY -c "import json; print(json.load(open('models/default-int8/manifest.json'))['quantization']['from_onnx_sha256'])" 2>/dev/null || true)
 if [ "$FROM_SHA" = "$FP_SHA" ] && [ -f "$Q/int8_float_heads_k64/metrics.json" ] && [ -f "$Q/fp32_simcal_k64/metrics.json" ]; then
   echo "models/default-int8 is the int8 copy of models/default (${FP_SHA:0:8}): step 5 skipped"
   exit 0

@@ -310,8 +310,8 @@ def test_the_guard_brings_95_coverage_back_on_small_heavy_tailed_batches():
 
 def test_auto_takes_the_guarded_map_for_heavy_tails_from_100_samples():
     """From 100 samples ``auto`` compares every map by CRPS, the guarded one too: on t(3) residuals it
-    takes the guarded map for most regressors, and its 95 % intervals cover held-out residuals at
-    least as well as the unguarded map of the same batch, with the same ECE."""
+    takes the guarded map for most regressors, and its 95 % intervals cover held-out residuals better
+    than the unguarded map of the same batch, without reaching an interval that says nothing."""
     rng = np.random.default_rng(12)
     chosen, cover_auto, cover_plain = [], [], []
     for _ in range(2):
