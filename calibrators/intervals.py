@@ -55,7 +55,7 @@ def compute_intervals(
     enc: dict[str, dict[float, tuple[np.ndarray, np.ndarray]]] = {}
     for k, name in enumerate(REGRESSORS):
         cal = calset.regressors_[name]
-        enc[name] = {p: cal.interval(mean[:, k], variance[:, k], p, distance) for p in lv}
+        enc[name] = cal.intervals(mean[:, k], variance[:, k], lv, distance)
     cal_var = calset.calibrated_variance(variance, distance)
     yaw, yaw_sd, _ = heading_geometry(mean, cal_var)
     heading = calset.heading_

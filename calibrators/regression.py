@@ -292,6 +292,16 @@ class RegressorCalibrator:
         q = self.ppf(m, variance, np.array([lo, hi]).reshape((2,) + (1,) * m.ndim))  # both in one pass
         return q[0], q[1]
 
+    def intervals(
+        self, mean, variance, levels: tuple[float, ...], distance=None
+    ) -> dict[float, tuple[np.ndarray, np.ndarray]]:
+        """Central intervals at several levels, ``{level: (lo, hi)}``: :meth:`interval` of each level, in
+        one pass (the served path asks for two levels of six regressors per request)."""
+        qs = [q for level in levels for q in interval_quantiles(level)]
+        m = np.asarray(mean, dtype=np.float64)
+        q = self.ppf(m, variance, np.array(qs).reshape((len(qs),) + (1,) * m.ndim))
+        return {level: (q[2 * i], q[2 * i + 1]) for i, level in enumerate(levels)}
+
     def calibrated_variance(self, variance, distance=None) -> np.ndarray:
         """Variance of the calibrated distribution (exact for Gaussians, by quantiles otherwise)."""
         return np.asarray(variance, dtype=np.float64) * self.scale_**2 * self.z_var_

@@ -10,6 +10,9 @@ import numpy as np
 
 BOX_DIM = 7
 _EPS = 1e-9
+_CORNER_SIGNS = np.array([[1.0, 1.0, -1.0, -1.0], [-1.0, 1.0, 1.0, -1.0]])  # (l, w) signs, ccw
+_NEXT4 = np.array([1, 2, 3, 0])  # each corner's successor: np.roll(x, -1, axis=1), without its overhead
+_NEXT24 = np.r_[1:24, 0]  # the same over an intersection's 24 candidate vertices
 
 
 def as_boxes(boxes: np.ndarray) -> np.ndarray:
@@ -24,19 +27,13 @@ def as_boxes(boxes: np.ndarray) -> np.ndarray:
 def bev_corners(boxes: np.ndarray) -> np.ndarray:
     """Counter-clockwise BEV corners, shape ``(N, 4, 2)``."""
     b = as_boxes(boxes)
-    half_l, half_w = b[:, 3] / 2, b[:, 4] / 2
-    local = np.stack(
-        [
-            np.stack([half_l, -half_w], -1),
-            np.stack([half_l, half_w], -1),
-            np.stack([-half_l, half_w], -1),
-            np.stack([-half_l, -half_w], -1),
-        ],
-        axis=1,
-    )
-    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
-    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], axis=1)  # (N, 2, 2)
-    return np.einsum("nij,nkj->nki", rot, local) + b[:, None, 0:2]
+    half_l, half_w = b[:, 3:4] / 2, b[:, 4:5] / 2  # (N, 1)
+    lx, ly = half_l * _CORNER_SIGNS[0], half_w * _CORNER_SIGNS[1]  # (N, 4): the corners in the box frame
+    c, s = np.cos(b[:, 6:7]), np.sin(b[:, 6:7])
+    out = np.empty((len(b), 4, 2))
+    out[:, :, 0] = c * lx - s * ly + b[:, 0:1]
+    out[:, :, 1] = s * lx + c * ly + b[:, 1:2]
+    return out
 
 
 def corners_3d(boxes: np.ndarray) -> np.ndarray:
@@ -74,7 +71,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _inside_convex(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
     """Which of ``pts`` (P, K, 2) lie inside the ccw convex ``poly`` (P, 4, 2); shape (P, K)."""
-    edge = np.roll(poly, -1, axis=1) - poly  # (P, 4, 2)
+    edge = poly[:, _NEXT4] - poly  # (P, 4, 2)
     rel = pts[:, :, None, :] - poly[:, None, :, :]  # (P, K, 4, 2)
     return np.all(_cross(edge[:, None], rel) >= -1e-9, axis=-1)
 
@@ -84,8 +81,8 @@ def _intersection_area(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     p_count = a.shape[0]
     if p_count == 0:
         return np.zeros(0)
-    r = np.roll(a, -1, axis=1) - a
-    s = np.roll(b, -1, axis=1) - b
+    r = a[:, _NEXT4] - a
+    s = b[:, _NEXT4] - b
     rxs = _cross(r[:, :, None, :], s[:, None, :, :])  # (P, 4, 4)
     qp = b[:, None, :, :] - a[:, :, None, :]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -105,7 +102,7 @@ def _intersection_area(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     last = pts[np.arange(p_count), np.maximum(count - 1, 0)]
     pad = np.arange(cand.shape[1])[None, :] >= count[:, None]
     pts = np.where(pad[..., None], last[:, None, :], pts)
-    area = 0.5 * np.abs(_cross(pts, np.roll(pts, -1, axis=1)).sum(1))
+    area = 0.5 * np.abs(_cross(pts, pts[:, _NEXT24]).sum(1))
     return np.where(count >= 3, area, 0.0)
 
 

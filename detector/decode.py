@@ -91,22 +91,24 @@ def decode_output(
     so the detections at or above ``min_score`` are exactly those of a full decode; a caller that
     filters by score anyway (the service) saves the NMS rows of everything below.
     """
-    score = np.asarray(score, dtype=np.float64).reshape(geom.output_shape)
-    cand = np.flatnonzero(score >= max(cfg.score_floor, min_score))
+    # the score map is compared in float64 (as the threshold is); the regression maps stay in the model's
+    # dtype and only the candidates' cells are converted (exactly: float32 -> float64 is lossless)
+    flat = np.asarray(score, dtype=np.float64).reshape(geom.output_shape).ravel()
+    cand = np.flatnonzero(flat >= max(cfg.score_floor, min_score))
     if len(cand) > cfg.pre_nms_top:
-        part = np.argpartition(-score.ravel()[cand], cfg.pre_nms_top)[: cfg.pre_nms_top]
+        part = np.argpartition(-flat[cand], cfg.pre_nms_top)[: cfg.pre_nms_top]
         cand = cand[part]
     if len(cand) == 0:
         return Detections()
     ix, iy = np.unravel_index(cand, geom.output_shape)
     pix = geom.pixel_centres(ix, iy)
     mu, sd = np.asarray(norm.mean), np.asarray(norm.std)
-    reg_c = np.asarray(reg, dtype=np.float64).reshape(N_REG, -1)[:, cand].T
-    lv_c = np.asarray(logvar, dtype=np.float64).reshape(N_REG, -1)[:, cand].T
+    reg_c = np.asarray(reg).reshape(N_REG, -1)[:, cand].T.astype(np.float64)
+    lv_c = np.asarray(logvar).reshape(N_REG, -1)[:, cand].T.astype(np.float64)
     mean = mu + sd * reg_c
     var = sd**2 * np.exp(np.clip(lv_c, -30.0, 30.0))
     boxes = decode_boxes(mean, pix, cfg.box_z, cfg.box_h)
-    scores = score.ravel()[cand]
+    scores = flat[cand]
     keep = rotated_nms(boxes, scores, cfg.nms_iou, cfg.max_detections)
     return Detections(
         boxes[keep],

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -36,28 +37,45 @@ _EXACT = 2.0**52  # beyond this a float64 has no fraction left to round
 
 
 def rounded(a: np.ndarray, nd: int) -> list:
-    """``[_r(v, nd) for v in a]`` for a whole array at once (nested lists for 2-D), to the bit: Python's
-    round is the exact decimal rounding (half to even) of the binary value, and ``rint(a * 10**nd) /
-    10**nd`` is the same number wherever ``a * 10**nd`` lies clear of a tie by more than its own
-    rounding error (the division of two exact values is correctly rounded, as strtod is); the few values
-    next to a tie, too large, or not finite go through :func:`_r` itself."""
-    a = np.asarray(a, dtype=np.float64)
-    scale = 10.0**nd
+    """``[_r(v, nd) for v in a]`` for a whole array at once (nested lists for 2-D): :func:`rounded_many`
+    of one array."""
+    return rounded_many([(a, nd)])[0]
+
+
+def rounded_many(groups: Sequence[tuple[np.ndarray, int]]) -> list[list]:
+    """Each ``(array, decimals)`` as :func:`_r` rounds it element by element (nested lists for 2-D), all
+    groups in one vectorised pass, to the bit: Python's round is the exact decimal rounding (half to
+    even) of the binary value, and ``rint(a * 10**nd) / 10**nd`` is the same number wherever
+    ``a * 10**nd`` lies clear of a tie by more than its own rounding error (the division of two exact
+    values is correctly rounded, as strtod is); the few values next to a tie, too large, or not finite
+    go through :func:`_r` itself."""
+    arrays = [np.asarray(a, dtype=np.float64) for a, _ in groups]
+    sizes = [a.size for a in arrays]
+    src = np.concatenate([a.ravel() for a in arrays]) if arrays else np.zeros(0)
+    scale = np.repeat([10.0**nd for _, nd in groups], sizes)
     with np.errstate(over="ignore", invalid="ignore"):
-        t = a * scale
+        t = src * scale
         near_tie = np.abs(t - np.floor(t) - 0.5) <= 1e-9 * np.maximum(1.0, np.abs(t))
         odd = near_tie | ~(np.abs(t) < _EXACT)
         y = np.rint(t) / scale
-    if not odd.any():
-        return y.tolist()
-    flat = y.ravel().tolist()
-    src = a.ravel()
-    for i in np.flatnonzero(odd.ravel()).tolist():
-        flat[i] = _r(src[i], nd)
-    if a.ndim <= 1:
-        return flat
-    cols = a.shape[-1]
-    return [flat[i : i + cols] for i in range(0, len(flat), cols)]
+    fix = np.flatnonzero(odd).tolist()
+    if fix:
+        digits = np.repeat([nd for _, nd in groups], sizes)
+        flat = y.tolist()
+        for i in fix:
+            flat[i] = _r(src[i], int(digits[i]))
+    out = []
+    lo = 0
+    for a, size in zip(arrays, sizes, strict=True):
+        if not fix:
+            out.append(y[lo : lo + size].reshape(a.shape).tolist())
+        elif a.ndim <= 1:
+            out.append(flat[lo : lo + size])
+        else:  # 2-D: rows of the flat list
+            rows, cols = a.shape
+            out.append([flat[lo + r * cols : lo + (r + 1) * cols] for r in range(rows)])
+        lo += size
+    return out
 
 
 def covariance_info(cs: CalibratorSet) -> dict[str, Any]:
@@ -153,29 +171,33 @@ class Engine:
         n, n_reg = len(idx), len(REGRESSORS)
         boxes = det.boxes[idx]
         metric = ("x", "y", "l", "w")
-        r3 = rounded(det.pixel_xy[idx], 3)
-        r4 = rounded(
-            np.column_stack(
-                [boxes[:, :6], *(iv.metric[m][p][k] for p in levels for m in metric for k in (0, 1))]
-            ),
-            4,
+        r3, r4, r5, r6, r8, cov = rounded_many(
+            [
+                (det.pixel_xy[idx], 3),
+                (
+                    np.column_stack(
+                        [boxes[:, :6], *(iv.metric[m][p][k] for p in levels for m in metric for k in (0, 1))]
+                    ),
+                    4,
+                ),
+                (
+                    np.column_stack(
+                        [
+                            scores[idx],
+                            det.scores[idx],
+                            boxes[:, 6],
+                            iv.flip_probability,
+                            iv.estimate["yaw"],
+                            *(iv.yaw_half[p] for p in levels),
+                        ]
+                    ),
+                    5,
+                ),
+                (det.mean[idx], 6),
+                (np.column_stack([det.variance[idx], iv.variance]), 8),
+                (iv.covariance.reshape(n * N_VAR, N_VAR), 8),  # N_VAR rows per detection
+            ]
         )
-        r5 = rounded(
-            np.column_stack(
-                [
-                    scores[idx],
-                    det.scores[idx],
-                    boxes[:, 6],
-                    iv.flip_probability,
-                    iv.estimate["yaw"],
-                    *(iv.yaw_half[p] for p in levels),
-                ]
-            ),
-            5,
-        )
-        r6 = rounded(det.mean[idx], 6)
-        r8 = rounded(np.column_stack([det.variance[idx], iv.variance]), 8)
-        cov = rounded(iv.covariance.reshape(n * N_VAR, N_VAR), 8)  # N_VAR rows per detection
         dists = [dist_names[name] for name in REGRESSORS]
         keys = [f"{p:g}" for p in levels]
         out = []

@@ -260,6 +260,23 @@ def test_vectorised_rounding_is_round_to_the_bit():
     assert all(math.isfinite(v) for v in rounded(np.array([1.5, 2.5]), 0))
 
 
+def test_rounding_several_groups_at_once_is_each_groups_rounding():
+    """rounded_many (the engine's one pass over an answer's numbers) keeps each group's decimals and
+    shape, with and without values that _r must round itself (ties, huge, non-finite)."""
+    from service.engine import rounded_many
+
+    rng = np.random.default_rng(6)
+    plain = [(rng.normal(0, 10, (7, 3)), 3), (rng.normal(0, 1, 5), 8), (rng.normal(0, 1, (0, 4)), 4)]
+    odd = [(np.array([[2.675, np.nan], [1e300, 0.125]]), 2), (np.array([1.0005, -np.inf, 0.5]), 3)]
+    for groups in (plain, odd + plain, plain[:1] + odd):
+        got = rounded_many(groups)
+        want = [
+            [_r(v, nd) for v in a] if a.ndim == 1 else [[_r(v, nd) for v in row] for row in a]
+            for a, nd in groups
+        ]
+        assert json.dumps(got) == json.dumps(want)
+
+
 def test_engine_answers_the_same_json_bytes(default_bundle):
     """The default answer (everything but the timings) of the rewritten engine against the reference
     pipeline: encode_bev + stack, the box-by-box NMS, the in-range count and _frame as they were."""
@@ -336,3 +353,33 @@ def test_an_interval_is_its_two_quantiles_to_the_bit():
             np.testing.assert_array_equal(got[1], cal.ppf(mean[:50], var[:50], hi))
             one = cal.interval(mean[3], var[3], level)
             assert one[0] == cal.ppf(mean[3], var[3], lo) and one[1] == cal.ppf(mean[3], var[3], hi)
+
+
+def test_intervals_at_several_levels_are_each_levels_interval_to_the_bit():
+    """compute_intervals asks each regressor for all levels at once (``intervals``); that is
+    ``interval`` level by level, for every method, conformal ones with their distance bands too."""
+    from calibrators.conformal import ConformalRegressorCalibrator
+    from calibrators.methods import METHODS
+    from calibrators.regression import RegressorCalibrator
+
+    rng = np.random.default_rng(11)
+    n = 600
+    mean, var = rng.normal(0, 1, n), rng.uniform(0.01, 2, n)
+    dist = rng.uniform(0, 70, n)
+    target = mean + rng.normal(0, 1.0 + dist / 40, n) * np.sqrt(var)  # wider far away: bands differ
+    cals = [
+        RegressorCalibrator(m).fit(mean, var, target)
+        for m, s in METHODS.items()
+        if s.kind == "location-scale"
+    ]
+    conformal = ConformalRegressorCalibrator(min_band=50).fit(mean, var, target, dist)
+    assert len(conformal.quantiles_) > 1  # several bands, so the band lookup is exercised
+    cals.append(conformal)
+    levels = (0.5, 0.68, 0.95, 0.999)
+    for cal in cals:
+        got = cal.intervals(mean[:80], var[:80], levels, dist[:80])
+        assert list(got) == list(levels)
+        for level in levels:
+            want = cal.interval(mean[:80], var[:80], level, dist[:80])
+            np.testing.assert_array_equal(got[level][0], want[0])
+            np.testing.assert_array_equal(got[level][1], want[1])
