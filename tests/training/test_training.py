@@ -246,6 +246,11 @@ def test_every_shipped_config_loads_and_the_fine_tune_ablations_differ_in_one_pi
         other = dataclasses.asdict(cfgs[name])
         assert {k for k in base if base[k] != other[k]} == {"name", "augment"}, name
         assert {k for k in base["augment"] if base["augment"][k] != other["augment"][k]} == {piece}, name
+    # the pre-training's augmentation ablation: the default with augmentation switched off as a whole
+    a, b = dataclasses.asdict(cfgs["default"]), dataclasses.asdict(cfgs["default-noaug"])
+    assert {k for k in a if a[k] != b[k]} == {"name", "augment"}
+    assert {k for k in a["augment"] if a["augment"][k] != b["augment"][k]} == {"enabled"}
+    assert b["augment"]["enabled"] is False
     # the input-channel ablation: a pre-training and its fine-tune, each its base with reflectance input
     for name, of in (("default-reflectance", "default"), ("finetune-real-reflectance", "finetune-real")):
         a, b = dataclasses.asdict(cfgs[of]), dataclasses.asdict(cfgs[name])
