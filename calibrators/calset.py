@@ -24,6 +24,7 @@ from .covariance import (
     ellipse_coverage,
     metric_errors,
     metric_sd,
+    normalised_errors,
     pair_values,
     pairwise_correlation,
 )
@@ -382,7 +383,7 @@ class CalibratorSet:
             "correlation": {
                 "source": self.correlation_.source_,
                 "fitted": pair_values(self.correlation_.matrix_),
-                "observed": pair_values(pairwise_correlation(errors / sd)[0]),
+                "observed": pair_values(pairwise_correlation(normalised_errors(errors, sd))[0]),
             },
         }
 

@@ -56,6 +56,14 @@ def metric_sd(mean: np.ndarray, cal_var: np.ndarray, yaw_scale: float = 1.0) -> 
     )
 
 
+def normalised_errors(errors: np.ndarray, sd: np.ndarray) -> np.ndarray:
+    """``errors / sd``, NaN where a standard deviation is not a positive finite number (a heading with
+    no direction: both yaw regressors' means at zero) so that correlations skip those values."""
+    errors, sd = np.asarray(errors, dtype=np.float64), np.asarray(sd, dtype=np.float64)
+    ok = (sd > 0) & np.isfinite(sd)
+    return np.divide(errors, sd, out=np.full(np.broadcast_shapes(errors.shape, sd.shape), np.nan), where=ok)
+
+
 def metric_errors(mean: np.ndarray, target: np.ndarray) -> np.ndarray:
     """(N, 5) true minus predicted x, y, l, w, yaw of matched boxes (encoding means and targets, (N, 6));
     the yaw error is NaN where the heading is flipped (more than pi/2 off): it is conditional on it."""
@@ -190,7 +198,7 @@ class ErrorCorrelation:
         """``cal_var``: the calibrated encoding-space variances the service serves with; ``yaw_scale``:
         the heading calibrator's ``scale_``."""
         errors = metric_errors(mean, target)
-        z = errors / metric_sd(mean, cal_var, yaw_scale)
+        z = normalised_errors(errors, metric_sd(mean, cal_var, yaw_scale))
         self.raw_, n = pairwise_correlation(z)
         self.n_pairs_ = n
         self.matrix_ = clip_to_floor(shrink_to_zero(self.raw_, n, self.shrinkage), self.eig_floor)

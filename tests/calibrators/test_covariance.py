@@ -313,3 +313,26 @@ def test_pairwise_correlation_is_about_zero_and_skips_missing_rows():
     r, _ = pairwise_correlation(np.array([[1.0, 1.0], [1.0, -1.0]]))
     assert r[0, 1] == pytest.approx(0.0)
     assert ErrorCorrelation.load(None).source_.startswith("zero:")
+
+
+def test_a_heading_with_no_direction_is_skipped_by_the_correlations_without_a_warning():
+    """Both yaw regressors' means at zero give the yaw no standard deviation: its normalised errors are
+    NaN (not inf, and no divide-by-zero warning), so the fitted correlations leave that column out."""
+    import warnings
+
+    from calibrators.covariance import ErrorCorrelation, normalised_errors
+
+    np.testing.assert_array_equal(
+        normalised_errors(np.array([[1.0, 2.0, 3.0]]), np.array([[2.0, 0.0, np.inf]])),
+        np.array([[0.5, np.nan, np.nan]]),
+    )
+    rng = np.random.default_rng(3)
+    n = 200
+    mean = rng.normal(0, 0.1, (n, 6))
+    mean[:, :2] = 0.0  # cos and sin of the heading: no direction
+    target = mean + rng.normal(0, 0.2, (n, 6))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        corr = ErrorCorrelation().fit(mean, np.full((n, 6), 0.04), target)
+    assert np.all(np.isfinite(corr.matrix_))
+    assert corr.n_pairs_[0, 4] == 0 and corr.n_pairs_[0, 1] == n  # yaw pairs got no samples
