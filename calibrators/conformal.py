@@ -144,17 +144,18 @@ class ConformalRegressorCalibrator:
         self, mean, variance, levels: tuple[float, ...], distance=None
     ) -> dict[float, tuple[np.ndarray, np.ndarray]]:
         """Central intervals at several levels, ``{level: (lo, hi)}``: :meth:`interval` of each level,
-        with one check of the inputs and one table lookup per level for all bands at once."""
+        with one check of the inputs and each band's |z| quantile looked up once per interval end."""
         m, v = _arrays(mean, variance)
         rows = self._rows(len(m), None if distance is None else np.broadcast_to(distance, m.shape))
         sd = np.sqrt(v)
         grid = np.r_[0.0, GRID]
+        tables = [np.r_[0.0, q] for q in self.quantiles_]
         out = {}
         for level in levels:
             ends = []
             for p in interval_quantiles(level):
                 central = abs(2.0 * p - 1.0)  # as ppf computes it, so the ends are ppf's to the bit
-                zq_band = np.array([np.interp(central, grid, np.r_[0.0, q]) for q in self.quantiles_])
+                zq_band = np.array([np.interp(central, grid, t) for t in tables])
                 zq = np.minimum(zq_band[rows], _BIG)
                 ends.append(m + np.sign(p - 0.5) * zq * sd)
             out[level] = (ends[0], ends[1])

@@ -70,14 +70,15 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _inside_convex(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Which of ``pts`` (P, K, 2) lie inside the ccw convex ``poly`` (P, 4, 2); shape (P, K)."""
+    """Which of ``pts`` (P, K, 2) lie inside the ccw convex quadrilateral ``poly`` (P, 4, 2); shape (P, K)."""
     edge = poly[:, _NEXT4] - poly  # (P, 4, 2)
     rel = pts[:, :, None, :] - poly[:, None, :, :]  # (P, K, 4, 2)
     return np.all(_cross(edge[:, None], rel) >= -1e-9, axis=-1)
 
 
 def _intersection_area(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Intersection area of paired ccw convex quadrilaterals ``a``, ``b`` of shape (P, 4, 2)."""
+    """Intersection area of paired ccw convex quadrilaterals ``a``, ``b`` of shape (P, 4, 2) (quadrilaterals
+    only: the successor tables ``_NEXT4`` / ``_NEXT24`` assume 4 corners and 4 + 4 + 16 candidate vertices)."""
     p_count = a.shape[0]
     if p_count == 0:
         return np.zeros(0)

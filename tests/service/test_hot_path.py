@@ -61,6 +61,24 @@ def nms_reference(boxes, scores, iou_threshold=0.1, max_keep=100):
     return order[np.array(keep, dtype=np.int64)]
 
 
+def corners_reference(boxes):
+    """bev_corners as it was: local corners stacked, rotated by einsum."""
+    b = as_boxes(boxes)
+    half_l, half_w = b[:, 3] / 2, b[:, 4] / 2
+    local = np.stack(
+        [
+            np.stack([half_l, -half_w], -1),
+            np.stack([half_l, half_w], -1),
+            np.stack([-half_l, half_w], -1),
+            np.stack([-half_l, -half_w], -1),
+        ],
+        axis=1,
+    )
+    c, s = np.cos(b[:, 6]), np.sin(b[:, 6])
+    rot = np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], axis=1)
+    return np.einsum("nij,nkj->nki", rot, local) + b[:, None, 0:2]
+
+
 def in_range_reference(pts, geom):
     return int(
         np.count_nonzero(
@@ -373,13 +391,34 @@ def test_intervals_at_several_levels_are_each_levels_interval_to_the_bit():
         if s.kind == "location-scale"
     ]
     conformal = ConformalRegressorCalibrator(min_band=50).fit(mean, var, target, dist)
-    assert len(conformal.quantiles_) > 1  # several bands, so the band lookup is exercised
+    assert len(np.unique(conformal.group_)) > 1  # several band groups, so the band lookup is exercised
     cals.append(conformal)
     levels = (0.5, 0.68, 0.95, 0.999)
     for cal in cals:
-        got = cal.intervals(mean[:80], var[:80], levels, dist[:80])
-        assert list(got) == list(levels)
-        for level in levels:
-            want = cal.interval(mean[:80], var[:80], level, dist[:80])
-            np.testing.assert_array_equal(got[level][0], want[0])
-            np.testing.assert_array_equal(got[level][1], want[1])
+        for d in (dist[:80], None):
+            got = cal.intervals(mean[:80], var[:80], levels, d)
+            assert list(got) == list(levels)
+            for level in levels:
+                want = cal.interval(mean[:80], var[:80], level, d)
+                np.testing.assert_array_equal(got[level][0], want[0])
+                np.testing.assert_array_equal(got[level][1], want[1])
+
+
+def test_box_corners_are_the_einsum_rotation_to_the_bit():
+    """bev_corners (no np.stack / einsum) gives the stacked-and-rotated corners of before, signed zeros
+    included, for any yaw and size."""
+    rng = np.random.default_rng(13)
+    n = 500
+    boxes = np.column_stack(
+        [
+            rng.uniform(-40, 40, (n, 2)),
+            rng.normal(-1, 0.3, n),
+            rng.uniform(0.5, 6, n),
+            rng.uniform(0.5, 3, n),
+            rng.uniform(1, 2, n),
+            np.r_[rng.uniform(-7, 7, n - 6), 0.0, -0.0, np.pi / 2, np.pi, -np.pi, 2 * np.pi],
+        ]
+    )
+    got, want = bev_corners(boxes), corners_reference(boxes)
+    assert got.shape == want.shape == (n, 4, 2)
+    np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
