@@ -75,6 +75,7 @@ $CAL modelcard --bundle models/default \
   --stage "not shipped: pre-trained on 1f78af7's world with ground-truth sampling (configs/default-gtsample.yaml, the sampler before ground alignment): no real frame seen=reports/ablation-gtsample-pretrain/pretrained_real_dev/metrics.json,reports/ablation-gtsample-pretrain/pretrained_kitti64_eval/metrics.json" \
   --stage "pre-trained on 1f78af7's world + kerbside headings + windows passing 40 % of the rays (4b92e8b, four --set values), 3 + 10 epochs: no real frame seen; its own kitti64=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \
   --stage "not shipped: the same pre-training with a reflectance input channel instead of density (configs/default-reflectance.yaml): no real frame seen; the shipped kitti64=reports/candidate-glass-refl/pretrained_real_dev/metrics.json,reports/candidate-glass-refl/pretrained_kitti64_eval/metrics.json" \
+  --stage "not shipped: the same pre-training with augmentation off (configs/default-noaug.yaml): no real frame seen; the shipped kitti64=reports/candidate-glass-noaug/pretrained_real_dev/metrics.json,reports/candidate-glass-noaug/pretrained_kitti64_eval/metrics.json" \
   --stage "+ the real fine-tune, mix 2.0, lr 0.0005 (shipped; real figure in-sample, see the out-of-fold section)=reports/default/real_dev_seen/metrics.json,reports/default/kitti64_eval/metrics.json" \
   --report "kitti64 held-out=reports/default/kitti64_eval/metrics.json" \
   --report "nuscenes32 (domain shift)=reports/default/nuscenes32_eval/metrics.json" \
@@ -97,6 +98,7 @@ $CAL modelcard --bundle models/default \
   --command "cp -r runs/default runs/candidate-glass && CONFIG=configs/finetune-real-noaug.yaml TAG=noaug WORLD=data/kitti64 bash scripts/adapt_candidate.sh glass" \
   --command "WORLD=data/kitti64 bash scripts/pretrain_candidate.sh glass-refl configs/default-reflectance.yaml && WORLD=data/kitti64 CONFIG=configs/finetune-real-reflectance.yaml bash scripts/adapt_candidate.sh glass-refl" \
   --command "calidet adapt --config configs/finetune-real-reflectance.yaml --init runs/candidate-glass-refl/last.pt --real ../shared/data/real/kitti --out runs/candidate-glass-refl-real-seed1 --mix-data data/kitti64 --folds-only --seed 1  # then cp its adapt.json to reports/candidate-glass-refl/seed1/" \
+  --command "WORLD=data/kitti64 bash scripts/pretrain_candidate.sh glass-noaug configs/default-noaug.yaml && WORLD=data/kitti64 bash scripts/adapt_candidate.sh glass-noaug" \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
   --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
@@ -106,6 +108,7 @@ $CAL modelcard --bundle models/default \
   --fine-tune-ablation "the same with augmentation off (configs/finetune-real-noaug.yaml)=reports/candidate-glass/noaug/adapt.json" \
   --fine-tune-ablation "the same fine-tune on the reflectance-input pre-training (configs/finetune-real-reflectance.yaml)=reports/candidate-glass-refl/adapt.json" \
   --fine-tune-ablation "the same, seed 1 (calidet adapt --seed 1: one fine-tune's seed noise)=reports/candidate-glass-refl/seed1/adapt.json" \
+  --fine-tune-ablation "the shipped fine-tune on the augmentation-off pre-training (configs/default-noaug.yaml)=reports/candidate-glass-noaug/adapt.json" \
   --note "${CARD_NOTE:-Pre-trained on the kitti64 world in data/kitti64, written by calidet simulate at commit $SIM_COMMIT, 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads. The epoch times include whatever else the machine ran meanwhile.}"
 
 # 5. the int8 serving option: an int8 copy of models/default, output heads float, activation ranges and
