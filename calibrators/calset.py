@@ -66,8 +66,19 @@ def regressor_from_dict(d: Any, name: str) -> Regressor:
     return _REGRESSOR_KINDS[METHODS[d["method"]].kind if known else "location-scale"].from_dict(d, name)
 
 
-def _folds(n: int, k: int, seed: int) -> list[np.ndarray]:
-    return np.array_split(np.random.default_rng(seed).permutation(n), k)
+def _folds(keys: tuple[np.ndarray, ...], k: int, seed: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``k`` (held-out, fit) index pairs over samples given by their columns ``keys``. The folds are drawn
+    over the samples sorted by their values, and each index array lists its samples in that order, so
+    the same samples in any order get the same folds and the same fits: a refit does not depend on the
+    order its frames were posted in."""
+    canon = np.lexsort(keys)
+    n = len(canon)
+    out = []
+    for part in np.array_split(np.random.default_rng(seed).permutation(n), k):
+        held = np.zeros(n, dtype=bool)
+        held[part] = True
+        out.append((canon[held], canon[~held]))
+    return out
 
 
 def _cv_score_logloss(s, c, method: str, k: int, seed: int) -> float:
@@ -77,8 +88,7 @@ def _cv_score_logloss(s, c, method: str, k: int, seed: int) -> float:
     step map of isotonic regression, which fills fewer bins (benchmarks/one_percent.py, 18 of 20 draws
     chose it; the held-out ECE was 0.0215 against Platt's 0.0164)."""
     total = 0.0
-    for hold in _folds(len(s), k, seed):
-        fit = np.setdiff1d(np.arange(len(s)), hold)
+    for hold, fit in _folds((c, s), k, seed):
         cal = _score_for(method).fit(s[fit], c[fit])
         total += float(np.sum(metrics.log_loss(cal.transform(s[hold]), c[hold])))
     return total / len(s)
@@ -90,8 +100,7 @@ def _cv_reg_crps(m, v, y, d, method: str, k: int, seed: int) -> float:
     fold's ~50 cars is a noisy, improper one."""
     total = 0.0
     levels = metrics.CRPS_LEVELS[:, None]
-    for hold in _folds(len(m), k, seed):
-        fit = np.setdiff1d(np.arange(len(m)), hold)
+    for hold, fit in _folds((d, y, v, m), k, seed):
         cal = _regressor_for(method).fit(m[fit], v[fit], y[fit], d[fit])
         shape = (len(levels), len(hold))
         mh, vh, dh = (np.broadcast_to(a[hold], shape) for a in (m, v, d))

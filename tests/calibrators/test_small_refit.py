@@ -400,3 +400,50 @@ def test_widen_central_level_is_the_composition_of_the_two_maps():
     np.testing.assert_allclose(np.interp(grid, u2, g2), expect, atol=1e-12)
     with pytest.raises(ValueError, match="guard"):
         widen_central_level(u, g, 0.9, 0.95)  # narrower than the level: not a guard
+
+
+def test_auto_does_not_depend_on_the_order_of_its_samples():
+    """The same samples in another order (frames posted in another order, or the service's shuffle)
+    give auto the same cross-validated scores, so the same choices: its folds are drawn over the samples
+    sorted by value, not over their positions."""
+    from calibrators.calset import _cv_reg_crps, _cv_score_logloss
+
+    rng = np.random.default_rng(21)
+    n_cls, n_reg = 400, 150
+    s = rng.uniform(0, 1, n_cls)
+    correct = rng.random(n_cls) < s**1.5
+    mean = rng.normal(0, 0.3, (n_reg, N_REG))
+    var = rng.uniform(0.05, 0.5, (n_reg, N_REG))
+    target = mean + 0.9 * rng.standard_t(4, (n_reg, N_REG)) * np.sqrt(var) + 0.1
+    dist = rng.uniform(0, 70, n_reg)
+    a = CalibrationSamples(
+        s, correct, rng.uniform(0, 70, n_cls), mean, var, target, dist, np.zeros((n_reg, 2))
+    )
+    pc, pr = rng.permutation(n_cls), rng.permutation(n_reg)
+    b = CalibrationSamples(
+        a.scores[pc],
+        a.correct[pc],
+        a.cls_distance[pc],
+        a.mean[pr],
+        a.variance[pr],
+        a.target[pr],
+        a.reg_distance[pr],
+        a.reg_pixel[pr],
+    )
+    c = a.correct.astype(np.float64)
+    for meth in ("affine", "isotonic"):
+        assert _cv_score_logloss(a.scores, c, meth, 5, 0) == pytest.approx(
+            _cv_score_logloss(b.scores, c[pc], meth, 5, 0), rel=1e-12
+        )
+    for meth in ("temperature", "affine+smoothed-isotonic"):
+        k = 2
+        got = _cv_reg_crps(b.mean[:, k], b.variance[:, k], b.target[:, k], b.reg_distance, meth, 5, 0)
+        want = _cv_reg_crps(a.mean[:, k], a.variance[:, k], a.target[:, k], a.reg_distance, meth, 5, 0)
+        assert got == pytest.approx(want, rel=1e-12)
+    fa, fb = CalibratorSet("auto").fit(a), CalibratorSet("auto").fit(b)
+    assert fa.chosen_ == fb.chosen_
+    held = CalibrationSamples(
+        s, correct, a.cls_distance, mean + 0.01, var, target, dist, np.zeros((n_reg, 2))
+    )
+    ta, tb = fa.evaluate(held)["table"], fb.evaluate(held)["table"]
+    assert ta == pytest.approx(tb, rel=1e-9, abs=1e-12)
