@@ -99,6 +99,7 @@ $CAL modelcard --bundle models/default \
   --command "WORLD=data/kitti64 bash scripts/pretrain_candidate.sh glass-refl configs/default-reflectance.yaml && WORLD=data/kitti64 CONFIG=configs/finetune-real-reflectance.yaml bash scripts/adapt_candidate.sh glass-refl" \
   --command "calidet adapt --config configs/finetune-real-reflectance.yaml --init runs/candidate-glass-refl/last.pt --real ../shared/data/real/kitti --out runs/candidate-glass-refl-real-seed1 --mix-data data/kitti64 --folds-only --seed 1  # then cp its adapt.json to reports/candidate-glass-refl/seed1/" \
   --command "WORLD=data/kitti64 bash scripts/pretrain_candidate.sh glass-noaug configs/default-noaug.yaml && WORLD=data/kitti64 bash scripts/adapt_candidate.sh glass-noaug" \
+  --command "calidet adapt --init runs/candidate-glass-noaug/last.pt --real ../shared/data/real/kitti --out runs/candidate-glass-noaug-real-seed1 --mix-data data/kitti64 --folds-only --seed 1  # then cp its adapt.json to reports/candidate-glass-noaug/seed1/" \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
   --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
@@ -109,6 +110,7 @@ $CAL modelcard --bundle models/default \
   --fine-tune-ablation "the same fine-tune on the reflectance-input pre-training (configs/finetune-real-reflectance.yaml)=reports/candidate-glass-refl/adapt.json" \
   --fine-tune-ablation "the same, seed 1 (calidet adapt --seed 1: one fine-tune's seed noise)=reports/candidate-glass-refl/seed1/adapt.json" \
   --fine-tune-ablation "the shipped fine-tune on the augmentation-off pre-training (configs/default-noaug.yaml)=reports/candidate-glass-noaug/adapt.json" \
+  --fine-tune-ablation "the same, seed 1 (calidet adapt --seed 1)=reports/candidate-glass-noaug/seed1/adapt.json" \
   --note "${CARD_NOTE:-Pre-trained on the kitti64 world in data/kitti64, written by calidet simulate at commit $SIM_COMMIT, 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads. The epoch times include whatever else the machine ran meanwhile.}"
 
 # 5. the int8 serving option: an int8 copy of models/default, output heads float, activation ranges and
