@@ -137,14 +137,13 @@ class ConformalRegressorCalibrator:
         return m + np.sign(p - 0.5) * zq * np.sqrt(v)
 
     def interval(self, mean, variance, level: float, distance=None) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = interval_quantiles(level)
-        return self.ppf(mean, variance, lo, distance), self.ppf(mean, variance, hi, distance)
+        return self.intervals(mean, variance, (level,), distance)[level]
 
     def intervals(
         self, mean, variance, levels: tuple[float, ...], distance=None
     ) -> dict[float, tuple[np.ndarray, np.ndarray]]:
-        """Central intervals at several levels, ``{level: (lo, hi)}``: :meth:`interval` of each level,
-        with one check of the inputs and each band's |z| quantile looked up once per interval end."""
+        """Central intervals at several levels, ``{level: (lo, hi)}``: each end is :meth:`ppf` of its
+        quantile level, with one check of the inputs and each band's |z| quantile looked up once per end."""
         m, v = _arrays(mean, variance)
         rows = self._rows(len(m), None if distance is None else np.broadcast_to(distance, m.shape))
         sd = np.sqrt(v)

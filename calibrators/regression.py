@@ -287,16 +287,13 @@ class RegressorCalibrator:
 
     def interval(self, mean, variance, level: float, distance=None) -> tuple[np.ndarray, np.ndarray]:
         """Central ``level`` interval."""
-        lo, hi = interval_quantiles(level)
-        m = np.asarray(mean, dtype=np.float64)
-        q = self.ppf(m, variance, np.array([lo, hi]).reshape((2,) + (1,) * m.ndim))  # both in one pass
-        return q[0], q[1]
+        return self.intervals(mean, variance, (level,), distance)[level]
 
     def intervals(
         self, mean, variance, levels: tuple[float, ...], distance=None
     ) -> dict[float, tuple[np.ndarray, np.ndarray]]:
-        """Central intervals at several levels, ``{level: (lo, hi)}``: :meth:`interval` of each level, in
-        one pass (the served path asks for two levels of six regressors per request)."""
+        """Central intervals at several levels, ``{level: (lo, hi)}``: the quantiles of every level's two
+        ends in one broadcast :meth:`ppf` pass (the served path asks for two levels of six regressors)."""
         qs = [q for level in levels for q in interval_quantiles(level)]
         m = np.asarray(mean, dtype=np.float64)
         q = self.ppf(m, variance, np.array(qs).reshape((len(qs),) + (1,) * m.ndim))

@@ -374,11 +374,12 @@ def test_an_interval_is_its_two_quantiles_to_the_bit():
 
 
 def test_intervals_at_several_levels_are_each_levels_interval_to_the_bit():
-    """compute_intervals asks each regressor for all levels at once (``intervals``); that is
-    ``interval`` level by level, for every method, conformal ones with their distance bands too."""
+    """compute_intervals asks each regressor for all levels at once (``intervals``, which ``interval``
+    also calls): each end is ppf of its quantile level to the bit, for every method, conformal ones with
+    their distance bands too."""
     from calibrators.conformal import ConformalRegressorCalibrator
     from calibrators.methods import METHODS
-    from calibrators.regression import RegressorCalibrator
+    from calibrators.regression import RegressorCalibrator, interval_quantiles
 
     rng = np.random.default_rng(11)
     n = 600
@@ -399,9 +400,9 @@ def test_intervals_at_several_levels_are_each_levels_interval_to_the_bit():
             got = cal.intervals(mean[:80], var[:80], levels, d)
             assert list(got) == list(levels)
             for level in levels:
-                want = cal.interval(mean[:80], var[:80], level, d)
-                np.testing.assert_array_equal(got[level][0], want[0])
-                np.testing.assert_array_equal(got[level][1], want[1])
+                lo, hi = interval_quantiles(level)
+                np.testing.assert_array_equal(got[level][0], cal.ppf(mean[:80], var[:80], lo, d))
+                np.testing.assert_array_equal(got[level][1], cal.ppf(mean[:80], var[:80], hi, d))
 
 
 def test_box_corners_are_the_einsum_rotation_to_the_bit():
