@@ -8,6 +8,10 @@ Arms run in blocks of ``--block`` requests, in a shuffled order each round; the 
 block is discarded (the switch). The answers of every tree must be byte-identical (timings aside).
 
     python benchmarks/bench_detect.py [--requests 40] [--threads 2] [--trees .,/tmp/before] [--inprocess]
+        [--client http.client|httpx]
+
+The client is ``http.client`` on one keep-alive connection (service/loadgen.py: KeepAliveClient) unless
+``--client httpx``, which spends ~3 ms more of these cores per request.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from detector.bundle import load_bundle  # noqa: E402
 from detector.runtime import DetectorRuntime  # noqa: E402
 from detector.sim.generate import simulate_frame  # noqa: E402
 from service.launch import ServiceProcess  # noqa: E402
+from service.loadgen import CLIENTS, Answer, KeepAliveClient  # noqa: E402
 
 STAGES = ("parse", "bev", "inference", "decode_nms", "calibration", "build", "respond", "serialize")
 
@@ -44,7 +49,7 @@ def untimed(body: bytes) -> str:
     return json.dumps(doc)
 
 
-def server_stages(r: httpx.Response) -> dict[str, float]:
+def server_stages(r: Answer) -> dict[str, float]:
     """The service's own stage times of one answer (body timings and its Server-Timing header)."""
     js = r.json()
     fr = js["frames"][0]["timing_ms"]
@@ -68,6 +73,7 @@ def main() -> None:
     ap.add_argument("--trees", default=str(ROOT), help="source trees to serve from, comma-separated")
     ap.add_argument("--inprocess", action="store_true", help="also the pipeline in-process (this tree)")
     ap.add_argument("--env", default="", help="extra CALIDET_ settings for every service, k=v,k=v")
+    ap.add_argument("--client", choices=CLIENTS, default=CLIENTS[0], help="the HTTP client")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     extra = dict(kv.split("=", 1) for kv in args.env.split(",") if kv)
@@ -105,14 +111,21 @@ def main() -> None:
         try:
             for s in services:
                 s.start()
-            clients = [httpx.Client(timeout=60) for _ in services]
+            if args.client == "httpx":
+                clients = [httpx.Client(timeout=60) for _ in services]
 
-            def post(i: int) -> httpx.Response:
-                return clients[i].post(
-                    services[i].url + "/v1/detect",
-                    content=body,
-                    headers={"Content-Type": "application/octet-stream"},
-                )
+                def post(i: int) -> Answer:
+                    r = clients[i].post(
+                        services[i].url + "/v1/detect",
+                        content=body,
+                        headers={"Content-Type": "application/octet-stream"},
+                    )
+                    return Answer(r.status_code, dict(r.headers), r.content)
+            else:
+                lean = [KeepAliveClient(s.url) for s in services]
+
+                def post(i: int) -> Answer:
+                    return lean[i].post("/v1/detect", body, "application/octet-stream")
 
             arms: list[tuple[str, object]] = [
                 ("bare inference", lambda: rt.infer(bev)),
@@ -133,7 +146,7 @@ def main() -> None:
                 stages[name] = {k: [] for k in STAGES}
                 arms.append((name, i))
                 r = post(i)
-                answers[name] = untimed(r.content)
+                answers[name] = untimed(r.body)
                 for _ in range(2):
                     post(i)
             for _name, f in arms:
@@ -157,7 +170,7 @@ def main() -> None:
                             continue
                         lat[name].append(ms)
                         if r is not None:
-                            assert r.status_code == 200, r.text
+                            assert r.status == 200, r.body[:300]
                             for st, v in server_stages(r).items():
                                 stages[name][st].append(v)
         finally:
@@ -166,7 +179,7 @@ def main() -> None:
     bare = statistics.median(lat["bare inference"])
     print(
         f"/v1/detect, {len(pts)} points (kitti64 sim frame), 1 worker x {args.threads} onnxruntime threads, "
-        f"{args.requests} requests per arm in blocks of {args.block}"
+        f"{args.requests} requests per arm in blocks of {args.block}, HTTP client {args.client}"
     )
     print("| arm | p50 ms | p99 ms | p50 / bare inference |")
     print("|---|---|---|---|")

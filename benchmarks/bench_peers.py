@@ -8,7 +8,11 @@ frame as a file upload), its detections checked equal to calidet's. Arms are int
 order each round, and the first request after each switch is discarded.
 
     python benchmarks/bench_peers.py [--splits 1x2,2x1] [--requests 40] [--clients 4] [--seconds 6]
-        [--bentoml /tmp/bento/bin/python]
+        [--bentoml /tmp/bento/bin/python] [--client http.client|httpx]
+
+The HTTP arms' client is ``http.client`` on one keep-alive connection (service/loadgen.py:
+KeepAliveClient; BentoML's multipart body built once), unless ``--client httpx``: httpx spends ~3 ms
+more CPU per request on this machine's cores, which the HTTP arms would otherwise carry.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 
 from detector.sim.generate import simulate_frame  # noqa: E402
 from service.launch import ServiceProcess, free_port  # noqa: E402
-from service.loadgen import run_load  # noqa: E402
+from service.loadgen import CLIENTS, KeepAliveClient, multipart_file, run_load  # noqa: E402
 
 THRESHOLD, LEVELS = 0.1, (0.68, 0.95)
 
@@ -172,26 +176,56 @@ def bentoml_service(python: str, bundle: Path, state: Path, workers: int, thread
         shutil.rmtree(work, ignore_errors=True)
 
 
-def upload_load(url: str, body: bytes, clients: int, seconds: float) -> float:
+def upload_load(url: str, body: bytes, clients: int, seconds: float, client: str) -> float:
     """Closed-loop requests per second of BentoML's /detect (the frame as a file upload)."""
     done = []
     lock = threading.Lock()
     stop = time.perf_counter() + seconds
+    post = _poster(url, client)
 
-    def client() -> None:
-        with httpx.Client(timeout=120) as c:
-            while time.perf_counter() < stop:
-                r = c.post(url + "/detect", files={"points": ("frame.bin", body)})
-                assert r.status_code == 200, r.text
-                with lock:
-                    done.append(1)
+    def one() -> None:
+        while time.perf_counter() < stop:
+            status, text = post("/detect", body, upload=True)
+            assert status == 200, text
+            with lock:
+                done.append(1)
 
-    ts = [threading.Thread(target=client) for _ in range(clients)]
+    ts = [threading.Thread(target=one) for _ in range(clients)]
     for t in ts:
         t.start()
     for t in ts:
         t.join()
     return len(done) / seconds
+
+
+def _poster(url: str, client: str):
+    """``post(path, body, upload=False) -> (status, text)`` over one connection of ``client``; an upload
+    sends ``body`` as BentoML's ``points`` file part."""
+    if client == "httpx":
+        c = httpx.Client(timeout=120)
+
+        def post(path: str, body: bytes, upload: bool = False) -> tuple[int, str]:
+            if upload:
+                r = c.post(url + path, files={"points": ("frame.bin", body)})
+            else:
+                r = c.post(url + path, content=body, headers={"Content-Type": "application/octet-stream"})
+            return r.status_code, r.text
+
+        return post
+    k = KeepAliveClient(url)
+    forms: dict[int, tuple[str, bytes]] = {}
+
+    def post(path: str, body: bytes, upload: bool = False) -> tuple[int, str]:
+        if upload:
+            if id(body) not in forms:
+                forms[id(body)] = multipart_file("points", "frame.bin", body)
+            ctype, data = forms[id(body)]
+        else:
+            ctype, data = "application/octet-stream", body
+        a = k.post(path, data, ctype)
+        return a.status, a.body.decode(errors="replace")
+
+    return post
 
 
 def main() -> None:
@@ -203,6 +237,7 @@ def main() -> None:
     ap.add_argument("--clients", type=int, default=4, help="concurrent clients for the throughput column")
     ap.add_argument("--seconds", type=float, default=6.0, help="per throughput cell")
     ap.add_argument("--bentoml", default=None, help="python of a venv with bentoml: add BentoML as a peer")
+    ap.add_argument("--client", choices=CLIENTS, default=CLIENTS[0], help="the HTTP arms' client")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     body = simulate_frame("kitti64", 0, 0).scan.points.tobytes()
@@ -223,13 +258,11 @@ def main() -> None:
                 if args.bentoml
                 else None
             )
-            client = httpx.Client(timeout=60)
+            to_svc = _poster(svc.url, args.client)
 
-            def http(body=body, client=client, url=svc.url) -> None:
-                r = client.post(
-                    url + "/v1/detect", content=body, headers={"Content-Type": "application/octet-stream"}
-                )
-                assert r.status_code == 200, r.text
+            def http(body=body, post=to_svc) -> None:
+                status, text = post("/v1/detect", body)
+                assert status == 200, text
 
             arms = {
                 "calidet": http,
@@ -237,16 +270,15 @@ def main() -> None:
                 "bare inference": _pipeline(args.bundle, Path(state) / "bare", threads, True),
             }
             if bento is not None:
+                to_bento = _poster(bento, args.client)
 
-                def peer(body=body, client=client, url=bento) -> None:
-                    r = client.post(url + "/detect", files={"points": ("frame.bin", body)})
-                    assert r.status_code == 200, r.text
+                def peer(body=body, post=to_bento) -> None:
+                    status, text = post("/detect", body, upload=True)
+                    assert status == 200, text
 
                 arms["BentoML"] = peer
-                mine = client.post(
-                    svc.url + "/v1/detect", content=body, headers={"Content-Type": "application/octet-stream"}
-                ).json()["frames"][0]["detections"]
-                theirs = client.post(bento + "/detect", files={"points": ("frame.bin", body)}).json()
+                mine = json.loads(to_svc("/v1/detect", body)[1])["frames"][0]["detections"]
+                theirs = json.loads(to_bento("/detect", body, upload=True)[1])
                 if theirs["frames"][0]["detections"] != mine:
                     sys.exit("BentoML's detections differ from calidet's")
             http_arms = (http, arms.get("BentoML"))
@@ -264,20 +296,23 @@ def main() -> None:
                         f() if f in http_arms else f(body)
                         if k:
                             lat[name].append((time.perf_counter() - t) * 1e3)
-            client.close()
             del arms  # the in-process sessions: their memory and threads out of the way
             tput: dict[str, list[float]] = {"calidet": [], "in-process pipeline": []}
             if bento is not None:
                 tput["BentoML"] = []
             order = list(tput) * 2
             rng.shuffle(order)
-            run_load(svc.url, body, clients=args.clients, seconds=1.0)  # warm every worker
+            run_load(
+                svc.url, body, clients=args.clients, seconds=1.0, client=args.client
+            )  # warm every worker
             for name in order:
                 if name == "calidet":
-                    s = run_load(svc.url, body, clients=args.clients, seconds=args.seconds).summary()
+                    s = run_load(
+                        svc.url, body, clients=args.clients, seconds=args.seconds, client=args.client
+                    ).summary()
                     tput[name].append(s["throughput_rps"])
                 elif name == "BentoML":
-                    tput[name].append(upload_load(bento, body, args.clients, args.seconds))
+                    tput[name].append(upload_load(bento, body, args.clients, args.seconds, args.client))
                 else:
                     r = inprocess_load(
                         args.bundle, state, workers, threads, False, body, args.clients, args.seconds
@@ -297,7 +332,8 @@ def main() -> None:
             )
     print(
         f"{len(body) // 16} points, {args.requests} sequential requests per arm; "
-        f"throughput: {args.clients} closed-loop clients, {args.seconds:g} s per cell, 2 cells each"
+        f"throughput: {args.clients} closed-loop clients, {args.seconds:g} s per cell, 2 cells each; "
+        f"HTTP client {args.client}"
     )
     print(f"| split | arm | p50 ms | p99 ms | p50 / bare inference | req/s, {args.clients} clients |")
     print("|---|---|---|---|---|---|")

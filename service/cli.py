@@ -100,15 +100,23 @@ def _loadtest(args: argparse.Namespace) -> int:
     from .loadgen import run_load
 
     body = read_points(args.frame).astype("<f4").tobytes()
-    res = run_load(args.url.rstrip("/"), body, args.clients, args.seconds)
+    res = run_load(args.url.rstrip("/"), body, args.clients, args.seconds, client=args.client)
     print(json.dumps(res.summary()))
     return 0 if not res.errors else 1
 
 
 def register_loadtest(sub: argparse._SubParsersAction) -> None:
+    from .loadgen import CLIENTS
+
     p = sub.add_parser("loadtest", help="N clients POST a frame to a running service for a bounded time")
     p.add_argument("--url", default="http://127.0.0.1:8000", help="the running service")
     p.add_argument("--frame", type=Path, required=True, help="a point file (.bin, .pcd.bin, .pcd, .npy)")
     p.add_argument("--clients", type=int, default=8, help="concurrent clients")
     p.add_argument("--seconds", type=float, default=30.0, help="how long to send")
+    p.add_argument(
+        "--client",
+        choices=CLIENTS,
+        default=CLIENTS[0],
+        help="HTTP client of each sender (http.client: ~1 ms of CPU a 1.9 MB request, httpx ~4)",
+    )
     p.set_defaults(func=_loadtest)

@@ -1,16 +1,105 @@
 """A bounded closed-loop load generator for a running service (``calidet loadtest``): N clients POST
 the same frame to /v1/detect for a fixed time; 200s, 503s (shed by the concurrency limit) and anything
-else (errors) are counted apart, with latency percentiles of the answered requests."""
+else (errors) are counted apart, with latency percentiles of the answered requests.
+
+The clients are :class:`KeepAliveClient` (``http.client``, one connection each) unless ``httpx`` is
+asked for: a load generator shares the server's cores, and httpx spends about 4 ms of CPU on a 1.9 MB
+request where ``http.client`` spends about 1 (BENCHMARKS.md), time a benchmark would charge to the
+server."""
 
 from __future__ import annotations
 
+import http.client
+import json
+import secrets
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
+from urllib.parse import urlsplit
 
-import httpx
 import numpy as np
+
+if TYPE_CHECKING:
+    import httpx
+
+CLIENTS = ("http.client", "httpx")
+
+
+class Answer(NamedTuple):
+    status: int
+    headers: dict[str, str]  # names lower-cased
+    body: bytes
+
+    def json(self) -> Any:
+        return json.loads(self.body)
+
+
+class KeepAliveClient:
+    """POSTs over one keep-alive HTTP/1.1 connection (``http.client``, Nagle off): the body leaves in
+    one ``sendall`` of the caller's bytes (no copy, no chunking), the answer is read whole. A connection the server closed (``Connection: close``, an
+    idle timeout) is opened again once, on the next request."""
+
+    def __init__(self, url: str, timeout: float = 120.0) -> None:
+        parts = urlsplit(url)
+        if parts.scheme != "http" or not parts.hostname:
+            raise ValueError(f"an http:// URL is needed, not {url!r}")
+        self.host, self.port = parts.hostname, parts.port or 80
+        self.prefix = parts.path.rstrip("/")
+        self.timeout = timeout
+        self._conn: http.client.HTTPConnection | None = None
+
+    def post(self, path: str, body: bytes, content_type: str) -> Answer:
+        """The answer to ``POST path``; an answer sent before the server stopped reading (a 413 by
+        Content-Length) is returned as well, when it can still be read."""
+        headers = {"Content-Type": content_type, "Content-Length": str(len(body))}
+        for attempt in (0, 1):
+            fresh = self._conn is None
+            if fresh:
+                self._conn = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout)
+            try:
+                try:
+                    self._conn.request("POST", self.prefix + path, body=body, headers=headers)
+                except (BrokenPipeError, ConnectionResetError):
+                    if not fresh:
+                        raise  # a stale keep-alive connection: open another
+                    early = self._early_answer()
+                    if early is None:
+                        raise
+                    return early
+                resp = self._conn.getresponse()
+                data = resp.read()
+            except (ConnectionError, http.client.RemoteDisconnected, http.client.BadStatusLine):
+                self.close()
+                if fresh or attempt:  # a new connection failed: the server's answer, not a stale socket
+                    raise
+                continue
+            if resp.will_close:
+                self.close()
+            return Answer(resp.status, {k.lower(): v for k, v in resp.getheaders()}, data)
+        raise AssertionError("unreachable")
+
+    def _early_answer(self) -> Answer | None:
+        """What the server said before it closed a connection we were still sending on, if anything."""
+        assert self._conn is not None
+        try:
+            resp = self._conn.getresponse()
+            return Answer(resp.status, {k.lower(): v for k, v in resp.getheaders()}, resp.read())
+        except (OSError, http.client.HTTPException):
+            return None
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def __enter__(self) -> KeepAliveClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 @dataclass
@@ -42,40 +131,71 @@ class LoadResult:
         }
 
 
+def _httpx_post(c: httpx.Client, url: str, body: bytes, content_type: str) -> Answer:
+    r = c.post(url, content=body, headers={"Content-Type": content_type})
+    return Answer(r.status_code, dict(r.headers), r.content)
+
+
 def run_load(
-    url: str, body: bytes, clients: int, seconds: float, content_type: str = "application/octet-stream"
+    url: str,
+    body: bytes,
+    clients: int,
+    seconds: float,
+    content_type: str = "application/octet-stream",
+    client: str = "http.client",
 ) -> LoadResult:
-    """``clients`` threads, each with its own connection, send requests back to back for ``seconds``."""
+    """``clients`` threads, each with its own connection (``client``: one of :data:`CLIENTS`), send
+    requests back to back for ``seconds``."""
+    if client not in CLIENTS:
+        raise ValueError(f"unknown client {client!r}: expected one of {', '.join(CLIENTS)}")
+    import httpx
+
     res = LoadResult(clients, seconds)
     lock = threading.Lock()
     stop_at = time.perf_counter() + seconds
 
-    def client() -> None:
-        with httpx.Client(timeout=120) as c:
+    def one() -> None:
+        with KeepAliveClient(url) if client == "http.client" else httpx.Client(timeout=120) as c:
             while time.perf_counter() < stop_at:
                 t = time.perf_counter()
                 try:
-                    r = c.post(url + "/v1/detect", content=body, headers={"Content-Type": content_type})
-                except httpx.HTTPError as exc:
+                    if isinstance(c, KeepAliveClient):
+                        status, _, data = c.post("/v1/detect", body, content_type)
+                    else:
+                        status, _, data = _httpx_post(c, url + "/v1/detect", body, content_type)
+                except (httpx.HTTPError, OSError, http.client.HTTPException) as exc:
                     with lock:
                         res.errors.append(f"{type(exc).__name__}: {exc}")
                     continue
                 dt = time.perf_counter() - t
                 with lock:
-                    if r.status_code == 200:
+                    if status == 200:
                         res.ok_latency.append(dt)
-                        res.versions.add(int(r.json()["calibration_version"]))
-                    elif r.status_code == 503:
+                        res.versions.add(int(json.loads(data)["calibration_version"]))
+                    elif status == 503:
                         res.shed_latency.append(dt)
                         time.sleep(0.05)  # what a polite client does with Retry-After, shortened
                     else:
-                        res.errors.append(f"{r.status_code}: {r.text[:200]}")
+                        res.errors.append(f"{status}: {data[:200].decode(errors='replace')}")
 
     t0 = time.perf_counter()
-    threads = [threading.Thread(target=client) for _ in range(clients)]
+    threads = [threading.Thread(target=one) for _ in range(clients)]
     for th in threads:
         th.start()
     for th in threads:
         th.join()
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def multipart_file(field: str, filename: str, data: bytes) -> tuple[str, bytes]:
+    """A ``multipart/form-data`` body of one file part: its Content-Type (with the boundary) and bytes,
+    built once so that a benchmark's client does not rebuild it per request."""
+    boundary = "calidet-" + secrets.token_hex(16)
+    while boundary.encode() in data:  # the delimiter must not occur in the part
+        boundary = "calidet-" + secrets.token_hex(16)
+    head = (
+        f'--{boundary}\r\nContent-Disposition: form-data; name="{field}"; filename="{filename}"\r\n'
+        "Content-Type: application/octet-stream\r\n\r\n"
+    ).encode()
+    return f"multipart/form-data; boundary={boundary}", head + data + f"\r\n--{boundary}--\r\n".encode()
