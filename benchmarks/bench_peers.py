@@ -37,6 +37,7 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import orjson
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -75,7 +76,7 @@ def _pipeline(bundle_dir: Path, state: Path, threads: int, bare: bool):
 
     def run(body: bytes) -> None:
         result = engine.detect([parse_raw(body, "kitti", "body", 400_000)], THRESHOLD, LEVELS, True)
-        json.dumps(result, separators=(",", ":"), allow_nan=False).encode()
+        orjson.dumps(result, option=orjson.OPT_SERIALIZE_NUMPY)  # as the service serialises it
 
     return run
 
