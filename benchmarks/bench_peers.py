@@ -182,14 +182,17 @@ def upload_load(url: str, body: bytes, clients: int, seconds: float, client: str
     done = []
     lock = threading.Lock()
     stop = time.perf_counter() + seconds
-    post = _poster(url, client)
 
     def one() -> None:
-        while time.perf_counter() < stop:
-            status, text = post("/detect", body, upload=True)
-            assert status == 200, text
-            with lock:
-                done.append(1)
+        post, close = _poster(url, client)  # a connection per client thread
+        try:
+            while time.perf_counter() < stop:
+                status, text = post("/detect", body, upload=True)
+                assert status == 200, text
+                with lock:
+                    done.append(1)
+        finally:
+            close()
 
     ts = [threading.Thread(target=one) for _ in range(clients)]
     for t in ts:
@@ -200,8 +203,8 @@ def upload_load(url: str, body: bytes, clients: int, seconds: float, client: str
 
 
 def _poster(url: str, client: str):
-    """``post(path, body, upload=False) -> (status, text)`` over one connection of ``client``; an upload
-    sends ``body`` as BentoML's ``points`` file part."""
+    """``(post, close)``: ``post(path, body, upload=False) -> (status, text)`` over one connection of
+    ``client``, for one thread; an upload sends ``body`` as BentoML's ``points`` file part."""
     if client == "httpx":
         c = httpx.Client(timeout=120)
 
@@ -212,7 +215,7 @@ def _poster(url: str, client: str):
                 r = c.post(url + path, content=body, headers={"Content-Type": "application/octet-stream"})
             return r.status_code, r.text
 
-        return post
+        return post, c.close
     k = KeepAliveClient(url)
     forms: dict[int, tuple[str, bytes]] = {}
 
@@ -226,7 +229,7 @@ def _poster(url: str, client: str):
         a = k.post(path, data, ctype)
         return a.status, a.body.decode(errors="replace")
 
-    return post
+    return post, k.close
 
 
 def main() -> None:
@@ -259,7 +262,8 @@ def main() -> None:
                 if args.bentoml
                 else None
             )
-            to_svc = _poster(svc.url, args.client)
+            to_svc, close_svc = _poster(svc.url, args.client)
+            stack.callback(close_svc)
 
             def http(body=body, post=to_svc) -> None:
                 status, text = post("/v1/detect", body)
@@ -271,7 +275,8 @@ def main() -> None:
                 "bare inference": _pipeline(args.bundle, Path(state) / "bare", threads, True),
             }
             if bento is not None:
-                to_bento = _poster(bento, args.client)
+                to_bento, close_bento = _poster(bento, args.client)
+                stack.callback(close_bento)
 
                 def peer(body=body, post=to_bento) -> None:
                     status, text = post("/detect", body, upload=True)

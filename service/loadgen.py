@@ -12,6 +12,8 @@ from __future__ import annotations
 import http.client
 import json
 import secrets
+import select
+import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -26,6 +28,18 @@ if TYPE_CHECKING:
 CLIENTS = ("http.client", "httpx")
 
 
+def _closed_by_peer(sock: socket.socket | None) -> bool:
+    """Whether an idle connection's socket has something to read: on a connection with no request in
+    flight that is the server's close (or bytes it should not have sent), so it is not reused."""
+    if sock is None:
+        return True
+    try:
+        readable, _, _ = select.select([sock], [], [], 0)
+    except (OSError, ValueError):  # closed already
+        return True
+    return bool(readable)
+
+
 class Answer(NamedTuple):
     status: int
     headers: dict[str, str]  # names lower-cased
@@ -36,44 +50,61 @@ class Answer(NamedTuple):
 
 
 class KeepAliveClient:
-    """POSTs over one keep-alive HTTP/1.1 connection (``http.client``, Nagle off): the body leaves in
-    one ``sendall`` of the caller's bytes (no copy, no chunking), the answer is read whole. A connection the server closed (``Connection: close``, an
-    idle timeout) is opened again once, on the next request."""
+    """POSTs over one keep-alive HTTP/1.1 connection (``http.client``, Nagle off; http or https): the
+    body leaves in one ``sendall`` of the caller's bytes (no copy, no chunking), the answer is read
+    whole. One caller at a time: each load-generating thread has its own.
+
+    A POST is never sent twice once the server may have read it. Before a kept-alive connection is
+    reused it is checked for having been closed by the server (an idle keep-alive timeout, a
+    ``Connection: close`` it did not announce): such a connection is replaced first, as is one whose
+    send fails; ``reopened`` counts both. Any failure after that closes the connection (the next request
+    opens a new one) and is raised."""
 
     def __init__(self, url: str, timeout: float = 120.0) -> None:
         parts = urlsplit(url)
-        if parts.scheme != "http" or not parts.hostname:
-            raise ValueError(f"an http:// URL is needed, not {url!r}")
-        self.host, self.port = parts.hostname, parts.port or 80
+        if parts.scheme not in ("http", "https") or not parts.hostname:
+            raise ValueError(f"an http:// or https:// URL is needed, not {url!r}")
+        self.https = parts.scheme == "https"
+        self.host, self.port = parts.hostname, parts.port or (443 if self.https else 80)
         self.prefix = parts.path.rstrip("/")
         self.timeout = timeout
+        self.reopened = 0
         self._conn: http.client.HTTPConnection | None = None
+
+    def _usable(self) -> http.client.HTTPConnection:
+        """The connection to send on: the kept one unless the server closed it, else a new one."""
+        if self._conn is not None and _closed_by_peer(self._conn.sock):
+            self.close()
+            self.reopened += 1
+        if self._conn is None:
+            kind = http.client.HTTPSConnection if self.https else http.client.HTTPConnection
+            self._conn = kind(self.host, self.port, timeout=self.timeout)
+        return self._conn
 
     def post(self, path: str, body: bytes, content_type: str) -> Answer:
         """The answer to ``POST path``; an answer sent before the server stopped reading (a 413 by
         Content-Length) is returned as well, when it can still be read."""
         headers = {"Content-Type": content_type, "Content-Length": str(len(body))}
         for attempt in (0, 1):
-            fresh = self._conn is None
-            if fresh:
-                self._conn = http.client.HTTPConnection(self.host, self.port, timeout=self.timeout)
+            conn = self._usable()
+            reused = conn.sock is not None  # http.client connects on the first request
             try:
                 try:
-                    self._conn.request("POST", self.prefix + path, body=body, headers=headers)
+                    conn.request("POST", self.prefix + path, body=body, headers=headers)
                 except (BrokenPipeError, ConnectionResetError):
-                    if not fresh:
-                        raise  # a stale keep-alive connection: open another
+                    if reused and not attempt:  # closed under us before a byte of this request
+                        self.close()
+                        self.reopened += 1
+                        continue
                     early = self._early_answer()
                     if early is None:
                         raise
                     return early
-                resp = self._conn.getresponse()
+                resp = conn.getresponse()
                 data = resp.read()
-            except (ConnectionError, http.client.RemoteDisconnected, http.client.BadStatusLine):
+            except BaseException:  # a timeout, a reset, a bad answer: closed, raised, never resent
                 self.close()
-                if fresh or attempt:  # a new connection failed: the server's answer, not a stale socket
-                    raise
-                continue
+                raise
             if resp.will_close:
                 self.close()
             return Answer(resp.status, {k.lower(): v for k, v in resp.getheaders()}, data)
@@ -110,6 +141,7 @@ class LoadResult:
     shed_latency: list[float] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
     versions: set[int] = field(default_factory=set)
+    reconnects: int = 0  # requests sent again on a new connection (KeepAliveClient.reopened)
 
     def summary(self) -> dict[str, Any]:
         ok = np.asarray(self.ok_latency) * 1000
@@ -128,6 +160,7 @@ class LoadResult:
             "shed_p50_ms": round(float(np.percentile(shed, 50)), 1) if shed.size else None,
             "shed_p99_ms": round(float(np.percentile(shed, 99)), 1) if shed.size else None,
             "calibration_versions": sorted(self.versions),
+            "reconnects": self.reconnects,
         }
 
 
@@ -148,6 +181,7 @@ def run_load(
     requests back to back for ``seconds``."""
     if client not in CLIENTS:
         raise ValueError(f"unknown client {client!r}: expected one of {', '.join(CLIENTS)}")
+    KeepAliveClient(url)  # a URL it cannot use is refused here, not in every thread
     import httpx
 
     res = LoadResult(clients, seconds)
@@ -166,17 +200,25 @@ def run_load(
                 except (httpx.HTTPError, OSError, http.client.HTTPException) as exc:
                     with lock:
                         res.errors.append(f"{type(exc).__name__}: {exc}")
+                    time.sleep(0.05)  # a service that is down is not hammered in a tight loop
                     continue
                 dt = time.perf_counter() - t
                 with lock:
                     if status == 200:
+                        try:
+                            res.versions.add(int(json.loads(data)["calibration_version"]))
+                        except (ValueError, KeyError, TypeError) as exc:
+                            res.errors.append(f"200 without a calidet answer ({exc!r}): {data[:200]!r}")
+                            continue
                         res.ok_latency.append(dt)
-                        res.versions.add(int(json.loads(data)["calibration_version"]))
                     elif status == 503:
                         res.shed_latency.append(dt)
                         time.sleep(0.05)  # what a polite client does with Retry-After, shortened
                     else:
                         res.errors.append(f"{status}: {data[:200].decode(errors='replace')}")
+            if isinstance(c, KeepAliveClient):
+                with lock:
+                    res.reconnects += c.reopened
 
     t0 = time.perf_counter()
     threads = [threading.Thread(target=one) for _ in range(clients)]

@@ -4,10 +4,14 @@ prebuilt multipart body the service reads as the same frame; ``calidet loadtest`
 
 from __future__ import annotations
 
+import http.client
 import json
+import socket
+import struct
 import subprocess
 import sys
 import threading
+import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import httpx
@@ -15,7 +19,7 @@ import pytest
 
 from detector.sim.generate import simulate_frame
 from service.launch import ServiceProcess
-from service.loadgen import CLIENTS, KeepAliveClient, multipart_file, run_load
+from service.loadgen import CLIENTS, KeepAliveClient, _closed_by_peer, multipart_file, run_load
 
 RAW = "application/octet-stream"
 
@@ -61,50 +65,119 @@ def test_keepalive_client_reopens_after_the_service_closes(service, body):
     assert ok.status == 200 and ok.json()["frames"][0]["points_in_range"] > 0
 
 
-class _Dropping(BaseHTTPRequestHandler):
-    """Answers 200 and then closes the socket without saying so (no Connection: close): the next
-    request on that connection finds it gone."""
+class _Scripted(BaseHTTPRequestHandler):
+    """Reads each request whole, then does what ``script`` says for that request's number: "ok"
+    (answer, keep the connection), "drop" (answer, then close without saying so), "partial" (a status
+    line and half a body, then a reset), "mute" (close without a byte of answer), "slow" (answer after
+    1 s)."""
 
     protocol_version = "HTTP/1.1"
+    script: list[str] = []
     seen: list[int] = []
 
     def do_POST(self) -> None:  # noqa: N802 - http.server's name
         n = int(self.headers["Content-Length"])
         self.seen.append(len(self.rfile.read(n)))
+        act = self.script[len(self.seen) - 1] if len(self.seen) <= len(self.script) else "ok"
+        if act == "mute":
+            self._reset()
+            return
+        if act == "slow":
+            time.sleep(1.0)
         out = json.dumps({"got": n}).encode()
         self.send_response(200)
         self.send_header("Content-Type", "application/json")
         self.send_header("Content-Length", str(len(out)))
         self.end_headers()
+        if act == "partial":
+            self.wfile.write(out[: len(out) // 2])
+            self.wfile.flush()
+            self._reset()
+            return
         self.wfile.write(out)
+        self.close_connection = act == "drop"
+
+    def _reset(self) -> None:
+        self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
         self.close_connection = True
 
     def log_message(self, *args: object) -> None:
         pass
 
 
-def test_keepalive_client_retries_a_dropped_connection_once():
-    srv = ThreadingHTTPServer(("127.0.0.1", 0), _Dropping)
+@pytest.fixture
+def scripted():
+    """A server running ``_Scripted``; yields (url, script list, seen list)."""
+    _Scripted.script, _Scripted.seen = [], []
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), _Scripted)
     threading.Thread(target=srv.serve_forever, daemon=True).start()
     try:
-        url = f"http://127.0.0.1:{srv.server_address[1]}"
-        with KeepAliveClient(url, timeout=10) as c:
-            answers = [c.post("/x", b"a" * k, RAW) for k in (10, 20, 30)]
-        assert [a.json()["got"] for a in answers] == [10, 20, 30]
-        assert _Dropping.seen == [10, 20, 30]  # each body arrived once: the retry resends, never doubles
+        yield f"http://127.0.0.1:{srv.server_address[1]}", _Scripted.script, _Scripted.seen
     finally:
         srv.shutdown()
         srv.server_close()
 
 
+def test_keepalive_client_replaces_a_connection_the_server_closed(scripted):
+    url, script, seen = scripted
+    script += ["drop", "drop", "ok", "ok"]
+    with KeepAliveClient(url, timeout=10) as c:
+        answers = [c.post("/x", b"a" * k, RAW) for k in (10, 20, 30, 40)]
+        assert c.reopened == 2  # after each silent close, found closed before the next send
+    assert [a.json()["got"] for a in answers] == [10, 20, 30, 40]
+    assert seen == [10, 20, 30, 40]  # each body arrived once
+
+
+def test_an_idle_connection_closed_by_the_server_is_seen_before_the_send():
+    a, b = socket.socketpair()
+    try:
+        assert not _closed_by_peer(a)  # open and idle: reused
+        b.sendall(b"x")
+        assert _closed_by_peer(a)  # bytes nobody asked for: not reused
+        a.recv(1)
+        b.close()
+        assert _closed_by_peer(a)  # the server's FIN
+    finally:
+        a.close()
+    assert _closed_by_peer(a) and _closed_by_peer(None)
+
+
+@pytest.mark.parametrize("act", ["partial", "mute"])
+def test_keepalive_client_never_resends_what_the_server_read(scripted, act):
+    """A reset in the middle of an answer, or a close without one, on a reused connection: the server
+    had the request, so it is an error, not a retry; the next request gets a new connection."""
+    url, script, seen = scripted
+    script += ["ok", act, "ok"]
+    with KeepAliveClient(url, timeout=10) as c:
+        assert c.post("/x", b"a" * 10, RAW).status == 200
+        with pytest.raises((http.client.HTTPException, ConnectionError)):
+            c.post("/x", b"b" * 20, RAW)
+        assert c.post("/x", b"c" * 30, RAW).json()["got"] == 30
+    assert seen == [10, 20, 30]  # the failed one was sent once
+
+
+def test_keepalive_client_recovers_after_a_timeout(scripted):
+    url, script, seen = scripted
+    script += ["ok", "slow", "ok"]
+    with KeepAliveClient(url, timeout=0.3) as c:
+        assert c.post("/x", b"a" * 10, RAW).status == 200
+        with pytest.raises(TimeoutError):
+            c.post("/x", b"b" * 20, RAW)
+        assert c.post("/x", b"c" * 30, RAW).json()["got"] == 30  # not "Request-sent" forever
+    assert seen == [10, 20, 30]
+
+
 def test_keepalive_client_raises_when_nothing_listens():
-    srv = ThreadingHTTPServer(("127.0.0.1", 0), _Dropping)
+    srv = ThreadingHTTPServer(("127.0.0.1", 0), _Scripted)
     port = srv.server_address[1]
     srv.server_close()  # the port is free again: a refused connection
     with pytest.raises(ConnectionRefusedError), KeepAliveClient(f"http://127.0.0.1:{port}", timeout=5) as c:
         c.post("/x", b"a", RAW)
-    with pytest.raises(ValueError, match="http://"):
-        KeepAliveClient("https://127.0.0.1:1")
+    for bad in ("ftp://127.0.0.1:1", "127.0.0.1:8000"):
+        with pytest.raises(ValueError, match="http:// or https://"):
+            KeepAliveClient(bad)
+    with pytest.raises(ValueError, match="http:// or https://"):
+        run_load("127.0.0.1:8000", b"", clients=1, seconds=0.1)  # refused before any thread starts
 
 
 def test_prebuilt_multipart_body_is_the_same_frame(service, body):
