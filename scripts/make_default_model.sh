@@ -76,6 +76,7 @@ $CAL modelcard --bundle models/default \
   --stage "pre-trained on 1f78af7's world + kerbside headings + windows passing 40 % of the rays (4b92e8b, four --set values), 3 + 10 epochs: no real frame seen; its own kitti64=reports/default/pretrained_real_dev/metrics.json,reports/default/pretrained_kitti64_eval/metrics.json" \
   --stage "not shipped: the same pre-training with a reflectance input channel instead of density (configs/default-reflectance.yaml): no real frame seen; the shipped kitti64=reports/candidate-glass-refl/pretrained_real_dev/metrics.json,reports/candidate-glass-refl/pretrained_kitti64_eval/metrics.json" \
   --stage "not shipped: the same pre-training with augmentation off (configs/default-noaug.yaml): no real frame seen; the shipped kitti64=reports/candidate-glass-noaug/pretrained_real_dev/metrics.json,reports/candidate-glass-noaug/pretrained_kitti64_eval/metrics.json" \
+  --stage "not shipped: the shipped pre-training re-run from nothing on 2026-12-23 (same config, seed and world; today's code): no real frame seen; the shipped kitti64=reports/candidate-glass/rerun/pretrained_real_dev/metrics.json,reports/candidate-glass/rerun/pretrained_kitti64_eval/metrics.json" \
   --stage "+ the real fine-tune, mix 2.0, lr 0.0005 (shipped; real figure in-sample, see the out-of-fold section)=reports/default/real_dev_seen/metrics.json,reports/default/kitti64_eval/metrics.json" \
   --report "kitti64 held-out=reports/default/kitti64_eval/metrics.json" \
   --report "nuscenes32 (domain shift)=reports/default/nuscenes32_eval/metrics.json" \
@@ -100,6 +101,7 @@ $CAL modelcard --bundle models/default \
   --command "calidet adapt --config configs/finetune-real-reflectance.yaml --init runs/candidate-glass-refl/last.pt --real ../shared/data/real/kitti --out runs/candidate-glass-refl-real-seed1 --mix-data data/kitti64 --folds-only --seed 1  # then cp its adapt.json to reports/candidate-glass-refl/seed1/" \
   --command "WORLD=data/kitti64 bash scripts/pretrain_candidate.sh glass-noaug configs/default-noaug.yaml && WORLD=data/kitti64 bash scripts/adapt_candidate.sh glass-noaug" \
   --command "calidet adapt --init runs/candidate-glass-noaug/last.pt --real ../shared/data/real/kitti --out runs/candidate-glass-noaug-real-seed1 --mix-data data/kitti64 --folds-only --seed 1  # then cp its adapt.json to reports/candidate-glass-noaug/seed1/" \
+  --command "REPORT=reports/candidate-glass/rerun WORLD=data/kitti64 bash scripts/pretrain_candidate.sh glass configs/default.yaml && REPORT=reports/candidate-glass/rerun WORLD=data/kitti64 bash scripts/adapt_candidate.sh glass  # the shipped recipe re-run from nothing" \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
   --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
