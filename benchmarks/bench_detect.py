@@ -36,7 +36,7 @@ from detector.bundle import load_bundle  # noqa: E402
 from detector.runtime import DetectorRuntime  # noqa: E402
 from detector.sim.generate import simulate_frame  # noqa: E402
 from service.launch import ServiceProcess  # noqa: E402
-from service.loadgen import CLIENTS, Answer, KeepAliveClient  # noqa: E402
+from service.loadgen import CLIENTS, Answer, KeepAliveClient, httpx_post  # noqa: E402
 
 STAGES = ("parse", "bev", "inference", "decode_nms", "calibration", "build", "respond", "serialize")
 
@@ -115,12 +115,9 @@ def main() -> None:
                 clients = [httpx.Client(timeout=60) for _ in services]
 
                 def post(i: int) -> Answer:
-                    r = clients[i].post(
-                        services[i].url + "/v1/detect",
-                        content=body,
-                        headers={"Content-Type": "application/octet-stream"},
+                    return httpx_post(
+                        clients[i], services[i].url + "/v1/detect", body, "application/octet-stream"
                     )
-                    return Answer(r.status_code, dict(r.headers), r.content)
             else:
                 lean = [KeepAliveClient(s.url) for s in services]
 

@@ -49,6 +49,10 @@ class Answer(NamedTuple):
         return json.loads(self.body)
 
 
+def _answer(resp: http.client.HTTPResponse, body: bytes) -> Answer:
+    return Answer(resp.status, {k.lower(): v for k, v in resp.getheaders()}, body)
+
+
 class KeepAliveClient:
     """POSTs over one keep-alive HTTP/1.1 connection (``http.client``, Nagle off; http or https): the
     body leaves in one ``sendall`` of the caller's bytes (no copy, no chunking), the answer is read
@@ -107,7 +111,7 @@ class KeepAliveClient:
                 raise
             if resp.will_close:
                 self.close()
-            return Answer(resp.status, {k.lower(): v for k, v in resp.getheaders()}, data)
+            return _answer(resp, data)
         raise AssertionError("unreachable")
 
     def _early_answer(self) -> Answer | None:
@@ -115,7 +119,7 @@ class KeepAliveClient:
         assert self._conn is not None
         try:
             resp = self._conn.getresponse()
-            return Answer(resp.status, {k.lower(): v for k, v in resp.getheaders()}, resp.read())
+            return _answer(resp, resp.read())
         except (OSError, http.client.HTTPException):
             return None
         finally:
@@ -141,7 +145,7 @@ class LoadResult:
     shed_latency: list[float] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
     versions: set[int] = field(default_factory=set)
-    reconnects: int = 0  # requests sent again on a new connection (KeepAliveClient.reopened)
+    reconnects: int = 0  # connections the clients replaced (KeepAliveClient.reopened)
 
     def summary(self) -> dict[str, Any]:
         ok = np.asarray(self.ok_latency) * 1000
@@ -164,7 +168,8 @@ class LoadResult:
         }
 
 
-def _httpx_post(c: httpx.Client, url: str, body: bytes, content_type: str) -> Answer:
+def httpx_post(c: httpx.Client, url: str, body: bytes, content_type: str) -> Answer:
+    """The same POST as :meth:`KeepAliveClient.post`, through an httpx client."""
     r = c.post(url, content=body, headers={"Content-Type": content_type})
     return Answer(r.status_code, dict(r.headers), r.content)
 
@@ -196,7 +201,7 @@ def run_load(
                     if isinstance(c, KeepAliveClient):
                         status, _, data = c.post("/v1/detect", body, content_type)
                     else:
-                        status, _, data = _httpx_post(c, url + "/v1/detect", body, content_type)
+                        status, _, data = httpx_post(c, url + "/v1/detect", body, content_type)
                 except (httpx.HTTPError, OSError, http.client.HTTPException) as exc:
                     with lock:
                         res.errors.append(f"{type(exc).__name__}: {exc}")
