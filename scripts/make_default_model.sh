@@ -105,6 +105,7 @@ $CAL modelcard --bundle models/default \
   --command "# or all of it: bash scripts/make_default_model.sh" \
   --refit "the pre-trained checkpoint (no real frame seen), 12 frames fitted and 12 judged, both ways=reports/default/real_refit_pretrained/real_refit.json" \
   --refit "the fold models of calidet adapt, on the 12 frames each never saw: 6 fitted and 6 judged, both ways=reports/default/real_refit_unseen/real_refit.json" \
+  --refit "the same for the shipped recipe re-run from nothing on 2026-12-23 (its own fold models; today's code, auto's folds order-invariant)=reports/candidate-glass/rerun/real_refit_unseen/real_refit.json" \
   --fine-tune-ablation "12aace8d's fine-tune on its pre-training (1f78af7's world; cross-fit by auto before 2026-12-14)=reports/ablation-gtsample-finetune/baseline_adapt.json" \
   --fine-tune-ablation "the same + ground-truth sampling (configs/finetune-real-gtsample.yaml; auto before 2026-12-14)=reports/ablation-gtsample-finetune/adapt.json" \
   --fine-tune-ablation "the shipped fine-tune on the shipped pre-training (+ headings and windows)=reports/default/adapt.json" \
@@ -113,6 +114,7 @@ $CAL modelcard --bundle models/default \
   --fine-tune-ablation "the same, seed 1 (calidet adapt --seed 1: one fine-tune's seed noise)=reports/candidate-glass-refl/seed1/adapt.json" \
   --fine-tune-ablation "the shipped fine-tune on the augmentation-off pre-training (configs/default-noaug.yaml)=reports/candidate-glass-noaug/adapt.json" \
   --fine-tune-ablation "the same, seed 1 (calidet adapt --seed 1)=reports/candidate-glass-noaug/seed1/adapt.json" \
+  --fine-tune-ablation "the shipped recipe re-run from nothing on 2026-12-23: pre-training and fine-tune, same configs and seeds (its run-to-run noise)=reports/candidate-glass/rerun/adapt.json" \
   --note "${CARD_NOTE:-Pre-trained on the kitti64 world in data/kitti64, written by calidet simulate at commit $SIM_COMMIT, 3 + 10 epochs, the last two at a tenth of the rate, 2 torch threads. The epoch times include whatever else the machine ran meanwhile.}"
 
 # 5. the int8 serving option: an int8 copy of models/default, output heads float, activation ranges and
