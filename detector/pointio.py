@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import io
 import struct
+from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -62,7 +63,7 @@ def parse_raw(data: bytes, fmt: str, where: str = "body", max_points: int | None
     if fmt == "kitti":
         pts = arr
     elif fmt == "nuscenes":
-        pts = nuscenes_to_kitti(arr)
+        pts = nuscenes_to_kitti(_finish(arr, where))  # the ring column too: it is not read, but no NaN passes
     else:
         pts = np.concatenate([arr, np.zeros((len(arr), 1), np.float32)], axis=1)
     return _finish(pts, where)
@@ -134,6 +135,8 @@ def _pcd():  # noqa: ANN202 - the pypcd4 module, imported when a PCD is first re
 
 
 _PCD_HEADER_LINES = 10  # pypcd4 reads the header from the first ten lines that are not comments
+_PCD_MAX_FIELDS = 64  # as a PointCloud2 body: a real sensor's record has a handful
+_PCD_MAX_VALUES = 1024  # values per point (COUNT summed): a 308-bin VFH descriptor fits, a sensor has ~10
 _PCD_INTENSITY = ("intensity", "reflectance", "i")
 
 
@@ -171,6 +174,8 @@ def _pcd_metadata(lines: list[str], where: str) -> tuple[MetaData, bool]:
         if key not in keys:
             raise DataFormatError(f"{where}: header misses {key}")
     fields = keys["FIELDS"]
+    if len(fields) > _PCD_MAX_FIELDS:
+        raise DataFormatError(f"{where}: FIELDS names {len(fields)} fields, at most {_PCD_MAX_FIELDS}")
     extra = []
     if "COUNT" not in keys:
         extra.append("COUNT " + " ".join(["1"] * len(fields)))
@@ -180,7 +185,7 @@ def _pcd_metadata(lines: list[str], where: str) -> tuple[MetaData, bool]:
         raise DataFormatError(f"{where}: FIELDS, SIZE, TYPE and COUNT disagree in length")
     named = [f for f in fields if f != "_"]  # "_" pads a record, as often as it likes
     if len(set(named)) != len(named):
-        dup = sorted({f for f in named if named.count(f) > 1})
+        dup = sorted(f for f, k in Counter(named).items() if k > 1)
         raise DataFormatError(f"{where}: FIELDS names {', '.join(dup)} more than once")
     mode = (keys["DATA"] or [""])[0]
     lib = _pcd()
@@ -198,6 +203,12 @@ def _pcd_metadata(lines: list[str], where: str) -> tuple[MetaData, bool]:
     for name in ("x", "y", "z"):
         if name not in meta.fields:
             raise DataFormatError(f"{where}: FIELDS has no {name!r}")
+    if any(c < 1 for c in meta.count) or any(z < 1 for z in meta.size):
+        raise DataFormatError(f"{where}: every SIZE and COUNT must be at least 1")
+    if sum(meta.count) > _PCD_MAX_VALUES:  # before a record type of that many fields is built
+        raise DataFormatError(
+            f"{where}: COUNT sums to {sum(meta.count)} values a point, at most {_PCD_MAX_VALUES}"
+        )
     return meta, bool(extra)
 
 
@@ -221,6 +232,10 @@ def parse_pcd(
     if meta.width * meta.height != n:
         raise DataFormatError(f"{where}: WIDTH x HEIGHT is {meta.width * meta.height}, POINTS says {n}")
     _check_limit(n, where, max_points)
+    body = memoryview(data)[offset:]
+    record = sum(z * c for z, c in zip(meta.size, meta.count, strict=True))
+    if meta.data.value == "binary" and len(body) < n * record:  # before the record type is built
+        raise DataFormatError(f"{where}: binary data holds {len(body)} bytes, header promises {n * record}")
     try:
         dtype = meta.build_dtype()
     except KeyError:
@@ -236,7 +251,6 @@ def parse_pcd(
             raise DataFormatError(
                 f"{where}: field {name!r} has COUNT {meta.count[meta.fields.index(name)]}, not 1"
             )
-    body = memoryview(data)[offset:]
     mode = meta.data.value
     if mode == "ascii":
         rec = _parse_ascii(body, n, dtype, where, max_points)

@@ -169,19 +169,38 @@ def parse_infer_request(body: bytes, header_length: str | None, max_points: int)
         if not isinstance(data, list):
             raise ProtocolError(f"input {name!r}: no binary_data_size, so 'data' must be a list of numbers")
         try:
-            arr = np.asarray(data, dtype=np.float32)
+            arr = np.asarray(data)  # as JSON gave it: strings and booleans keep their own kind
         except (ValueError, TypeError, OverflowError):
             raise ProtocolError(f"input {name!r}: data must be numbers (a flat or nested list)") from None
+        if arr.dtype.kind not in "iufO":  # O: numbers and nulls (a null reads as NaN, refused below)
+            raise ProtocolError(f"input {name!r}: data must be numbers, not {arr.dtype.kind!r}-kind values")
         if arr.size != n * k:
             raise ProtocolError(f"input {name!r}: data holds {arr.size} values, shape {shape} needs {n * k}")
+        if arr.ndim != 1 and list(arr.shape) != shape:  # flat, or nested as the shape says
+            raise ProtocolError(
+                f"input {name!r}: data nested as {list(arr.shape)}; send it flat or nested as {shape}"
+            )
+        try:
+            with np.errstate(over="ignore"):
+                arr = arr.astype(np.float32)  # a number past float32's range becomes infinite: refused below
+        except (ValueError, TypeError, OverflowError):
+            raise ProtocolError(f"input {name!r}: data must be numbers (a flat or nested list)") from None
         raw = arr.astype("<f4").tobytes()
     points = parse_raw(raw, "kitti" if k == 4 else "nuscenes", f"input {name!r}", max_points)
     parameters = doc.get("parameters") or {}
     if not isinstance(parameters, dict):
         raise ProtocolError("parameters must be an object")
-    outputs, binary_out = _requested_outputs(doc, bool(parameters.get("binary_data_output", False)))
+    outputs, binary_out = _requested_outputs(doc, _flag(parameters, "binary_data_output", False, "parameter"))
     rid = doc.get("id")
     return InferRequest(rid if isinstance(rid, str) else None, points, parameters, outputs, binary_out)
+
+
+def _flag(params: dict[str, Any], key: str, default: bool, what: str) -> bool:
+    """A boolean parameter, JSON true or false only (a string "false" is not false)."""
+    value = params.get(key, default)
+    if not isinstance(value, bool):
+        raise ProtocolError(f"{what} {key} must be true or false, got {value!r}")
+    return value
 
 
 def _requested_outputs(doc: dict[str, Any], binary_default: bool) -> tuple[list[str], dict[str, bool]]:
@@ -196,8 +215,10 @@ def _requested_outputs(doc: dict[str, Any], binary_default: bool) -> tuple[list[
         if not isinstance(name, str) or name not in OUTPUTS:
             raise ProtocolError(f"unknown output {name!r}: expected some of {', '.join(OUTPUTS)}")
         params = o.get("parameters") or {}
+        if not isinstance(params, dict):
+            raise ProtocolError(f"output {name!r}: parameters must be an object")
         names.append(name)
-        binary[name] = bool(params.get("binary_data", binary_default)) if isinstance(params, dict) else False
+        binary[name] = _flag(params, "binary_data", binary_default, f"output {name!r}: parameter")
     return names, binary
 
 
@@ -211,6 +232,8 @@ def request_options(parameters: dict[str, Any]) -> tuple[float | None, str | Non
         thr = float(thr)
     levels = parameters.get("levels")
     if isinstance(levels, list):
+        if not 1 <= len(levels) <= 8:
+            raise ProtocolError(f"parameter levels must hold 1 to 8 numbers, got {len(levels)}")
         if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in levels):
             raise ProtocolError("parameter levels must be numbers")
         try:

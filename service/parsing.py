@@ -61,6 +61,14 @@ async def receive_frames(
     """Wait for the whole body of a detect or recalibrate request and check its shape (content type,
     format, frame count); no point is parsed here."""
     ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    encoding = request.headers.get("content-encoding", "").strip().lower()
+    if encoding not in ("", "identity"):  # read as it came, a compressed body would pass for points
+        raise APIError(
+            415,
+            "unsupported_media_type",
+            f"Content-Encoding {encoding!r} is not accepted here: send the body uncompressed (a PCD may "
+            "be binary_compressed; /v2/models/calidet/infer takes gzip and deflate)",
+        )
     settings = getattr(request.app.state, "settings", None)
     max_bytes = settings.max_body_bytes if settings is not None else None
     labels_bytes = settings.max_labels_bytes if settings is not None else DEFAULT_MAX_LABELS_BYTES
@@ -113,7 +121,8 @@ async def receive_frames(
                     "(a filename in its Content-Disposition)"
                 )
             raise bad_request(
-                f"multipart body holds no point file (use the field {names[0]!r}, one per frame)"
+                f"multipart body holds no point file (use the field {names[0]!r}, one per frame; a body "
+                "cut short, or without its closing boundary, holds none)"
             )
         if len(uploads) > max_frames:
             raise APIError(413, "too_many_frames", f"{len(uploads)} frames, the limit is {max_frames}")
@@ -199,16 +208,6 @@ def parse_frames(got: ReceivedFrames, max_points: int) -> tuple[list[str], list[
         return names, clouds
     except PointLimitExceeded as exc:
         raise APIError(413, "too_many_points", str(exc)) from None
-
-
-async def read_frames(
-    request: Request, fmt: str | None, max_points: int, max_frames: int, field: str | None = None
-) -> tuple[list[str], list[np.ndarray], Any]:
-    """Frames of a detect or recalibrate request, plus the parsed form (multipart) or None: the whole
-    body first, then the points, parsed in a worker thread."""
-    got = await receive_frames(request, fmt, max_frames, field)
-    names, clouds = await run_in_threadpool(parse_frames, got, max_points)
-    return names, clouds, got.form
 
 
 def read_calibs(form: FormData | None, n_frames: int, max_bytes: int) -> list[KittiCalib] | None:
@@ -340,9 +339,13 @@ def labels_from_kitti(
     parsed = []
     for i, (lt, ct) in enumerate(zip(labels, calibs, strict=True)):
         try:
-            parsed.append((parse_labels(lt, f"label_2 #{i}"), parse_calib(ct, f"calib #{i}")))
+            objs = parse_labels(lt, f"label_2 #{i}")
         except DataFormatError as exc:
             raise APIError(422, "invalid_labels", str(exc)) from None
+        try:
+            parsed.append((objs, parse_calib(ct, f"calib #{i}")))
+        except DataFormatError as exc:  # as /v1/detect names a broken calib file
+            raise APIError(422, "invalid_calib", str(exc)) from None
     camera = label_region(region, (objs for objs, _ in parsed)) == "camera"
     return [
         (*calibration_gt(objs, camera_to_lidar_boxes(objs, calib)), calib if camera else None)

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from calibrators.methods import AUTO, FIT_METHODS
 from calibrators.regression import DISTRIBUTIONS
@@ -152,6 +152,15 @@ class PointCloud2Body(BaseModel):
     row_step: int = Field(ge=0)
     data: str | list[Annotated[int, Field(ge=0, le=255)]] = Field(description="the point records, base64")
     is_dense: bool | None = None
+
+    @field_validator("header")
+    @classmethod
+    def _frame_id_bounded(cls, header: dict[str, Any] | None) -> dict[str, Any] | None:
+        """header.frame_id comes back in an output=ros answer: as long as the frame_id parameter may be."""
+        fid = (header or {}).get("frame_id")
+        if isinstance(fid, str) and len(fid) > 256:
+            raise ValueError(f"header.frame_id is {len(fid)} characters, at most 256")
+        return header
 
 
 # -- calibration --------------------------------------------------------------------------------------

@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ..deps import Admin, State
 from ..errors import APIError, bad_request
-from ..parsing import read_frames, read_labels
+from ..parsing import parse_frames, read_labels, receive_frames
 from ..plotting import PlotCache
 from ..schemas import (
     ActivateResponse,
@@ -147,15 +147,19 @@ async def plot(state: State, version: Annotated[int | None, Query(ge=0, le=MAX_V
 )
 async def recalibrate(request: Request, state: State, _: Admin) -> dict:
     s = state.settings
-    names, clouds, form = await read_frames(request, None, s.max_points, s.max_recal_frames, field="frames")
-    if form is None:
+    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if ctype != "multipart/form-data":  # refused before its body is read
         raise APIError(
             415, "unsupported_media_type", "recalibrate takes multipart/form-data (frames + labels)"
         )
+    got = await receive_frames(request, None, s.max_recal_frames, field="frames")
+    form = got.form
     opts = _form(form)
-
-    labels = await read_labels(form, len(clouds), s.max_labels_bytes, opts.label_region)
+    # the frames and labels are parsed inside a slot, as /v1/detect's: a batch of large or hostile
+    # files holds at most one of the max_concurrency CPU slots
     async with state.limiter.slot():
+        names, clouds = await run_in_threadpool(parse_frames, got, s.max_points)
+        labels = await read_labels(form, len(clouds), s.max_labels_bytes, opts.label_region)
         try:
             result = await run_in_threadpool(
                 state.engine.recalibrate, clouds, labels, opts.method, opts.holdout, opts.force, opts.seed

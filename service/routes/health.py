@@ -14,12 +14,15 @@ from ..deps import State
 router = APIRouter(tags=["health"])
 
 
-@router.get("/healthz", summary="liveness: the process answers")
+# probes may ask with HEAD (FastAPI routes GET alone): the same answer, its body left out by uvicorn
+@router.api_route("/healthz", methods=["GET", "HEAD"], summary="liveness: the process answers")
 async def healthz() -> dict:
     return {"status": "ok"}
 
 
-@router.get("/readyz", summary="readiness: 503 until the bundle and calibrators are loaded")
+@router.api_route(
+    "/readyz", methods=["GET", "HEAD"], summary="readiness: 503 until the bundle and calibrators are loaded"
+)
 async def readyz(request: Request):
     state = getattr(request.app.state, "calidet", None)
     if state is None:

@@ -58,6 +58,10 @@ def test_nan_rows_named():
     pts[7, 1] = np.nan
     with pytest.raises(DataFormatError, match=r"NaN.*row 7"):
         parse_raw(pts.tobytes(), "kitti")
+    ring = np.column_stack([_cloud(), np.zeros(len(pts), np.float32)])
+    ring[3, 4] = np.inf  # nuScenes' ring column is dropped, but an infinite value in it is still bad input
+    with pytest.raises(DataFormatError, match=r"infinite.*row 3"):
+        parse_raw(ring.tobytes(), "nuscenes")
 
 
 def test_empty_file():
@@ -92,6 +96,32 @@ def test_empty_file():
 def test_broken_pcd_headers(header, message):
     with pytest.raises(DataFormatError, match=message):
         parse_pcd(header)
+
+
+def _wide_pcd(n_extra: int, count: int = 1, data: bytes = b"\0" * 80) -> bytes:
+    fields = ["x", "y", "z", *(f"a{i}" for i in range(n_extra))]
+    counts = ["1", "1", "1", *([str(count)] * n_extra)]
+    return (
+        f"VERSION 0.7\nFIELDS {' '.join(fields)}\nSIZE {' '.join(['4'] * len(fields))}\n"
+        f"TYPE {' '.join(['F'] * len(fields))}\nCOUNT {' '.join(counts)}\nWIDTH 5\nHEIGHT 1\n"
+        "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS 5\nDATA binary\n"
+    ).encode() + data
+
+
+def test_pcd_header_sizes_are_bounded_before_the_record_type_is_built():
+    """A 200-byte header promising a 100-million-value field, or a 100 000-field FIELDS line, is refused
+    from its header alone: numpy building that record type held a worker for minutes and grew without
+    bound (a denial of service), and the repeated-name check was quadratic in the fields."""
+    with pytest.raises(DataFormatError, match="a0 more than once"):
+        parse_pcd(_wide_pcd(1).replace(b"FIELDS x y z a0", b"FIELDS x a0 z a0"))
+    with pytest.raises(DataFormatError, match="COUNT sums to 100000003 values a point, at most 1024"):
+        parse_pcd(_wide_pcd(1, count=100_000_000))
+    with pytest.raises(DataFormatError, match="FIELDS names 100003 fields, at most 64"):
+        parse_pcd(_wide_pcd(100_000))
+    with pytest.raises(DataFormatError, match="binary data holds 80 bytes, header promises 8060"):
+        parse_pcd(_wide_pcd(1, count=400))  # within the limits: the body is measured before decoding
+    ok = _wide_pcd(2, count=300, data=np.zeros((5, 603), "<f4").tobytes())  # a descriptor's width reads
+    assert parse_pcd(ok).shape == (5, 4)
 
 
 def test_npy_refuses_object_arrays_and_bad_shapes():

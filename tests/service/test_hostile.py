@@ -243,6 +243,68 @@ def test_large_ascii_pcd_is_refused_before_parsing_and_never_stalls_the_loop(svc
     assert r.status_code == 200 and r.json()["frames"][0]["points"] == len(points), r.text
 
 
+def test_pcd_header_bombs_are_refused_at_once_and_leave_the_slot_free(svc):
+    """A 200-byte PCD whose header promises a 100-million-value field, or a FIELDS line of 100 000 names,
+    held the only slot for minutes (numpy building the record type; a quadratic repeated-name check).
+    Now a quick 422, and a normal detect right after it is served."""
+    bomb = (
+        b"VERSION 0.7\nFIELDS x y z foo\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 100000000\nWIDTH 5\n"
+        b"HEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 5\nDATA binary\n" + b"\0" * 80
+    )
+    n = 100_000
+    wide = (
+        f"VERSION 0.7\nFIELDS x y z {' '.join(['a'] * n)}\nSIZE {' '.join(['4'] * (n + 3))}\n"
+        f"TYPE {' '.join(['F'] * (n + 3))}\nWIDTH 1\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1\nDATA binary\n"
+    ).encode() + b"\0" * 8
+    for body, detail in ((bomb, "COUNT sums to 100000003"), (wide, "FIELDS names 100003 fields")):
+        for path, files, headers in (
+            ("/v1/detect", [("file", ("a.pcd", body))], {}),
+            (
+                "/v1/recalibrate",
+                [("frames", ("a.pcd", body)), ("labels", ("l.json", b'{"frames": [{"boxes": []}]}'))],
+                AUTH,
+            ),
+        ):
+            r = httpx.post(svc.url + path, files=files, headers=headers, timeout=10)
+            assert r.status_code == 422 and detail in r.json()["detail"], r.text
+    point = np.array([[10.0, 0.0, -1.0, 0.5]], np.float32).tobytes()
+    r = httpx.post(
+        svc.url + "/v1/detect", content=point, headers={"Content-Type": "application/octet-stream"}
+    )
+    assert r.status_code == 200, r.text
+
+
+def test_odd_protocol_corners_get_json_answers(svc):
+    """HEAD probes, a WebSocket upgrade (no such route: a plain request), a compressed body where none is
+    read, a truncated multipart body, a broken calib file of a recalibration, an endless frame_id."""
+    for path in ("/healthz", "/readyz"):
+        r = httpx.head(svc.url + path, timeout=10)
+        assert r.status_code == 200 and r.content == b"", (path, r.status_code)
+    r = httpx.get(svc.url + "/healthz", headers={"Connection": "Upgrade", "Upgrade": "websocket",
+        "Sec-WebSocket-Version": "13", "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ=="}, timeout=10)  # fmt: skip
+    assert r.status_code == 200 and r.json() == {"status": "ok"}, (r.status_code, r.text)
+    point = np.array([[10.0, 0.0, -1.0, 0.5]], np.float32).tobytes()
+    r = httpx.post(svc.url + "/v1/detect", content=point,
+        headers={"Content-Type": "application/octet-stream", "Content-Encoding": "gzip"}, timeout=10)  # fmt: skip
+    assert r.status_code == 415 and "Content-Encoding 'gzip'" in r.json()["detail"], r.text
+    cut = b'--b\r\nContent-Disposition: form-data; name="file"; filename="a.bin"\r\n\r\n' + point[:8]
+    r = httpx.post(svc.url + "/v1/detect", content=cut,
+        headers={"Content-Type": "multipart/form-data; boundary=b"}, timeout=10)  # fmt: skip
+    assert r.status_code == 400 and "cut short" in r.json()["detail"], r.text
+    label = b"Car 0.00 0 0.0 100 100 200 200 1.5 1.6 3.9 0.0 1.7 10.0 0.0\n"
+    r = httpx.post(svc.url + "/v1/recalibrate", headers=AUTH, timeout=10, files=[
+        ("frames", ("0.bin", point)), ("label_2", ("0.txt", label)), ("calib", ("0.txt", b"P0: 1 2 3\n"))])  # fmt: skip
+    assert r.status_code == 422 and r.json()["error"] == "invalid_calib", r.text
+    cloud = {"width": 1, "point_step": 16, "row_step": 16, "data": "AAAgQQAAAAAAAIC/AAAAPw==",
+        "fields": [{"name": n, "offset": 4 * i, "datatype": 7, "count": 1} for i, n in enumerate("xyz")],
+        "header": {"frame_id": "f" * 100_000}}  # fmt: skip
+    r = httpx.post(svc.url + "/v1/detect?format=pointcloud2&output=ros", json=cloud, timeout=10)
+    assert r.status_code == 422 and "at most 256" in r.json()["detail"], r.text
+    cloud["header"]["frame_id"] = "velodyne"
+    r = httpx.post(svc.url + "/v1/detect?format=pointcloud2&output=ros", json=cloud, timeout=10)
+    assert r.status_code == 200 and r.json()["header"]["frame_id"] == "velodyne", r.text
+
+
 # 6. deep or huge labels: clear 4xx ------------------------------------------------------------------------
 
 

@@ -122,7 +122,14 @@ def test_keepalive_client_replaces_a_connection_the_server_closed(scripted):
     url, script, seen = scripted
     script += ["drop", "drop", "ok", "ok"]
     with KeepAliveClient(url, timeout=10) as c:
-        answers = [c.post("/x", b"a" * k, RAW) for k in (10, 20, 30, 40)]
+        answers = []
+        for k, act in zip((10, 20, 30, 40), script, strict=True):
+            answers.append(c.post("/x", b"a" * k, RAW))
+            # the connection sits idle until the server's close has arrived (as after a keep-alive
+            # timeout): a request sent before it would race the close, which no client can see coming
+            deadline = time.monotonic() + 5
+            while act == "drop" and not _closed_by_peer(c._conn.sock) and time.monotonic() < deadline:
+                time.sleep(0.005)
         assert c.reopened == 2  # after each silent close, found closed before the next send
     assert [a.json()["got"] for a in answers] == [10, 20, 30, 40]
     assert seen == [10, 20, 30, 40]  # each body arrived once

@@ -127,6 +127,19 @@ def test_tritonclient_json_tensors_and_requested_outputs(service, client, points
     np.testing.assert_array_equal(gz.as_numpy("boxes"), want["boxes"])
 
 
+def test_json_data_flat_or_nested_as_its_shape(service, points):
+    """The protocol's JSON data may come flat or nested row by row as the shape says: the same boxes."""
+    pts = points[:2000]
+    doc = {"inputs": [{"name": "points", "datatype": "FP32", "shape": list(pts.shape)}]}
+    answers = []
+    for data in (pts.ravel().tolist(), pts.tolist()):
+        doc["inputs"][0]["data"] = data
+        r = _post(service, doc)
+        assert r.status_code == 200, r.text
+        answers.append({o["name"]: o["data"] for o in r.json()["outputs"]})
+    assert answers[0] == answers[1]
+
+
 def test_nuscenes_tensor_equals_kitti(service, client, points):
     nus = np.column_stack(
         [-points[:, 1], points[:, 0], points[:, 2], points[:, 3] * 255.0, np.zeros(len(points))]
@@ -166,6 +179,14 @@ def _post(service, doc=None, raw: bytes | None = None, headers=None, path="/v2/m
         ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [10**400, 0, -1, 0.5]}]}, 400, "numbers"),
         ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1, 2, 3, 4]}], "parameters": {"levels": [10**400]}}, 400, "levels"),
         ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1, 2, 3, 4]}], "outputs": [{"name": []}]}, 400, "unknown output"),
+        # each of these was answered 200: booleans, numeric strings, nesting not the shape's, an empty
+        # level list (the default levels), the string "false" read as true
+        ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [True, True, False, True]}]}, 400, "numbers"),
+        ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": ["1", "2", "3", "4"]}]}, 400, "numbers"),
+        ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [[[[1, 2, 3, 4]]]]}]}, 400, r"nested as \[1, 1, 1, 4\]"),
+        ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1, 2, 3, 4]}], "parameters": {"levels": []}}, 400, "1 to 8"),
+        ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1, 2, 3, 4]}], "parameters": {"binary_data_output": "false"}}, 400, "true or false"),
+        ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1, 2, 3, 4]}], "outputs": [{"name": "boxes", "parameters": {"binary_data": 1}}]}, 400, "true or false"),
     ],
 )  # fmt: skip
 def test_bad_infer_requests_get_v2_errors(service, doc, status, message):
