@@ -289,6 +289,23 @@ def test_metric_intervals_ordered_and_isotonic_says_non_gaussian():
         assert np.all(iv.variance > 0)
 
 
+def test_a_vast_size_variance_gives_an_infinite_bound_without_a_warning():
+    """A junk detection's raw log-variance can put its log-length interval past exp's range: that bound
+    is infinite (null in an answer), the others stay finite, and numpy's overflow warning is not raised
+    on every request."""
+    import warnings
+
+    s = miscalibrated_samples(2000, 4)
+    cs = CalibratorSet("temperature").fit(s)
+    mean, var = s.mean[:2].copy(), s.variance[:2].copy()
+    var[0, 5] = 1e7  # log_l: sd ~3200, so the 95 % upper end is e^6000
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        iv = compute_intervals(mean, var, np.zeros((2, 2)), cs, levels=(0.95,))
+    lo, hi = iv.metric["l"][0.95]
+    assert np.isinf(hi[0]) and lo[0] == 0.0 and np.isfinite(hi[1]) and 0 < lo[1] < hi[1]
+
+
 # -- serialization ------------------------------------------------------------------------------------
 def test_json_roundtrip_identical_outputs(tmp_path):
     s = miscalibrated_samples(2000, 5)
