@@ -135,19 +135,23 @@ def _pcd():  # noqa: ANN202 - the pypcd4 module, imported when a PCD is first re
 
 
 _PCD_HEADER_LINES = 10  # pypcd4 reads the header from the first ten lines that are not comments
+_PCD_MAX_LINE = 8192  # bytes of one header line
 _PCD_MAX_FIELDS = 64  # as a PointCloud2 body: a real sensor's record has a handful
 _PCD_MAX_VALUES = 1024  # values per point (COUNT summed): a 308-bin VFH descriptor fits, a sensor has ~10
 _PCD_INTENSITY = ("intensity", "reflectance", "i")
 
 
 def _pcd_header(data: bytes, where: str) -> tuple[list[str], int]:
-    """The header lines (comments left out) up to DATA, and the offset of the data after it."""
+    """The header lines (comments left out) up to DATA, and the offset of the data after it; a line is
+    at most ``_PCD_MAX_LINE`` bytes (64 fields fit many times over), so no header costs more to split."""
     lines: list[str] = []
     offset = 0
     while True:
-        end = data.find(b"\n", offset)
+        end = data.find(b"\n", offset, offset + _PCD_MAX_LINE + 1)
         if end < 0:
-            raise DataFormatError(f"{where}: header ends before a DATA line")
+            if data.find(b"\n", offset) < 0 and len(data) - offset <= _PCD_MAX_LINE:
+                raise DataFormatError(f"{where}: header ends before a DATA line")
+            raise DataFormatError(f"{where}: a header line is longer than {_PCD_MAX_LINE} bytes")
         try:
             line = data[offset:end].decode("ascii").strip()
         except UnicodeDecodeError:
@@ -200,6 +204,9 @@ def _pcd_metadata(lines: list[str], where: str) -> tuple[MetaData, bool]:
             ) from None
         why = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()[:3])
         raise DataFormatError(f"{where}: invalid PCD header ({why})") from None
+    dup = sorted(f for f, k in Counter(f for f in meta.fields if f != "_").items() if k > 1)
+    if dup:  # pypcd4 reads the first FIELDS line where ours read the last: its fields are checked too
+        raise DataFormatError(f"{where}: FIELDS names {', '.join(dup)} more than once")
     for name in ("x", "y", "z"):
         if name not in meta.fields:
             raise DataFormatError(f"{where}: FIELDS has no {name!r}")
@@ -238,6 +245,8 @@ def parse_pcd(
         raise DataFormatError(f"{where}: binary data holds {len(body)} bytes, header promises {n * record}")
     try:
         dtype = meta.build_dtype()
+    except ValueError:  # names numpy finds repeated: a COUNT field's a__0000 beside a field of that name
+        raise DataFormatError(f"{where}: FIELDS and COUNT give two values the same name") from None
     except KeyError:
         bad = next(
             f"{t}{s} for {f!r}"

@@ -10,7 +10,7 @@ from fastapi_offline import FastAPIOffline
 from starlette.concurrency import run_in_threadpool
 
 from .body_limit import BodyLimitMiddleware
-from .errors import ERROR_RESPONSES, install_error_handlers
+from .errors import ERROR_RESPONSES, RefuseWebSocket, install_error_handlers
 from .metrics import ServiceMetrics
 from .observe import ObserveMiddleware
 from .routes import calibration, detect, health, ui, v2
@@ -59,6 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         min_rate=settings.body_min_rate_bytes,
     )
     app.add_middleware(ObserveMiddleware, metrics=metrics)  # outermost: it sees the body guard's 413 / 408
+    app.add_middleware(RefuseWebSocket)  # a WebSocket handshake: JSON 400 (Observe counts HTTP only)
     return app
 
 

@@ -59,7 +59,6 @@ def _serve(args: argparse.Namespace) -> int:
             # uvicorn's own have no deadline, so a slow or endless head would hold a connection
             http=PROTOCOLS[settings.http_parser],
             h11_max_incomplete_event_size=settings.max_header_kb * 1024,
-            ws="none",  # no WebSocket route: an Upgrade header is a plain HTTP request, answered in JSON
             timeout_keep_alive=settings.keep_alive_s,
             timeout_graceful_shutdown=settings.graceful_shutdown_s,
         )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import logging
 
 from fastapi import FastAPI, Request
@@ -61,6 +62,32 @@ def bad_request(detail: str) -> APIError:
 
 def _json(status: int, error: str, detail, headers=None) -> JSONResponse:
     return JSONResponse({"error": error, "detail": detail}, status_code=status, headers=headers)
+
+
+class RefuseWebSocket:
+    """ASGI middleware: no route speaks WebSocket, so a WebSocket handshake is refused with the service's
+    JSON error (400 ``websocket_not_served``, through the ASGI WebSocket denial response where the server
+    offers it) instead of a bare 403 with an empty body."""
+
+    def __init__(self, app) -> None:  # noqa: ANN001 - any ASGI app
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:  # noqa: ANN001 - ASGI
+        if scope["type"] != "websocket":
+            await self.app(scope, receive, send)
+            return
+        if "websocket.http.response" not in scope.get("extensions", {}):
+            await send({"type": "websocket.close", "code": 1008})
+            return
+        body = json.dumps(
+            {
+                "error": "websocket_not_served",
+                "detail": "calidet serves HTTP only: send the request without Upgrade",
+            }
+        ).encode()
+        headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+        await send({"type": "websocket.http.response.start", "status": 400, "headers": headers})
+        await send({"type": "websocket.http.response.body", "body": body})
 
 
 def install_error_handlers(app: FastAPI) -> None:

@@ -196,8 +196,11 @@ def parse_infer_request(body: bytes, header_length: str | None, max_points: int)
 
 
 def _flag(params: dict[str, Any], key: str, default: bool, what: str) -> bool:
-    """A boolean parameter, JSON true or false only (a string "false" is not false)."""
-    value = params.get(key, default)
+    """A boolean parameter: JSON true or false (a string "false" is not false); null or absent, the
+    default."""
+    value = params.get(key)
+    if value is None:  # absent, or JSON null: the default
+        return default
     if not isinstance(value, bool):
         raise ProtocolError(f"{what} {key} must be true or false, got {value!r}")
     return value

@@ -19,6 +19,7 @@ import asyncio
 import json
 
 import h11
+import httptools
 from h11._connection import DEFAULT_MAX_INCOMPLETE_EVENT_SIZE
 from uvicorn.protocols.http.h11_impl import H11Protocol
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
@@ -196,9 +197,48 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
                 self._refuse_head_too_large()
                 return
             self.head_buf = probe  # the head ends in this read or later; reset when it does
-        super().data_received(data)
+        # uvicorn's data_received, but an Upgrade it does not honour is served, body and all, by h11
+        self._unset_keepalive_if_required()
+        try:
+            self.parser.feed_data(data)
+        except httptools.HttpParserError:
+            msg = "Invalid HTTP request received."
+            self.logger.warning(msg)
+            self.send_400_response(msg)
+            return
+        except httptools.HttpParserUpgrade as exc:
+            if self._should_upgrade():
+                self.handle_websocket_upgrade()
+            else:
+                self._hand_to_h11(data[int(exc.args[0]) :])
+            return
         if self.parser is not None and not self.upgraded:  # None once the connection is lost
             self._after_read()
+
+    def _hand_to_h11(self, rest: bytes) -> None:
+        """An Upgrade this server does not speak (``h2c``, which Java's RestClient and Ktor offer on every
+        request): llhttp would end the message at its head and drop the body (uvicorn#2722). RFC 9110
+        lets a server ignore the offer, so the request, rebuilt from its parsed head, and everything after
+        it go to an h11 protocol that keeps the connection from here on."""
+        self._cancel_header_timer()
+        if self.cycle is not None and not self.cycle.response_complete:  # answers would come out of order
+            self.transport.write(
+                _error_response(
+                    400, b"Bad Request", "bad_request", "an Upgrade request pipelined behind another request"
+                )
+            )
+            self.transport.close()
+            return
+        head = [self.parser.get_method(), b" ", self.url, b" HTTP/", self.parser.get_http_version().encode()]
+        head += [b"\r\n", *(b"%s: %s\r\n" % (name, value) for name, value in self.headers), b"\r\n"]
+        self.upgraded = True  # this protocol is done with the connection (its guard stops)
+        self.connections.discard(self)
+        h11_protocol = GuardedH11Protocol(
+            config=self.config, server_state=self.server_state, app_state=self.app_state
+        )
+        h11_protocol.connection_made(self.transport)
+        self.transport.set_protocol(h11_protocol)
+        h11_protocol.data_received(b"".join(head) + rest)
 
     def on_message_begin(self) -> None:
         self.parsed_head = 0
@@ -219,10 +259,14 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
 
     def on_headers_complete(self) -> None:
         self.in_head, self.head_buf = False, b""
+        if self.parser.should_upgrade() and not self._should_upgrade():
+            return  # no request cycle: the request goes to h11 whole (_hand_to_h11)
         super().on_headers_complete()
 
     def on_message_complete(self) -> None:
         self.in_head, self.head_buf, self.parsed_head = True, b"", 0
+        if self.parser.should_upgrade() and not self._should_upgrade():
+            return  # llhttp's end of a message it cut at the head
         super().on_message_complete()
 
     def send_400_response(self, msg: str) -> None:

@@ -14,15 +14,16 @@ from ..deps import State
 router = APIRouter(tags=["health"])
 
 
-# probes may ask with HEAD (FastAPI routes GET alone): the same answer, its body left out by uvicorn
-@router.api_route("/healthz", methods=["GET", "HEAD"], summary="liveness: the process answers")
+# probes may ask with HEAD (FastAPI routes GET alone): the same answer, its body left out by uvicorn;
+# kept out of the schema, where it would share the GET operation's id
+@router.head("/healthz", include_in_schema=False)
+@router.get("/healthz", summary="liveness: the process answers")
 async def healthz() -> dict:
     return {"status": "ok"}
 
 
-@router.api_route(
-    "/readyz", methods=["GET", "HEAD"], summary="readiness: 503 until the bundle and calibrators are loaded"
-)
+@router.head("/readyz", include_in_schema=False)
+@router.get("/readyz", summary="readiness: 503 until the bundle and calibrators are loaded")
 async def readyz(request: Request):
     state = getattr(request.app.state, "calidet", None)
     if state is None:

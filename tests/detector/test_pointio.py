@@ -116,12 +116,35 @@ def test_pcd_header_sizes_are_bounded_before_the_record_type_is_built():
         parse_pcd(_wide_pcd(1).replace(b"FIELDS x y z a0", b"FIELDS x a0 z a0"))
     with pytest.raises(DataFormatError, match="COUNT sums to 100000003 values a point, at most 1024"):
         parse_pcd(_wide_pcd(1, count=100_000_000))
-    with pytest.raises(DataFormatError, match="FIELDS names 100003 fields, at most 64"):
+    with pytest.raises(DataFormatError, match="FIELDS names 1003 fields, at most 64"):
+        parse_pcd(_wide_pcd(1000))
+    with pytest.raises(DataFormatError, match="a header line is longer than 8192 bytes"):
         parse_pcd(_wide_pcd(100_000))
     with pytest.raises(DataFormatError, match="binary data holds 80 bytes, header promises 8060"):
         parse_pcd(_wide_pcd(1, count=400))  # within the limits: the body is measured before decoding
     ok = _wide_pcd(2, count=300, data=np.zeros((5, 603), "<f4").tobytes())  # a descriptor's width reads
     assert parse_pcd(ok).shape == (5, 4)
+
+
+def test_pcd_header_lines_and_names_that_fooled_the_checks():
+    """A 16 MB VIEWPOINT line (seconds and a gigabyte to split), a COUNT field whose values pypcd4 names
+    like another field, and a second FIELDS line that pypcd4 skips: each a clear DataFormatError (the
+    last two were numpy's ValueError, a 500)."""
+    long_line = _wide_pcd(0).replace(b"VIEWPOINT 0 0 0 1 0 0 0", b"VIEWPOINT " + b"00 " * 5_000_000)
+    with pytest.raises(DataFormatError, match="a header line is longer than 8192 bytes"):
+        parse_pcd(long_line)
+    clash = (
+        b"VERSION 0.7\nFIELDS x y z a a__0000\nSIZE 4 4 4 4 4\nTYPE F F F F F\nCOUNT 1 1 1 2 1\nWIDTH 1\n"
+        b"HEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1\nDATA binary\n" + b"\0" * 24
+    )
+    with pytest.raises(DataFormatError, match="the same name"):
+        parse_pcd(clash)
+    twice = (
+        b"FIELDS x y z a a\nSIZE 4 4 4 4 4\nTYPE F F F F F\nCOUNT 1 1 1 1 1\nFIELDS !x y z b c\nPOINTS 1\n"
+        b"DATA binary\n" + b"\0" * 20
+    )
+    with pytest.raises(DataFormatError, match="a more than once"):
+        parse_pcd(twice)
 
 
 def test_npy_refuses_object_arrays_and_bad_shapes():

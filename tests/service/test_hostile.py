@@ -245,7 +245,8 @@ def test_large_ascii_pcd_is_refused_before_parsing_and_never_stalls_the_loop(svc
 
 def test_pcd_header_bombs_are_refused_at_once_and_leave_the_slot_free(svc):
     """A 200-byte PCD whose header promises a 100-million-value field, or a FIELDS line of 100 000 names,
-    held the only slot for minutes (numpy building the record type; a quadratic repeated-name check).
+    held the only slot for minutes (numpy building the record type; a quadratic repeated-name check;
+    splitting a header line of millions of words).
     Now a quick 422, and a normal detect right after it is served."""
     bomb = (
         b"VERSION 0.7\nFIELDS x y z foo\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 100000000\nWIDTH 5\n"
@@ -256,7 +257,10 @@ def test_pcd_header_bombs_are_refused_at_once_and_leave_the_slot_free(svc):
         f"VERSION 0.7\nFIELDS x y z {' '.join(['a'] * n)}\nSIZE {' '.join(['4'] * (n + 3))}\n"
         f"TYPE {' '.join(['F'] * (n + 3))}\nWIDTH 1\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS 1\nDATA binary\n"
     ).encode() + b"\0" * 8
-    for body, detail in ((bomb, "COUNT sums to 100000003"), (wide, "FIELDS names 100003 fields")):
+    for body, detail in (
+        (bomb, "COUNT sums to 100000003"),
+        (wide, "a header line is longer than 8192 bytes"),
+    ):
         for path, files, headers in (
             ("/v1/detect", [("file", ("a.pcd", body))], {}),
             (
@@ -274,15 +278,46 @@ def test_pcd_header_bombs_are_refused_at_once_and_leave_the_slot_free(svc):
     assert r.status_code == 200, r.text
 
 
+@pytest.mark.parametrize("parser", ["svc", "svc_h11"])
+def test_an_h2c_upgrade_offer_is_served_as_http1_with_its_body(parser, request, points):
+    """Java's RestClient and Ktor offer ``Upgrade: h2c`` on every request; httptools used to end such a
+    request at its head and hand the app an empty body (uvicorn#2722). Served as plain HTTP/1.1, body and
+    all (Content-Length or chunked, the body in the head's read or after it), and the connection goes on."""
+    svc = request.getfixturevalue(parser)
+    body = np.ascontiguousarray(points[:5000], "<f4").tobytes()
+    offer = (
+        b"Connection: Upgrade, HTTP2-Settings\r\nUpgrade: h2c\r\nHTTP2-Settings: AAMAAABkAAQCAAAAAAIAAAAA\r\n"
+    )
+    head = b"POST /v1/detect HTTP/1.1\r\nHost: t\r\nContent-Type: application/octet-stream\r\n" + offer
+    chunked = b"".join(b"%x\r\n%s\r\n" % (len(c), c) for c in (body[:40000], body[40000:])) + b"0\r\n\r\n"
+    with _connect(svc) as sock:
+        for framing, payload, split in (
+            (b"Content-Length: %d\r\n" % len(body), body, False),
+            (b"Content-Length: %d\r\n" % len(body), body, True),
+            (b"Transfer-Encoding: chunked\r\n", chunked, True),
+        ):
+            if split:  # the head, then the body in a later read
+                sock.sendall(head + framing + b"\r\n")
+                time.sleep(0.05)
+                sock.sendall(payload)
+            else:
+                sock.sendall(head + framing + b"\r\n" + payload)
+            status, _, answer = _read_response(sock, 20)
+            assert status == 200, answer[:300]
+            assert json.loads(answer)["frames"][0]["points"] == 5000
+        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: t\r\n\r\n")  # the same connection, kept alive
+        assert _read_response(sock, 10)[0] == 200
+
+
 def test_odd_protocol_corners_get_json_answers(svc):
-    """HEAD probes, a WebSocket upgrade (no such route: a plain request), a compressed body where none is
+    """HEAD probes, a WebSocket handshake (no route speaks WebSocket), a compressed body where none is
     read, a truncated multipart body, a broken calib file of a recalibration, an endless frame_id."""
     for path in ("/healthz", "/readyz"):
         r = httpx.head(svc.url + path, timeout=10)
         assert r.status_code == 200 and r.content == b"", (path, r.status_code)
     r = httpx.get(svc.url + "/healthz", headers={"Connection": "Upgrade", "Upgrade": "websocket",
         "Sec-WebSocket-Version": "13", "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ=="}, timeout=10)  # fmt: skip
-    assert r.status_code == 200 and r.json() == {"status": "ok"}, (r.status_code, r.text)
+    assert r.status_code == 400 and r.json()["error"] == "websocket_not_served", (r.status_code, r.text)
     point = np.array([[10.0, 0.0, -1.0, 0.5]], np.float32).tobytes()
     r = httpx.post(svc.url + "/v1/detect", content=point,
         headers={"Content-Type": "application/octet-stream", "Content-Encoding": "gzip"}, timeout=10)  # fmt: skip
