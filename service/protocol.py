@@ -191,13 +191,22 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
         return max(len(self.head_buf), self.parsed_head)
 
     def data_received(self, data: bytes) -> None:
+        rest: bytes | None = data
+        while rest is not None:  # an ignored Upgrade hands back its request, head rebuilt, to parse again
+            rest = self._feed(rest)
+
+    def _feed(self, data: bytes) -> bytes | None:
+        """uvicorn's data_received with the head guard, except that an Upgrade this server does not
+        speak (``h2c``, which Java's RestClient and Ktor offer on every request) is ignored, as RFC 9110
+        allows: llhttp ends such a message at its head and would drop its body (uvicorn#2722), so the
+        request is handed back, its ``Connection: upgrade`` token removed, for a fresh parser to read
+        whole; uvicorn's own pipelining, flow control and keep-alive then apply as to any request."""
         if self.in_head:
             probe = self.head_buf + data[: self.max_head + 4]
             if head_size(probe, self.max_head) > self.max_head:
                 self._refuse_head_too_large()
-                return
+                return None
             self.head_buf = probe  # the head ends in this read or later; reset when it does
-        # uvicorn's data_received, but an Upgrade it does not honour is served, body and all, by h11
         self._unset_keepalive_if_required()
         try:
             self.parser.feed_data(data)
@@ -205,40 +214,32 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
             msg = "Invalid HTTP request received."
             self.logger.warning(msg)
             self.send_400_response(msg)
-            return
+            return None
         except httptools.HttpParserUpgrade as exc:
             if self._should_upgrade():
                 self.handle_websocket_upgrade()
-            else:
-                self._hand_to_h11(data[int(exc.args[0]) :])
-            return
+                return None
+            head = self._head_without_upgrade()
+            self.parser = httptools.HttpRequestParser(self)
+            self.parser.set_dangerous_leniencies(lenient_data_after_close=True)  # as uvicorn's own
+            return head + data[int(exc.args[0]) :]
         if self.parser is not None and not self.upgraded:  # None once the connection is lost
             self._after_read()
+        return None
 
-    def _hand_to_h11(self, rest: bytes) -> None:
-        """An Upgrade this server does not speak (``h2c``, which Java's RestClient and Ktor offer on every
-        request): llhttp would end the message at its head and drop the body (uvicorn#2722). RFC 9110
-        lets a server ignore the offer, so the request, rebuilt from its parsed head, and everything after
-        it go to an h11 protocol that keeps the connection from here on."""
-        self._cancel_header_timer()
-        if self.cycle is not None and not self.cycle.response_complete:  # answers would come out of order
-            self.transport.write(
-                _error_response(
-                    400, b"Bad Request", "bad_request", "an Upgrade request pipelined behind another request"
-                )
-            )
-            self.transport.close()
-            return
-        head = [self.parser.get_method(), b" ", self.url, b" HTTP/", self.parser.get_http_version().encode()]
-        head += [b"\r\n", *(b"%s: %s\r\n" % (name, value) for name, value in self.headers), b"\r\n"]
-        self.upgraded = True  # this protocol is done with the connection (its guard stops)
-        self.connections.discard(self)
-        h11_protocol = GuardedH11Protocol(
-            config=self.config, server_state=self.server_state, app_state=self.app_state
-        )
-        h11_protocol.connection_made(self.transport)
-        self.transport.set_protocol(h11_protocol)
-        h11_protocol.data_received(b"".join(head) + rest)
+    def _head_without_upgrade(self) -> bytes:
+        """The request head just parsed, as sent but for the ``upgrade`` token of its Connection header
+        (llhttp treats a request as an upgrade only with that token and an Upgrade header)."""
+        lines = [self.parser.get_method(), b" ", self.url, b" HTTP/", self.parser.get_http_version().encode()]
+        lines.append(b"\r\n")
+        for name, value in self.headers:
+            if name == b"connection":
+                value = b",".join(t for t in value.split(b",") if t.strip().lower() != b"upgrade")
+                if not value.strip():
+                    continue
+            lines.append(b"%s: %s\r\n" % (name, value))
+        lines.append(b"\r\n")
+        return b"".join(lines)
 
     def on_message_begin(self) -> None:
         self.parsed_head = 0
@@ -260,7 +261,7 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
     def on_headers_complete(self) -> None:
         self.in_head, self.head_buf = False, b""
         if self.parser.should_upgrade() and not self._should_upgrade():
-            return  # no request cycle: the request goes to h11 whole (_hand_to_h11)
+            return  # no request cycle: the request is parsed again without its Upgrade (_feed)
         super().on_headers_complete()
 
     def on_message_complete(self) -> None:

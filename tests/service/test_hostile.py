@@ -282,7 +282,8 @@ def test_pcd_header_bombs_are_refused_at_once_and_leave_the_slot_free(svc):
 def test_an_h2c_upgrade_offer_is_served_as_http1_with_its_body(parser, request, points):
     """Java's RestClient and Ktor offer ``Upgrade: h2c`` on every request; httptools used to end such a
     request at its head and hand the app an empty body (uvicorn#2722). Served as plain HTTP/1.1, body and
-    all (Content-Length or chunked, the body in the head's read or after it), and the connection goes on."""
+    all (Content-Length or chunked, the body in the head's read or after it, pipelined behind other
+    requests), and the connection goes on."""
     svc = request.getfixturevalue(parser)
     body = np.ascontiguousarray(points[:5000], "<f4").tobytes()
     offer = (
@@ -307,6 +308,37 @@ def test_an_h2c_upgrade_offer_is_served_as_http1_with_its_body(parser, request, 
             assert json.loads(answer)["frames"][0]["points"] == 5000
         sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: t\r\n\r\n")  # the same connection, kept alive
         assert _read_response(sock, 10)[0] == 200
+        # pipelined in one read: a plain detection (in the app while the rest is parsed), an offer without
+        # a body, one with a body; each answered, in order
+        plain = b"POST /v1/detect HTTP/1.1\r\nHost: t\r\nContent-Type: application/octet-stream\r\n"
+        length = b"Content-Length: %d\r\n\r\n" % len(body)
+        ready = b"GET /readyz HTTP/1.1\r\nHost: t\r\n" + offer + b"\r\n"
+        sock.sendall(plain + length + body + ready + head + length + body)
+        answers = _read_responses(sock, 3, 20)
+        assert [a[0] for a in answers] == [200, 200, 200], answers
+        assert json.loads(answers[1][1])["status"] == "ready"
+        assert all(json.loads(answers[i][1])["frames"][0]["points"] == 5000 for i in (0, 2))
+
+
+def _read_responses(sock: socket.socket, n: int, timeout: float) -> list[tuple[int, bytes]]:
+    """``n`` Content-Length framed responses off a raw socket, however their bytes arrive together."""
+    deadline, buf, out = time.monotonic() + timeout, b"", []
+    while len(out) < n:
+        if b"\r\n\r\n" in buf:
+            head, rest = buf.split(b"\r\n\r\n", 1)
+            lines = head.decode("latin-1").split("\r\n")
+            fields = dict((k.strip().lower(), v.strip()) for k, v in (ln.split(":", 1) for ln in lines[1:]))
+            size = int(fields.get("content-length", 0))
+            if len(rest) >= size:
+                out.append((int(lines[0].split()[1]), rest[:size]))
+                buf = rest[size:]
+                continue
+        sock.settimeout(max(0.01, deadline - time.monotonic()))
+        chunk = sock.recv(65536)
+        if not chunk:
+            raise ConnectionError(f"closed after {len(out)} of {n} responses")
+        buf += chunk
+    return out
 
 
 def test_odd_protocol_corners_get_json_answers(svc):
