@@ -16,6 +16,7 @@ about half the time h11 takes, BENCHMARKS.md) and h11 (pure Python; ``CALIDET_HT
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 
 import h11
@@ -221,7 +222,8 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
                 return None
             head = self._head_without_upgrade()
             self.parser = httptools.HttpRequestParser(self)
-            self.parser.set_dangerous_leniencies(lenient_data_after_close=True)  # as uvicorn's own
+            with contextlib.suppress(AttributeError):  # as uvicorn's own (httptools < 0.6.3 lacks it)
+                self.parser.set_dangerous_leniencies(lenient_data_after_close=True)
             return head + data[int(exc.args[0]) :]
         if self.parser is not None and not self.upgraded:  # None once the connection is lost
             self._after_read()
