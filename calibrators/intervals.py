@@ -63,13 +63,12 @@ def compute_intervals(
     metric: dict[str, dict[float, tuple[np.ndarray, np.ndarray]]] = {m: {} for m in METRIC}
     # a size's log-interval can reach past float64's exp (a junk detection's variance is vast): its
     # bound is then infinite, which the answer writes as null, and not worth a warning each time
-    with np.errstate(over="ignore"):
-        sizes = {m: {p: tuple(np.exp(b) for b in enc[f"log_{m}"][p]) for p in lv} for m in ("l", "w")}
     for p in lv:
         metric["x"][p] = (pixel_xy[:, 0] + enc["dx"][p][0], pixel_xy[:, 0] + enc["dx"][p][1])
         metric["y"][p] = (pixel_xy[:, 1] + enc["dy"][p][0], pixel_xy[:, 1] + enc["dy"][p][1])
-        metric["l"][p] = sizes["l"][p]
-        metric["w"][p] = sizes["w"][p]
+        with np.errstate(over="ignore"):
+            metric["l"][p] = (np.exp(enc["log_l"][p][0]), np.exp(enc["log_l"][p][1]))
+            metric["w"][p] = (np.exp(enc["log_w"][p][0]), np.exp(enc["log_w"][p][1]))
         metric["yaw"][p] = (yaw - yaw_half[p], yaw + yaw_half[p])
     estimate = {
         "x": pixel_xy[:, 0] + mean[:, 2],

@@ -187,10 +187,6 @@ def _pcd_metadata(lines: list[str], where: str) -> tuple[MetaData, bool]:
         extra.append("WIDTH " + " ".join(keys["POINTS"][:1]))
     if not (len(keys["SIZE"]) == len(keys["TYPE"]) == len(keys.get("COUNT", fields)) == len(fields)):
         raise DataFormatError(f"{where}: FIELDS, SIZE, TYPE and COUNT disagree in length")
-    named = [f for f in fields if f != "_"]  # "_" pads a record, as often as it likes
-    if len(set(named)) != len(named):
-        dup = sorted(f for f, k in Counter(named).items() if k > 1)
-        raise DataFormatError(f"{where}: FIELDS names {', '.join(dup)} more than once")
     mode = (keys["DATA"] or [""])[0]
     lib = _pcd()
     if mode not in {e.value for e in lib.Encoding}:
@@ -204,14 +200,14 @@ def _pcd_metadata(lines: list[str], where: str) -> tuple[MetaData, bool]:
             ) from None
         why = "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()[:3])
         raise DataFormatError(f"{where}: invalid PCD header ({why})") from None
+    # the fields as pypcd4 read them (the first FIELDS line, where ``keys`` holds the last); "_" pads a
+    # record, as often as it likes
     dup = sorted(f for f, k in Counter(f for f in meta.fields if f != "_").items() if k > 1)
-    if dup:  # pypcd4 reads the first FIELDS line where ours read the last: its fields are checked too
+    if dup:
         raise DataFormatError(f"{where}: FIELDS names {', '.join(dup)} more than once")
     for name in ("x", "y", "z"):
         if name not in meta.fields:
             raise DataFormatError(f"{where}: FIELDS has no {name!r}")
-    if any(c < 1 for c in meta.count) or any(z < 1 for z in meta.size):
-        raise DataFormatError(f"{where}: every SIZE and COUNT must be at least 1")
     if sum(meta.count) > _PCD_MAX_VALUES:  # before a record type of that many fields is built
         raise DataFormatError(
             f"{where}: COUNT sums to {sum(meta.count)} values a point, at most {_PCD_MAX_VALUES}"

@@ -168,10 +168,11 @@ def parse_infer_request(body: bytes, header_length: str | None, max_points: int)
         data = tensor.get("data")
         if not isinstance(data, list):
             raise ProtocolError(f"input {name!r}: no binary_data_size, so 'data' must be a list of numbers")
+        not_numbers = ProtocolError(f"input {name!r}: data must be numbers (a flat or nested list)")
         try:
             arr = np.asarray(data)  # as JSON gave it: strings and booleans keep their own kind
         except (ValueError, TypeError, OverflowError):
-            raise ProtocolError(f"input {name!r}: data must be numbers (a flat or nested list)") from None
+            raise not_numbers from None
         if arr.dtype.kind not in "iufO":  # O: numbers and nulls (a null reads as NaN, refused below)
             raise ProtocolError(f"input {name!r}: data must be numbers, not {arr.dtype.kind!r}-kind values")
         if arr.size != n * k:
@@ -184,8 +185,8 @@ def parse_infer_request(body: bytes, header_length: str | None, max_points: int)
             with np.errstate(over="ignore"):
                 arr = arr.astype(np.float32)  # a number past float32's range becomes infinite: refused below
         except (ValueError, TypeError, OverflowError):
-            raise ProtocolError(f"input {name!r}: data must be numbers (a flat or nested list)") from None
-        raw = arr.astype("<f4").tobytes()
+            raise not_numbers from None
+        raw = arr.astype("<f4", copy=False).tobytes()
     points = parse_raw(raw, "kitti" if k == 4 else "nuscenes", f"input {name!r}", max_points)
     parameters = doc.get("parameters") or {}
     if not isinstance(parameters, dict):

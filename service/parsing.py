@@ -55,12 +55,17 @@ class ReceivedFrames:
     )  # of PointCloud2 bodies, once parsed
 
 
+def media_type(request: Request) -> str:
+    """The request's Content-Type without its parameters, lower-cased ("" when absent)."""
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+
+
 async def receive_frames(
     request: Request, fmt: str | None, max_frames: int, field: str | None = None
 ) -> ReceivedFrames:
     """Wait for the whole body of a detect or recalibrate request and check its shape (content type,
     format, frame count); no point is parsed here."""
-    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    ctype = media_type(request)
     encoding = request.headers.get("content-encoding", "").strip().lower()
     if encoding not in ("", "identity"):  # read as it came, a compressed body would pass for points
         raise APIError(

@@ -260,15 +260,19 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
         if self.parsed_head > self.max_head:
             raise _HeadTooLarge  # httptools raises it as a parser error: send_400_response answers 431
 
+    def _ignored_upgrade(self) -> bool:
+        """An Upgrade offer llhttp stops at and uvicorn will not take (anything but a WebSocket)."""
+        return self.parser.should_upgrade() and not self._should_upgrade()
+
     def on_headers_complete(self) -> None:
         self.in_head, self.head_buf = False, b""
-        if self.parser.should_upgrade() and not self._should_upgrade():
+        if self._ignored_upgrade():
             return  # no request cycle: the request is parsed again without its Upgrade (_feed)
         super().on_headers_complete()
 
     def on_message_complete(self) -> None:
         self.in_head, self.head_buf, self.parsed_head = True, b"", 0
-        if self.parser.should_upgrade() and not self._should_upgrade():
+        if self._ignored_upgrade():
             return  # llhttp's end of a message it cut at the head
         super().on_message_complete()
 

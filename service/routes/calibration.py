@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ..deps import Admin, State
 from ..errors import APIError, bad_request
-from ..parsing import parse_frames, read_labels, receive_frames
+from ..parsing import media_type, parse_frames, read_labels, receive_frames
 from ..plotting import PlotCache
 from ..schemas import (
     ActivateResponse,
@@ -147,8 +147,7 @@ async def plot(state: State, version: Annotated[int | None, Query(ge=0, le=MAX_V
 )
 async def recalibrate(request: Request, state: State, _: Admin) -> dict:
     s = state.settings
-    ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    if ctype != "multipart/form-data":  # refused before its body is read
+    if media_type(request) != "multipart/form-data":  # refused before its body is read
         raise APIError(
             415, "unsupported_media_type", "recalibrate takes multipart/form-data (frames + labels)"
         )
