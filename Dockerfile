@@ -1,10 +1,12 @@
 # The calidet service image: FastAPI + onnxruntime, the default bundle inside, no torch, non-root.
+# numba caches its compiled kernels in /tmp/numba (the k8s pod's /tmp is a writable emptyDir).
 # BASE: any Debian-like image with python 3.11, venv and useradd (scripts/build_image.sh --debian-base).
 ARG BASE=python:3.11-slim
 FROM ${BASE}
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
-    CALIDET_BUNDLE=/app/models/default CALIDET_STATE_DIR=/var/lib/calidet
+    CALIDET_BUNDLE=/app/models/default CALIDET_STATE_DIR=/var/lib/calidet \
+    NUMBA_CACHE_DIR=/tmp/numba
 # uid / gid 10001: deploy/k8s runs the pod as that user (runAsNonRoot, runAsUser, fsGroup)
 RUN groupadd --gid 10001 calidet && useradd --create-home --uid 10001 --gid 10001 calidet \
     && mkdir -p /var/lib/calidet && chown calidet /var/lib/calidet

@@ -7,6 +7,7 @@ import threading
 import numpy as np
 
 from .geometry import DENSITY_SATURATION, BEVGeometry
+from .jit import kernel
 
 
 def encode_bev(points: np.ndarray, geom: BEVGeometry) -> np.ndarray:
@@ -60,34 +61,116 @@ def encode_bev_naive(points: np.ndarray, geom: BEVGeometry) -> np.ndarray:
     return out
 
 
+_NONE, _DENSITY, _REFLECTANCE = 0, 1, 2  # the kernel's intensity modes
+
+
+@kernel
+def _encode_kernel(points, out, dirty, f, ok, idx, cells, counts, sums, table, lo, hi, res, dims, mode):  # noqa: ANN001, ANN202
+    """The BEV pass of :class:`BEVEncoder` over ``points`` (float32 (N, >= 3), C-contiguous) into the
+    flat tensor ``out``, clearing the flat indices ``dirty`` first. ``f``, ``idx``, ``cells`` are scratch
+    of N or more (``idx`` and ``cells`` int32); ``counts`` (int32) and ``sums`` (float64) one per cell, all zero, and zero again on
+    return. Returns (points in the box, kept points: ``idx[:kept]`` are the indices set to 1)."""
+    n = points.shape[0]
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    nxy = nx * ny
+    ny32, nxy32 = np.int32(ny), np.int32(nxy)
+    for j in range(dirty.shape[0]):
+        out[dirty[j]] = 0.0
+    x, y, z = f[0], f[1], f[2]
+    for i in range(n):  # one transposing copy: every loop below runs on contiguous rows (SIMD)
+        x[i] = points[i, 0]
+        y[i] = points[i, 1]
+        z[i] = points[i, 2]
+    in_box = 0  # x_min <= x < x_max, and so for y and z: the points the service reports in range
+    for i in range(n):
+        in_x = (x[i] >= lo[0]) & (x[i] < hi[0])
+        in_box += in_x & (y[i] >= lo[1]) & (y[i] < hi[1]) & (z[i] >= lo[2]) & (z[i] < hi[2])
+    # the cell coordinates in float32, as encode_bev computes them: (v - min) / resolution
+    for i in range(n):
+        x[i] = (x[i] - lo[0]) / res[0]
+    for i in range(n):
+        y[i] = (y[i] - lo[1]) / res[1]
+    for i in range(n):
+        z[i] = (z[i] - lo[2]) / res[2]
+    fx, fy, fz = np.float32(nx), np.float32(ny), np.float32(nz)
+    top_x, top_y, top_z = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
+    for i in range(n):  # floor(v) in [0, n) is v in [0, n), where the truncating cast is the floor
+        u, v, w = x[i], y[i], z[i]
+        ok[i] = (u >= 0) & (u < fx) & (v >= 0) & (v < fy) & (w >= 0) & (w < fz)
+        # clamped (NaN to 0) before the cast, so a dropped row casts a defined value; int32 (the
+        # tensor's size is checked to fit) keeps this loop in SIMD registers
+        cell = np.int32(min(u if u > 0 else np.float32(0), top_x)) * ny32 + np.int32(
+            min(v if v > 0 else np.float32(0), top_y)
+        )
+        cells[i] = cell
+        idx[i] = np.int32(min(w if w > 0 else np.float32(0), top_z)) * nxy32 + cell
+    kept = 0
+    for i in range(n):
+        if ok[i]:
+            out[idx[i]] = 1.0
+            counts[cells[i]] += 1
+            idx[kept] = idx[i]
+            kept += 1
+    base = nz * nxy
+    if mode == 1:  # density: through the table of its values, counts past its end clipped to the last
+        last = table.shape[0] - 1
+        for c in range(nxy):
+            out[base + c] = table[min(counts[c], last)]
+            counts[c] = 0
+    elif mode == 2:  # reflectance: the cell's mean, summed in float64 in point order (as np.bincount)
+        has_refl = points.shape[1] > 3
+        if has_refl:
+            for i in range(n):
+                if ok[i]:
+                    sums[cells[i]] += np.float64(points[i, 3])
+        for c in range(nxy):
+            k = counts[c]
+            out[base + c] = np.float32(sums[c] / k) if (k > 0) & has_refl else np.float32(0)
+            counts[c] = 0
+            sums[c] = 0.0
+    else:
+        for i in range(n):
+            if ok[i]:
+                counts[cells[i]] = 0
+    return in_box, kept
+
+
 class BEVEncoder:
-    """:func:`encode_bev` for the service's hot path, with the same result bit for bit: one transposing
-    copy of x y z into reused scratch, then every step on contiguous rows; the cell tests in float32
-    with the same operations (``floor(v) in [0, n)`` tested as ``v in [0, n)``, the cast truncating,
-    which is the floor there), written into a tensor the caller owns (a batch row that goes to
-    onnxruntime as is: no stack, no fresh pages), the density channel through a table of its possible
-    values. Scratch comes from a small free-list, so concurrent calls (the service's worker threads)
-    never share it. :meth:`encode` also counts the points in the geometry's box, as the service reports
-    them, from the same copy."""
+    """:func:`encode_bev` for the service's hot path, with the same result bit for bit, as one compiled
+    pass (numba; :func:`_encode_kernel`): the cell coordinates in float32 with the same operations,
+    written into a tensor the caller owns (a batch row that goes to onnxruntime as is: no stack, no
+    fresh pages), clearing only the cells a previous call set. Scratch comes from a small free-list,
+    so concurrent calls (the service's worker threads; the kernel releases the GIL) never share it.
+    :meth:`encode` also counts the points in the geometry's box, as the service reports them."""
 
     def __init__(self, geom: BEVGeometry) -> None:
         self.geom = geom
         self.nx, self.ny, self.nz = geom.nx, geom.ny, geom.n_slices
         counts = np.arange(DENSITY_SATURATION + 2)  # 0 .. 65: min(1, .) is 1 from 63 on
         self._density = np.minimum(np.log1p(counts) / np.log(DENSITY_SATURATION), 1.0).astype(np.float32)
+        self._lo = np.array([geom.x_min, geom.y_min, geom.z_min], np.float32)
+        self._hi = np.array([geom.x_max, geom.y_max, geom.z_max], np.float32)
+        self._res = np.array([geom.resolution, geom.resolution, geom.z_resolution], np.float32)
+        self._dims = np.array([self.nx, self.ny, self.nz], np.int64)
+        if geom.channels * self.nx * self.ny >= 2**31:
+            raise ValueError(f"geometry: a {geom.input_shape} tensor is too large to index in int32")
+        self._mode = {"none": _NONE, "density": _DENSITY, "reflectance": _REFLECTANCE}[geom.intensity_channel]
         self._scratch: list[dict[str, np.ndarray]] = []
         self._lock = threading.Lock()
 
     def _take(self, n: int) -> dict[str, np.ndarray]:
         with self._lock:
             for i, s in enumerate(self._scratch):
-                if s["f"].shape[1] >= n:
+                if len(s["idx"]) >= n:
                     return self._scratch.pop(i)
-        size = max(n, 1 << 17)
+        size, cells = max(n, 1 << 17), self.nx * self.ny
         return {
             "f": np.empty((3, size), np.float32),
-            "i": np.empty((3, size), np.int64),
-            "m": np.empty((2, size), bool),
+            "ok": np.empty(size, np.bool_),
+            "idx": np.empty(size, np.int32),
+            "cells": np.empty(size, np.int32),
+            "counts": np.zeros(cells, np.int32),
+            "sums": np.zeros(cells, np.float64),
         }
 
     def _give(self, s: dict[str, np.ndarray]) -> None:
@@ -103,72 +186,36 @@ class BEVEncoder:
         (anything: cleared whole) or the flat indices a previous call returned (only those cleared).
         Returns the number of points with ``x_min <= x < x_max`` (and so for y, z), as the service
         counts them, and the flat indices of ``out`` set to 1 (for the next ``dirty``)."""
-        g = self.geom
-        nx, ny, nz = self.nx, self.ny, self.nz
+        nz = self.nz
         flat_out = out.reshape(-1)
         if dirty is True:
             out[:nz].fill(0.0)
-        elif dirty is not None and dirty is not False:
-            flat_out[dirty] = 0.0
+        if dirty is None or dirty is True or dirty is False:
+            dirty = _NO_INDICES
         n = len(points)
         if n == 0:
-            if g.intensity_channel != "none":
+            flat_out[dirty] = 0.0
+            if self._mode != _NONE:
                 out[nz].fill(0.0)
             return 0, np.zeros(0, np.int64)
-        p = points if points.dtype == np.float32 else np.asarray(points, np.float32)
+        p = np.ascontiguousarray(points, np.float32)
         s = self._take(n)
         try:
-            f, ints, m = s["f"][:, :n], s["i"][:, :n], s["m"][:, :n]
-            np.copyto(f, p[:, :3].T)
-            keep, tmp = m
-            # points in the box, compared as the service always counted them
-            np.greater_equal(f[0], g.x_min, out=keep)
-            for k, lo, hi in ((0, None, g.x_max), (1, g.y_min, g.y_max), (2, g.z_min, g.z_max)):
-                if lo is not None:
-                    np.greater_equal(f[k], lo, out=tmp)
-                    keep &= tmp
-                np.less(f[k], hi, out=tmp)
-                keep &= tmp
-            in_range = int(np.count_nonzero(keep))
-            # cell coordinates as encode_bev computes them: (v - min) / resolution in float32
-            for k, lo, res, lim in (
-                (0, g.x_min, g.resolution, nx),
-                (1, g.y_min, g.resolution, ny),
-                (2, g.z_min, g.z_resolution, nz),
-            ):
-                np.subtract(f[k], lo, out=f[k])
-                np.divide(f[k], res, out=f[k])
-                np.greater_equal(f[k], 0, out=tmp)
-                if k == 0:
-                    keep[:] = tmp
-                else:
-                    keep &= tmp
-                np.less(f[k], lim, out=tmp)
-                keep &= tmp
-            with np.errstate(invalid="ignore"):  # rows outside the grid cast to garbage, then dropped
-                np.copyto(ints, f, casting="unsafe")
-            ix, iy, iz = ints
-            ix *= ny
-            ix += iy  # the cell, x-major
-            iz *= nx * ny
-            iz += ix  # the flat index into (slice, x, y)
-            flat = iz[keep]
-            flat_out[flat] = 1.0
-            if g.intensity_channel == "density":  # counts past the table's end clip to its last (1.0)
-                counts = np.bincount(ix[keep], minlength=nx * ny)
-                self._density.take(counts, out=out[nz].reshape(-1), mode="clip")
-            elif g.intensity_channel == "reflectance":
-                refl = out[nz].reshape(-1)
-                refl.fill(0.0)
-                if p.shape[1] > 3:
-                    cell = ix[keep]
-                    counts = np.bincount(cell, minlength=nx * ny)
-                    sums = np.bincount(cell, weights=p[keep, 3], minlength=nx * ny)
-                    filled = counts > 0
-                    refl[filled] = sums[filled] / counts[filled]
+            in_box, kept = _encode_kernel(
+                p, flat_out, np.asarray(dirty, np.int64), s["f"], s["ok"], s["idx"], s["cells"], s["counts"],
+                s["sums"], self._density, self._lo, self._hi, self._res, self._dims, self._mode,
+            )  # fmt: skip
+            flat = s["idx"][:kept].astype(np.int64)
+        except BaseException:
+            s = None  # a kernel stopped half-way may leave counts or sums non-zero: drop them
+            raise
         finally:
-            self._give(s)
-        return in_range, flat
+            if s is not None:
+                self._give(s)
+        return int(in_box), flat
+
+
+_NO_INDICES = np.zeros(0, np.int64)
 
 
 class BatchBuffers:

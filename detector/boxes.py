@@ -8,11 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from .jit import kernel
+
 BOX_DIM = 7
 _EPS = 1e-9
 _CORNER_SIGNS = np.array([[1.0, 1.0, -1.0, -1.0], [-1.0, 1.0, 1.0, -1.0]])  # (l, w) signs, ccw
-_NEXT4 = np.array([1, 2, 3, 0])  # each corner's successor: np.roll(x, -1, axis=1), without its overhead
-_NEXT24 = np.r_[1:24, 0]  # the same over an intersection's 24 candidate vertices
 
 
 def as_boxes(boxes: np.ndarray) -> np.ndarray:
@@ -65,46 +65,59 @@ def count_points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     return np.array([int(points_in_box_mask(points, bx).sum()) for bx in b], dtype=np.int64)
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+@kernel
+def quad_intersection(a, b, buf):  # noqa: ANN001, ANN201
+    """Area of the intersection of the ccw convex quadrilaterals ``a`` and ``b`` (4, 2): ``a`` clipped
+    by each of ``b``'s edges in turn (Sutherland-Hodgman), then the shoelace. ``buf``: (2, 16, 2)
+    float64 scratch (a convex polygon clipped by a half-plane gains at most one vertex: 8 at most)."""
+    src, dst = buf[0], buf[1]
+    for k in range(4):
+        src[k, 0], src[k, 1] = a[k, 0], a[k, 1]
+    m = 4
+    for e in range(4):
+        ex, ey = b[e, 0], b[e, 1]
+        dx, dy = b[(e + 1) % 4, 0] - ex, b[(e + 1) % 4, 1] - ey
+        out = 0
+        for k in range(m):
+            px, py = src[k, 0], src[k, 1]
+            qx, qy = src[(k + 1) % m, 0], src[(k + 1) % m, 1]
+            dp = dx * (py - ey) - dy * (px - ex)  # >= 0: on the inner side of the edge (ccw)
+            dq = dx * (qy - ey) - dy * (qx - ex)
+            if dp >= 0:
+                dst[out, 0], dst[out, 1] = px, py
+                out += 1
+            if (dp >= 0) != (dq >= 0):  # the side p -> q crosses the edge's line
+                t = dp / (dp - dq)
+                dst[out, 0], dst[out, 1] = px + t * (qx - px), py + t * (qy - py)
+                out += 1
+        if out < 3:
+            return 0.0
+        src, dst = dst, src
+        m = out
+    area = 0.0
+    for k in range(m):
+        j = (k + 1) % m
+        area += src[k, 0] * src[j, 1] - src[k, 1] * src[j, 0]
+    return 0.5 * abs(area)
 
 
-def _inside_convex(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Which of ``pts`` (P, K, 2) lie inside the ccw convex quadrilateral ``poly`` (P, 4, 2); shape (P, K)."""
-    edge = poly[:, _NEXT4] - poly  # (P, 4, 2)
-    rel = pts[:, :, None, :] - poly[:, None, :, :]  # (P, K, 4, 2)
-    return np.all(_cross(edge[:, None], rel) >= -1e-9, axis=-1)
+@kernel
+def _pair_intersections(a, b, out):  # noqa: ANN001, ANN202
+    buf = np.empty((2, 16, 2))
+    for p in range(a.shape[0]):
+        out[p] = quad_intersection(a[p], b[p], buf)
 
 
 def _intersection_area(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Intersection area of paired ccw convex quadrilaterals ``a``, ``b`` of shape (P, 4, 2) (quadrilaterals
-    only: the successor tables ``_NEXT4`` / ``_NEXT24`` assume 4 corners and 4 + 4 + 16 candidate vertices)."""
-    p_count = a.shape[0]
-    if p_count == 0:
-        return np.zeros(0)
-    r = a[:, _NEXT4] - a
-    s = b[:, _NEXT4] - b
-    rxs = _cross(r[:, :, None, :], s[:, None, :, :])  # (P, 4, 4)
-    qp = b[:, None, :, :] - a[:, :, None, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = _cross(qp, s[:, None, :, :]) / rxs
-        u = _cross(qp, r[:, :, None, :]) / rxs
-    ok = (np.abs(rxs) > _EPS) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
-    t = np.where(ok, t, 0.0)
-    cross_pts = a[:, :, None, :] + t[..., None] * r[:, :, None, :]
-    cand = np.concatenate([a, b, cross_pts.reshape(p_count, 16, 2)], axis=1)  # (P, 24, 2)
-    mask = np.concatenate([_inside_convex(a, b), _inside_convex(b, a), ok.reshape(p_count, 16)], axis=1)
-    count = mask.sum(1)
-    centre = (cand * mask[..., None]).sum(1) / np.maximum(count, 1)[:, None]
-    ang = np.arctan2(cand[..., 1] - centre[:, None, 1], cand[..., 0] - centre[:, None, 0])
-    ang = np.where(mask, ang, np.inf)
-    order = np.argsort(ang, axis=1)
-    pts = np.take_along_axis(cand, order[..., None], axis=1)
-    last = pts[np.arange(p_count), np.maximum(count - 1, 0)]
-    pad = np.arange(cand.shape[1])[None, :] >= count[:, None]
-    pts = np.where(pad[..., None], last[:, None, :], pts)
-    area = 0.5 * np.abs(_cross(pts, pts[:, _NEXT24]).sum(1))
-    return np.where(count >= 3, area, 0.0)
+    """Intersection areas of paired ccw convex quadrilaterals ``a``, ``b`` of shape (P, 4, 2)."""
+    a = np.ascontiguousarray(a, np.float64)
+    b = np.ascontiguousarray(b, np.float64)
+    if a.shape != b.shape or a.shape[1:] != (4, 2):
+        raise ValueError(f"paired quadrilaterals must have shape (P, 4, 2), got {a.shape} and {b.shape}")
+    out = np.zeros(len(a))
+    if len(a):
+        _pair_intersections(a, b, out)
+    return out
 
 
 def iou_from_corners(

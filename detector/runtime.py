@@ -16,6 +16,7 @@ import numpy as np
 from .bev import BatchBuffers, BEVEncoder
 from .bundle import Bundle
 from .decode import Detections, decode_output
+from .nms import rotated_nms
 
 log = logging.getLogger("calidet.runtime")
 
@@ -179,6 +180,12 @@ class DetectorRuntime:
             )
             t.decode_ms = (time.perf_counter() - t0) * 1e3
         return dets, timings
+
+    def warm_up(self) -> None:
+        """One detection of a one-point cloud and one NMS of two boxes: numba's kernels compiled (or
+        loaded from its cache) and onnxruntime's first run done before a request pays for them."""
+        self.detect_batch([np.zeros((1, 4), np.float32)])
+        rotated_nms(np.array([[0.0, 0, 0, 4, 2, 1, 0], [1.0, 0, 0, 4, 2, 1, 0]]), np.array([0.9, 0.8]))
 
     def detect(self, points: np.ndarray) -> Detections:
         return self.detect_batch([points])[0][0]

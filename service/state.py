@@ -32,6 +32,7 @@ class AppState:
             providers=settings.execution_providers,
             spinning=settings.onnx_spinning,
         )
+        runtime.warm_up()  # the first request should not pay numba's compile or onnxruntime's first run
         metrics.set_providers(runtime.providers, runtime.missing_providers)
         store = open_store(settings, bundle)
         limiter = ConcurrencyLimiter(settings.max_concurrency, settings.max_queue, metrics.inflight)

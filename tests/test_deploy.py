@@ -19,7 +19,7 @@ K8S = ROOT / "deploy" / "k8s"
 DOCKERFILE = (ROOT / "Dockerfile").read_text()
 # 1.29: the oldest release the manifests promise to work on; the last: the newest the package knows
 VERSIONS = ["1.29.0", "1.33.0", kubernetes_validate.latest_version()]
-OTHER_ENV = {"MPLCONFIGDIR"}  # the only names the pod sets that are not CALIDET_* settings
+OTHER_ENV = {"MPLCONFIGDIR", "NUMBA_CACHE_DIR"}  # the only names the pod sets that are not CALIDET_* settings
 
 
 def _kustomization() -> dict[str, Any]:
@@ -189,6 +189,9 @@ def test_runs_as_the_images_user_with_a_read_only_root(pod, container):
     volumes = {v["name"]: v for v in pod["volumes"]}
     assert "/tmp" in mounts.values() and set(mounts) <= set(volumes)
     assert all("emptyDir" in volumes[n] for n in mounts)
+    # numba caches its kernels on that writable /tmp, in the pod and in the image alike
+    env = {e["name"]: e.get("value") for e in container["env"]}
+    assert env["NUMBA_CACHE_DIR"].startswith("/tmp/") and "NUMBA_CACHE_DIR=/tmp/numba" in DOCKERFILE
     # the image carries the PostgreSQL driver the Secret's CALIDET_STORE_URL needs
     assert re.search(r"pip install [^\n]*\.\[[^\]]*postgres", DOCKERFILE)
 

@@ -69,6 +69,9 @@ spec:
             # matplotlib's cache, off the read-only home directory
             - name: MPLCONFIGDIR
               value: /tmp/matplotlib
+            # numba's compiled kernels (the BEV pass, NMS), cached for the container's restarts
+            - name: NUMBA_CACHE_DIR
+              value: /tmp/numba
           resources:
             requests:
               cpu: "2"

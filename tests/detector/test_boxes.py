@@ -66,3 +66,73 @@ def test_corners_ccw_and_front_first():
     np.testing.assert_allclose(c[0], [3, 1])
     area = 0.5 * np.sum(c[:, 0] * np.roll(c[:, 1], -1) - np.roll(c[:, 0], -1) * c[:, 1])
     assert np.isclose(area, 8.0)  # positive: counter-clockwise
+
+
+# -- the intersection area against the vectorised numpy version it replaced --------------------------
+
+_NEXT4 = np.array([1, 2, 3, 0])
+_NEXT24 = np.r_[1:24, 0]
+
+
+def _cross(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _inside_convex(pts, poly):
+    edge = poly[:, _NEXT4] - poly
+    rel = pts[:, :, None, :] - poly[:, None, :, :]
+    return np.all(_cross(edge[:, None], rel) >= -1e-9, axis=-1)
+
+
+def intersection_reference(a, b):
+    """The candidate-vertex intersection (corners inside the other box + edge crossings, sorted by
+    angle, shoelace) that boxes.py computed with whole-array numpy before the compiled clipping."""
+    p = a.shape[0]
+    r, s = a[:, _NEXT4] - a, b[:, _NEXT4] - b
+    rxs = _cross(r[:, :, None, :], s[:, None, :, :])
+    qp = b[:, None, :, :] - a[:, :, None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = _cross(qp, s[:, None, :, :]) / rxs
+        u = _cross(qp, r[:, :, None, :]) / rxs
+    ok = (np.abs(rxs) > 1e-9) & (t >= 0) & (t <= 1) & (u >= 0) & (u <= 1)
+    t = np.where(ok, t, 0.0)
+    cross_pts = a[:, :, None, :] + t[..., None] * r[:, :, None, :]
+    cand = np.concatenate([a, b, cross_pts.reshape(p, 16, 2)], axis=1)
+    mask = np.concatenate([_inside_convex(a, b), _inside_convex(b, a), ok.reshape(p, 16)], axis=1)
+    count = mask.sum(1)
+    centre = (cand * mask[..., None]).sum(1) / np.maximum(count, 1)[:, None]
+    ang = np.where(
+        mask, np.arctan2(cand[..., 1] - centre[:, None, 1], cand[..., 0] - centre[:, None, 0]), np.inf
+    )
+    pts = np.take_along_axis(cand, np.argsort(ang, axis=1)[..., None], axis=1)
+    last = pts[np.arange(p), np.maximum(count - 1, 0)]
+    pts = np.where((np.arange(24)[None, :] >= count[:, None])[..., None], last[:, None, :], pts)
+    return np.where(count >= 3, 0.5 * np.abs(_cross(pts, pts[:, _NEXT24]).sum(1)), 0.0)
+
+
+def test_compiled_intersection_equals_the_numpy_reference():
+    from detector.boxes import _intersection_area
+
+    rng = np.random.default_rng(11)
+    n = 4000
+    a = np.column_stack(
+        [
+            rng.uniform(-2, 2, (n, 2)),
+            np.zeros(n),
+            rng.uniform(0.5, 5, (n, 2)),
+            np.ones(n),
+            rng.uniform(-4, 4, n),
+        ]
+    )
+    b = a + rng.normal(0, 1.0, a.shape) * [1, 1, 0, 0.3, 0.3, 0, 1]
+    b[:, 3:5] = np.abs(b[:, 3:5]) + 0.1
+    # exact corner cases: the same box, a box inside another, a shared edge, a quarter turn, far apart
+    a[:5] = [0, 0, 0, 4, 2, 1, 0]
+    b[:5] = [[0, 0, 0, 4, 2, 1, 0], [0.5, 0, 0, 1, 1, 1, 0.3], [4, 0, 0, 4, 2, 1, 0], [0, 0, 0, 4, 2, 1, np.pi / 2],
+             [50, 0, 0, 4, 2, 1, 0]]  # fmt: skip
+    ca, cb = bev_corners(a), bev_corners(b)
+    got = _intersection_area(ca, cb)
+    np.testing.assert_allclose(got, intersection_reference(ca, cb), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(got[:5], [8.0, 1.0, 0.0, 4.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(_intersection_area(cb, ca), got, rtol=1e-9, atol=1e-9)  # symmetric
+    assert (got > 0).mean() > 0.5  # the cloud of pairs really overlaps
