@@ -99,12 +99,13 @@ def _proc_load(bundle_dir, state, threads, bare, body, n_threads, seconds, max_c
             with lock:
                 lat.append(time.perf_counter() - t)
 
+    t0 = time.perf_counter()
     ts = [threading.Thread(target=caller) for _ in range(n_threads)]
     for t in ts:
         t.start()
     for t in ts:
         t.join()
-    out.put(lat)
+    out.put((lat, time.perf_counter() - t0))  # elapsed: the window plus the requests still in it
 
 
 def inprocess_load(bundle_dir, state, workers, threads, bare, body, clients, seconds) -> dict:
@@ -122,11 +123,13 @@ def inprocess_load(bundle_dir, state, workers, threads, bare, body, clients, sec
     ]
     for p in procs:
         p.start()
-    lat = [x for _ in procs for x in q.get()]
+    got = [q.get() for _ in procs]
     for p in procs:
         p.join()
-    ms = np.asarray(lat) * 1e3
-    return {"req_s": len(lat) / seconds, "p50": float(np.percentile(ms, 50))}
+    ms = np.asarray([x for lat, _ in got for x in lat]) * 1e3
+    # completed requests over the elapsed time, as run_load counts calidet's: a request started just
+    # before the window closed counts, and so does the time it took
+    return {"req_s": sum(len(lat) / elapsed for lat, elapsed in got), "p50": float(np.percentile(ms, 50))}
 
 
 @contextmanager
@@ -194,12 +197,13 @@ def upload_load(url: str, body: bytes, clients: int, seconds: float, client: str
         finally:
             close()
 
+    t0 = time.perf_counter()
     ts = [threading.Thread(target=one) for _ in range(clients)]
     for t in ts:
         t.start()
     for t in ts:
         t.join()
-    return len(done) / seconds
+    return len(done) / (time.perf_counter() - t0)  # over the elapsed time, as run_load counts
 
 
 def _poster(url: str, client: str):
