@@ -181,6 +181,10 @@ def parse_infer_request(body: bytes, header_length: str | None, max_points: int)
             raise ProtocolError(
                 f"input {name!r}: data nested as {list(arr.shape)}; send it flat or nested as {shape}"
             )
+        json_end = len(body) - len(binary)  # where the JSON spells no boolean, no element is looked at
+        maybe = body.find(b"true", 0, json_end) >= 0 or body.find(b"false", 0, json_end) >= 0
+        if maybe and _holds_bool(data):  # numpy reads true as 1.0 beside numbers
+            raise ProtocolError(f"input {name!r}: data must be numbers, not booleans")
         try:
             with np.errstate(over="ignore"):
                 arr = arr.astype(np.float32)  # a number past float32's range becomes infinite: refused below
@@ -194,6 +198,14 @@ def parse_infer_request(body: bytes, header_length: str | None, max_points: int)
     outputs, binary_out = _requested_outputs(doc, _flag(parameters, "binary_data_output", False, "parameter"))
     rid = doc.get("id")
     return InferRequest(rid if isinstance(rid, str) else None, points, parameters, outputs, binary_out)
+
+
+def _holds_bool(data: list) -> bool:
+    """Whether a flat or once-nested JSON array holds a boolean (the element types are gathered in C)."""
+    kinds = set(map(type, data))
+    if bool in kinds:
+        return True
+    return list in kinds and any(bool in set(map(type, row)) for row in data if type(row) is list)
 
 
 def _flag(params: dict[str, Any], key: str, default: bool, what: str) -> bool:

@@ -183,6 +183,9 @@ def _post(service, doc=None, raw: bytes | None = None, headers=None, path="/v2/m
         # level list (the default levels), the string "false" read as true
         ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [True, True, False, True]}]}, 400, "numbers"),
         ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": ["1", "2", "3", "4"]}]}, 400, "numbers"),
+        # booleans beside numbers (numpy reads true as 1.0), flat and nested
+        ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1.5, True, 3, 4]}]}, 400, "not booleans"),
+        ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [2, 4], "data": [[1, 2, 3, 4], [1, 2, False, 4]]}]}, 400, "not booleans"),
         ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [[[[1, 2, 3, 4]]]]}]}, 400, r"nested as \[1, 1, 1, 4\]"),
         ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1, 2, 3, 4]}], "parameters": {"levels": []}}, 400, "1 to 8"),
         ({"inputs": [{"name": "points", "datatype": "FP32", "shape": [1, 4], "data": [1, 2, 3, 4]}], "parameters": {"binary_data_output": "false"}}, 400, "true or false"),
