@@ -137,6 +137,15 @@ class _HeadGuard:
         )
         self.transport.close()
 
+    def _method(self) -> bytes:
+        raise NotImplementedError
+
+    def _should_upgrade(self) -> bool:
+        """A WebSocket handshake is a GET (RFC 6455, 4.1): another method's ``Upgrade: websocket`` is
+        ignored, as RFC 9110 allows and as an ``h2c`` offer is, and its request served as HTTP/1.1 (the
+        websockets library answered it a plain-text 400)."""
+        return super()._should_upgrade() and self._method() == b"GET"  # type: ignore[misc]
+
     def handle_websocket_upgrade(self, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
         # the connection leaves this protocol (its connection_lost is never called): no head to wait for
         self.upgraded = True
@@ -154,6 +163,9 @@ class GuardedH11Protocol(_HeadGuard, H11Protocol):
 
     def _head_bytes(self) -> int:
         return len(self.conn.trailing_data[0])
+
+    def _method(self) -> bytes:
+        return self.scope["method"].encode("ascii")  # set just before uvicorn asks _should_upgrade
 
     def data_received(self, data: bytes) -> None:
         super().data_received(data)
@@ -190,6 +202,9 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
 
     def _head_bytes(self) -> int:
         return max(len(self.head_buf), self.parsed_head)
+
+    def _method(self) -> bytes:
+        return self.parser.get_method()
 
     def data_received(self, data: bytes) -> None:
         rest: bytes | None = data
@@ -261,7 +276,7 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
             raise _HeadTooLarge  # httptools raises it as a parser error: send_400_response answers 431
 
     def _ignored_upgrade(self) -> bool:
-        """An Upgrade offer llhttp stops at and uvicorn will not take (anything but a WebSocket)."""
+        """An Upgrade offer llhttp stops at and uvicorn will not take (anything but a WebSocket GET)."""
         return self.parser.should_upgrade() and not self._should_upgrade()
 
     def on_headers_complete(self) -> None:

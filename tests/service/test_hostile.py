@@ -320,6 +320,30 @@ def test_an_h2c_upgrade_offer_is_served_as_http1_with_its_body(parser, request, 
         assert all(json.loads(answers[i][1])["frames"][0]["points"] == 5000 for i in (0, 2))
 
 
+@pytest.mark.parametrize("parser", ["svc", "svc_h11"])
+def test_a_websocket_offer_on_a_post_is_served_as_http1(parser, request, points):
+    """A WebSocket handshake is a GET: a POST that offers ``Upgrade: websocket`` was handed to the
+    websockets library, which answered a plain-text 400. It is served as HTTP/1.1, body and all, and a
+    real handshake still gets the service's JSON refusal."""
+    svc = request.getfixturevalue(parser)
+    body = np.ascontiguousarray(points[:3000], "<f4").tobytes()
+    head = (
+        b"POST /v1/detect HTTP/1.1\r\nHost: t\r\nContent-Type: application/octet-stream\r\n"
+        b"Connection: Upgrade\r\nUpgrade: websocket\r\nSec-WebSocket-Version: 13\r\n"
+        b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nContent-Length: %d\r\n\r\n" % len(body)
+    )
+    with _connect(svc) as sock:
+        sock.sendall(head + body)
+        status, _, answer = _read_response(sock, 20)
+        assert status == 200, answer[:300]
+        assert json.loads(answer)["frames"][0]["points"] == 3000
+        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: t\r\n\r\n")  # the connection goes on
+        assert _read_response(sock, 10)[0] == 200
+    r = httpx.get(svc.url + "/healthz", headers={"Connection": "Upgrade", "Upgrade": "websocket",
+        "Sec-WebSocket-Version": "13", "Sec-WebSocket-Key": "dGhlIHNhbXBsZSBub25jZQ=="}, timeout=10)  # fmt: skip
+    assert r.status_code == 400 and r.json()["error"] == "websocket_not_served", (r.status_code, r.text)
+
+
 def _read_responses(sock: socket.socket, n: int, timeout: float) -> list[tuple[int, bytes]]:
     """``n`` Content-Length framed responses off a raw socket, however their bytes arrive together."""
     deadline, buf, out = time.monotonic() + timeout, b"", []
