@@ -182,9 +182,13 @@ class DetectorRuntime:
         return dets, timings
 
     def warm_up(self) -> None:
-        """One detection of a one-point cloud and one NMS of two boxes: numba's kernels compiled (or
-        loaded from its cache) and onnxruntime's first run done before a request pays for them."""
-        self.detect_batch([np.zeros((1, 4), np.float32)])
+        """A detection of a one-point cloud, writable and read-only (numba compiles each kind apart; a
+        parsed body is a read-only view of its bytes), and one NMS of two boxes: numba's kernels compiled
+        (or loaded from its cache) and onnxruntime's first run done before a request pays for them."""
+        cloud = np.zeros((1, 4), np.float32)
+        self.detect_batch([cloud])
+        cloud.flags.writeable = False
+        self.detect_batch([cloud])
         rotated_nms(np.array([[0.0, 0, 0, 4, 2, 1, 0], [1.0, 0, 0, 4, 2, 1, 0]]), np.array([0.9, 0.8]))
 
     def detect(self, points: np.ndarray) -> Detections:

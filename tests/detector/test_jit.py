@@ -33,3 +33,25 @@ def test_kernels_work_where_numba_cannot_cache():
     assert run.returncode == 0, run.stderr
     assert run.stdout.strip() == "ok"
     assert "numba cannot cache" in run.stderr  # the fallback was taken, and said so
+
+
+def test_warm_up_compiles_every_kernel_a_request_calls(default_bundle):
+    """After the runtime's warm-up (the service's start), a request on a parsed body (a read-only view
+    of its bytes) compiles nothing more: its first detection does not pay numba's second or so."""
+    from detector import bev, nms
+    from detector.bundle import load_bundle
+    from detector.pointio import parse_raw
+    from detector.runtime import DetectorRuntime
+    from detector.sim.generate import simulate_frame
+
+    rt = DetectorRuntime(load_bundle(default_bundle), threads=1)
+    rt.warm_up()
+    kernels = (bev._encode_kernel, nms._greedy)
+    compiled = [list(k.signatures) for k in kernels]
+    body = simulate_frame("kitti64", 3, 0).scan.points.tobytes()
+    points = parse_raw(body, "kitti")
+    assert not points.flags.writeable  # what a request hands the runtime
+    dets, _ = rt.detect_batch([points])
+    rt.detect_batch([points.copy()])  # and a writable cloud (the CLI's)
+    assert len(dets[0]) > 0  # NMS ran on real candidates
+    assert [list(k.signatures) for k in kernels] == compiled
