@@ -231,7 +231,9 @@ class RegressorCalibrator:
         return self
 
     def _moments(self) -> None:
-        """Cache the inverse map and the moments of the standardised calibrated distribution."""
+        """Cache the inverse map and the moments of the standardised calibrated distribution (and clear
+        :meth:`intervals`' quantiles of the map before)."""
+        self._standard_quantiles: dict[tuple[float, ...], np.ndarray] = {}
         if self.u_knots_ is not None:
             # g is piecewise linear and non-decreasing: between two distinct values it has one linear
             # piece, from the last knot of the lower value to the first knot of the higher one
@@ -294,9 +296,13 @@ class RegressorCalibrator:
     ) -> dict[float, tuple[np.ndarray, np.ndarray]]:
         """Central intervals at several levels, ``{level: (lo, hi)}``: the quantiles of every level's two
         ends in one broadcast :meth:`ppf` pass (the served path asks for two levels of six regressors)."""
-        qs = [q for level in levels for q in interval_quantiles(level)]
-        m = np.asarray(mean, dtype=np.float64)
-        q = self.ppf(m, variance, np.array(qs).reshape((len(qs),) + (1,) * m.ndim))
+        qs = tuple(q for level in levels for q in interval_quantiles(level))
+        m, v = _arrays(mean, variance)
+        k = self._standard_quantiles.get(qs)
+        if k is None:  # the levels' standardised quantiles, shift + scale * z: the same for every call
+            z = ndtri(np.clip(self._g_inverse(np.array(qs)), _U_EPS, 1 - _U_EPS))
+            k = self._standard_quantiles[qs] = self.shift_ + self.scale_ * z
+        q = m + np.sqrt(v) * k.reshape((len(qs),) + (1,) * m.ndim)  # as ppf computes them, bit for bit
         return {level: (q[2 * i], q[2 * i + 1]) for i, level in enumerate(levels)}
 
     def calibrated_variance(self, variance, distance=None) -> np.ndarray:
