@@ -465,3 +465,25 @@ def test_isotonic_intervals_reach_past_five_raw_sigmas_when_the_variance_is_four
     c = RegressorCalibrator("isotonic").fit(m[:2000], v[:2000], y[:2000])
     lo, hi = c.interval(m[2000:], v[2000:], 0.95)
     assert abs(np.mean((y[2000:] >= lo) & (y[2000:] <= hi)) - 0.95) < 0.01
+
+
+def test_intervals_are_the_ppf_quantiles_bit_for_bit_and_follow_a_refit():
+    """intervals() keeps each level's standardised quantiles from one call to the next; they are ppf's
+    own numbers, and a refit (or a read-back) of the calibrator replaces them."""
+    rng = np.random.default_rng(5)
+    m, v = rng.normal(0, 1, 500), rng.uniform(0.1, 2, 500)
+    y = m + rng.normal(0.3, 1.7, 500) * np.sqrt(v)
+    for name in ("temperature", "isotonic", "affine+smoothed-isotonic+conformal"):
+        cal = RegressorCalibrator(name).fit(m, v, y)
+        for _ in range(2):  # the second call from the kept quantiles
+            got = cal.intervals(m[:7], v[:7], (0.68, 0.95))
+            for level in (0.68, 0.95):
+                lo, hi = cal.ppf(m[:7], v[:7], np.array([[(1 - level) / 2], [(1 + level) / 2]]))
+                np.testing.assert_array_equal(got[level][0], lo)
+                np.testing.assert_array_equal(got[level][1], hi)
+        before = cal.intervals(m[:7], v[:7], (0.9,))[0.9]
+        cal.fit(m, v, m + (y - m) * 3)  # wider residuals: wider intervals, not the kept ones
+        after = cal.intervals(m[:7], v[:7], (0.9,))[0.9]
+        assert np.all(after[1] - after[0] > before[1] - before[0])
+        back = RegressorCalibrator.from_dict(cal.to_dict())
+        np.testing.assert_array_equal(back.intervals(m[:7], v[:7], (0.9,))[0.9][0], after[0])
