@@ -152,8 +152,9 @@ class BEVEncoder:
         self._hi = np.array([geom.x_max, geom.y_max, geom.z_max], np.float32)
         self._res = np.array([geom.resolution, geom.resolution, geom.z_resolution], np.float32)
         self._dims = np.array([self.nx, self.ny, self.nz], np.int64)
-        if geom.channels * self.nx * self.ny >= 2**31:
-            raise ValueError(f"geometry: a {geom.input_shape} tensor is too large to index in int32")
+        if geom.channels * self.nx * self.ny >= 2**31 or max(self.nx, self.ny, self.nz) > 2**24:
+            # int32 flat indices, and cell counts that float32 holds exactly (the cell tests compare in it)
+            raise ValueError(f"geometry: a {geom.input_shape} grid is too large for the compiled BEV pass")
         self._mode = {"none": _NONE, "density": _DENSITY, "reflectance": _REFLECTANCE}[geom.intensity_channel]
         self._scratch: list[dict[str, np.ndarray]] = []
         self._lock = threading.Lock()
@@ -187,6 +188,11 @@ class BEVEncoder:
         Returns the number of points with ``x_min <= x < x_max`` (and so for y, z), as the service
         counts them, and the flat indices of ``out`` set to 1 (for the next ``dirty``)."""
         nz = self.nz
+        # the kernel checks no bounds: what it is handed must be what it assumes
+        if out.shape != self.geom.input_shape or out.dtype != np.float32 or not out.flags.c_contiguous:
+            raise ValueError(f"out must be a C-contiguous float32 array of shape {self.geom.input_shape}")
+        if points.ndim != 2 or points.shape[1] < 3:
+            raise ValueError(f"points must have shape (N, >= 3), got {points.shape}")
         flat_out = out.reshape(-1)
         if dirty is True:
             out[:nz].fill(0.0)

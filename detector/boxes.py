@@ -12,6 +12,7 @@ from .jit import kernel
 
 BOX_DIM = 7
 _EPS = 1e-9
+QUAD_CLIP_VERTICES = 64  # the scratch of quad_intersection: 4 * 2**4, its bound whatever the rounding
 _CORNER_SIGNS = np.array([[1.0, 1.0, -1.0, -1.0], [-1.0, 1.0, 1.0, -1.0]])  # (l, w) signs, ccw
 
 
@@ -68,8 +69,13 @@ def count_points_in_boxes(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
 @kernel
 def quad_intersection(a, b, buf):  # noqa: ANN001, ANN201
     """Area of the intersection of the ccw convex quadrilaterals ``a`` and ``b`` (4, 2): ``a`` clipped
-    by each of ``b``'s edges in turn (Sutherland-Hodgman), then the shoelace. ``buf``: (2, 16, 2)
-    float64 scratch (a convex polygon clipped by a half-plane gains at most one vertex: 8 at most)."""
+    by each of ``b``'s edges in turn (Sutherland-Hodgman), then the shoelace; 0 where ``b`` has an edge
+    of no length (a box of zero length or width: no half-plane to clip by). ``buf``: (2, 64, 2) float64
+    scratch: a clip emits at most two vertices per side, so four clips of four corners stay within 64
+    however rounding goes (exactly, a half-plane adds at most one: 8)."""
+    for e in range(4):
+        if b[(e + 1) % 4, 0] == b[e, 0] and b[(e + 1) % 4, 1] == b[e, 1]:
+            return 0.0
     src, dst = buf[0], buf[1]
     for k in range(4):
         src[k, 0], src[k, 1] = a[k, 0], a[k, 1]
@@ -103,7 +109,7 @@ def quad_intersection(a, b, buf):  # noqa: ANN001, ANN201
 
 @kernel
 def _pair_intersections(a, b, out):  # noqa: ANN001, ANN202
-    buf = np.empty((2, 16, 2))
+    buf = np.empty((2, QUAD_CLIP_VERTICES, 2))
     for p in range(a.shape[0]):
         out[p] = quad_intersection(a[p], b[p], buf)
 

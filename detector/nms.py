@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .boxes import _EPS, as_boxes, bev_corners, quad_intersection
+from .boxes import _EPS, QUAD_CLIP_VERTICES, as_boxes, bev_corners, quad_intersection
 from .jit import kernel
 
 
@@ -14,7 +14,7 @@ def _greedy(corners, area, cx, cy, hx, hy, iou_threshold, max_keep, keep):  # no
     returned. The IoU of a pair is computed only when their axis-aligned bounding boxes overlap."""
     n = corners.shape[0]
     alive = np.ones(n, np.bool_)
-    buf = np.empty((2, 16, 2))
+    buf = np.empty((2, QUAD_CLIP_VERTICES, 2))
     kept = 0
     for i in range(n):
         if not alive[i]:

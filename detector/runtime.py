@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .bev import BatchBuffers, BEVEncoder
+from .boxes import bev_iou_matrix
 from .bundle import Bundle
 from .decode import Detections, decode_output
 from .nms import rotated_nms
@@ -183,13 +184,16 @@ class DetectorRuntime:
 
     def warm_up(self) -> None:
         """A detection of a one-point cloud, writable and read-only (numba compiles each kind apart; a
-        parsed body is a read-only view of its bytes), and one NMS of two boxes: numba's kernels compiled
-        (or loaded from its cache) and onnxruntime's first run done before a request pays for them."""
+        parsed body is a read-only view of its bytes), one NMS and one IoU matrix of two boxes: numba's
+        kernels compiled (or loaded from its cache) and onnxruntime's first run done before a request
+        pays for them."""
         cloud = np.zeros((1, 4), np.float32)
         self.detect_batch([cloud])
         cloud.flags.writeable = False
         self.detect_batch([cloud])
-        rotated_nms(np.array([[0.0, 0, 0, 4, 2, 1, 0], [1.0, 0, 0, 4, 2, 1, 0]]), np.array([0.9, 0.8]))
+        boxes = np.array([[0.0, 0, 0, 4, 2, 1, 0], [1.0, 0, 0, 4, 2, 1, 0]])
+        rotated_nms(boxes, np.array([0.9, 0.8]))
+        bev_iou_matrix(boxes, boxes)  # matching: /v1/recalibrate's
 
     def detect(self, points: np.ndarray) -> Detections:
         return self.detect_batch([points])[0][0]

@@ -136,3 +136,14 @@ def test_compiled_intersection_equals_the_numpy_reference():
     np.testing.assert_allclose(got[:5], [8.0, 1.0, 0.0, 4.0, 0.0], atol=1e-12)
     np.testing.assert_allclose(_intersection_area(cb, ca), got, rtol=1e-9, atol=1e-9)  # symmetric
     assert (got > 0).mean() > 0.5  # the cloud of pairs really overlaps
+
+
+def test_a_box_of_no_length_or_width_overlaps_nothing():
+    """A zero-size box has no edge to clip by: its intersection with anything is 0, either way round
+    (the clipping used to give the other box's whole area: an IoU of 8e9)."""
+    a = np.array([[0.0, 0, 0, 4, 2, 1, 0.3]])
+    for size in ([0.0, 0.0], [0.0, 2.0], [4.0, 0.0]):
+        b = a.copy()
+        b[0, 3:5] = size
+        assert bev_iou_pairs(a, b)[0] == 0.0 and bev_iou_pairs(b, a)[0] == 0.0
+        assert bev_iou_matrix(np.r_[a, b], np.r_[a, b])[0, 1] == 0.0

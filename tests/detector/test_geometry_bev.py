@@ -46,3 +46,26 @@ def test_encoder_cells():
         np.array([[8.0, 0, -1, 1], [1, 4.0, -1, 1], [1, 0, 0.0, 1], [-0.01, 0, -1, 1]], np.float32), g
     )
     assert out.sum() == 0
+
+
+def test_the_compiled_encoder_refuses_what_its_kernel_would_overrun():
+    """The kernel checks no bounds: a tensor of another shape, dtype or layout, or points with fewer
+    than three columns, are refused before it runs."""
+    from detector.bev import BEVEncoder
+
+    g = BEVGeometry(x_max=8.0, y_min=-4.0, y_max=4.0)
+    enc = BEVEncoder(g)
+    pts = np.array([[1.0, 0.0, -1.0, 0.5]], np.float32)
+    for out in (
+        np.zeros((g.input_shape[0], 4, 4), np.float32),
+        np.zeros(g.input_shape, np.float64),
+        np.zeros(g.input_shape[::-1], np.float32).T,
+    ):
+        with pytest.raises(ValueError, match="C-contiguous float32"):
+            enc.encode(pts, out, None)
+    with pytest.raises(ValueError, match=r"shape \(N, >= 3\)"):
+        enc.encode(pts[:, :2], np.zeros(g.input_shape, np.float32), None)
+    out = np.zeros(g.input_shape, np.float32)
+    assert enc.encode(pts, out, None)[0] == 1 and out.sum() > 0
+    with pytest.raises(ValueError, match="too large"):
+        BEVEncoder(BEVGeometry(x_max=(2**24 + 4) * 0.25, y_min=-0.5, y_max=0.5, resolution=0.25))
