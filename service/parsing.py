@@ -405,6 +405,19 @@ def _labels_of_form(form: FormData, n_frames: int, max_bytes: int, region: str =
     raise APIError(422, "invalid_labels", "send labels (JSON) or label_2 + calib files with the frames")
 
 
+def check_labels_size(form: FormData, max_bytes: int) -> None:
+    """413 where the form's label parts (JSON ``labels``, or ``label_2`` + ``calib`` together) exceed
+    ``max_bytes``, by their sizes alone: before any frame or label is parsed."""
+    parts = (
+        [form.get("labels")]
+        if form.get("labels") is not None
+        else [*form.getlist("label_2"), *form.getlist("calib")]
+    )
+    size = _parts_size(parts)
+    if size > max_bytes:
+        raise _labels_too_large(size, max_bytes)
+
+
 async def read_labels(form: FormData, n_frames: int, max_bytes: int, region: str = "auto") -> list[FrameGT]:
     """The labels of a /v1/recalibrate form, JSON ``labels`` or KITTI ``label_2`` + ``calib`` files:
     sizes checked before the parts are read (413 over ``max_bytes``), read and parsed in a worker thread."""

@@ -11,7 +11,7 @@ from starlette.concurrency import run_in_threadpool
 
 from ..deps import Admin, State
 from ..errors import APIError, bad_request
-from ..parsing import media_type, parse_frames, read_labels, receive_frames
+from ..parsing import check_labels_size, media_type, parse_frames, read_labels, receive_frames
 from ..plotting import PlotCache
 from ..schemas import (
     ActivateResponse,
@@ -154,6 +154,7 @@ async def recalibrate(request: Request, state: State, _: Admin) -> dict:
     got = await receive_frames(request, None, s.max_recal_frames, field="frames")
     form = got.form
     opts = _form(form)
+    check_labels_size(form, s.max_labels_bytes)  # labels too large: refused before the frames are parsed
     # the frames and labels are parsed inside a slot, as /v1/detect's: a batch of large or hostile
     # files holds at most one of the max_concurrency CPU slots
     async with state.limiter.slot():

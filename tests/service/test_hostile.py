@@ -416,6 +416,10 @@ def test_deep_or_huge_labels_are_4xx(svc):
     r = _recalibrate(svc, huge)
     assert r.status_code == 413 and r.json()["error"] == "labels_too_large", r.text
     assert time.perf_counter() - t < 5
+    # refused by their size before any frame is parsed: a broken frame beside them is not reached
+    files = [("frames", ("0.bin", b"\0" * 7)), ("labels", ("labels.json", huge))]
+    r = httpx.post(svc.url + "/v1/recalibrate", files=files, headers=AUTH, timeout=30)
+    assert r.status_code == 413 and r.json()["error"] == "labels_too_large", r.text
     many = b'{"frames": [' + b",".join([b'{"boxes": []}'] * 50_000) + b"]}"  # under the 1 MB limit
     r = _recalibrate(svc, many)
     assert r.status_code == 422 and r.json()["error"] == "labels_mismatch", r.text
