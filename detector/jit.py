@@ -5,14 +5,16 @@ numba caches beside the source, then in ``~/.cache``, or in ``NUMBA_CACHE_DIR`` 
 it to /tmp). Where none of them can be written (a read-only root filesystem without that variable) numba
 refuses to cache at all, so the kernel is then compiled in memory on first use instead (about a second
 per kernel per process) rather than failing the import. A cache that fails later (a full disk, an index
-file cut short by a killed process) is passed over the same way: the kernel compiles in memory and the
-cache is left as it is, instead of the first call raising on every start.
+file cut short by a killed process) is passed over the same way: the kernel compiles in memory instead
+of the first call raising on every start, and an unreadable index is removed so that the compile's save
+writes a good one.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import pickle
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -38,6 +40,9 @@ class TolerantCache(FunctionCache):
             log.warning(
                 "numba's cache of %s failed (%s: %s): compiled in memory", self._name, type(e).__name__, e
             )
+            if isinstance(e, EOFError | pickle.UnpicklingError):  # an unreadable index: removed, so that
+                with contextlib.suppress(OSError):  # this compile's save writes a good one
+                    os.unlink(self._cache_file._index_path)
 
 
 def kernel(fn: Callable[..., Any]) -> Callable[..., Any]:

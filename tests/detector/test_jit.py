@@ -41,7 +41,7 @@ def _probe(env: dict[str, str], prelude: str = "") -> subprocess.CompletedProces
 def test_a_damaged_or_unwritable_cache_is_passed_over(tmp_path):
     """A cache whose index was cut short (a process killed while writing it), or a disk with no room
     for it: the kernels compile in memory and answer right, with a warning, instead of raising on every
-    start (the pod's /tmp outlives a container restart)."""
+    start (the pod's /tmp outlives a container restart); a cut index is rewritten by that compile."""
     env = {"NUMBA_CACHE_DIR": str(tmp_path / "cache")}
     first = _probe(env)
     assert first.returncode == 0 and first.stdout.strip() == "ok", first.stderr
@@ -52,6 +52,9 @@ def test_a_damaged_or_unwritable_cache_is_passed_over(tmp_path):
     cut = _probe(env)
     assert cut.returncode == 0 and cut.stdout.strip() == "ok", cut.stderr
     assert "numba's cache of" in cut.stderr and "EOFError" in cut.stderr
+    again = _probe(env)  # the cut index was replaced: the next start loads the cache, no warning
+    assert again.returncode == 0 and again.stdout.strip() == "ok", again.stderr
+    assert "numba's cache of" not in again.stderr, again.stderr
     full = "import errno, numba.core.caching as c\n"
     full += "def no_room(*a, **k):\n    raise OSError(errno.ENOSPC, 'No space left on device')\n"
     full += "c.IndexDataCacheFile.save = no_room\n"
