@@ -15,7 +15,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import pickle
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -24,24 +23,22 @@ from numba.core.caching import FunctionCache
 
 log = logging.getLogger("calidet.jit")
 
-# what a damaged or unwritable cache raises from numba's load and save (numba lets them through on Linux)
-CACHE_ERRORS = (OSError, EOFError, pickle.UnpicklingError, ValueError, TypeError, AttributeError, ImportError)
-
 
 class TolerantCache(FunctionCache):
     """numba's on-disk cache of one function, where a failing load means "not cached" (compile) and a
-    failing save is skipped, each with a warning."""
+    failing save is skipped, each with a warning: both are best-effort, so whatever a damaged or
+    unwritable cache raises there (numba lets it through on Linux) is caught."""
 
     @contextlib.contextmanager
     def _guard_against_spurious_io_errors(self) -> Iterator[None]:
         try:
             yield
-        except CACHE_ERRORS as e:
+        except Exception as e:  # noqa: BLE001 - an OSError, or a file that reads but does not decode
             log.warning(
                 "numba's cache of %s failed (%s: %s): compiled in memory", self._name, type(e).__name__, e
             )
-            if isinstance(e, EOFError | pickle.UnpicklingError):  # an unreadable index: removed, so that
-                with contextlib.suppress(OSError):  # this compile's save writes a good one
+            if not isinstance(e, OSError):  # a file read but not understood: the index removed, so
+                with contextlib.suppress(OSError):  # that this compile's save writes a good one
                     os.unlink(self._cache_file._index_path)
 
 
