@@ -396,9 +396,7 @@ def _labels_of_form(form: FormData, n_frames: int, max_bytes: int, region: str =
         return labels_from_json(text, n_frames, max_bytes)
     if form.getlist("label_2"):
         label_2, calib = form.getlist("label_2"), form.getlist("calib")
-        size = _parts_size([*label_2, *calib])  # the label_2 and calib parts together
-        if size > max_bytes:
-            raise _labels_too_large(size, max_bytes)
+        check_labels_size(form, max_bytes)  # the label_2 and calib parts together
         label_texts = _part_texts(label_2, max_bytes)
         calib_texts = _part_texts(calib, max_bytes, "invalid_calib", "calib files")
         return labels_from_kitti(label_texts, calib_texts, n_frames, max_bytes, region)
