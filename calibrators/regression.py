@@ -300,6 +300,8 @@ class RegressorCalibrator:
         m, v = _arrays(mean, variance)
         k = self._standard_quantiles.get(qs)
         if k is None:  # the levels' standardised quantiles, shift + scale * z: the same for every call
+            if len(self._standard_quantiles) >= 64:  # levels come from requests: a bounded memo
+                self._standard_quantiles.clear()
             z = ndtri(np.clip(self._g_inverse(np.array(qs)), _U_EPS, 1 - _U_EPS))
             k = self._standard_quantiles[qs] = self.shift_ + self.scale_ * z
         q = m + np.sqrt(v) * k.reshape((len(qs),) + (1,) * m.ndim)  # as ppf computes them, bit for bit

@@ -487,3 +487,16 @@ def test_intervals_are_the_ppf_quantiles_bit_for_bit_and_follow_a_refit():
         assert np.all(after[1] - after[0] > before[1] - before[0])
         back = RegressorCalibrator.from_dict(cal.to_dict())
         np.testing.assert_array_equal(back.intervals(m[:7], v[:7], (0.9,))[0.9][0], after[0])
+
+
+def test_the_kept_quantiles_stay_bounded_whatever_levels_requests_ask():
+    """Levels come from requests: a client asking ever new ones does not grow a calibrator's memo."""
+    rng = np.random.default_rng(6)
+    m, v = rng.normal(0, 1, 200), rng.uniform(0.1, 2, 200)
+    cal = RegressorCalibrator("isotonic").fit(m, v, m + rng.normal(0, 1.3, 200) * np.sqrt(v))
+    for level in np.linspace(0.5, 0.99, 300):
+        got = cal.intervals(m[:3], v[:3], (float(level),))[float(level)]
+        lo, hi = cal.ppf(m[:3], v[:3], np.array([[(1 - level) / 2], [(1 + level) / 2]]))
+        np.testing.assert_array_equal(got[0], lo)
+        np.testing.assert_array_equal(got[1], hi)
+    assert len(cal._standard_quantiles) <= 64
