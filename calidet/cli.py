@@ -189,12 +189,36 @@ _EXTENSIONS: list[Callable[[argparse._SubParsersAction], None]] = [
 ]
 
 
+# The optional packages a subcommand may need, by import name, and the extra of pyproject.toml that
+# brings each (``make serve`` builds a torch-free environment: the training commands are not in it).
+EXTRA_OF_MODULE: dict[str, str] = {
+    "torch": "train",
+    "onnx": "train",
+    **dict.fromkeys(
+        ("fastapi", "fastapi_offline", "uvicorn", "pydantic_settings", "onnxruntime", "multipart"), "serve"
+    ),
+    **dict.fromkeys(("prometheus_client", "pypcd4", "rosbags", "httpx", "orjson"), "serve"),
+    "psycopg": "postgres",
+}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError) as exc:
         print(f"calidet {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except ModuleNotFoundError as exc:  # an optional dependency this environment was built without
+        extra = EXTRA_OF_MODULE.get((exc.name or "").partition(".")[0])
+        if extra is None:
+            raise
+        print(
+            f"calidet {args.command}: error: it needs the {exc.name!r} package, which this environment "
+            f"lacks: install the {extra!r} extra (pip install -e '.[{extra}]'; make test's .venv has "
+            "serve, train and dev)",
+            file=sys.stderr,
+        )
         return 2
 
 

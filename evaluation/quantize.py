@@ -92,6 +92,8 @@ def quantize_bundle(
     limit: int | None = None,
     float_heads: bool = True,
 ) -> dict[str, Any]:
+    import onnx  # noqa: F401  (output_heads and onnxruntime's quantiser need it: checked before ``out`` is cleared)
+
     from .evaluate import collect
 
     bundle = load_bundle(src)

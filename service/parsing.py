@@ -87,7 +87,10 @@ async def receive_frames(
         return ReceivedFrames(fmt, body=await request.body(), max_bytes=max_bytes)
     if ctype in ("application/octet-stream", "application/x-binary"):
         if fmt is not None and fmt not in RAW_FORMATS:
-            raise bad_request(f"unknown format {fmt!r}: expected one of {', '.join(RAW_FORMATS)}")
+            raise bad_request(
+                f"unknown format {fmt!r}: expected one of {', '.join(RAW_FORMATS)} for a raw body "
+                f"(or {POINTCLOUD2} with Content-Type application/json)"
+            )
         return ReceivedFrames(fmt or "kitti", body=await request.body(), max_bytes=max_bytes)
     if ctype == "multipart/form-data":
         # a text part (JSON labels sent as a field) may be as large as the labels limit, not Starlette's

@@ -1,8 +1,8 @@
 """The service's answers and the recalibrate form as pydantic models: one source for validation, the
 OpenAPI document and the README's field names.
 
-``/v1/detect`` keeps its own serialisation (plain floats, ``json.dumps``: 10x cheaper than validating every
-detection); its model documents that body in OpenAPI and a test checks real answers against it.
+``/v1/detect`` keeps its own serialisation (plain floats, orjson: far cheaper than validating every
+detection); its model documents that body in OpenAPI and the tests check real answers against it.
 """
 
 from __future__ import annotations
@@ -125,6 +125,13 @@ class DetectResponse(BaseModel):
     levels: list[float]
     score_threshold: float
     timing_ms: dict[str, float]
+
+
+class FormattedDocument(BaseModel):
+    """``output=nuscenes``: a nuScenes detection-submission document; ``output=ros``: a
+    vision_msgs/Detection3DArray as JSON (README, output formats)."""
+
+    model_config = ConfigDict(extra="allow")
 
 
 # -- ?format=pointcloud2 ----------------------------------------------------------------------------

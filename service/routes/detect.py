@@ -23,7 +23,7 @@ from ..outputs import (
     ros_header,
 )
 from ..parsing import parse_frames, parse_levels, read_calibs, receive_frames
-from ..schemas import PointCloud2Body
+from ..schemas import DetectResponse, FormattedDocument, PointCloud2Body
 
 router = APIRouter(tags=["detect"])
 
@@ -93,6 +93,7 @@ _BODY_DOC = {
     response_class=JSONResponse,
     responses={
         200: {
+            "model": DetectResponse | FormattedDocument,
             "description": "the detections (calidet JSON; output=nuscenes / ros: their JSON documents)",
             "content": {
                 "text/plain": {"schema": {"type": "string"}, "example": "Car -1 -1 ... (output=kitti)"}

@@ -4,6 +4,7 @@ refitted through itself."""
 from __future__ import annotations
 
 import json
+import sys
 
 import numpy as np
 import pytest
@@ -38,6 +39,22 @@ def test_int8_bundle(default_bundle, sim_kitti, tmp_path):
     assert np.abs(s_q - s_fp).max() < 0.3 and np.corrcoef(s_q.ravel(), s_fp.ravel())[0, 1] > 0.95
     hot = s_fp[0, 0] > 0.5  # where cars are, the int8 boxes stay close too
     assert hot.any() and np.abs(r_q[0][:, hot] - r_fp[0][:, hot]).mean() < 0.2
+
+
+def test_quantize_without_onnx_names_the_extra_and_keeps_out(
+    default_bundle, sim_kitti, tmp_path, monkeypatch, capsys
+):
+    from calidet.cli import main
+
+    out = tmp_path / "int8"
+    out.mkdir()
+    (out / "kept.txt").write_text("an earlier bundle")
+    monkeypatch.setitem(sys.modules, "onnx", None)  # import onnx now fails, as in make serve's .venv-serve
+    args = ["quantize", "--bundle", str(default_bundle), "--out", str(out), "--data", str(sim_kitti)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "'onnx' package" in err and "pip install -e '.[train]'" in err, err
+    assert (out / "kept.txt").read_text() == "an earlier bundle"  # nothing removed before the check
 
 
 def test_output_heads_stay_float(default_bundle, sim_kitti, tmp_path):

@@ -163,6 +163,7 @@ def test_uncalibrated_and_levels(service, frame):
         (b"abcd", {"Content-Type": "text/plain"}, None, 415, "text/plain"),
         (b"\0" * 16, {"Content-Type": "application/json"}, None, 415, "application/json"),
         (b"\0" * 16, None, {"format": "velodyne"}, 400, "unknown format"),
+        (b"\0" * 16, None, {"format": "velodyne"}, 400, "or pointcloud2 with Content-Type application/json"),
         (b"\0" * 16, None, {"levels": "0.5,1.5"}, 400, "levels"),
         # answers name intervals by 6 significant digits: two such levels would share one name
         (b"\0" * 16, None, {"levels": "0.1234561,0.1234562"}, 400, "within 6 significant digits"),
@@ -231,6 +232,11 @@ def test_health_model_metrics_openapi(service):
     )
     spec = httpx.get(service.url + "/openapi.json").json()
     assert {"/v1/detect", "/v1/recalibrate", "/v1/calibration", "/readyz"} <= set(spec["paths"])
+    # the detect answer is typed for client generators: calidet's JSON, or output=nuscenes / ros documents
+    ok = spec["paths"]["/v1/detect"]["post"]["responses"]["200"]["content"]["application/json"]["schema"]
+    refs = {alt.get("$ref") for alt in ok["anyOf"]}
+    assert refs == {"#/components/schemas/DetectResponse", "#/components/schemas/FormattedDocument"}
+    assert "frames" in spec["components"]["schemas"]["DetectResponse"]["properties"]
     assert httpx.get(service.url + "/docs").status_code == 200
 
 
