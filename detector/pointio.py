@@ -21,6 +21,7 @@ if TYPE_CHECKING:
 
 _FLOATS_PER_POINT = {"kitti": 4, "nuscenes": 5, "xyz": 3}
 RAW_FORMATS = tuple(_FLOATS_PER_POINT)  # raw float32 layouts a body may be sent in
+MAX_FLOATS_PER_POINT = max(_FLOATS_PER_POINT.values())
 
 
 def _finish(points: np.ndarray, where: str) -> np.ndarray:

@@ -21,7 +21,9 @@ import pydantic_core
 
 from detector.codec import REGRESSORS
 from detector.errors import PointLimitExceeded
-from detector.pointio import parse_raw
+from detector.pointio import MAX_FLOATS_PER_POINT, parse_raw
+
+from .jsonbudget import JSON_OVERHEAD_VALUES, json_values_bound
 
 MODEL_NAME = "calidet"
 MODEL_VERSION = "1"
@@ -79,7 +81,7 @@ def decode_body(body: bytes, encoding: str | None, max_bytes: int) -> bytes:
     return out
 
 
-def _header(body: bytes, header_length: str | None) -> tuple[dict[str, Any], memoryview]:
+def _header(body: bytes, header_length: str | None, max_values: int) -> tuple[dict[str, Any], memoryview]:
     if header_length is None:
         json_part, binary = body, memoryview(b"")
     else:
@@ -94,6 +96,12 @@ def _header(body: bytes, header_length: str | None) -> tuple[dict[str, Any], mem
         json_part, binary = body[:n], memoryview(body)[n:]
     if not json_part.strip():
         raise ProtocolError('empty infer request: send {"inputs": [...]}')
+    if (n := json_values_bound(json_part)) > max_values:
+        raise ProtocolError(
+            f"the infer request's JSON holds up to {n} values, more than the {max_values} that a tensor of "
+            "at most the point limit needs (send the points as binary tensor data, or fewer of them)",
+            413,
+        )
     try:
         doc = pydantic_core.from_json(json_part)
     except ValueError as exc:
@@ -125,7 +133,7 @@ def _binary_size(tensor: dict[str, Any], name: str) -> int | None:
 def parse_infer_request(body: bytes, header_length: str | None, max_points: int) -> InferRequest:
     """An infer request (JSON, or JSON + binary tensor data when ``header_length`` is given) ->
     points and what to answer. Blocking (JSON of a large tensor): run it in a worker thread."""
-    doc, binary = _header(body, header_length)
+    doc, binary = _header(body, header_length, max_points * MAX_FLOATS_PER_POINT + JSON_OVERHEAD_VALUES)
     inputs = doc.get("inputs")
     if not isinstance(inputs, list) or not inputs or not all(isinstance(t, dict) for t in inputs):
         raise ProtocolError("the infer request needs 'inputs': a list of tensors")

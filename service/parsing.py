@@ -29,6 +29,7 @@ from detector.pointio import RAW_FORMATS, parse_pointcloud2, parse_points_file, 
 
 from .body_limit import BodyError
 from .errors import APIError, bad_request
+from .jsonbudget import JSON_OVERHEAD_VALUES, json_values_bound
 from .schemas import PointCloud2Body
 from .settings import Settings
 
@@ -149,6 +150,7 @@ async def receive_frames(
 
 
 POINTCLOUD2 = "pointcloud2"
+PC2_LIST_BYTES_PER_POINT = 16  # a PointCloud2 data list: as many bytes as this many per point of the limit
 
 
 def parse_pointcloud2_json(
@@ -156,7 +158,16 @@ def parse_pointcloud2_json(
 ) -> tuple[np.ndarray, dict[str, Any] | None]:
     """A :class:`~service.schemas.PointCloud2Body` (rosbridge's JSON of a sensor_msgs/PointCloud2, data
     in base64) -> points and its header; width x height is checked against ``max_points`` before the
-    data is decoded."""
+    data is decoded. ``data`` may be a list of byte values too, up to ``max_points`` 16-byte points of
+    them (each value is a Python object while it is parsed); larger clouds come as base64."""
+    budget = max_points * PC2_LIST_BYTES_PER_POINT + JSON_OVERHEAD_VALUES
+    if (n := json_values_bound(body)) > budget:
+        raise APIError(
+            413,
+            "json_too_large",
+            f"{where}: the JSON holds up to {n} values, more than the {budget} read here (a data list of at "
+            f"most {max_points} x {PC2_LIST_BYTES_PER_POINT} bytes): send data as a base64 string",
+        )
     try:
         msg = PointCloud2Body.model_validate_json(body)
     except ValidationError as exc:

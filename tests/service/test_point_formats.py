@@ -156,3 +156,42 @@ def test_bad_pointcloud2_bodies_are_named(service, points):
         headers={"Content-Type": "application/json"},
     )
     assert r.status_code == 422 and r.json()["error"] == "invalid_point_cloud"
+
+
+def test_pointcloud2_data_as_a_byte_list_and_the_json_value_bound(service, points):
+    msg = pointcloud2_json(points, "velodyne")
+    as_list = {**msg, "data": list(base64.b64decode(msg["data"]))}
+    assert len(as_list["data"]) > 2_000_000  # a whole scan's bytes, inside the bound
+    r_list, r_b64 = _pc2(service, as_list), _pc2(service, msg)
+    assert r_list.status_code == 200, r_list.text[:300]
+    assert r_list.json()["frames"][0]["detections"] == r_b64.json()["frames"][0]["detections"]
+    # 5 M empty arrays in the header (15 MB, under the body limit): refused on the bytes, unparsed
+    body = b'{"header": {"x": [%s]}, "width": 1}' % b",".join([b"[]"] * 5_000_000)
+    r = httpx.post(
+        service.url + "/v1/detect?format=pointcloud2",
+        content=body,
+        headers={"Content-Type": "application/json"},
+        timeout=60,
+    )
+    assert r.status_code == 413 and r.json()["error"] == "json_too_large", r.text
+    assert "send data as a base64 string" in r.json()["detail"]
+    r = _pc2(service, {**msg, "data": [0] * (MAX_POINTS * 16 + 5000)})
+    assert r.status_code == 413 and r.json()["error"] == "json_too_large", r.text
+
+
+def test_json_values_bound_holds_for_every_document():
+    import json as _json
+
+    from service.jsonbudget import json_values_bound
+
+    def count(v) -> int:
+        if isinstance(v, list):
+            return 1 + sum(count(x) for x in v)
+        if isinstance(v, dict):
+            return 1 + sum(count(x) for x in v.values())
+        return 1
+
+    docs = [0, [], {}, [[]], [1, [2, [3, {}]]], {"a": {"b": [1, 2, {"c": []}]}, "d": "x,[{"}, [[]] * 5]
+    for d in docs:
+        for text in (_json.dumps(d), _json.dumps(d, separators=(",", ":")), _json.dumps(d, indent=2)):
+            assert json_values_bound(text.encode()) >= count(d), text

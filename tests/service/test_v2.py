@@ -234,3 +234,23 @@ def test_malformed_bodies_and_paths_get_v2_errors(service):
     assert httpx.get(service.url + "/v2/health/live").json() == {"live": True}
     assert httpx.get(service.url + "/v2/health/ready").json() == {"ready": True}
     assert httpx.get(service.url + "/v2").json()["extensions"] == ["binary_tensor_data"]
+
+
+def test_json_of_more_values_than_any_tensor_needs_is_refused_before_it_is_parsed(service):
+    """A gzip of a few hundred KB holding millions of empty arrays: parsed, it held the worker's GIL past
+    uvicorn's health ping, which killed the worker. The bound is read off the bytes, so nothing is
+    parsed, and the worker goes on serving."""
+    import gzip
+
+    doc = b'{"inputs":[{"name":"points","datatype":"FP32","shape":[1,4],"data":[%s]}]}'
+    body = gzip.compress(doc % b",".join([b"[]"] * 6_000_000), 6)
+    assert len(body) < 1_000_000
+    r = _post(service, raw=body, headers={"Content-Type": "application/json", "Content-Encoding": "gzip"})
+    assert r.status_code == 413, r.text
+    assert list(r.json()) == ["error"] and "more than the 1504096" in r.json()["error"], r.text
+    # a tensor as large as the point limit allows still fits the bound, as JSON numbers
+    n = MAX_POINTS
+    flat = b",".join([b"0.5"] * (n * 4))
+    r = _post(service, raw=doc.replace(b"[1,4]", b"[%d,4]" % n) % flat)
+    assert r.status_code == 200, r.text[:300]
+    assert httpx.get(service.url + "/v2/health/ready").json() == {"ready": True}
