@@ -125,10 +125,15 @@ class _HeadGuard:
         )
         self.transport.close()
 
+    def _head_over_limit(self) -> bool:
+        """Whether the head being read is over the size limit (the bytes held may run on into a body)."""
+        raise NotImplementedError
+
     def _refuse_malformed(self, msg: str) -> None:
-        """A request head the parser refuses: 431 when it outgrew the size limit, else 400; JSON, then
-        close."""
-        if self._head_bytes() > self.max_head:
+        """A request the parser refuses: 431 when its head outgrew the size limit, else 400; JSON, then
+        close. The bytes held may hold body bytes after a complete head, or a body alone (a bad chunk):
+        only a head's own bytes count (a bad header sent with 20 KB of body was answered 431)."""
+        if self._head_over_limit():
             self._refuse_head_too_large()
             return
         self._cancel_header_timer()
@@ -158,11 +163,30 @@ class GuardedH11Protocol(_HeadGuard, H11Protocol):
     pass. The limit is checked here whenever h11 is about to parse a head from its buffer (after each
     read, and for a pipelined request once the previous response is done)."""
 
+    def __init__(self, config, *args, **kwargs) -> None:  # type: ignore[no-untyped-def]
+        super().__init__(config, *args, **kwargs)
+        self.error_hint: int | None = None  # the status h11 suggests for the error it last raised
+        next_event = self.conn.next_event
+
+        def next_event_noting_hint():  # type: ignore[no-untyped-def]
+            try:
+                return next_event()
+            except h11.RemoteProtocolError as exc:
+                self.error_hint = exc.error_status_hint
+                raise
+
+        self.conn.next_event = next_event_noting_hint  # type: ignore[method-assign]
+
     def _awaiting_head(self) -> bool:
         return self.conn.their_state is h11.IDLE and (self.cycle is None or self.cycle.response_complete)
 
     def _head_bytes(self) -> int:
         return len(self.conn.trailing_data[0])
+
+    def _head_over_limit(self) -> bool:
+        # h11 says which of its errors is a head over its limit; after another one its buffer holds no
+        # head (a bad header's head is consumed, the body's bytes remain)
+        return self.error_hint == 431
 
     def _method(self) -> bytes:
         return self.scope["method"].encode("ascii")  # set just before uvicorn asks _should_upgrade
@@ -202,6 +226,11 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
 
     def _head_bytes(self) -> int:
         return max(len(self.head_buf), self.parsed_head)
+
+    def _head_over_limit(self) -> bool:
+        if self.parsed_head > self.max_head:
+            return True
+        return self.in_head and head_size(self.head_buf, self.max_head) > self.max_head
 
     def _method(self) -> bytes:
         return self.parser.get_method()

@@ -128,3 +128,23 @@ def test_an_answer_before_the_body_leaves_no_stray_refusal(server):
     head = b"POST /x HTTP/1.1\r\nHost: x\r\nContent-Length: 60000\r\n\r\n"
     got = _statuses(server, [head, *[b"z" * 10000] * 6, SMALL], pause=0.05, wait=2.5)
     assert "431" not in got and "408" not in got, got
+
+
+@pytest.mark.parametrize(
+    "head",
+    [
+        b"POST /x HTTP/1.1\r\nHost: x\r\nContent-Length: -1\r\n\r\n",
+        b"POST /x HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\nContent-Length: 5\r\n\r\n",
+    ],
+)
+def test_a_bad_head_sent_with_a_large_body_is_400_not_431(server, head, request):
+    # the head is small; the body bytes that came in the same write are not part of it
+    if b"chunked" in head and request.node.callspec.params["server"] == "h11":
+        pytest.skip("h11 takes Transfer-Encoding beside Content-Length (the chunked framing wins)")
+    assert _statuses(server, [head + b"\0" * 16]) == ["400", "closed"]
+    assert _statuses(server, [head + b"\0" * (2 * LIMIT)]) == ["400", "closed"]
+
+
+def test_a_bad_chunk_after_a_good_head_is_400(server):
+    head = b"POST /x HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n"
+    assert _statuses(server, [head + b"zz\r\n" + b"\0" * (2 * LIMIT)]) == ["400", "closed"]
