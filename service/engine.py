@@ -266,6 +266,12 @@ class Engine:
         t0 = time.perf_counter()
         with self.store.transaction():
             pass  # a read-only store refuses now, before the fit's work (StoreUnwritable)
+        n_cars = sum(len(boxes) for boxes, _, _ in labels)
+        if n_cars < 2:  # the fit needs two matched cars: refused before the batch's inference is run
+            raise ValueError(
+                f"the labels hold {n_cars} Car boxes, and a refit needs at least 2 matched cars "
+                "(send labels with cars)"
+            )
         per_frame = self.samples(clouds, labels)
         rng = np.random.default_rng(seed)
         order = rng.permutation(len(per_frame))

@@ -275,6 +275,8 @@ def test_bad_labels_refused_and_state_untouched(default_bundle, tmp_path, nus_fr
                 "finite",
             ),
             ({}, "send labels"),
+            # no cars to match: refused before any inference (400 one-point frames held a slot 33 s)
+            ({"labels": json.dumps({"frames": [{"boxes": []}, {"boxes": []}]})}, "hold 0 Car boxes"),
             ({"labels": labels, "method": "magic"}, "method"),
             ({"labels": labels, "force": "perhaps"}, "force"),
             ({"labels": labels, "holdout": "1.5"}, "holdout"),
