@@ -71,14 +71,28 @@ def decode_body(body: bytes, encoding: str | None, max_bytes: int) -> bytes:
         return body
     if enc not in ("gzip", "deflate"):
         raise ProtocolError(f"Content-Encoding {enc!r} is not supported (gzip, deflate or none)", 415)
-    d = zlib.decompressobj(31 if enc == "gzip" else 15)
-    try:
-        out = d.decompress(body, max_bytes + 1)
-    except zlib.error as exc:
-        raise ProtocolError(f"the {enc} body cannot be decompressed ({exc})") from None
-    if len(out) > max_bytes or d.unconsumed_tail:
-        raise ProtocolError(f"the body decompresses to more than {max_bytes} bytes (the body limit)", 413)
-    return out
+    # gzip may hold several members one after the other (RFC 1952), read in turn; a deflate body is one
+    # zlib stream. Bytes after the last stream, or a stream cut short, are refused, not passed over.
+    parts: list[bytes] = []
+    size, rest = 0, body
+    while True:
+        d = zlib.decompressobj(31 if enc == "gzip" else 15)
+        try:
+            part = d.decompress(rest, max_bytes + 1 - size)
+        except zlib.error as exc:
+            raise ProtocolError(f"the {enc} body cannot be decompressed ({exc})") from None
+        parts.append(part)
+        size += len(part)
+        if size > max_bytes or d.unconsumed_tail:
+            raise ProtocolError(f"the body decompresses to more than {max_bytes} bytes (the body limit)", 413)
+        if not d.eof:
+            raise ProtocolError(f"the {enc} body ends inside its compressed stream")
+        rest = d.unused_data
+        if not rest:
+            break
+        if enc == "deflate":
+            raise ProtocolError(f"{len(rest)} bytes follow the deflate stream")
+    return b"".join(parts)
 
 
 def _header(body: bytes, header_length: str | None, max_values: int) -> tuple[dict[str, Any], memoryview]:

@@ -254,3 +254,29 @@ def test_json_of_more_values_than_any_tensor_needs_is_refused_before_it_is_parse
     r = _post(service, raw=doc.replace(b"[1,4]", b"[%d,4]" % n) % flat)
     assert r.status_code == 200, r.text[:300]
     assert httpx.get(service.url + "/v2/health/ready").json() == {"ready": True}
+
+
+def test_gzip_members_in_turn_and_nothing_after_the_last(service, points):
+    import gzip
+    import zlib
+
+    pts = points[:2000]
+    doc = {
+        "inputs": [
+            {"name": "points", "datatype": "FP32", "shape": list(pts.shape), "data": pts.ravel().tolist()}
+        ]
+    }
+    raw = json.dumps(doc).encode()
+    gz = {"Content-Type": "application/json", "Content-Encoding": "gzip"}
+    want = _post(service, raw=raw).json()["outputs"]
+    half = len(raw) // 2
+    two_members = gzip.compress(raw[:half]) + gzip.compress(raw[half:])  # RFC 1952: one file, two members
+    assert _post(service, raw=two_members, headers=gz).json()["outputs"] == want
+    for body, needle in [
+        (gzip.compress(raw) + b"junk", "cannot be decompressed"),  # was read as the first member alone
+        (gzip.compress(raw)[:-12], "ends inside"),  # a member cut short
+    ]:
+        r = _post(service, raw=body, headers=gz)
+        assert r.status_code == 400 and needle in r.json()["error"], r.text
+    r = _post(service, raw=zlib.compress(raw) + b"x", headers={**gz, "Content-Encoding": "deflate"})
+    assert r.status_code == 400 and "follow the deflate stream" in r.json()["error"], r.text
