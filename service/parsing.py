@@ -153,6 +153,16 @@ POINTCLOUD2 = "pointcloud2"
 PC2_LIST_BYTES_PER_POINT = 16  # a PointCloud2 data list: as many bytes as this many per point of the limit
 
 
+def _b64decode(text: str) -> bytes:
+    """Strict base64, but for line breaks and spaces (MIME's 76-column lines: Python's encodebytes)."""
+    try:
+        return base64.b64decode(text, validate=True)
+    except binascii.Error:
+        if not any(c in text for c in " \t\r\n"):
+            raise
+        return base64.b64decode("".join(text.split()), validate=True)
+
+
 def parse_pointcloud2_json(
     body: bytes, where: str, max_points: int
 ) -> tuple[np.ndarray, dict[str, Any] | None]:
@@ -179,7 +189,7 @@ def parse_pointcloud2_json(
         raise PointLimitExceeded(where, msg.width * msg.height, max_points)
     if isinstance(msg.data, str):
         try:
-            data = base64.b64decode(msg.data, validate=True)
+            data = _b64decode(msg.data)
         except binascii.Error as exc:
             raise APIError(422, "invalid_point_cloud", f"{where}: data is not base64 ({exc})") from None
     else:

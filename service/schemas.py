@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, field_validator
 
 from calibrators.methods import AUTO, FIT_METHODS
 from calibrators.regression import DISTRIBUTIONS
@@ -154,11 +154,11 @@ class PointCloud2Body(BaseModel):
     height: int = Field(1, ge=0)
     width: int = Field(ge=0)
     fields: list[PointFieldBody] = Field(max_length=64)
-    is_bigendian: bool = False
+    is_bigendian: StrictBool = False  # JSON true / false: "yes" or 1 is refused, not read as true
     point_step: int = Field(ge=1, le=1 << 16)
     row_step: int = Field(ge=0)
     data: str | list[Annotated[int, Field(ge=0, le=255)]] = Field(description="the point records, base64")
-    is_dense: bool | None = None
+    is_dense: StrictBool | None = None
 
     @field_validator("header")
     @classmethod

@@ -38,6 +38,7 @@ async def readyz(request: Request):
     }
 
 
+@router.head("/metrics", include_in_schema=False)
 @router.get(
     "/metrics",
     summary="Prometheus metrics of the service: every worker's, whichever answers (calidet serve)",

@@ -132,6 +132,8 @@ def test_bad_pointcloud2_bodies_are_named(service, points):
         ({**good, "row_step": 10}, 422, "row_step 10 is less than"),
         ({**good, "data": good["data"][:-8]}, 422, "need 3200"),
         ({**good, "data": "***"}, 422, "not base64"),
+        ({**good, "data": "AAAA\n***"}, 422, "not base64"),
+        ({**good, "is_bigendian": "yes"}, 422, "is_bigendian"),  # was read as true
         ({**good, "width": MAX_POINTS + 1}, 413, "the limit is"),
         ({**good, "fields": [{**good["fields"][0], "datatype": 9}, *good["fields"][1:]]}, 422, "datatype"),
         ({"width": 3}, 422, "not a PointCloud2 envelope"),
@@ -195,3 +197,13 @@ def test_json_values_bound_holds_for_every_document():
     for d in docs:
         for text in (_json.dumps(d), _json.dumps(d, separators=(",", ":")), _json.dumps(d, indent=2)):
             assert json_values_bound(text.encode()) >= count(d), text
+
+
+def test_pointcloud2_base64_in_mime_lines(service, points):
+    msg = pointcloud2_json(points[:5000], "velodyne")
+    lines = base64.encodebytes(base64.b64decode(msg["data"])).decode()  # 76-column lines, as MIME writes
+    assert "\n" in lines
+    r_lines, r_one = _pc2(service, {**msg, "data": lines}), _pc2(service, msg)
+    assert r_lines.status_code == 200, r_lines.text
+    assert r_lines.json()["frames"][0]["detections"] == r_one.json()["frames"][0]["detections"]
+    assert r_lines.json()["frames"][0]["points"] == 5000

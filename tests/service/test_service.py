@@ -225,6 +225,7 @@ def test_health_model_metrics_openapi(service):
     model = httpx.get(service.url + "/v1/model").json()
     assert {"geometry", "normalisation", "onnx_sha256", "decode"} <= set(model)
     m = httpx.get(service.url + "/metrics").text
+    assert httpx.head(service.url + "/metrics").status_code == 200  # a probe's HEAD, as on /healthz
     assert (
         "calidet_requests_total" in m
         and "calidet_calibration_version" in m
