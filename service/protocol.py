@@ -219,6 +219,23 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
         self.head_buf = b""  # the bytes of the current, incomplete head read so far
         self.parsed_head = 0  # request line + header bytes of the head being parsed, from callbacks
 
+    running_cycle = None  # the request whose app task was started last
+
+    def _start_asgi_task(self, cycle, app) -> None:  # type: ignore[no-untyped-def]
+        self.running_cycle = cycle
+        super()._start_asgi_task(cycle, app)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        # uvicorn marks only the newest request disconnected (``self.cycle``); with pipelining the one in
+        # the app may be an older one, whose answer then raised on the closed transport (RuntimeError,
+        # logged as an unhandled error). Every unanswered request of the connection is marked.
+        waiting = [c for c, _ in self.pipeline]
+        for cycle in (self.running_cycle, *waiting):
+            if cycle is not None and cycle is not self.cycle and not cycle.response_complete:
+                cycle.disconnected = True
+                cycle.message_event.set()
+        super().connection_lost(exc)
+
     def _awaiting_head(self) -> bool:
         # the parser in a head, and no response owed: a head that arrives while a request is in the app
         # is counted but not timed (the app may take its time)

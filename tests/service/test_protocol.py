@@ -19,14 +19,21 @@ from service import protocol
 LIMIT = 16384
 
 
+SEND_ERRORS: list[str] = []  # what the app's sends raised (a send after the client left must not raise)
+
+
 async def _app(scope, receive, send) -> None:  # noqa: ANN001
     if scope["type"] != "http":
         return
     if scope["path"] == "/slow":
         await asyncio.sleep(1.5)
     body = b"ok"
-    await send({"type": "http.response.start", "status": 200, "headers": [(b"content-length", b"2")]})
-    await send({"type": "http.response.body", "body": body})
+    try:
+        await send({"type": "http.response.start", "status": 200, "headers": [(b"content-length", b"2")]})
+        await send({"type": "http.response.body", "body": body})
+    except Exception as exc:  # noqa: BLE001 - recorded for the test
+        SEND_ERRORS.append(f"{scope['path']}: {type(exc).__name__}: {exc}")
+        raise
 
 
 @pytest.fixture(scope="module", params=["httptools", "h11"])
@@ -148,3 +155,18 @@ def test_a_bad_head_sent_with_a_large_body_is_400_not_431(server, head, request)
 def test_a_bad_chunk_after_a_good_head_is_400(server):
     head = b"POST /x HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n"
     assert _statuses(server, [head + b"zz\r\n" + b"\0" * (2 * LIMIT)]) == ["400", "closed"]
+
+
+def test_a_client_leaving_during_pipelined_requests_is_no_error(server):
+    # three requests in one write; the client reads the first answer and leaves while the second is in
+    # the app: uvicorn marked only the last request disconnected, and the second's answer raised on the
+    # closed transport (RuntimeError with httptools, logged as an unhandled error)
+    SEND_ERRORS.clear()
+    with socket.create_connection(("127.0.0.1", server), timeout=5) as c:
+        c.sendall(SMALL + b"GET /slow HTTP/1.1\r\nHost: x\r\n\r\n" + SMALL)
+        got = b""
+        while b"ok" not in got:
+            got += c.recv(65536)
+    time.sleep(2.0)  # the slow request finishes after the client left
+    assert SEND_ERRORS == []
+    assert _statuses(server, [SMALL], wait=0.5) == ["200"]  # the server goes on
