@@ -92,7 +92,9 @@ def quantize_bundle(
     limit: int | None = None,
     float_heads: bool = True,
 ) -> dict[str, Any]:
-    import onnx  # noqa: F401  (output_heads and onnxruntime's quantiser need it: checked before ``out`` is cleared)
+    # what the quantiser needs (the train extra's onnx), imported before ``out`` is cleared
+    import onnx  # noqa: F401
+    import onnxruntime.quantization  # noqa: F401
 
     from .evaluate import collect
 

@@ -23,7 +23,7 @@ from detector.codec import REGRESSORS
 from detector.errors import PointLimitExceeded
 from detector.pointio import MAX_FLOATS_PER_POINT, parse_raw
 
-from .jsonbudget import JSON_OVERHEAD_VALUES, json_values_bound
+from .jsonbudget import JSON_OVERHEAD_VALUES, json_budget_problem
 
 MODEL_NAME = "calidet"
 MODEL_VERSION = "1"
@@ -63,6 +63,10 @@ class InferRequest:
     binary: dict[str, bool]  # output name -> binary tensor data
 
 
+MAX_GZIP_MEMBERS = 64  # a client writes one; concatenated files make a few
+_INFLATE_PIECE = 1 << 16
+
+
 def decode_body(body: bytes, encoding: str | None, max_bytes: int) -> bytes:
     """The request body with its ``Content-Encoding`` (gzip, deflate) undone, refused past
     ``max_bytes`` decompressed (a compressed body may not expand past the body limit)."""
@@ -72,30 +76,40 @@ def decode_body(body: bytes, encoding: str | None, max_bytes: int) -> bytes:
     if enc not in ("gzip", "deflate"):
         raise ProtocolError(f"Content-Encoding {enc!r} is not supported (gzip, deflate or none)", 415)
     # gzip may hold several members one after the other (RFC 1952), read in turn; a deflate body is one
-    # zlib stream. Bytes after the last stream, or a stream cut short, are refused, not passed over.
+    # zlib stream. Bytes after the last stream (but NUL padding, as gzip(1) allows) or a stream cut short
+    # are refused, not passed over. The body is fed in pieces: zlib copies what follows a stream's end
+    # into unused_data, which with the whole rest of the body was quadratic in the member count.
+    view, pos, size, members = memoryview(body), 0, 0, 0
     parts: list[bytes] = []
-    size, rest = 0, body
     while True:
+        members += 1
+        if members > MAX_GZIP_MEMBERS:
+            raise ProtocolError(f"the {enc} body holds more than {MAX_GZIP_MEMBERS} members")
         d = zlib.decompressobj(31 if enc == "gzip" else 15)
-        try:
-            part = d.decompress(rest, max_bytes + 1 - size)
-        except zlib.error as exc:
-            raise ProtocolError(f"the {enc} body cannot be decompressed ({exc})") from None
-        parts.append(part)
-        size += len(part)
-        if size > max_bytes or d.unconsumed_tail:
-            raise ProtocolError(f"the body decompresses to more than {max_bytes} bytes (the body limit)", 413)
+        while not d.eof and pos < len(body):
+            piece = view[pos : pos + _INFLATE_PIECE]
+            pos += len(piece)
+            try:
+                part = d.decompress(piece, max_bytes + 1 - size)  # max_length >= 1: 0 means no limit
+            except zlib.error as exc:
+                raise ProtocolError(f"the {enc} body cannot be decompressed ({exc})") from None
+            parts.append(part)
+            size += len(part)
+            if size > max_bytes or d.unconsumed_tail:
+                raise ProtocolError(
+                    f"the body decompresses to more than {max_bytes} bytes (the body limit)", 413
+                )
         if not d.eof:
             raise ProtocolError(f"the {enc} body ends inside its compressed stream")
-        rest = d.unused_data
-        if not rest:
-            break
+        pos -= len(d.unused_data)
+        if pos == len(body) or (enc == "gzip" and body[pos] == 0 and not body[pos:].strip(b"\0")):
+            break  # (a member starts with 0x1f: the padding test copies the rest at most once)
         if enc == "deflate":
-            raise ProtocolError(f"{len(rest)} bytes follow the deflate stream")
+            raise ProtocolError(f"{len(body) - pos} bytes follow the deflate stream")
     return b"".join(parts)
 
 
-def _header(body: bytes, header_length: str | None, max_values: int) -> tuple[dict[str, Any], memoryview]:
+def _header(body: bytes, header_length: str | None, max_points: int) -> tuple[dict[str, Any], memoryview]:
     if header_length is None:
         json_part, binary = body, memoryview(b"")
     else:
@@ -110,10 +124,16 @@ def _header(body: bytes, header_length: str | None, max_values: int) -> tuple[di
         json_part, binary = body[:n], memoryview(body)[n:]
     if not json_part.strip():
         raise ProtocolError('empty infer request: send {"inputs": [...]}')
-    if (n := json_values_bound(json_part)) > max_values:
+    # a tensor of the point limit, flat or nested by rows: at most one value a float and one array a row
+    problem = json_budget_problem(
+        json_part,
+        max_points * (MAX_FLOATS_PER_POINT + 1) + JSON_OVERHEAD_VALUES,
+        max_points + JSON_OVERHEAD_VALUES,
+    )
+    if problem is not None:
         raise ProtocolError(
-            f"the infer request's JSON holds up to {n} values, more than the {max_values} that a tensor of "
-            "at most the point limit needs (send the points as binary tensor data, or fewer of them)",
+            f"infer request: {problem} (a tensor of at most the point limit, {max_points} points, needs no "
+            "more; send the points as binary tensor data, or fewer of them)",
             413,
         )
     try:
@@ -147,7 +167,7 @@ def _binary_size(tensor: dict[str, Any], name: str) -> int | None:
 def parse_infer_request(body: bytes, header_length: str | None, max_points: int) -> InferRequest:
     """An infer request (JSON, or JSON + binary tensor data when ``header_length`` is given) ->
     points and what to answer. Blocking (JSON of a large tensor): run it in a worker thread."""
-    doc, binary = _header(body, header_length, max_points * MAX_FLOATS_PER_POINT + JSON_OVERHEAD_VALUES)
+    doc, binary = _header(body, header_length, max_points)
     inputs = doc.get("inputs")
     if not isinstance(inputs, list) or not inputs or not all(isinstance(t, dict) for t in inputs):
         raise ProtocolError("the infer request needs 'inputs': a list of tensors")

@@ -8,7 +8,6 @@ parsed off the event loop (:func:`read_labels`)."""
 from __future__ import annotations
 
 import base64
-import binascii
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -29,7 +28,7 @@ from detector.pointio import RAW_FORMATS, parse_pointcloud2, parse_points_file, 
 
 from .body_limit import BodyError
 from .errors import APIError, bad_request
-from .jsonbudget import JSON_OVERHEAD_VALUES, json_values_bound
+from .jsonbudget import JSON_OVERHEAD_VALUES, json_budget_problem
 from .schemas import PointCloud2Body
 from .settings import Settings
 
@@ -150,14 +149,16 @@ async def receive_frames(
 
 
 POINTCLOUD2 = "pointcloud2"
-PC2_LIST_BYTES_PER_POINT = 16  # a PointCloud2 data list: as many bytes as this many per point of the limit
+PC2_LIST_BYTES_PER_POINT = (
+    32  # a PointCloud2 data list: this many bytes per point of the limit (XYZIR padded)
+)
 
 
 def _b64decode(text: str) -> bytes:
     """Strict base64, but for line breaks and spaces (MIME's 76-column lines: Python's encodebytes)."""
     try:
         return base64.b64decode(text, validate=True)
-    except binascii.Error:
+    except ValueError:  # binascii.Error, or a str with non-ASCII characters
         if not any(c in text for c in " \t\r\n"):
             raise
         return base64.b64decode("".join(text.split()), validate=True)
@@ -168,15 +169,16 @@ def parse_pointcloud2_json(
 ) -> tuple[np.ndarray, dict[str, Any] | None]:
     """A :class:`~service.schemas.PointCloud2Body` (rosbridge's JSON of a sensor_msgs/PointCloud2, data
     in base64) -> points and its header; width x height is checked against ``max_points`` before the
-    data is decoded. ``data`` may be a list of byte values too, up to ``max_points`` 16-byte points of
+    data is decoded. ``data`` may be a list of byte values too, up to ``max_points`` 32-byte points of
     them (each value is a Python object while it is parsed); larger clouds come as base64."""
     budget = max_points * PC2_LIST_BYTES_PER_POINT + JSON_OVERHEAD_VALUES
-    if (n := json_values_bound(body)) > budget:
+    problem = json_budget_problem(body, budget, JSON_OVERHEAD_VALUES)
+    if problem is not None:
         raise APIError(
             413,
             "json_too_large",
-            f"{where}: the JSON holds up to {n} values, more than the {budget} read here (a data list of at "
-            f"most {max_points} x {PC2_LIST_BYTES_PER_POINT} bytes): send data as a base64 string",
+            f"{where}: {problem} (a PointCloud2 envelope with a data list of at most {max_points} x "
+            f"{PC2_LIST_BYTES_PER_POINT} bytes needs no more): send data as a base64 string",
         )
     try:
         msg = PointCloud2Body.model_validate_json(body)
@@ -190,7 +192,7 @@ def parse_pointcloud2_json(
     if isinstance(msg.data, str):
         try:
             data = _b64decode(msg.data)
-        except binascii.Error as exc:
+        except ValueError as exc:  # binascii.Error, or non-ASCII text
             raise APIError(422, "invalid_point_cloud", f"{where}: data is not base64 ({exc})") from None
     else:
         data = np.asarray(msg.data, dtype=np.uint8).tobytes()

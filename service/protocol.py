@@ -218,20 +218,14 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
         self.in_head = True  # the parser is between messages or inside a request head
         self.head_buf = b""  # the bytes of the current, incomplete head read so far
         self.parsed_head = 0  # request line + header bytes of the head being parsed, from callbacks
-
-    running_cycle = None  # the request whose app task was started last
-
-    def _start_asgi_task(self, cycle, app) -> None:  # type: ignore[no-untyped-def]
-        self.running_cycle = cycle
-        super()._start_asgi_task(cycle, app)
+        self.open_cycles: list = []  # the requests read and not answered yet, oldest first
 
     def connection_lost(self, exc: Exception | None) -> None:
         # uvicorn marks only the newest request disconnected (``self.cycle``); with pipelining the one in
         # the app may be an older one, whose answer then raised on the closed transport (RuntimeError,
         # logged as an unhandled error). Every unanswered request of the connection is marked.
-        waiting = [c for c, _ in self.pipeline]
-        for cycle in (self.running_cycle, *waiting):
-            if cycle is not None and cycle is not self.cycle and not cycle.response_complete:
+        for cycle in self.open_cycles:
+            if cycle is not self.cycle and not cycle.response_complete:
                 cycle.disconnected = True
                 cycle.message_event.set()
         super().connection_lost(exc)
@@ -330,6 +324,8 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
         if self._ignored_upgrade():
             return  # no request cycle: the request is parsed again without its Upgrade (_feed)
         super().on_headers_complete()
+        self.open_cycles = [c for c in self.open_cycles if not c.response_complete]
+        self.open_cycles.append(self.cycle)
 
     def on_message_complete(self) -> None:
         self.in_head, self.head_buf, self.parsed_head = True, b"", 0

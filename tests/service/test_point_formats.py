@@ -5,6 +5,7 @@ the same detections as the same scan sent as .bin; limits and bad layouts are cl
 from __future__ import annotations
 
 import base64
+import json
 import struct
 
 import httpx
@@ -133,6 +134,7 @@ def test_bad_pointcloud2_bodies_are_named(service, points):
         ({**good, "data": good["data"][:-8]}, 422, "need 3200"),
         ({**good, "data": "***"}, 422, "not base64"),
         ({**good, "data": "AAAA\n***"}, 422, "not base64"),
+        ({**good, "data": "AAAA\u00e9AAA"}, 422, "not base64"),  # non-ASCII: was a 500 (ValueError)
         ({**good, "is_bigendian": "yes"}, 422, "is_bigendian"),  # was read as true
         ({**good, "width": MAX_POINTS + 1}, 413, "the limit is"),
         ({**good, "fields": [{**good["fields"][0], "datatype": 9}, *good["fields"][1:]]}, 422, "datatype"),
@@ -176,9 +178,23 @@ def test_pointcloud2_data_as_a_byte_list_and_the_json_value_bound(service, point
         timeout=60,
     )
     assert r.status_code == 413 and r.json()["error"] == "json_too_large", r.text
-    assert "send data as a base64 string" in r.json()["detail"]
-    r = _pc2(service, {**msg, "data": [0] * (MAX_POINTS * 16 + 5000)})
-    assert r.status_code == 413 and r.json()["error"] == "json_too_large", r.text
+    assert "arrays and objects" in r.json()["detail"] and "send data as a base64 string" in r.json()["detail"]
+
+
+def test_pointcloud2_data_list_past_the_value_bound_is_refused_unparsed():
+    from service.errors import APIError
+    from service.parsing import PC2_LIST_BYTES_PER_POINT, parse_pointcloud2_json
+
+    msg = pointcloud2_json(np.zeros((10, 4), np.float32), "velodyne")
+    limit = 100 * PC2_LIST_BYTES_PER_POINT + 4096  # 100 points' worth of bytes, and the envelope
+    for n, refused in ((limit - 100, False), (limit + 10, True)):
+        body = json.dumps({**msg, "data": [0] * n}).encode()
+        if refused:
+            with pytest.raises(APIError) as err:
+                parse_pointcloud2_json(body, "body", 100)
+            assert err.value.status == 413 and "values, more than the" in err.value.detail
+        else:  # read (the list is longer than the 10 points need: only their bytes are taken)
+            assert len(parse_pointcloud2_json(body, "body", 100)[0]) == 10
 
 
 def test_json_values_bound_holds_for_every_document():

@@ -247,11 +247,15 @@ def test_json_of_more_values_than_any_tensor_needs_is_refused_before_it_is_parse
     assert len(body) < 1_000_000
     r = _post(service, raw=body, headers={"Content-Type": "application/json", "Content-Encoding": "gzip"})
     assert r.status_code == 413, r.text
-    assert list(r.json()) == ["error"] and "more than the 1504096" in r.json()["error"], r.text
-    # a tensor as large as the point limit allows still fits the bound, as JSON numbers
+    assert list(r.json()) == ["error"] and "arrays and objects, more than the 304096" in r.json()["error"]
+    # a tensor as large as the point limit allows still fits the bounds, flat or nested by rows, with
+    # nuScenes' five values a point
     n = MAX_POINTS
     flat = b",".join([b"0.5"] * (n * 4))
     r = _post(service, raw=doc.replace(b"[1,4]", b"[%d,4]" % n) % flat)
+    assert r.status_code == 200, r.text[:300]
+    nested = b",".join([b"[0.5,0.5,0.5,0.5,1]"] * n)
+    r = _post(service, raw=doc.replace(b"[1,4]", b"[%d,5]" % n) % nested)
     assert r.status_code == 200, r.text[:300]
     assert httpx.get(service.url + "/v2/health/ready").json() == {"ready": True}
 
@@ -280,3 +284,7 @@ def test_gzip_members_in_turn_and_nothing_after_the_last(service, points):
         assert r.status_code == 400 and needle in r.json()["error"], r.text
     r = _post(service, raw=zlib.compress(raw) + b"x", headers={**gz, "Content-Encoding": "deflate"})
     assert r.status_code == 400 and "follow the deflate stream" in r.json()["error"], r.text
+    assert _post(service, raw=gzip.compress(raw) + b"\0" * 8, headers=gz).json()["outputs"] == want  # padding
+    # members are counted: 100 k empty ones (2 MB) took 4 s to read one after another, 64 MB hours
+    r = _post(service, raw=gzip.compress(b"") * 100_000 + gzip.compress(raw), headers=gz)
+    assert r.status_code == 400 and "more than 64 members" in r.json()["error"], r.text
