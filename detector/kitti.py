@@ -179,6 +179,9 @@ _CALIB_SHAPES = {
 _MAX_CONDITION = 1e12  # a calib transform's 3x3 part beyond this condition number is singular
 
 
+MAX_CALIB_VALUE = 1e9  # KITTI's largest entries are ~7e2 (focal lengths in pixels); 1e308 was taken
+
+
 def parse_calib(text: str, where: str = "calib") -> KittiCalib:
     """The calib file's matrices; DataFormatError when one is missing, malformed or singular."""
     values: dict[str, np.ndarray] = {}
@@ -200,6 +203,8 @@ def parse_calib(text: str, where: str = "calib") -> KittiCalib:
             raise DataFormatError(f"{where}: {key} needs {shape[0] * shape[1]} values, got {arr.size}")
         if not np.all(np.isfinite(arr)):
             raise DataFormatError(f"{where}: {key} holds a non-finite value")
+        if np.abs(arr).max(initial=0.0) > MAX_CALIB_VALUE:  # products of such values overflow to inf
+            raise DataFormatError(f"{where}: {key} holds a value beyond ±{MAX_CALIB_VALUE:g}")
         values[key] = arr.reshape(shape)
     missing = [k for k in _CALIB_SHAPES if k not in values]
     if missing:

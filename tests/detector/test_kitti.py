@@ -53,6 +53,13 @@ def test_calib_missing_and_short_rows():
         parse_calib("\n".join(ln for ln in text.splitlines() if not ln.startswith("R0_rect")))
     with pytest.raises(DataFormatError, match="Tr_velo_to_cam needs 12 values"):
         parse_calib(text.replace("Tr_velo_to_cam:", "Tr_velo_to_cam: 1 2 3\nX:"))
+    # a translation of 1e308 passed, and answers came back with 300-digit numbers (or inf)
+    huge = [
+        ln if not ln.startswith("Tr_velo_to_cam:") else ln.rsplit(" ", 1)[0] + " 1e308"
+        for ln in text.splitlines()
+    ]
+    with pytest.raises(DataFormatError, match="Tr_velo_to_cam holds a value beyond"):
+        parse_calib("\n".join(huge))
 
 
 @pytest.mark.parametrize("key", ["R0_rect", "Tr_velo_to_cam", "P2"])
