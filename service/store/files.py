@@ -42,6 +42,7 @@ from .base import MAX_VERSION, ActiveCalibration, StoreUnwritable, VersionNotFou
 log = logging.getLogger("calidet.store")
 _NAME = re.compile(r"^v(\d{6})\.json$")
 _SHA = re.compile(r"^[0-9a-f]{64}$")
+_TEMP = re.compile(r"^\.(active\.json|v\d{6}\.json|v\d{6}\.sha256)\.\w+$")  # atomic_write's, mid-write
 _LOADED = 4  # calibrator sets kept parsed (the active one is held apart)
 
 
@@ -49,7 +50,7 @@ def parse_pointer(raw: bytes) -> tuple[int, str | None, dict[str, Any]]:
     """``active.json`` as (version, sha256, the whole pointer); CalibratorFormatError when malformed."""
     try:
         ptr = json.loads(raw)
-    except (ValueError, UnicodeDecodeError) as exc:
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:  # RecursionError: nested too deeply
         raise CalibratorFormatError(f"active.json is not valid JSON ({exc})") from None
     if not isinstance(ptr, dict):
         raise CalibratorFormatError("active.json must hold a JSON object")
@@ -142,13 +143,38 @@ class FileStore:
         return self.versions_dir / f"v{version:06d}.sha256"
 
     def _init_version_zero(self) -> None:
+        """Version 0 on disk, the pointer where there is none, and no temp files of writers that died;
+        called under the lock, so no writer is half-way."""
+        self._remove_stale_temp_files()
         if not self._path(0).is_file():
             data = json.dumps(self._zero, indent=1, allow_nan=False).encode()
             sha = hashlib.sha256(data).hexdigest()
             atomic_write(self._sidecar(0), sha.encode())
             atomic_write(self._path(0), data)
         if not (self.root / "active.json").is_file():
-            self._point_at(0, hashlib.sha256(self._path(0).read_bytes()).hexdigest(), "bundle calibrators")
+            # a store with activations behind it lost its pointer: the last activated version that still
+            # verifies is pointed at again (it was version 0, silently, and the log said so)
+            for version, sha in reversed(self._activation_log()):
+                try:
+                    self.get(version, sha)
+                except (OSError, ValueError, VersionNotFound):
+                    continue
+                log.error(
+                    "active.json was missing: pointing at version %d again, the last activated", version
+                )
+                self._point_at(version, sha or self._sha_of(version), "restored: active.json was missing")
+                return
+            self._point_at(0, self._sha_of(0), "bundle calibrators")
+
+    def _sha_of(self, version: int) -> str:
+        return hashlib.sha256(self._path(version).read_bytes()).hexdigest()
+
+    def _remove_stale_temp_files(self) -> None:
+        """atomic_write's temp files (``.<name>.<random>``) left by a writer killed mid-write."""
+        for d in (self.root, self.versions_dir):
+            for p in d.iterdir():
+                if _TEMP.match(p.name) and p.is_file():
+                    p.unlink(missing_ok=True)
 
     def _point_at(self, version: int, sha: str, reason: str) -> None:
         """Replace the pointer, then log the activation; a failed log write puts the old pointer back, so
@@ -161,9 +187,11 @@ class FileStore:
             previous = None
         atomic_write(pointer, json.dumps(entry).encode())
         try:
-            fd = os.open(self.root / "activations.jsonl", os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            fd = os.open(self.root / "activations.jsonl", os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
             try:
-                os.write(fd, (json.dumps(entry) + "\n").encode())
+                size = os.fstat(fd).st_size
+                torn = size > 0 and os.pread(fd, 1, size - 1) != b"\n"  # a writer killed mid-line
+                os.write(fd, (("\n" if torn else "") + json.dumps(entry) + "\n").encode())
                 os.fsync(fd)
             finally:
                 os.close(fd)
@@ -212,6 +240,10 @@ class FileStore:
             if version == 0:  # a read-only store that was never initialised: the bundle's, from memory
                 return None, records.from_memory(self._zero, self.model_sha256)
             raise VersionNotFound(version) from None
+        except OSError as exc:  # a directory in its place, no permission: a version that cannot be used
+            raise CalibratorFormatError(
+                f"calibration version {version}: cannot be read ({_strerror(exc)})"
+            ) from None
         sha = hashlib.sha256(raw).hexdigest()
         try:
             recorded: str | None = self._sidecar(version).read_text().strip()
@@ -236,7 +268,7 @@ class FileStore:
             return hit[1]
         try:
             value: dict[str, Any] | str = self.get(version).record
-        except (ValueError, OSError) as exc:
+        except (ValueError, OSError, VersionNotFound) as exc:  # a missing ancestor ends a lineage
             value = str(exc)
         self._records[version] = (key, value)
         return value
@@ -379,6 +411,10 @@ class FileStore:
                 raw = self._path(version).read_bytes()
             except FileNotFoundError:
                 raise VersionNotFound(version) from None
+            except OSError as exc:
+                raise CalibratorFormatError(
+                    f"calibration version {version}: cannot be read ({_strerror(exc)})"
+                ) from None
             sha = hashlib.sha256(raw).hexdigest()
             got = self.get(version, sha)
             try:

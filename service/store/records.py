@@ -61,7 +61,7 @@ def decode(raw: bytes, version: int, model_sha256: str) -> ActiveCalibration:
     """A stored record, validated: JSON, its own version number, calibrators bound to this model."""
     try:
         record = json.loads(raw, parse_constant=refuse_json_constant)
-    except (ValueError, UnicodeDecodeError) as exc:
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:  # RecursionError: nested too deeply
         raise CalibratorFormatError(f"calibration version {version}: not valid JSON ({exc})") from None
     if not isinstance(record, dict) or record.get("version") != version:
         raise CalibratorFormatError(f"calibration version {version}: record is malformed")

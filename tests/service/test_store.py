@@ -251,8 +251,9 @@ def _rewrite(store, v: int, edit) -> None:
         lambda r: json.dumps(r).replace('"flip_rate": ', '"flip_rate": 1' + "0" * 400 + ', "was": ', 1),
         lambda r: json.dumps({**r, "calibrators": {**r["calibrators"], "fit_metrics": {"cls": "0.1"}}}),
         lambda r: json.dumps(r).replace('"version": ', '"version": NaN, "v": ', 1),
+        lambda r: "[" * 100_000 + "]" * 100_000,  # RecursionError in the JSON reader: a 500, a failed start
     ],
-    ids=["huge-scale", "huge-flip-rate", "string-metric", "nan-constant"],
+    ids=["huge-scale", "huge-flip-rate", "string-metric", "nan-constant", "nested-deep"],
 )
 def test_a_version_file_no_fit_writes_is_refused_not_a_crash(store, tmp_path, edit):
     v = _new(store)
@@ -272,3 +273,65 @@ def test_a_null_fit_metric_survives_a_round_trip():
     again = CalibratorSet.from_dict(doc, SHA)
     assert again.fit_metrics_["cls"] != again.fit_metrics_["cls"]  # NaN
     assert json.loads(again.to_json())["fit_metrics"]["cls"] is None
+
+
+def test_a_deeply_nested_active_version_is_passed_over_at_start(store, tmp_path):
+    v = _new(store, 1)
+    _new(store, 2)
+    _rewrite(store, 2, lambda r: "[" * 100_000 + "]" * 100_000)  # sidecar matched: only its reader sees it
+    again = _reopen(tmp_path)  # refused (was: RecursionError, the server did not start)
+    assert again.active().version == v and "fallback" in again.active().record
+    listed = {x["version"]: x for x in again.versions()}
+    assert listed[2]["valid"] is False and listed[v]["valid"] is True
+
+
+def test_a_lost_pointer_is_restored_from_the_activation_log_not_reset_to_zero(store, tmp_path):
+    _new(store, 1)
+    v = _new(store, 2)
+    (store.root / "active.json").unlink()
+    again = _reopen(tmp_path)
+    assert again.active().version == v  # was version 0, logged as a fresh activation
+    assert json.loads((store.root / "active.json").read_text())["version"] == v
+    last = json.loads((store.root / "activations.jsonl").read_text().splitlines()[-1])
+    assert last["version"] == v and "restored" in last["reason"]
+
+
+def test_an_activation_after_a_torn_log_line_is_logged_whole(store, tmp_path):
+    _new(store, 1)
+    with open(store.root / "activations.jsonl", "a") as f:
+        f.write('{"version": 1, "sha256": "ab')  # a writer killed mid-line
+    store.activate(0, "back")
+    lines = (store.root / "activations.jsonl").read_text().splitlines()
+    assert json.loads(lines[-1])["version"] == 0  # its own line, not glued to the torn one
+    (store.root / "active.json").write_text("{not json")
+    assert _reopen(tmp_path).active().version == 0  # the fallback reads that activation
+
+
+def test_temp_files_of_killed_writers_are_removed_at_start(store, tmp_path):
+    stale = [store.root / ".active.json.k2j3h4", store.versions_dir / ".v000001.json.a1b2c3"]
+    stale.append(store.versions_dir / ".v000001.sha256.zz_9")
+    for p in stale:
+        p.write_bytes(b"half")
+    keep = store.versions_dir / ".notes"
+    keep.write_text("not ours")
+    _reopen(tmp_path)
+    assert not any(p.exists() for p in stale) and keep.exists()
+
+
+def test_a_missing_ancestor_ends_the_lineage(store, tmp_path):
+    _new(store, 1)
+    _new(store, 2)
+    v = _new(store, 3)
+    (store.versions_dir / "v000001.json").unlink()
+    assert _reopen(tmp_path).lineage(v) == [2, 1]  # was VersionNotFound: a 404 for a healthy version
+
+
+def test_a_version_path_that_is_a_directory_is_refused_not_a_crash(store):
+    _new(store, 1)
+    store.activate(0, "back")
+    path = store.versions_dir / "v000001.json"
+    path.unlink()
+    path.mkdir()
+    with pytest.raises(CalibratorFormatError, match="cannot be read"):
+        store.activate(1, "a directory")
+    assert store.active().version == 0
