@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 from contextlib import asynccontextmanager
+from pathlib import Path
 
 from fastapi import FastAPI
 from fastapi_offline import FastAPIOffline
@@ -14,7 +17,7 @@ from .errors import ERROR_RESPONSES, RefuseWebSocket, install_error_handlers
 from .metrics import ServiceMetrics
 from .observe import ObserveMiddleware
 from .routes import calibration, detect, health, ui, v2
-from .settings import Settings
+from .settings import STARTED_DIR_ENV, Settings
 from .state import AppState
 
 log = logging.getLogger("calidet.service")
@@ -27,6 +30,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         app.state.calidet = await run_in_threadpool(AppState.load, settings, metrics)
+        if started := os.environ.get(STARTED_DIR_ENV):  # calidet serve: this worker is up
+            with contextlib.suppress(OSError):
+                (Path(started) / str(os.getpid())).touch()
         log.info(
             "loaded bundle %s (%s), calibration version %d",
             settings.bundle,

@@ -29,6 +29,7 @@ def _serve(args: argparse.Namespace) -> int:
     import shutil
     import signal
     import sys
+    import tempfile
 
     import uvicorn
 
@@ -41,12 +42,16 @@ def _serve(args: argparse.Namespace) -> int:
     if args.workers:
         os.environ["CALIDET_WORKERS"] = str(args.workers)
     from .protocol import PROTOCOLS
-    from .settings import Settings
+    from .settings import STARTED_DIR_ENV, Settings
 
     settings = Settings()  # fail fast on bad settings, before workers start
     # uvicorn re-raises the SIGTERM it shut down on once it is done: leave through the finally below
     signal.signal(signal.SIGTERM, lambda signum, _: sys.exit(128 + signum))
     own_dir = _metrics_dir()
+    # each worker leaves a file here once its app has loaded: uvicorn's supervisor of several workers
+    # exits 0 when every worker failed to start, which a process manager would take for a clean stop
+    started = tempfile.mkdtemp(prefix="calidet-started-")
+    os.environ[STARTED_DIR_ENV] = started
     try:
         uvicorn.run(
             "service.app:app_from_env",
@@ -62,7 +67,11 @@ def _serve(args: argparse.Namespace) -> int:
             timeout_keep_alive=settings.keep_alive_s,
             timeout_graceful_shutdown=settings.graceful_shutdown_s,
         )
+        if not any(Path(started).iterdir()):
+            print("calidet serve: error: no worker started (see the log above)", file=sys.stderr)
+            return 3  # uvicorn's own code for a failed start (it exits so itself with one worker)
     finally:
+        shutil.rmtree(started, ignore_errors=True)
         if own_dir:
             shutil.rmtree(own_dir, ignore_errors=True)
     return 0

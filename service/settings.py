@@ -18,6 +18,11 @@ def default_state_dir() -> Path:
     return Path(base) / "calidet"
 
 
+STARTED_DIR_ENV = (
+    "CALIDET_STARTED_DIR"  # set by calidet serve (not a setting): where workers mark their start
+)
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CALIDET_", extra="ignore")
 

@@ -246,3 +246,28 @@ def test_calibration_answers_from_memory(default_bundle, tmp_path, nus_frames):
         )
         r = httpx.get(svc.url + "/v1/calibration/versions/7/calibrators")
         assert r.status_code == 404 and r.json()["error"] == "not_found"
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_a_start_where_no_worker_loads_exits_non_zero(default_bundle, tmp_path, workers):
+    """With several workers uvicorn's supervisor exited 0 when every worker failed its start, which a
+    process manager reads as a clean stop; calidet serve exits 3, as uvicorn does with one worker."""
+    import shutil
+    import subprocess
+    import sys
+
+    bad = tmp_path / "bundle"
+    shutil.copytree(default_bundle, bad)
+    (bad / "manifest.json").write_text("{")
+    env = {
+        **os.environ,
+        "CALIDET_BUNDLE": str(bad),
+        "CALIDET_STATE_DIR": str(tmp_path / "state"),
+        "CALIDET_WORKERS": workers,
+        "CALIDET_THREADS": "1",
+    }
+    env.pop("PROMETHEUS_MULTIPROC_DIR", None)
+    cmd = [sys.executable, "-m", "calidet", "serve", "--host", "127.0.0.1", "--port", "0"]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 3, done.stderr[-2000:]
+    assert "startup failed" in done.stderr.lower() or "no worker started" in done.stderr
