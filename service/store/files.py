@@ -19,6 +19,7 @@ until it is repaired. A directory the worker cannot write is served read-only: w
 
 from __future__ import annotations
 
+import errno
 import fcntl
 import hashlib
 import json
@@ -64,6 +65,25 @@ def parse_pointer(raw: bytes) -> tuple[int, str | None, dict[str, Any]]:
 
 def _strerror(exc: OSError) -> str:
     return f"{exc.strerror or exc}" + (f" ({exc.filename})" if exc.filename else "")
+
+
+def _put_back(pointer: Path, previous: bytes) -> None:
+    """The pointer's previous bytes again: atomically when a new file can be made; on a full disk (the
+    log append failed for want of space, and the temp file would too) written over the new pointer in
+    place, within the block it already holds. A crash there tears the pointer, and a restart then falls
+    back to the log, which names the previous version."""
+    try:
+        atomic_write(pointer, previous)
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+            raise
+        fd = os.open(pointer, os.O_WRONLY)
+        try:
+            os.pwrite(fd, previous, 0)
+            os.ftruncate(fd, len(previous))
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 class FileStore:
@@ -200,7 +220,7 @@ class FileStore:
                 if previous is None:
                     pointer.unlink(missing_ok=True)
                 else:
-                    atomic_write(pointer, previous)
+                    _put_back(pointer, previous)
             except OSError:
                 log.error("activation of version %d could not be logged nor undone", version)
             raise

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -214,6 +215,36 @@ def test_a_failed_activation_is_not_logged_as_one(store, tmp_path, monkeypatch):
     with pytest.raises(StoreUnwritable, match="Read-only"):
         store.activate(0, "rollback")
     assert (store.root / "activations.jsonl").read_bytes() == log_before
+    assert store.active().version == v and _reopen(tmp_path).active().version == v
+
+
+def test_an_activation_the_full_disk_cannot_log_is_undone_in_place(store, tmp_path, monkeypatch):
+    """No space for the log line means none for the undo's temp file either: the old pointer went back
+    through a new file and failed, leaving the version activated behind a 503 "could not activate"."""
+    import errno
+
+    import service.store.files as files
+
+    v = _new(store, 1)
+    real_write, real_atomic = os.write, files.atomic_write
+    full = OSError(errno.ENOSPC, "No space left on device")
+
+    def write(fd, data):
+        if os.readlink(f"/proc/self/fd/{fd}").endswith("activations.jsonl"):
+            raise full
+        return real_write(fd, data)
+
+    def atomic(path, data):
+        if path.name == "active.json" and b'"version": 1' in data:  # the undo: no room for a temp file
+            raise full
+        return real_atomic(path, data)
+
+    monkeypatch.setattr(files.os, "write", write)
+    monkeypatch.setattr(files, "atomic_write", atomic)
+    with pytest.raises(StoreUnwritable, match="No space"):
+        store.activate(0, "rollback")
+    monkeypatch.undo()
+    assert json.loads((store.root / "active.json").read_text())["version"] == v
     assert store.active().version == v and _reopen(tmp_path).active().version == v
 
 
