@@ -140,13 +140,17 @@ def _detect_bag_with(args: argparse.Namespace, state_dir: Path | None) -> int:
         detect = remote_detector(args.url, args.token, args.score_threshold, levels)
     else:
         detect = local_detector(args.bundle, state_dir, args.score_threshold, levels)
+    from detector.staging import staged_file
+
     from .client import CalidetError
 
     total = count_messages(args.bag, args.topic)
     n = 0
-    args.out.parent.mkdir(parents=True, exist_ok=True)
+    # written beside --out and renamed over it when whole: a failure leaves an earlier --out as it was,
+    # and --out naming the bag (or a file in a ROS 2 bag's folder) is refused (it truncated the bag)
     with (
-        args.out.open("w") as out,
+        staged_file(args.out, [args.bag]) as tmp,
+        tmp.open("w") as out,
         tqdm(total=total, unit="msg", disable=args.quiet or None, file=sys.stderr) as bar,
     ):
         for scan in read_scans(args.bag, args.topic, args.max_points):

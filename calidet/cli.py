@@ -209,6 +209,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:
         print(f"calidet {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a path the command cannot use: a file where a folder goes, no permission
+        where = f": {exc.filename}" if exc.filename else ""
+        print(f"calidet {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 2
     except ModuleNotFoundError as exc:  # an optional dependency this environment was built without
         extra = EXTRA_OF_MODULE.get((exc.name or "").partition(".")[0])
         if extra is None:
@@ -220,6 +224,24 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
+    except Exception as exc:
+        if not is_input_error(exc):
+            raise
+        print(f"calidet {args.command}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 2
+
+
+# libraries whose exceptions are about what the user handed over (a damaged bag, ONNX file or YAML
+# config, an unreachable URL), not about calidet: one line, like calidet's own errors
+_INPUT_ERROR_MODULES = frozenset({"httpx", "httpcore", "rosbags", "yaml", "google", "onnxruntime", "onnx"})
+
+
+def is_input_error(exc: BaseException) -> bool:
+    import zipfile
+
+    if isinstance(exc, EOFError | zipfile.BadZipFile):  # a cut-short or foreign .npz / checkpoint
+        return True
+    return type(exc).__module__.partition(".")[0] in _INPUT_ERROR_MODULES
 
 
 if __name__ == "__main__":

@@ -21,7 +21,7 @@ def _modelcard(args: argparse.Namespace) -> int:
     from .modelcard import write_model_card
 
     reports = dict(item.split("=", 1) for item in args.report)
-    commands = {str(i): c for i, c in enumerate(args.command or [])}
+    commands = {str(i): c for i, c in enumerate(args.commands or [])}
     stages = {}
     for item in args.stage:
         name, paths = item.split("=", 1)
@@ -81,7 +81,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("modelcard", help="write a bundle's README.md from its manifest and evaluate reports")
     p.add_argument("--bundle", type=Path, required=True, help="the bundle whose README.md is written")
     p.add_argument("--report", action="append", default=[], help="NAME=path/to/metrics.json (repeatable)")
-    p.add_argument("--command", action="append", default=[], help="a command that made a figure (repeatable)")
+    p.add_argument(
+        "--command",
+        dest="commands",  # not "command": the subcommand's own name lives there (error messages use it)
+        action="append",
+        default=[],
+        help="a command that made a figure (repeatable)",
+    )
     p.add_argument("--note", action="append", default=[], help="a line for the training section (repeatable)")
     p.add_argument("--pretrain-history", type=Path, default=None, help="history.json of the pre-training run")
     p.add_argument("--adapt", type=Path, default=None, help="adapt.json of calidet adapt (real frames)")

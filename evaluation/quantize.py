@@ -17,6 +17,7 @@ from calibrators import CalibratorSet
 from detector.bev import encode_bev
 from detector.bundle import CALIBRATORS_NAME, ONNX_NAME, load_bundle, write_manifest
 from detector.kitti import KittiDataset
+from detector.staging import staged_dir
 
 # ops between a head's last linear layer and the graph output that keep its values' meaning
 _PASS_THROUGH = {"Sigmoid", "Tanh", "Exp", "Softplus", "Clip", "Identity", "Reshape", "Transpose", "Flatten",
@@ -92,7 +93,7 @@ def quantize_bundle(
     limit: int | None = None,
     float_heads: bool = True,
 ) -> dict[str, Any]:
-    # what the quantiser needs (the train extra's onnx), imported before ``out`` is cleared
+    # what the quantiser needs (the train extra's onnx), imported before any work
     import onnx  # noqa: F401
     import onnxruntime.quantization  # noqa: F401
 
@@ -104,26 +105,26 @@ def quantize_bundle(
     if not ids:
         raise ValueError(f"{data_root}: split {range_split!r} has no frames for the activation ranges")
     out = Path(out)
-    if out.exists():
-        shutil.rmtree(out)
-    out.mkdir(parents=True)
-    frames = (encode_bev(ds.read(f).points, bundle.geometry)[None] for f in ids)
-    kept_float = quantize_onnx(bundle.onnx_path, out / ONNX_NAME, frames, float_heads=float_heads)
-    manifest = json.loads((Path(src) / "manifest.json").read_text())
-    manifest["name"] = f"{bundle.name}-int8"
-    manifest["quantization"] = {
-        "from_onnx_sha256": bundle.onnx_sha256,
-        "format": "QDQ",
-        "weights": "int8 per channel",
-        "activations": "uint8",
-        "ranges_from": f"{range_split}[:{len(ids)}]",
-        "float_nodes": kept_float,
-    }
-    write_manifest(out, manifest)
-    q = load_bundle(out)
-    samples = collect(q, data_root, recal_split, limit=limit, progress=False)["samples"]
-    cs = CalibratorSet(method).fit(samples, model_sha256=q.onnx_sha256)
-    cs.save(out / CALIBRATORS_NAME)
+    # built beside --out and moved there whole: an input named as --out, or a directory that is not a
+    # bundle, is refused; a failure leaves a previous bundle there as it was
+    with staged_dir(out, (src, data_root), replaces=lambda d: (d / "manifest.json").is_file()) as stage:
+        frames = (encode_bev(ds.read(f).points, bundle.geometry)[None] for f in ids)
+        kept_float = quantize_onnx(bundle.onnx_path, stage / ONNX_NAME, frames, float_heads=float_heads)
+        manifest = json.loads((Path(src) / "manifest.json").read_text())
+        manifest["name"] = f"{bundle.name}-int8"
+        manifest["quantization"] = {
+            "from_onnx_sha256": bundle.onnx_sha256,
+            "format": "QDQ",
+            "weights": "int8 per channel",
+            "activations": "uint8",
+            "ranges_from": f"{range_split}[:{len(ids)}]",
+            "float_nodes": kept_float,
+        }
+        write_manifest(stage, manifest)
+        q = load_bundle(stage)
+        samples = collect(q, data_root, recal_split, limit=limit, progress=False)["samples"]
+        cs = CalibratorSet(method).fit(samples, model_sha256=q.onnx_sha256)
+        cs.save(stage / CALIBRATORS_NAME)
     return {
         "bundle": str(out),
         "onnx_sha256": q.onnx_sha256,

@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from detector.bundle import CALIBRATORS_NAME, ONNX_NAME, load_bundle, write_manifest
+from detector.staging import staged_dir
 
 from .train import checkpoint_lineage, load_checkpoint
 
@@ -73,54 +74,57 @@ def export_bundle(
 
     model, cfg, norm, history = load_checkpoint(checkpoint)
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    export_onnx(model, cfg.geometry.input_shape, out / ONNX_NAME)
-    params = sum(p.numel() for p in model.parameters())
-    manifest = {
-        "name": name or cfg.name,
-        "class_names": ["Car"],
-        "geometry": cfg.geometry.to_dict(),
-        "normalisation": norm.to_dict(),
-        "decode": cfg.decode.to_dict(),
-        "model": {
-            "arch": "PIXOR",
-            "width": cfg.width,
-            "blocks": list(cfg.blocks),
-            "parameters": params,
-            "outputs": {
-                "score": "sigmoid probability",
-                "reg": "normalised means",
-                "logvar": "log variance of normalised targets",
+    # built beside --out and moved there whole, so a failure (a bad samples file, a bad method) leaves a
+    # previous bundle there as it was, not half new; an input named as --out is refused
+    inputs = (checkpoint, data_root, samples, cross_fit)
+    with staged_dir(out, inputs, replaces=lambda d: (d / "manifest.json").is_file()) as stage:
+        export_onnx(model, cfg.geometry.input_shape, stage / ONNX_NAME)
+        params = sum(p.numel() for p in model.parameters())
+        manifest = {
+            "name": name or cfg.name,
+            "class_names": ["Car"],
+            "geometry": cfg.geometry.to_dict(),
+            "normalisation": norm.to_dict(),
+            "decode": cfg.decode.to_dict(),
+            "model": {
+                "arch": "PIXOR",
+                "width": cfg.width,
+                "blocks": list(cfg.blocks),
+                "parameters": params,
+                "outputs": {
+                    "score": "sigmoid probability",
+                    "reg": "normalised means",
+                    "logvar": "log variance of normalised targets",
+                },
             },
-        },
-        "training": {
-            "config": cfg.to_dict(),
-            "history": history,
-            "initialised_from": checkpoint_lineage(checkpoint),
-        },
-    }
-    write_manifest(out, manifest)
-    bundle = load_bundle(out)
-    if samples is not None or data_root:
-        from evaluation.evaluate import collect
+            "training": {
+                "config": cfg.to_dict(),
+                "history": history,
+                "initialised_from": checkpoint_lineage(checkpoint),
+            },
+        }
+        write_manifest(stage, manifest)
+        bundle = load_bundle(stage)
+        if samples is not None or data_root:
+            from evaluation.evaluate import collect
 
-        fit = (
-            CalibrationSamples.load(samples)
-            if samples is not None
-            else collect(bundle, data_root, recal_split or cfg.recal_split, limit=limit)["samples"]
-        )
-        if fit.n_cls >= 2 and fit.n_reg >= 2:
-            cs = CalibratorSet(method).fit(fit, model_sha256=bundle.onnx_sha256)
-            if cross_fit is not None:
-                from .adapt import cross_fit_choice
+            fit = (
+                CalibrationSamples.load(samples)
+                if samples is not None
+                else collect(bundle, data_root, recal_split or cfg.recal_split, limit=limit)["samples"]
+            )
+            if fit.n_cls >= 2 and fit.n_reg >= 2:
+                cs = CalibratorSet(method).fit(fit, model_sha256=bundle.onnx_sha256)
+                if cross_fit is not None:
+                    from .adapt import cross_fit_choice
 
-                take = cross_fit_choice(json.loads(Path(cross_fit).read_text()))
-                cs = CalibratorSet.combine(CalibratorSet.identity(bundle.onnx_sha256), cs, take)
-        else:  # a model that finds nothing yet (a smoke-test run) ships the identity calibrators
+                    take = cross_fit_choice(json.loads(Path(cross_fit).read_text()))
+                    cs = CalibratorSet.combine(CalibratorSet.identity(bundle.onnx_sha256), cs, take)
+            else:  # a model that finds nothing yet (a smoke-test run) ships the identity calibrators
+                cs = CalibratorSet.identity(bundle.onnx_sha256)
+        else:
             cs = CalibratorSet.identity(bundle.onnx_sha256)
-    else:
-        cs = CalibratorSet.identity(bundle.onnx_sha256)
-    cs.save(out / CALIBRATORS_NAME)
+        cs.save(stage / CALIBRATORS_NAME)
     return {
         "bundle": str(out),
         "onnx_sha256": bundle.onnx_sha256,

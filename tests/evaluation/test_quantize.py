@@ -144,3 +144,27 @@ def test_output_heads_walk_back_to_the_linear_layer_and_refuse_what_they_cannot_
     unnamed = helper.make_node("Conv", ["x", "w"], ["box"])
     with pytest.raises(ValueError, match="unique names"):
         output_heads(save([unnamed], ["box"], "unnamed.onnx"))
+
+
+def test_quantize_refuses_an_out_that_is_an_input_or_not_a_bundle(
+    default_bundle, sim_kitti, tmp_path, capsys
+):
+    import shutil
+
+    from calidet.cli import main
+
+    default_bundle = shutil.copytree(default_bundle, tmp_path / "bundle")  # a copy: were it removed...
+    before = sorted(p.name for p in sim_kitti.iterdir())
+    for out in (sim_kitti, default_bundle):  # it removed the dataset / the bundle it was reading
+        args = ["quantize", "--bundle", str(default_bundle), "--out", str(out), "--data", str(sim_kitti)]
+        assert main(args) == 2
+        assert "would overwrite the input" in capsys.readouterr().err
+    assert (
+        sorted(p.name for p in sim_kitti.iterdir()) == before and (default_bundle / "detector.onnx").is_file()
+    )
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("keep")
+    args = ["quantize", "--bundle", str(default_bundle), "--out", str(mine), "--data", str(sim_kitti)]
+    assert main(args) == 2 and "holds other files" in capsys.readouterr().err
+    assert (mine / "notes.txt").read_text() == "keep"
