@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from detector.cliargs import probability
 from detector.pointio import parse_pointcloud2
 
 POINTCLOUD2_TYPES = ("sensor_msgs/msg/PointCloud2", "sensor_msgs/PointCloud2")
@@ -183,7 +184,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     where.add_argument("--bundle", type=Path, help="detect in this process with this model bundle")
     p.add_argument("--out", type=Path, required=True, help="JSON lines to write (one per message)")
     p.add_argument(
-        "--score-threshold", type=float, default=None, help="minimum calibrated score (service default)"
+        "--score-threshold", type=probability, default=None, help="minimum calibrated score (service default)"
     )
     p.add_argument("--levels", default=None, help="interval levels, comma-separated (default 0.68,0.95)")
     p.add_argument("--token", default=None, help="bearer token sent to --url (not needed to detect)")

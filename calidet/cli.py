@@ -8,6 +8,8 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
+from detector.cliargs import non_negative_int, positive_int
+
 Handler = Callable[[argparse.Namespace], int]
 
 
@@ -18,14 +20,11 @@ def _simulate(args: argparse.Namespace) -> int:
     for item in args.set or []:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise SystemExit(f"calidet simulate: --set {item!r}: expected FIELD=VALUE")
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
         overrides[key.strip()] = value.strip()
-    try:
-        counts = generate_dataset(
-            args.profile, args.frames, args.seed, args.out, workers=args.workers, overrides=overrides
-        )
-    except ValueError as exc:
-        raise SystemExit(f"calidet simulate: {exc}") from None
+    counts = generate_dataset(
+        args.profile, args.frames, args.seed, args.out, workers=args.workers, overrides=overrides
+    )
     print(
         json.dumps(
             {"out": str(args.out), "frames": len(counts), "mean_points": sum(counts) / max(len(counts), 1)}
@@ -106,10 +105,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="write a synthetic KITTI-format dataset")
     p.add_argument("--profile", required=True, choices=["kitti64", "nuscenes32"], help="sensor and city")
-    p.add_argument("--frames", type=int, required=True, help="frames to write (an interrupted run resumes)")
-    p.add_argument("--seed", type=int, default=0, help="world seed: same seed, same dataset")
+    p.add_argument(
+        "--frames", type=positive_int, required=True, help="frames to write (an interrupted run resumes)"
+    )
+    p.add_argument("--seed", type=non_negative_int, default=0, help="world seed: same seed, same dataset")
     p.add_argument("--out", type=Path, required=True, help="dataset root (KITTI layout)")
-    p.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    p.add_argument("--workers", type=positive_int, default=None, help="processes (default: all cores)")
     p.add_argument(
         "--set",
         action="append",

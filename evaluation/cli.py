@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from detector.cliargs import positive_int
+
 
 def _evaluate(args: argparse.Namespace) -> int:
     from .evaluate import evaluate_bundle, summary_line
@@ -67,7 +69,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, required=True, help="a KITTI-format dataset root")
     p.add_argument("--split", default="eval", help="ImageSets split (e.g. eval, dev)")
     p.add_argument("--out", type=Path, default=None, help="report directory (metrics.json, results/)")
-    p.add_argument("--limit", type=int, default=None, help="only the first N frames")
+    p.add_argument("--limit", type=positive_int, default=None, help="only the first N frames")
     p.add_argument("--calibrators", type=Path, default=None, help="another calibrators.json for this model")
     p.add_argument(
         "--label-region",
@@ -123,7 +125,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="the int8 bundle to write")
     p.add_argument("--data", type=Path, required=True, help="train frames set the ranges, recal refits")
     p.add_argument("--range-frames", type=int, default=32, help="train frames that set the activation ranges")
-    p.add_argument("--limit", type=int, default=None, help="use only the first N recal frames")
+    p.add_argument("--limit", type=positive_int, default=None, help="use only the first N recal frames")
     p.add_argument(
         "--int8-heads",
         action="store_true",

@@ -6,6 +6,8 @@ import argparse
 import os
 from pathlib import Path
 
+from detector.cliargs import port
+
 
 def _metrics_dir() -> str:
     """A fresh prometheus_client multiprocess directory for this server start, set before any worker
@@ -80,7 +82,7 @@ def _serve(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("serve", help="serve the model over HTTP (FastAPI + onnxruntime, no torch)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1)")
-    p.add_argument("--port", type=int, default=8000, help="port (8000)")
+    p.add_argument("--port", type=port, default=8000, help="port (8000)")
     p.add_argument(
         "--workers", type=int, default=None, help="worker processes (default CALIDET_WORKERS or 2)"
     )

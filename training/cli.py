@@ -7,6 +7,8 @@ import json
 import os
 from pathlib import Path
 
+from detector.cliargs import positive_int
+
 
 def _train(args: argparse.Namespace) -> int:
     from .config import TrainConfig
@@ -115,7 +117,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--recal-split", default=None, help="split of --data whose samples fit the calibrators")
     p.add_argument("--method", default="auto", help="calibration method (see calidet calibrate fit)")
     p.add_argument("--name", default=None, help="bundle name (default: the config's)")
-    p.add_argument("--limit", type=int, default=None, help="use only the first N recal frames")
+    p.add_argument("--limit", type=positive_int, default=None, help="use only the first N recal frames")
     p.add_argument(
         "--samples", type=Path, default=None, help="fit the calibrators on these samples (.npz) instead"
     )

@@ -80,3 +80,53 @@ def test_cli_errors_from_paths_and_libraries_are_one_line(default_bundle, tmp_pa
 def test_modelcard_errors_name_the_command(tmp_path, capsys):
     assert main(["modelcard", "--bundle", str(tmp_path / "none"), "--command", "make it"]) == 2
     assert capsys.readouterr().err.startswith("calidet modelcard: error:")
+
+
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (
+            ["simulate", "--profile", "kitti64", "--frames", "-1", "--out", "x"],
+            "--frames: expected an integer of at least 1",
+        ),
+        (["simulate", "--profile", "kitti64", "--frames", "1", "--seed", "-5", "--out", "x"], "--seed"),
+        (["evaluate", "--bundle", "b", "--data", "d", "--limit", "0"], "--limit"),
+        (["serve", "--port", "99999"], "expected a port from 0 to 65535"),
+        (
+            [
+                "detect",
+                "--bag",
+                "b",
+                "--topic",
+                "t",
+                "--bundle",
+                "b",
+                "--out",
+                "o",
+                "--score-threshold",
+                "nan",
+            ],
+            "[0, 1]",
+        ),
+    ],
+)
+def test_nonsense_counts_ports_and_thresholds_are_refused_by_name(args, needle, capsys):
+    with pytest.raises(SystemExit) as done:
+        main(args)
+    assert done.value.code == 2 and needle in capsys.readouterr().err
+
+
+def test_a_bad_simulate_setting_exits_2_with_one_line(tmp_path, capsys):
+    args = [
+        "simulate",
+        "--profile",
+        "kitti64",
+        "--frames",
+        "1",
+        "--out",
+        str(tmp_path / "w"),
+        "--set",
+        "nope",
+    ]
+    assert main(args) == 2  # was SystemExit(str): exit 1
+    assert capsys.readouterr().err.startswith("calidet simulate: error: --set 'nope'")
