@@ -42,7 +42,11 @@ def collect(
     from tqdm import tqdm
 
     ds = KittiDataset(data_root)
-    ids = list(ids) if ids is not None else ds.frame_ids(split)
+    if ids is None:
+        ids = ds.frame_ids(split)
+        if not ids:  # an empty split gave a report of NaNs
+            raise ValueError(f"{data_root}: split {split!r} holds no frames")
+    ids = list(ids)
     if limit:
         ids = ids[:limit]
     rt = DetectorRuntime(bundle, threads=threads)
@@ -83,10 +87,10 @@ def evaluate_bundle(
     from calibrators.plots import reliability_png
 
     bundle = load_bundle(bundle_dir)
+    cal_path = Path(calibrators) if calibrators else bundle.calibrators_path
+    cs = CalibratorSet.load(cal_path, expected_model_sha256=bundle.onnx_sha256)  # before the inference
     got = collect(bundle, data_root, split, limit, region=region)
     samples = got["samples"]
-    cal_path = Path(calibrators) if calibrators else bundle.calibrators_path
-    cs = CalibratorSet.load(cal_path, expected_model_sha256=bundle.onnx_sha256)
     report = {
         "command": " ".join(["calidet", *sys.argv[1:]]) if sys.argv and "calidet" in sys.argv[0] else None,
         "bundle": str(bundle_dir),

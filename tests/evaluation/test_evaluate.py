@@ -33,3 +33,26 @@ def test_the_report_has_ellipse_coverage_next_to_the_marginal(default_bundle, re
     assert line["ellipse_coverage_calibrated"]["0.95"]["x,l"] == round(want["0.95"]["x,l"], 4)
     assert set(line["coverage_calibrated"]["0.95"]) == {"dx", "dy", "log_l"}
     assert line["correlation_x_l"] == cs.correlation_.matrix_[0, 2]
+
+
+def test_an_empty_split_is_refused_not_a_report_of_nans(default_bundle, tmp_path, capsys):
+    from calidet.cli import main
+
+    root = tmp_path / "data"
+    (root / "ImageSets").mkdir(parents=True)
+    (root / "ImageSets" / "empty.txt").write_text("")
+    (root / "training" / "velodyne").mkdir(parents=True)
+    args = [
+        "evaluate",
+        "--bundle",
+        str(default_bundle),
+        "--data",
+        str(root),
+        "--split",
+        "empty",
+        "--out",
+        str(tmp_path / "o"),
+    ]
+    assert main(args) == 2
+    assert "holds no frames" in capsys.readouterr().err
+    assert not (tmp_path / "o" / "metrics.json").exists()
