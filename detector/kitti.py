@@ -116,9 +116,17 @@ def parse_labels(text: str, where: str = "label") -> list[KittiObject]:
     ]
 
 
+def read_text(path: Path) -> str:
+    """A text file of a dataset; DataFormatError naming it when it is not UTF-8."""
+    try:
+        return path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise DataFormatError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
+
 def read_labels(path: str | Path) -> list[KittiObject]:
     path = Path(path)
-    return parse_labels(path.read_text(), str(path))
+    return parse_labels(read_text(path), str(path))
 
 
 def write_labels(path: str | Path, objects: list[KittiObject]) -> None:
@@ -221,7 +229,7 @@ def parse_calib(text: str, where: str = "calib") -> KittiCalib:
 
 def read_calib(path: str | Path) -> KittiCalib:
     path = Path(path)
-    return parse_calib(path.read_text(), str(path))
+    return parse_calib(read_text(path), str(path))
 
 
 def camera_to_lidar_boxes(objects: list[KittiObject], calib: KittiCalib) -> np.ndarray:
@@ -285,7 +293,7 @@ class KittiDataset:
             for base in (self.root / "ImageSets", self.root.parent / "ImageSets"):
                 f = base / f"{split}.txt"
                 if f.is_file():
-                    return [ln.strip() for ln in f.read_text().splitlines() if ln.strip()]
+                    return [ln.strip() for ln in read_text(f).splitlines() if ln.strip()]
             raise FileNotFoundError(f"{self.root}: no ImageSets/{split}.txt")
         return sorted(p.stem for p in (self.root / "velodyne").glob("*.bin"))
 

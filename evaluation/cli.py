@@ -19,18 +19,28 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _pairs(items: list[str], option: str, sep: str = "=") -> dict[str, str]:
+    """``NAME=VALUE`` options as a dict; ValueError naming the option for one without the separator."""
+    out = {}
+    for item in items:
+        name, found, value = item.partition(sep)
+        if not found or not name:
+            raise ValueError(f"{option} {item!r}: expected NAME{sep}VALUE")
+        out[name] = value
+    return out
+
+
 def _modelcard(args: argparse.Namespace) -> int:
     from .modelcard import write_model_card
 
-    reports = dict(item.split("=", 1) for item in args.report)
+    reports = _pairs(args.report, "--report")
     commands = {str(i): c for i, c in enumerate(args.commands or [])}
     stages = {}
-    for item in args.stage:
-        name, paths = item.split("=", 1)
-        real, sim = paths.split(",", 1)
+    for name, paths in _pairs(args.stage, "--stage").items():
+        real, sim = _pairs([paths], "--stage", ",").popitem()
         stages[name] = (real, sim)
-    print(
-        write_model_card(
+    try:
+        card = write_model_card(
             args.bundle,
             reports,
             commands,
@@ -39,10 +49,14 @@ def _modelcard(args: argparse.Namespace) -> int:
             adapt_report=args.adapt,
             stages=stages,
             calibration_note=args.calibration_note,
-            refits=dict(item.split("=", 1) for item in args.refit),
-            ablations=dict(item.split("=", 1) for item in args.fine_tune_ablation),
+            refits=_pairs(args.refit, "--refit"),
+            ablations=_pairs(args.fine_tune_ablation, "--fine-tune-ablation"),
         )
-    )
+    except (KeyError, TypeError, AttributeError, IndexError) as exc:  # a JSON file of another shape
+        raise ValueError(
+            f"a report, history or adapt file given is not what calidet writes ({type(exc).__name__}: {exc})"
+        ) from None
+    print(card)
     return 0
 
 

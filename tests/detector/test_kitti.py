@@ -100,3 +100,13 @@ def test_box_transform_roundtrip():
 def test_difficulty_rules(height, occ, trunc, level):
     o = KittiObject("Car", trunc, occ, 0, (0, 0, 10, height), (1.5, 1.6, 4), (0, 1.6, 20), 0)
     assert o.difficulty() == level
+
+
+def test_a_dataset_file_that_is_not_utf8_is_named(tmp_path):
+    from detector.kitti import read_calib, read_labels
+
+    bad = tmp_path / "000000.txt"
+    bad.write_bytes(b"Car \xd3\xff 0 0\n")
+    for reader in (read_labels, read_calib):
+        with pytest.raises(DataFormatError, match=r"000000\.txt: not UTF-8 text"):
+            reader(bad)

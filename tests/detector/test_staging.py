@@ -130,3 +130,16 @@ def test_a_bad_simulate_setting_exits_2_with_one_line(tmp_path, capsys):
     ]
     assert main(args) == 2  # was SystemExit(str): exit 1
     assert capsys.readouterr().err.startswith("calidet simulate: error: --set 'nope'")
+
+
+def test_modelcard_with_a_report_of_another_shape_is_one_line(default_bundle, tmp_path, capsys):
+    import shutil
+
+    default_bundle = shutil.copytree(default_bundle, tmp_path / "bundle")  # the card is written into it
+    other = tmp_path / "other.json"
+    other.write_text('{"not": "a calidet report"}')
+    for extra in (["--report", f"x={other}"], ["--report", "no-equals-sign"]):
+        assert main(["modelcard", "--bundle", str(default_bundle), *extra]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("calidet modelcard: error:") and "Traceback" not in err, err
+    assert (default_bundle / "README.md").is_file()
