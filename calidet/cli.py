@@ -8,7 +8,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from detector.cliargs import non_negative_int, positive_int
+from detector.cliargs import non_negative_int, pixels_per_metre, positive_int
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -123,7 +123,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("show", help="render a frame in bird's-eye view to a PNG")
     _frame_source(p)
     p.add_argument("--out", type=Path, required=True, help="PNG to write")
-    p.add_argument("--scale", type=float, default=8.0, help="pixels per metre")
+    p.add_argument("--scale", type=pixels_per_metre, default=8.0, help="pixels per metre (1 to 40)")
     p.set_defaults(func=_show)
 
     p = sub.add_parser("inspect", help="print a frame's objects, boxes, point counts and difficulty")

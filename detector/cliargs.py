@@ -43,3 +43,14 @@ def port(text: str) -> int:
     if value > 65535:
         raise argparse.ArgumentTypeError(f"expected a port from 0 to 65535, got {value}")
     return value
+
+
+def pixels_per_metre(text: str) -> float:
+    """An argparse type: a picture's scale, 1 to 40 pixels a metre (1e6 asked for 21 PiB)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 1.0 <= value <= 40.0:
+        raise argparse.ArgumentTypeError(f"expected 1 to 40 pixels per metre, got {text}")
+    return value

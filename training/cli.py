@@ -7,6 +7,7 @@ import json
 import os
 from pathlib import Path
 
+from calibrators.methods import FIT_METHODS
 from detector.cliargs import positive_int
 
 
@@ -115,7 +116,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, help="bundle directory to write")
     p.add_argument("--data", type=Path, help="dataset whose recal split fits the calibrators")
     p.add_argument("--recal-split", default=None, help="split of --data whose samples fit the calibrators")
-    p.add_argument("--method", default="auto", help="calibration method (see calidet calibrate fit)")
+    p.add_argument(
+        "--method", choices=FIT_METHODS, default="auto", help="calibration method (see calidet calibrate fit)"
+    )
     p.add_argument("--name", default=None, help="bundle name (default: the config's)")
     p.add_argument("--limit", type=positive_int, default=None, help="use only the first N recal frames")
     p.add_argument(
@@ -140,7 +143,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--real", type=Path, required=True, help="KITTI root with ImageSets/dev.txt")
     p.add_argument("--out", type=Path, required=True, help="adaptation directory (folds, all, adapt.json)")
     p.add_argument("--mix-data", type=Path, default=None, help="simulated frames mixed into each epoch")
-    p.add_argument("--method", default="auto", help="calibration method of the cross-fit")
+    p.add_argument(
+        "--method", choices=FIT_METHODS, default="auto", help="calibration method of the cross-fit"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument(
         "--folds-only",

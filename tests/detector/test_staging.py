@@ -92,6 +92,8 @@ def test_modelcard_errors_name_the_command(tmp_path, capsys):
         (["simulate", "--profile", "kitti64", "--frames", "1", "--seed", "-5", "--out", "x"], "--seed"),
         (["evaluate", "--bundle", "b", "--data", "d", "--limit", "0"], "--limit"),
         (["serve", "--port", "99999"], "expected a port from 0 to 65535"),
+        (["show", "--profile", "kitti64", "--out", "x.png", "--scale", "1e6"], "1 to 40 pixels per metre"),
+        (["export", "--checkpoint", "c.pt", "--out", "o", "--method", "bogus"], "invalid choice: 'bogus'"),
         (
             [
                 "detect",
