@@ -60,6 +60,11 @@ class Bundle:
         return list(self.manifest.get("class_names", ["Car"]))
 
 
+def is_bundle_dir(path: Path) -> bool:
+    """Whether ``path`` holds a bundle's manifest: an earlier output that a new bundle may replace."""
+    return (Path(path) / MANIFEST_NAME).is_file()
+
+
 def write_manifest(root: str | Path, manifest: dict[str, Any]) -> Path:
     root = Path(root)
     manifest = {"schema": MANIFEST_SCHEMA, "schema_version": MANIFEST_VERSION, **manifest}

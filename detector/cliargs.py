@@ -28,13 +28,7 @@ def _int_at_least(text: str, low: int) -> int:
 
 def probability(text: str) -> float:
     """An argparse type: a number in [0, 1] (a score threshold)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0.0 <= value <= 1.0:  # NaN fails too
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text}")
-    return value
+    return _float_within(text, 0.0, 1.0, "a number in [0, 1]")
 
 
 def port(text: str) -> int:
@@ -47,10 +41,14 @@ def port(text: str) -> int:
 
 def pixels_per_metre(text: str) -> float:
     """An argparse type: a picture's scale, 1 to 40 pixels a metre (1e6 asked for 21 PiB)."""
+    return _float_within(text, 1.0, 40.0, "1 to 40 pixels per metre")
+
+
+def _float_within(text: str, low: float, high: float, what: str) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 1.0 <= value <= 40.0:
-        raise argparse.ArgumentTypeError(f"expected 1 to 40 pixels per metre, got {text}")
+    if not low <= value <= high:  # NaN fails too
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text}")
     return value

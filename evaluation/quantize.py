@@ -15,7 +15,7 @@ import numpy as np
 
 from calibrators import CalibratorSet
 from detector.bev import encode_bev
-from detector.bundle import CALIBRATORS_NAME, ONNX_NAME, load_bundle, write_manifest
+from detector.bundle import CALIBRATORS_NAME, ONNX_NAME, is_bundle_dir, load_bundle, write_manifest
 from detector.kitti import KittiDataset
 from detector.staging import staged_dir
 
@@ -107,7 +107,7 @@ def quantize_bundle(
     out = Path(out)
     # built beside --out and moved there whole: an input named as --out, or a directory that is not a
     # bundle, is refused; a failure leaves a previous bundle there as it was
-    with staged_dir(out, (src, data_root), replaces=lambda d: (d / "manifest.json").is_file()) as stage:
+    with staged_dir(out, (src, data_root), replaces=is_bundle_dir) as stage:
         frames = (encode_bev(ds.read(f).points, bundle.geometry)[None] for f in ids)
         kept_float = quantize_onnx(bundle.onnx_path, stage / ONNX_NAME, frames, float_heads=float_heads)
         manifest = json.loads((Path(src) / "manifest.json").read_text())

@@ -17,17 +17,22 @@ def json_containers_bound(text: bytes) -> int:
     return text.count(b"[") + text.count(b"{")
 
 
-def json_values_bound(text: bytes) -> int:
+def json_values_bound(text: bytes, containers: int | None = None) -> int:
     """At least the number of values in the JSON ``text``: the first value, and each other one follows
     an array's ``[`` or a comma, or an object's ``{`` or comma (its key's colon); commas and brackets
-    inside strings only make the bound looser."""
-    return 1 + text.count(b",") + json_containers_bound(text)
+    inside strings only make the bound looser. ``containers``: :func:`json_containers_bound` of
+    ``text``, when already counted."""
+    if containers is None:
+        containers = json_containers_bound(text)
+    return 1 + text.count(b",") + containers
 
 
 def json_budget_problem(text: bytes, max_values: int, max_containers: int) -> str | None:
     """Why ``text`` is refused unparsed (over either bound), or None."""
-    if (n := json_containers_bound(text)) > max_containers:
-        return f"the JSON holds up to {n} arrays and objects, more than the {max_containers} read here"
-    if (n := json_values_bound(text)) > max_values:
+    if (containers := json_containers_bound(text)) > max_containers:
+        return (
+            f"the JSON holds up to {containers} arrays and objects, more than the {max_containers} read here"
+        )
+    if (n := json_values_bound(text, containers)) > max_values:
         return f"the JSON holds up to {n} values, more than the {max_values} read here"
     return None

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from detector.bundle import CALIBRATORS_NAME, ONNX_NAME, load_bundle, write_manifest
+from detector.bundle import CALIBRATORS_NAME, ONNX_NAME, is_bundle_dir, load_bundle, write_manifest
 from detector.staging import staged_dir
 
 from .train import checkpoint_lineage, load_checkpoint
@@ -77,7 +77,7 @@ def export_bundle(
     # built beside --out and moved there whole, so a failure (a bad samples file, a bad method) leaves a
     # previous bundle there as it was, not half new; an input named as --out is refused
     inputs = (checkpoint, data_root, samples, cross_fit)
-    with staged_dir(out, inputs, replaces=lambda d: (d / "manifest.json").is_file()) as stage:
+    with staged_dir(out, inputs, replaces=is_bundle_dir) as stage:
         export_onnx(model, cfg.geometry.input_shape, stage / ONNX_NAME)
         params = sum(p.numel() for p in model.parameters())
         manifest = {

@@ -253,17 +253,25 @@ class FileStore:
             raise CalibratorFormatError(f"calibration version {version}: file fails the pointer's sha256")
         return got
 
-    def _read(self, version: int) -> tuple[str | None, ActiveCalibration]:
+    def _version_bytes(self, version: int) -> bytes:
+        """A version file's bytes: VersionNotFound when there is none, CalibratorFormatError when it
+        cannot be read (a directory in its place, no permission)."""
         try:
-            raw = self._path(version).read_bytes()
+            return self._path(version).read_bytes()
         except FileNotFoundError:
-            if version == 0:  # a read-only store that was never initialised: the bundle's, from memory
-                return None, records.from_memory(self._zero, self.model_sha256)
             raise VersionNotFound(version) from None
-        except OSError as exc:  # a directory in its place, no permission: a version that cannot be used
+        except OSError as exc:
             raise CalibratorFormatError(
                 f"calibration version {version}: cannot be read ({_strerror(exc)})"
             ) from None
+
+    def _read(self, version: int) -> tuple[str | None, ActiveCalibration]:
+        try:
+            raw = self._version_bytes(version)
+        except VersionNotFound:
+            if version == 0:  # a read-only store that was never initialised: the bundle's, from memory
+                return None, records.from_memory(self._zero, self.model_sha256)
+            raise
         sha = hashlib.sha256(raw).hexdigest()
         try:
             recorded: str | None = self._sidecar(version).read_text().strip()
@@ -427,15 +435,7 @@ class FileStore:
     def activate(self, version: int, reason: str) -> ActiveCalibration:
         """Point at an existing version (rollback); refuses one that fails its checks."""
         with self.transaction():
-            try:
-                raw = self._path(version).read_bytes()
-            except FileNotFoundError:
-                raise VersionNotFound(version) from None
-            except OSError as exc:
-                raise CalibratorFormatError(
-                    f"calibration version {version}: cannot be read ({_strerror(exc)})"
-                ) from None
-            sha = hashlib.sha256(raw).hexdigest()
+            sha = hashlib.sha256(self._version_bytes(version)).hexdigest()
             got = self.get(version, sha)
             try:
                 self._point_at(version, sha, reason)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 from calidet.cli import main
+from detector.bundle import is_bundle_dir
 from detector.staging import staged_dir, staged_file
 
 
@@ -12,12 +13,11 @@ def test_a_staged_directory_replaces_a_previous_output_only_when_complete(tmp_pa
     out = tmp_path / "bundle"
     out.mkdir()
     (out / "manifest.json").write_text("old")
-    is_bundle = lambda d: (d / "manifest.json").is_file()  # noqa: E731
-    with pytest.raises(RuntimeError), staged_dir(out, replaces=is_bundle) as stage:
+    with pytest.raises(RuntimeError), staged_dir(out, replaces=is_bundle_dir) as stage:
         (stage / "manifest.json").write_text("half")
         raise RuntimeError("the work failed")
     assert (out / "manifest.json").read_text() == "old"  # untouched
-    with staged_dir(out, replaces=is_bundle) as stage:
+    with staged_dir(out, replaces=is_bundle_dir) as stage:
         (stage / "manifest.json").write_text("new")
     assert (out / "manifest.json").read_text() == "new"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bundle"]  # no stage or old copy left
