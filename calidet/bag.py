@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from detector.cliargs import probability
+from detector.cliargs import positive_int, probability, seconds
 from detector.pointio import parse_pointcloud2
 
 POINTCLOUD2_TYPES = ("sensor_msgs/msg/PointCloud2", "sensor_msgs/PointCloud2")
@@ -82,11 +82,17 @@ Detector = Callable[[np.ndarray], list[dict]]
 
 
 def remote_detector(
-    url: str, token: str | None, score_threshold: float | None, levels: list[float] | None
+    url: str,
+    token: str | None,
+    score_threshold: float | None,
+    levels: list[float] | None,
+    timeout: float = 30.0,
 ) -> Detector:
+    """Each scan POSTed to the service at ``url``; an answer not complete within ``timeout`` seconds
+    is an error (a peer that accepts and never answers)."""
     from .client import Client
 
-    client = Client(url, token=token)
+    client = Client(url, token=token, timeout=timeout)
 
     def detect(points: np.ndarray) -> list[dict]:
         return client.detect_json(points, score_threshold, levels)["frames"][0]["detections"]
@@ -138,7 +144,7 @@ def _detect_bag_with(args: argparse.Namespace, state_dir: Path | None) -> int:
 
     levels = [float(v) for v in args.levels.split(",")] if args.levels else None
     if args.url:
-        detect = remote_detector(args.url, args.token, args.score_threshold, levels)
+        detect = remote_detector(args.url, args.token, args.score_threshold, levels, args.timeout)
     else:
         detect = local_detector(args.bundle, state_dir, args.score_threshold, levels)
     from detector.staging import staged_file
@@ -191,6 +197,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--state-dir", type=Path, default=None, help="--bundle: calibrator store (default: a fresh one)"
     )
-    p.add_argument("--max-points", type=int, default=None, help="refuse messages of more points (no limit)")
+    p.add_argument(
+        "--max-points", type=positive_int, default=None, help="refuse messages of more points (no limit)"
+    )
+    p.add_argument(
+        "--timeout", type=seconds, default=30.0, help="--url: seconds to wait for each answer (default 30)"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_detect_bag)

@@ -44,6 +44,14 @@ def pixels_per_metre(text: str) -> float:
     return _float_within(text, 1.0, 40.0, "1 to 40 pixels per metre")
 
 
+def seconds(text: str) -> float:
+    """An argparse type: a duration above 0 and at most a day (a timeout, a load test's length)."""
+    value = _float_within(text, 0.0, 86400.0, "a number of seconds above 0, at most 86400")
+    if value == 0.0:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds above 0, got {text}")
+    return value
+
+
 def _float_within(text: str, low: float, high: float, what: str) -> float:
     try:
         value = float(text)

@@ -6,7 +6,7 @@ import argparse
 import os
 from pathlib import Path
 
-from detector.cliargs import port
+from detector.cliargs import port, positive_int, seconds
 
 
 def _metrics_dir() -> str:
@@ -111,7 +111,9 @@ def _loadtest(args: argparse.Namespace) -> int:
     from .loadgen import run_load
 
     body = read_points(args.frame).astype("<f4").tobytes()
-    res = run_load(args.url.rstrip("/"), body, args.clients, args.seconds, client=args.client)
+    res = run_load(
+        args.url.rstrip("/"), body, args.clients, args.seconds, client=args.client, timeout=args.timeout
+    )
     print(json.dumps(res.summary()))
     return 0 if not res.errors else 1
 
@@ -122,8 +124,14 @@ def register_loadtest(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("loadtest", help="N clients POST a frame to a running service for a bounded time")
     p.add_argument("--url", default="http://127.0.0.1:8000", help="the running service")
     p.add_argument("--frame", type=Path, required=True, help="a point file (.bin, .pcd.bin, .pcd, .npy)")
-    p.add_argument("--clients", type=int, default=8, help="concurrent clients")
-    p.add_argument("--seconds", type=float, default=30.0, help="how long to send")
+    p.add_argument("--clients", type=positive_int, default=8, help="concurrent clients")
+    p.add_argument("--seconds", type=seconds, default=30.0, help="how long to send")
+    p.add_argument(
+        "--timeout",
+        type=seconds,
+        default=30.0,
+        help="seconds a request may take before it counts as an error (a peer that never answers)",
+    )
     p.add_argument(
         "--client",
         choices=CLIENTS,

@@ -181,9 +181,11 @@ def run_load(
     seconds: float,
     content_type: str = "application/octet-stream",
     client: str = "http.client",
+    timeout: float = 30.0,
 ) -> LoadResult:
     """``clients`` threads, each with its own connection (``client``: one of :data:`CLIENTS`), send
-    requests back to back for ``seconds``."""
+    requests back to back for ``seconds``; a request unanswered after ``timeout`` seconds is an error
+    (a peer that accepts and never answers ends the run ``timeout`` after ``seconds``, not 120 s)."""
     if client not in CLIENTS:
         raise ValueError(f"unknown client {client!r}: expected one of {', '.join(CLIENTS)}")
     KeepAliveClient(url)  # a URL it cannot use is refused here, not in every thread
@@ -194,7 +196,7 @@ def run_load(
     stop_at = time.perf_counter() + seconds
 
     def one() -> None:
-        with KeepAliveClient(url) if client == "http.client" else httpx.Client(timeout=120) as c:
+        with KeepAliveClient(url, timeout) if client == "http.client" else httpx.Client(timeout=timeout) as c:
             while time.perf_counter() < stop_at:
                 t = time.perf_counter()
                 try:

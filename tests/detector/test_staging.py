@@ -92,6 +92,20 @@ def test_modelcard_errors_name_the_command(tmp_path, capsys):
         (["simulate", "--profile", "kitti64", "--frames", "1", "--seed", "-5", "--out", "x"], "--seed"),
         (["evaluate", "--bundle", "b", "--data", "d", "--limit", "0"], "--limit"),
         (["serve", "--port", "99999"], "expected a port from 0 to 65535"),
+        (["loadtest", "--frame", "f.bin", "--clients", "0"], "--clients: expected an integer of at least 1"),
+        (["loadtest", "--frame", "f.bin", "--seconds", "nan"], "--seconds: expected a number of seconds"),
+        (
+            ["loadtest", "--frame", "f.bin", "--timeout", "0"],
+            "--timeout: expected a number of seconds above 0",
+        ),
+        (
+            ["detect", "--bag", "b", "--topic", "t", "--url", "u", "--out", "o", "--timeout", "-1"],
+            "--timeout",
+        ),
+        (
+            ["detect", "--bag", "b", "--topic", "t", "--url", "u", "--out", "o", "--max-points", "0"],
+            "--max-points",
+        ),
         (["show", "--profile", "kitti64", "--out", "x.png", "--scale", "1e6"], "1 to 40 pixels per metre"),
         (["export", "--checkpoint", "c.pt", "--out", "o", "--method", "bogus"], "invalid choice: 'bogus'"),
         (

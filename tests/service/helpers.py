@@ -3,7 +3,11 @@ built from simulated frames (JSON labels, or KITTI label_2 + calib files)."""
 
 from __future__ import annotations
 
+import contextlib
 import json
+import socket
+import threading
+from collections.abc import Iterator
 
 import httpx
 
@@ -108,3 +112,37 @@ def pointcloud2_json(points, layout: str = "velodyne", frame_id: str = "velodyne
         "data": base64.b64encode(data).decode(),
         "is_dense": True,
     }
+
+
+@contextlib.contextmanager
+def silent_peer() -> Iterator[str]:
+    """The URL of a TCP server on 127.0.0.1 that accepts connections, reads what is sent and never
+    answers: a hung service, as a client sees it."""
+    server = socket.create_server(("127.0.0.1", 0))
+    stop = threading.Event()
+    held: list[socket.socket] = []
+
+    def serve() -> None:
+        server.settimeout(0.1)
+        while not stop.is_set():
+            try:
+                conn, _ = server.accept()
+                conn.setblocking(False)
+                held.append(conn)  # kept open, never answered
+            except TimeoutError:
+                pass
+            for c in held:
+                with contextlib.suppress(OSError):
+                    while c.recv(1 << 16):
+                        pass
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    try:
+        yield f"http://127.0.0.1:{server.getsockname()[1]}"
+    finally:
+        stop.set()
+        th.join()
+        for c in held:
+            c.close()
+        server.close()

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import tempfile
+import time
 
 import httpx
 import numpy as np
@@ -20,7 +21,7 @@ from calidet.cli import main  # noqa: E402
 from detector.sim.generate import simulate_frame  # noqa: E402
 from service.launch import ServiceProcess  # noqa: E402
 
-from .helpers import pointcloud2_record  # noqa: E402
+from .helpers import pointcloud2_record, silent_peer  # noqa: E402
 
 TOPIC = "/velodyne_points"
 LAYOUTS = ("velodyne", "reversed64", "xyz")  # one message each: any field order, float64, no intensity
@@ -140,3 +141,17 @@ def test_bag_errors_are_named(service, scans, tmp_path, capsys):
     assert "no topic '/points_raw'" in capsys.readouterr().err
     assert main([*base, "--topic", TOPIC, "--max-points", "10"]) == 2
     assert "the limit is 10" in capsys.readouterr().err
+
+
+def test_bag_sent_to_a_peer_that_never_answers_fails_on_its_timeout(scans, tmp_path, capsys):
+    bag = tmp_path / "drive"
+    write_ros2(bag, scans[:1])
+    out = tmp_path / "x.jsonl"
+    with silent_peer() as url:
+        args = ["detect", "--bag", str(bag), "--topic", TOPIC, "--url", url, "--out", str(out), "--quiet"]
+        t = time.perf_counter()
+        assert main([*args, "--timeout", "1"]) == 2
+        assert time.perf_counter() - t < 15  # 120 s before --timeout
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "timed out" in err[0], err
+    assert not out.exists()  # nothing half-written in its place

@@ -21,6 +21,8 @@ from detector.sim.generate import simulate_frame
 from service.launch import ServiceProcess
 from service.loadgen import CLIENTS, KeepAliveClient, _closed_by_peer, multipart_file, run_load
 
+from .helpers import silent_peer
+
 RAW = "application/octet-stream"
 
 
@@ -229,3 +231,23 @@ def test_loadtest_cli_reports_errors_in_its_exit_status(service, body, tmp_path)
     )
     assert run.returncode == 1
     assert json.loads(run.stdout.strip().splitlines()[-1])["first_errors"][0].startswith("413")
+
+
+def test_loadtest_against_a_peer_that_never_answers_ends_on_its_timeout(body, tmp_path):
+    frame = tmp_path / "frame.bin"
+    frame.write_bytes(body)
+    with silent_peer() as url:
+        cmd = [sys.executable, "-m", "calidet.cli", "loadtest", "--url", url, "--frame", str(frame)]
+        t = time.perf_counter()
+        run = subprocess.run(
+            [*cmd, "--clients", "2", "--seconds", "0.5", "--timeout", "1.5"],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        took = time.perf_counter() - t
+    assert run.returncode == 1, run.stderr
+    summary = json.loads(run.stdout.strip().splitlines()[-1])
+    assert summary["ok"] == 0 and summary["errors"] == 2  # one timed-out request per client
+    assert "timed out" in summary["first_errors"][0]
+    assert took < 20  # 120 s per request before --timeout
