@@ -58,11 +58,16 @@ def make_folds(ids: list[str], folds: int) -> list[Fold]:
 # what may differ when a fine-tune resumes: decoding comes from the checkpoint, threads and loader
 # workers change the speed only
 RESUME_FREE = frozenset({"decode", "threads", "workers"})
+# ``calidet train --resume`` may also lengthen a run: more epochs, a later decay, fewer validation frames
+TRAIN_RESUME_FREE = RESUME_FREE | {"epochs_plain", "epochs_attenuated", "lr_decay_epochs", "val_frames"}
 
 
-def check_resumable(run: TrainConfig, out: Path, init: str) -> None:
+def check_resumable(
+    run: TrainConfig, out: Path, init: str | Path | None, free: frozenset[str] = RESUME_FREE
+) -> None:
     """Refuse to resume ``OUT/last.pt`` when it was started under another config or init: a repeat with
-    another seed or an ablation in the same directory would silently return the old run's figures."""
+    another seed or an ablation in the same directory would silently return the old run's figures.
+    ``free``: the config keys that may differ."""
     import torch
 
     path = out / "last.pt"
@@ -70,11 +75,9 @@ def check_resumable(run: TrainConfig, out: Path, init: str) -> None:
         return
     ckpt = torch.load(path, map_location="cpu", weights_only=True)  # our own checkpoint
     stored, want = json.loads(ckpt["config"]), run.to_dict()
-    differ = sorted(
-        k for k in set(stored) | set(want) if k not in RESUME_FREE and stored.get(k) != want.get(k)
-    )
+    differ = sorted(k for k in set(stored) | set(want) if k not in free and stored.get(k) != want.get(k))
     lineage = json.loads(ckpt.get("pretrained", "[]"))
-    if lineage and lineage[0].get("checkpoint") != str(init):
+    if lineage and init is not None and lineage[0].get("checkpoint") != str(init):
         differ.append(f"init ({lineage[0].get('checkpoint')})")
     if differ:
         raise ValueError(

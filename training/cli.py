@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 from pathlib import Path
 
 from calibrators.methods import FIT_METHODS
@@ -22,6 +23,16 @@ def _train(args: argparse.Namespace) -> int:
         cfg.epochs_attenuated = args.epochs_attenuated
     if args.mix_data is not None:
         cfg.mix_data = str(args.mix_data)
+    if args.resume:
+        from .adapt import TRAIN_RESUME_FREE, check_resumable
+
+        if (args.out / "last.pt").is_file():
+            check_resumable(cfg, args.out, args.init, TRAIN_RESUME_FREE)
+        else:  # scripts pass --resume on every run, the first included: said, not refused
+            print(
+                f"calidet train: no {args.out / 'last.pt'} to resume, training from the start",
+                file=sys.stderr,
+            )
     summary = train(
         cfg, str(args.data), args.out, resume=args.resume, progress=not args.quiet, init=args.init
     )

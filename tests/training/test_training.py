@@ -260,3 +260,26 @@ def test_every_shipped_config_loads_and_the_fine_tune_ablations_differ_in_one_pi
             "density",
             "reflectance",
         )
+
+
+def test_train_resume_says_when_it_starts_afresh_and_refuses_another_config(
+    tiny_run, sim_kitti, tmp_path, capsys
+):
+    from calidet.cli import main
+
+    out, _ = tiny_run
+    tiny = ROOT / "configs" / "tiny.yaml"
+    run = tmp_path / "run"
+    base = ["train", "--data", str(sim_kitti), "--out", str(run), "--resume", "--quiet"]
+    zero = ["--epochs-plain", "0", "--epochs-attenuated", "0"]  # no epoch: only the start is exercised
+    assert main([*base, "--config", str(tiny), *zero]) == 0
+    assert f"no {run / 'last.pt'} to resume, training from the start" in capsys.readouterr().err
+    (run / "last.pt").write_bytes((out / "last.pt").read_bytes())
+    other = tmp_path / "other.yaml"
+    other.write_text(tiny.read_text() + "\nseed: 7\nlr: 0.5\n")
+    assert main([*base, "--config", str(other), *zero]) == 2
+    err = capsys.readouterr().err
+    assert "trained with another lr, seed" in err and len(err.strip().splitlines()) == 1
+    # the same config with another number of epochs resumes (lengthening a run is what --resume is for)
+    assert main([*base, "--config", str(tiny), "--epochs-plain", "1", "--epochs-attenuated", "1"]) == 0
+    assert "to resume" not in capsys.readouterr().err
