@@ -45,6 +45,8 @@ _NAME = re.compile(r"^v(\d{6})\.json$")
 _SHA = re.compile(r"^[0-9a-f]{64}$")
 _TEMP = re.compile(r"^\.(active\.json|v\d{6}\.json|v\d{6}\.sha256)\.\w+$")  # atomic_write's, mid-write
 _LOADED = 4  # calibrator sets kept parsed (the active one is held apart)
+# free space a write needs: a version file (~40 KB), its checksum, the pointer and a log line, with room
+MIN_FREE_BYTES = 1 << 20
 
 
 def parse_pointer(raw: bytes) -> tuple[int, str | None, dict[str, Any]]:
@@ -90,12 +92,20 @@ class FileStore:
     """:class:`~service.store.base.CalibrationStore` on a local or shared directory."""
 
     def __init__(
-        self, state_dir: Path, model_sha256: str, bundle_calibrators: Path, reload_interval: float = 0.25
+        self,
+        state_dir: Path,
+        model_sha256: str,
+        bundle_calibrators: Path,
+        reload_interval: float = 0.25,
+        probe_interval: float = 5.0,
     ) -> None:
         self.root = Path(state_dir) / "calibration"
         self.versions_dir = self.root / "versions"
         self.model_sha256 = model_sha256
         self.reload_interval = reload_interval
+        self.probe_interval = probe_interval  # how stale read_only_reason may be when read (/readyz)
+        self._probed = 0.0
+        self._reason: str | None = None
         self._mutex = threading.Lock()
         self._checked = 0.0
         self._ready = False  # _active is loaded
@@ -121,16 +131,38 @@ class FileStore:
         self._ready = True
 
     # -- writability and locking ------------------------------------------------------------------
+    @property
+    def read_only_reason(self) -> str | None:
+        """None while a new version can be written; else why not. Probed again when older than
+        ``probe_interval`` (a disk that fills up after the last write shows here, not at the next one)."""
+        if time.monotonic() - self._probed >= self.probe_interval:
+            self.read_only_reason = self._probe()
+        return self._reason
+
+    @read_only_reason.setter
+    def read_only_reason(self, reason: str | None) -> None:
+        self._reason, self._probed = reason, time.monotonic()
+
     def _probe(self) -> str | None:
-        """None when new files can be created in the store's directories; else why not."""
+        """None when new files with data can be created in the store's directories; else why not."""
         try:
             self.versions_dir.mkdir(parents=True, exist_ok=True)
             for d in (self.root, self.versions_dir):
                 fd, tmp = tempfile.mkstemp(prefix=".probe.", dir=d)
-                os.close(fd)
-                os.unlink(tmp)
+                try:
+                    os.write(fd, b"\0")  # an empty file takes an inode and no block: a full disk allows it
+                finally:
+                    os.close(fd)
+                    os.unlink(tmp)
+            st = os.statvfs(self.root)
         except OSError as exc:
             return f"state directory {self.root} is not writable: {_strerror(exc)}"
+        free = st.f_bavail * st.f_frsize
+        if free < MIN_FREE_BYTES:
+            return (
+                f"state directory {self.root} has {free // 1024} KiB free; a new version needs "
+                f"{MIN_FREE_BYTES // 1024} KiB"
+            )
         return None
 
     @contextmanager
@@ -185,6 +217,26 @@ class FileStore:
                 self._point_at(version, sha or self._sha_of(version), "restored: active.json was missing")
                 return
             self._point_at(0, self._sha_of(0), "bundle calibrators")
+            return
+        self._log_unlogged_pointer()
+
+    def _log_unlogged_pointer(self) -> None:
+        """A writer killed between the pointer's rename and its log line left an activation the log does
+        not name: the pointer (the truth) is logged now, saying so."""
+        try:
+            _, _, ptr = parse_pointer((self.root / "active.json").read_bytes())
+        except (OSError, ValueError):
+            return  # an unusable pointer is the fallback's business, not the log's
+        last = None
+        for line in reversed(self._log_lines()):
+            try:
+                last = parse_pointer(line)[2]
+                break
+            except ValueError:
+                continue  # a torn last line
+        if last is None or {k: v for k, v in last.items() if k != "logged"} != ptr:
+            log.error("activation of version %d was not in the log: logged at start", ptr["version"])
+            self._append_log({**ptr, "logged": "at start: its writer stopped before logging it"})
 
     def _sha_of(self, version: int) -> str:
         return hashlib.sha256(self._path(version).read_bytes()).hexdigest()
@@ -207,14 +259,7 @@ class FileStore:
             previous = None
         atomic_write(pointer, json.dumps(entry).encode())
         try:
-            fd = os.open(self.root / "activations.jsonl", os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
-            try:
-                size = os.fstat(fd).st_size
-                torn = size > 0 and os.pread(fd, 1, size - 1) != b"\n"  # a writer killed mid-line
-                os.write(fd, (("\n" if torn else "") + json.dumps(entry) + "\n").encode())
-                os.fsync(fd)
-            finally:
-                os.close(fd)
+            self._append_log(entry)
         except OSError:
             try:
                 if previous is None:
@@ -224,6 +269,17 @@ class FileStore:
             except OSError:
                 log.error("activation of version %d could not be logged nor undone", version)
             raise
+
+    def _append_log(self, entry: dict[str, Any]) -> None:
+        """One line on the activation log, on a line of its own after a torn one, synced."""
+        fd = os.open(self.root / "activations.jsonl", os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            size = os.fstat(fd).st_size
+            torn = size > 0 and os.pread(fd, 1, size - 1) != b"\n"  # a writer killed mid-line
+            os.write(fd, (("\n" if torn else "") + json.dumps(entry) + "\n").encode())
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
     def _state_key(self, version: int) -> tuple:
         """What identifies the bytes of a version on disk without reading them."""
@@ -302,13 +358,15 @@ class FileStore:
         return value
 
     # -- the active version -----------------------------------------------------------------------
-    def _activation_log(self) -> list[tuple[int, str | None]]:
+    def _log_lines(self) -> list[bytes]:
         try:
-            lines = (self.root / "activations.jsonl").read_bytes().splitlines()
+            return (self.root / "activations.jsonl").read_bytes().splitlines()
         except OSError:
             return []
+
+    def _activation_log(self) -> list[tuple[int, str | None]]:
         out = []
-        for line in lines:
+        for line in self._log_lines():
             try:
                 version, sha, _ = parse_pointer(line)
             except ValueError:

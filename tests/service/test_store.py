@@ -366,3 +366,51 @@ def test_a_version_path_that_is_a_directory_is_refused_not_a_crash(store):
     with pytest.raises(CalibratorFormatError, match="cannot be read"):
         store.activate(1, "a directory")
     assert store.active().version == 0
+
+
+def test_an_activation_whose_writer_died_before_logging_it_is_logged_at_start(store, tmp_path, monkeypatch):
+    v1 = _new(store, 1)
+    v2 = _new(store, 2, activate=False)
+
+    def killed(entry):  # kill -9 between the pointer's rename and the log line
+        raise SystemExit("killed")
+
+    monkeypatch.setattr(store, "_append_log", killed)
+    with pytest.raises(SystemExit):
+        store.activate(v2, "dies before logging")
+    assert json.loads((store.root / "active.json").read_text())["version"] == v2  # the pointer moved
+    assert json.loads((store.root / "activations.jsonl").read_text().splitlines()[-1])["version"] == v1
+    assert _reopen(tmp_path).active().version == v2
+    last = json.loads((store.root / "activations.jsonl").read_text().splitlines()[-1])
+    assert last["version"] == v2 and last["reason"] == "dies before logging" and "logged" in last
+    lines = (store.root / "activations.jsonl").read_text().splitlines()
+    _reopen(tmp_path)
+    assert (store.root / "activations.jsonl").read_text().splitlines() == lines  # logged once
+    # a later loss of the pointer restores v2, the version that served, not v1
+    (store.root / "active.json").unlink()
+    assert _reopen(tmp_path).active().version == v2
+
+
+def test_a_disk_that_fills_up_after_the_last_write_shows_as_read_only(tmp_path, monkeypatch):
+    import os as _os
+
+    from service.store import files
+
+    cs = CalibratorSet("temperature").fit(miscalibrated_samples(500, 0), model_sha256=SHA)
+    cs.save(tmp_path / "bundle_calibrators.json")
+    store = FileStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json", 0.0, probe_interval=0.0)
+    assert store.read_only_reason is None
+    real = _os.statvfs
+
+    class Full:  # what statvfs says of a disk with 8 KiB left
+        def __init__(self, st):
+            self.f_frsize, self.f_bavail = st.f_frsize, 8192 // st.f_frsize
+
+    monkeypatch.setattr(files.os, "statvfs", lambda p: Full(real(p)))
+    reason = store.read_only_reason  # what /readyz reads: probed again, not the start's answer
+    assert reason and "8 KiB free" in reason
+    with pytest.raises(StoreUnwritable, match="KiB free"):
+        _new(store, 1)
+    assert store.version_numbers() == [0] and store.active().version == 0
+    monkeypatch.setattr(files.os, "statvfs", real)
+    assert store.read_only_reason is None and _new(store, 1) == 1
