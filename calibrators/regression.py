@@ -22,7 +22,11 @@ from scipy.special import ndtr, ndtri
 from .methods import METHODS, Method, method
 from .validation import SCALE_RANGE, CalibratorFormatError, count, finite_array, monotone_knots, scale
 
-_U_EPS = 1e-15  # PIT values this close to 0 or 1 are clipped: quantiles reach 7.9 raw sigmas (ndtr saturates at 8.3)
+_U_EPS = 1e-15  # PIT values this close to 0 or 1 are clipped: quantiles reach 7.9 pre-mapped sigmas
+# a PIT map with no fitted scale before it (plain isotonic) sees z / c, c = max(1, max |z| / this): the PIT
+# values of the fit samples stay within Phi(+-6), where float64 still tells them from 0 and 1 (a model 10x
+# overconfident put a fifth of its residuals at u = 1.0 exactly, and its 95 % intervals at 7.9 raw sigmas)
+_PIT_RANGE = 6.0
 _GRID = (np.arange(4000) + 0.5) / 4000
 _CENTRAL = 0.05  # the shift and scale fit the empirical CDF of z between its 5 % and 95 % points
 _Z_KNOTS = np.linspace(-8.0, 8.0, 321)  # where a smoothed PIT map is tabulated (standardised units)
@@ -131,6 +135,10 @@ def location_scale_map(
         s = float(np.clip(1.0 / np.sqrt(_temperature(z)), *SCALE_RANGE))
     if not spec.pit_map:
         return shift, s, None, None
+    if not spec.scale and not spec.shrink:
+        # isotonic regression depends on the order of its inputs alone: at the fit samples the map of
+        # z / c is the map of z, and c keeps it out of float64's saturated tails
+        s = float(np.clip(max(1.0, float(np.max(np.abs(z))) / _PIT_RANGE), *SCALE_RANGE))
     t = (z - shift) / s
     if spec.smooth:
         x, g = smoothed_ecdf_knots(t)
@@ -364,7 +372,9 @@ class RegressorCalibrator:
             self.guard_level_ = float(level)
         elif "guard_level" in d:
             raise CalibratorFormatError(f"{name}: method {d['method']} carries no guard_level")
-        if not spec.scale and self.scale_ != 1.0:
+        if not spec.scale and not spec.pit_map and self.scale_ != 1.0:
             raise CalibratorFormatError(f"{name}: method {d['method']} must have scale 1")
+        if not spec.scale and self.scale_ < 1.0:  # a PIT map's pre-scale c >= 1 (location_scale_map)
+            raise CalibratorFormatError(f"{name}: method {d['method']} needs a scale of at least 1")
         self._moments()
         return self

@@ -449,22 +449,33 @@ def test_the_method_registry_feeds_fit_auto_and_validation():
         if spec.kind == "conformal":
             assert reg.method == "conformal" and not reg.gaussian
         else:
-            assert (reg.scale_ != 1.0) == spec.scale and (reg.u_knots_ is not None) == spec.pit_map
+            assert (reg.u_knots_ is not None) == spec.pit_map
+            if spec.scale or not spec.pit_map:
+                assert (reg.scale_ != 1.0) == spec.scale
+            else:  # plain isotonic: a pre-scale that keeps PIT values off 0 and 1, never below 1
+                assert reg.scale_ >= 1.0
     with pytest.raises(ValueError, match="expected one of auto"):
         check_fit_method("magic")
 
 
-def test_isotonic_intervals_reach_past_five_raw_sigmas_when_the_variance_is_four_times_too_small():
+@pytest.mark.parametrize("k", [4, 10, 20])
+def test_isotonic_intervals_cover_when_the_variance_is_many_times_too_small(k):
     """The isotonic map works on PIT values; its inverse was clipped at 1e-7 from 0 and 1, which capped
-    every quantile at 5.2 raw sigmas: with sigma 4x too small the 95 % interval covered 0.81 (review)."""
+    every quantile at 5.2 raw sigmas: with sigma 4x too small the 95 % interval covered 0.81 (review).
+    Then float64 itself: Phi(z) is exactly 1.0 from z = 8.3, so with sigma 10x too small a fifth of the
+    fit residuals had u = 1.0 and the 95 % interval stopped at 7.9 raw sigmas, covering 0.58 while the
+    held-out ECE looked calibrated (0.03; review). Every central level covers what it says."""
     from calibrators.regression import RegressorCalibrator
 
     rng = np.random.default_rng(3)
-    m, v = np.zeros(22000), np.full(22000, 1 / 16)  # true variance 1, claimed 1/16
+    m, v = np.zeros(22000), np.full(22000, 1 / k**2)  # true variance 1, claimed 1 / k^2
     y = rng.normal(size=22000)
     c = RegressorCalibrator("isotonic").fit(m[:2000], v[:2000], y[:2000])
-    lo, hi = c.interval(m[2000:], v[2000:], 0.95)
-    assert abs(np.mean((y[2000:] >= lo) & (y[2000:] <= hi)) - 0.95) < 0.01
+    for level in (0.5, 0.68, 0.9, 0.95):
+        lo, hi = c.interval(m[2000:], v[2000:], level)
+        assert abs(np.mean((y[2000:] >= lo) & (y[2000:] <= hi)) - level) < 0.015, level
+    again = RegressorCalibrator.from_dict(c.to_dict())  # the pre-scale is stored with the knots
+    np.testing.assert_array_equal(again.interval(m[:5], v[:5], 0.95)[1], c.interval(m[:5], v[:5], 0.95)[1])
 
 
 def test_intervals_are_the_ppf_quantiles_bit_for_bit_and_follow_a_refit():
