@@ -11,6 +11,11 @@ from .codec import N_REG, decode_boxes
 from .geometry import BEVGeometry
 from .nms import rotated_nms
 
+# The range of a predicted log-variance (normalised targets) that training's loss sees and serving
+# decodes: the loss clamps to it, so outside it the network's output was never trained (serving clipped
+# at +-30, e^-14 served where training saw e^-12 at most)
+LOGVAR_RANGE = (-12.0, 8.0)
+
 
 @dataclass(frozen=True)
 class DecodeConfig:
@@ -106,7 +111,7 @@ def decode_output(
     reg_c = np.asarray(reg).reshape(N_REG, -1)[:, cand].T.astype(np.float64)
     lv_c = np.asarray(logvar).reshape(N_REG, -1)[:, cand].T.astype(np.float64)
     mean = mu + sd * reg_c
-    var = sd**2 * np.exp(np.clip(lv_c, -30.0, 30.0))
+    var = sd**2 * np.exp(np.clip(lv_c, *LOGVAR_RANGE))
     boxes = decode_boxes(mean, pix, cfg.box_z, cfg.box_h)
     scores = flat[cand]
     keep = rotated_nms(boxes, scores, cfg.nms_iou, cfg.max_detections)

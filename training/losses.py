@@ -8,6 +8,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from detector.decode import LOGVAR_RANGE
+
 
 @dataclass
 class LossParts:
@@ -54,7 +56,7 @@ def detection_loss(
     if pos.any():
         m = reg.permute(0, 2, 3, 1)[pos]
         t = reg_t.permute(0, 2, 3, 1)[pos]
-        lv = logvar.permute(0, 2, 3, 1)[pos].clamp(-12.0, 8.0)
+        lv = logvar.permute(0, 2, 3, 1)[pos].clamp(*LOGVAR_RANGE)
         if phase == 1:
             reg_loss = F.smooth_l1_loss(m, t, reduction="none").sum(1).mean() + 0.0 * lv.sum()
             cal = zero

@@ -69,3 +69,23 @@ def test_decode_with_min_score_equals_the_full_decode_above_it():
             np.testing.assert_array_equal(part.boxes, full.boxes[keep])
             np.testing.assert_array_equal(part.scores, full.scores[keep])
         assert len(part) < len(full)  # at t = 0.6 some boxes are gone
+
+
+def test_decoded_variances_stay_in_the_log_variance_range_training_saw():
+    """Training's loss clamps the log-variance to [-12, 8]: outside it the network's output was never
+    trained, and serving clipped at +-30 instead (review). Decoding clips to the same range."""
+    from detector.decode import DecodeConfig, Normalisation, decode_output
+    from detector.geometry import BEVGeometry
+
+    geom = BEVGeometry(0.0, 25.6, -12.8, 12.8, -2.5, 1.0, 0.2, 0.5, 4)
+    h, w = geom.output_shape
+    sd = np.array([1, 1, 0.3, 0.3, 0.1, 0.1])
+    norm = Normalisation(mean=[0, 0, 0, 0, 0.5, 1.4], std=sd.tolist())
+    score = np.zeros((h, w))
+    score[10, 10], score[30, 30] = 0.9, 0.8
+    logvar = np.zeros((6, h, w))
+    logvar[:, 10, 10], logvar[:, 30, 30] = -20.0, 15.0
+    det = decode_output(score, np.zeros((6, h, w)), logvar, geom, norm, DecodeConfig())
+    assert len(det) == 2
+    np.testing.assert_allclose(det.variance[0], sd**2 * np.exp(-12.0))
+    np.testing.assert_allclose(det.variance[1], sd**2 * np.exp(8.0))
