@@ -53,11 +53,18 @@ def heading_errors(mean: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np
     return err, np.abs(err) > np.pi / 2
 
 
+def conformal_rank(n: int, levels) -> np.ndarray:
+    """``ceil((n + 1) p)`` per level, the product's float rounding taken off first: 25 * 0.28 is
+    7.000000000000001 in float64 and took the 8th smallest for the 7th (review: 355 of 398k (n, level)
+    pairs of the 1/200 grid one rank high)."""
+    return np.ceil((n + 1) * np.asarray(levels, dtype=np.float64) - 1e-9).astype(int)
+
+
 def conformal_quantiles(z: np.ndarray, levels: np.ndarray = GRID) -> np.ndarray:
     """The finite-sample ``ceil((n + 1) p)``-th smallest of ``z`` per level (``_BIG`` past the n-th)."""
     z = np.sort(np.asarray(z, dtype=np.float64))
     n = len(z)
-    k = np.ceil((n + 1) * np.asarray(levels)).astype(int)
+    k = conformal_rank(n, levels)
     out = np.full(len(k), _BIG)
     ok = k <= n
     out[ok] = z[k[ok] - 1]

@@ -23,10 +23,19 @@ def _check_pair(a: np.ndarray, b: np.ndarray, name: str) -> None:
         raise ValueError(f"{name}: shapes {a.shape} and {b.shape} differ")
 
 
+def _probabilities(values, name: str) -> np.ndarray:
+    """``values`` as float64, refused unless every one is a probability: a NaN counted as above every
+    level, and a score of 1.3 went silently into the last bin (review)."""
+    a = np.asarray(values, dtype=np.float64)
+    if not np.all((a >= 0.0) & (a <= 1.0)):  # NaN fails too
+        raise ValueError(f"{name} must lie in [0, 1] (NaN refused)")
+    return a
+
+
 def bin_index(scores: np.ndarray, bins: int = 10) -> np.ndarray:
     """Bin of each score among ``bins`` equal-width bins ``[a, b)``; 1.0 falls in the last bin."""
-    s = np.asarray(scores, dtype=np.float64)
-    return np.clip(np.floor(s * bins).astype(np.int64), 0, bins - 1)
+    s = _probabilities(scores, "scores")
+    return np.minimum(np.floor(s * bins).astype(np.int64), bins - 1)
 
 
 @dataclass(frozen=True)
@@ -73,20 +82,26 @@ def gaussian_pit(mean: np.ndarray, variance: np.ndarray, target: np.ndarray) -> 
     m, v, y = (np.asarray(a, dtype=np.float64) for a in (mean, variance, target))
     _check_pair(m, v, "gaussian_pit")
     _check_pair(m, y, "gaussian_pit")
-    if np.any(v <= 0):
-        raise ValueError("gaussian_pit: variances must be positive")
+    if not (np.all(v > 0) and np.all(np.isfinite(v))):  # NaN fails too
+        raise ValueError("gaussian_pit: variances must be finite and positive")
+    if not (np.all(np.isfinite(m)) and np.all(np.isfinite(y))):
+        raise ValueError("gaussian_pit: means and targets must be finite")
     return ndtr((y - m) / np.sqrt(v))
 
 
 def regression_calibration_curve(
     pit: np.ndarray, levels: Sequence[float] | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Observed fraction of ``u <= p`` at each level ``p`` (one-sided, paper Eq. 3), along the last axis."""
+    """Observed fraction of ``u <= p`` at each level ``p`` (one-sided, paper Eq. 3): ``(L,)`` for PIT
+    values ``(N,)``, ``(L, K)`` for ``(N, K)``, one column per regressor as :func:`pit_ece` takes them
+    (the last axis was read as the samples, so ``(N, K)`` gave a curve per sample; review)."""
     p = DEFAULT_LEVELS if levels is None else np.asarray(levels, dtype=np.float64)
-    u = np.asarray(pit, dtype=np.float64)
-    if u.shape[-1] == 0:
-        return p, np.full(p.shape, np.nan)
-    observed = (u[..., None] <= p).mean(axis=-2)
+    u = _probabilities(pit, "PIT values")
+    if u.ndim not in (1, 2):
+        raise ValueError(f"PIT values must be (N,) or (N, K), got shape {u.shape}")
+    if u.shape[0] == 0:
+        return p, np.full(p.shape + u.shape[1:], np.nan)
+    observed = (u[None] <= p.reshape((-1,) + (1,) * u.ndim)).mean(axis=1)
     return p, observed
 
 
@@ -166,10 +181,10 @@ def calibration_table(
     bins: int = 10,
     levels: Sequence[float] | None = None,
 ) -> dict[str, float]:
-    """The paper's Table II row: cls, one ECE per regressor, and avg (mean of all columns)."""
+    """The paper's Table II row: cls, one ECE per regressor, and avg (mean of all columns; NaN when a
+    column is: with no matched box, an average of the score's ECE alone read as the seven's)."""
     row = {"cls": classification_ece(scores, correct, bins)}
     per = pit_ece(np.asarray(reg_pit).reshape(-1, len(names)), levels)
     row.update({n: float(v) for n, v in zip(names, per, strict=True)})
-    vals = [v for v in row.values() if np.isfinite(v)]
-    row["avg"] = float(np.mean(vals)) if vals else float("nan")
+    row["avg"] = float(np.mean(list(row.values())))
     return row

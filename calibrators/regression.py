@@ -19,6 +19,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.special import ndtr, ndtri
 
+from .heading import conformal_rank
 from .methods import METHODS, Method, method
 from .validation import SCALE_RANGE, CalibratorFormatError, count, finite_array, monotone_knots, scale
 
@@ -163,7 +164,7 @@ def conformal_central_level(spec: Method, z: np.ndarray) -> float:
     the widest is taken: it covers ``n / (n + 1)`` on average (0.92 at 12), where an unbounded interval
     would say nothing. ``1 - GUARD_EDGE`` below two samples per fold."""
     n, level = len(z), spec.guard_level
-    k = math.ceil((n + 1) * level)
+    k = int(conformal_rank(n, level))
     if n < 2 * GUARD_FOLDS:
         return 1.0 - GUARD_EDGE
     k = min(k, n)  # under ceil(1 / (1 - level)) - 1 samples: the widest score, on average n / (n + 1)

@@ -511,3 +511,49 @@ def test_the_kept_quantiles_stay_bounded_whatever_levels_requests_ask():
         np.testing.assert_array_equal(got[0], lo)
         np.testing.assert_array_equal(got[1], hi)
     assert len(cal._standard_quantiles) <= 64
+
+
+def test_avg_ece_is_the_mean_of_the_seven_columns_or_nan():
+    """DESIGN: avg is the mean of cls and the six regressors. With no matched box the regressors have no
+    ECE, and avg was the score's ECE alone (0.55 for a table with no box in it; review)."""
+    from calibrators.calset import PARTS
+    from calibrators.metrics import calibration_table
+
+    names = [p for p in PARTS if p != "score"]
+    rng = np.random.default_rng(0)
+    scores, correct = rng.random(200), rng.random(200) < 0.5
+    row = calibration_table(scores, correct, rng.random((50, 6)), names)
+    assert row["avg"] == pytest.approx(np.mean([row[c] for c in ("cls", *names)]))
+    empty = calibration_table(scores, correct, np.zeros((0, 6)), names)
+    assert np.isfinite(empty["cls"]) and all(np.isnan(empty[n]) for n in names) and np.isnan(empty["avg"])
+
+
+def test_metrics_refuse_what_is_not_a_probability_and_read_columns_as_pit_ece_does():
+    """A NaN PIT value counted as above every level (half-NaN input gave ECE 0.24), scores of -0.2 and
+    1.3 went into the end bins, and an (N, K) array gave a curve per sample (review)."""
+    from calibrators.metrics import classification_ece, gaussian_pit, pit_ece, regression_calibration_curve
+
+    rng = np.random.default_rng(1)
+    u = rng.random((300, 6))
+    with pytest.raises(ValueError, match="PIT values"):
+        pit_ece(np.r_[u[:, 0], np.nan])
+    with pytest.raises(ValueError, match="scores"):
+        classification_ece(np.array([0.5, 1.3]), np.array([True, False]))
+    with pytest.raises(ValueError, match="finite"):
+        gaussian_pit(np.zeros(2), np.array([1.0, np.nan]), np.zeros(2))
+    levels, curves = regression_calibration_curve(u)
+    assert curves.shape == (len(levels), 6)
+    for k in range(6):
+        np.testing.assert_array_equal(curves[:, k], regression_calibration_curve(u[:, k])[1])
+    np.testing.assert_allclose(np.abs(levels[:, None] - curves).mean(axis=0), pit_ece(u))
+
+
+def test_conformal_ranks_are_exact_on_the_level_grid():
+    from fractions import Fraction
+
+    from calibrators.heading import GRID, conformal_rank
+
+    for n in (1, 24, 99, 355, 1000):
+        exact = [int(np.ceil(Fraction(n + 1) * Fraction(j, 200))) for j in range(1, 200)]
+        assert conformal_rank(n, GRID).tolist() == exact, n
+    assert int(conformal_rank(24, 0.28)) == 7  # float64: 25 * 0.28 = 7.000000000000001
