@@ -46,6 +46,20 @@ SCHEMA_VERSION = 1
 MIN_ISOTONIC = 100
 PARTS = ("score", *REGRESSORS)  # the calibrators of a set, as named in ``chosen_`` (and ``combine``)
 TABLE_COLUMN = {"score": "cls", **{n: n for n in REGRESSORS}}  # part -> its ECE column in ``evaluate``
+# the heading's two regressors come from one source: the heading calibrator (flip probability, yaw
+# widths) is fitted on both of its set's calibrated variances
+HEADING_PAIR = ("cos_yaw", "sin_yaw")
+
+
+def heading_pair_better(current: Mapping[str, float], new: Mapping[str, float]) -> bool:
+    """Whether ``new``'s cos_yaw and sin_yaw, judged together by their summed ECE, beat ``current``'s
+    (strictly; a missing or non-finite value keeps the current pair)."""
+    try:
+        cur = sum(float(current[n]) for n in HEADING_PAIR)
+        got = sum(float(new[n]) for n in HEADING_PAIR)
+    except (KeyError, TypeError):
+        return False
+    return bool(np.isfinite(cur) and np.isfinite(got) and got < cur)
 
 
 def _score_for(name: str):
@@ -225,6 +239,10 @@ class CalibratorSet:
         """
         if set(take_new) != set(PARTS):
             raise ValueError(f"take_new must name exactly {', '.join(PARTS)} (got {', '.join(take_new)})")
+        if take_new[HEADING_PAIR[0]] != take_new[HEADING_PAIR[1]]:
+            raise ValueError(
+                "cos_yaw and sin_yaw are taken together: the heading calibrator is fitted on both"
+            )
         if current.model_sha256_ != new.model_sha256_:
             raise ValueError(
                 f"cannot combine calibrators of model {str(current.model_sha256_)[:12]}... "
@@ -236,7 +254,7 @@ class CalibratorSet:
         self.score_ = copy.deepcopy(src["score"].score_)
         self.regressors_ = {n: copy.deepcopy(src[n].regressors_[n]) for n in REGRESSORS}
         self.chosen_ = {p: src[p].chosen_[p] for p in PARTS}
-        self.heading_ = copy.deepcopy(src["cos_yaw"].heading_)  # fitted on that source's yaw variances
+        self.heading_ = copy.deepcopy(src["cos_yaw"].heading_)  # fitted on that source's pair
         reg_src = new if any(take_new[n] for n in REGRESSORS) else current
         # the correlations are scale-free (normalised errors): the refit's when any regressor is taken
         self.correlation_ = copy.deepcopy(reg_src.correlation_)

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from calibrators import CalibrationSamples, CalibratorSet, compute_intervals, samples_from_detections
-from calibrators.calset import PARTS, TABLE_COLUMN
+from calibrators.calset import HEADING_PAIR, PARTS, TABLE_COLUMN, heading_pair_better
 from calibrators.covariance import N_VAR
 from calibrators.covariance import VARIABLES as METRIC_VARIABLES
 from detector.bundle import Bundle
@@ -380,12 +380,14 @@ def judge(
 ) -> dict[str, dict[str, Any]]:
     """Per variable (``cls`` and each regressor): the hold-out ECE of the active calibrator and of the
     refit, and which of the two serves that variable from now on. The refit is taken where its ECE is
-    strictly lower (ties and incomparable values keep the current one), or everywhere with ``force``."""
+    strictly lower (ties and incomparable values keep the current one), or everywhere with ``force``;
+    cos_yaw and sin_yaw by their summed ECE, together (``calibrators.calset.HEADING_PAIR``)."""
     out: dict[str, dict[str, Any]] = {}
+    pair = heading_pair_better(before or {}, refit or {})
     for var in VARIABLES:
         cur = float(before[var]) if before and var in before else float("nan")
         new = float(refit[var]) if refit and var in refit else float("nan")
-        better = math.isfinite(cur) and math.isfinite(new) and new < cur
+        better = pair if var in HEADING_PAIR else math.isfinite(cur) and math.isfinite(new) and new < cur
         out[var] = {
             "ece_current": _r(cur, 6),
             "ece_new": _r(new, 6),

@@ -198,13 +198,17 @@ def fit_real_calibrators(samples_path: str | Path, model_sha256: str, method: st
 def cross_fit_choice(report: dict[str, Any]) -> dict[str, bool]:
     """Per calibrator part, whether the cross-fitted calibrators beat none on held-out real frames (ECE
     averaged over the folds): the same per-variable judgement ``/v1/recalibrate`` makes on its hold-out."""
-    from calibrators.calset import PARTS, TABLE_COLUMN
+    from calibrators.calset import HEADING_PAIR, PARTS, TABLE_COLUMN, heading_pair_better
 
     folds = [c for c in report["cross_fitted_calibration"].values() if "skipped" not in c]
     if not folds:
         return dict.fromkeys(PARTS, True)
 
-    def mean(tag: str, col: str) -> float:
-        return sum(float(c[tag]["table"][col]) for c in folds) / len(folds)
+    def mean(tag: str) -> dict[str, float]:
+        return {
+            col: sum(float(c[tag]["table"][col]) for c in folds) / len(folds) for col in TABLE_COLUMN.values()
+        }
 
-    return {p: mean("calibrated", TABLE_COLUMN[p]) < mean("uncalibrated", TABLE_COLUMN[p]) for p in PARTS}
+    none, fitted = mean("uncalibrated"), mean("calibrated")
+    pair = heading_pair_better(none, fitted)  # the heading's two regressors together, as combine needs
+    return {p: pair if p in HEADING_PAIR else fitted[TABLE_COLUMN[p]] < none[TABLE_COLUMN[p]] for p in PARTS}

@@ -557,3 +557,13 @@ def test_conformal_ranks_are_exact_on_the_level_grid():
         exact = [int(np.ceil(Fraction(n + 1) * Fraction(j, 200))) for j in range(1, 200)]
         assert conformal_rank(n, GRID).tolist() == exact, n
     assert int(conformal_rank(24, 0.28)) == 7  # float64: 25 * 0.28 = 7.000000000000001
+
+
+def test_combine_takes_the_heading_pair_from_one_source():
+    current = CalibratorSet("temperature").fit(miscalibrated_samples(400, 1), model_sha256="a" * 64)
+    new = CalibratorSet("isotonic").fit(miscalibrated_samples(400, 2), model_sha256="a" * 64)
+    split = {**dict.fromkeys(PARTS, False), "sin_yaw": True}
+    with pytest.raises(ValueError, match="cos_yaw and sin_yaw are taken together"):
+        CalibratorSet.combine(current, new, split)
+    both = CalibratorSet.combine(current, new, {**split, "cos_yaw": True})
+    assert both.heading_.to_dict() == new.heading_.to_dict()

@@ -417,3 +417,22 @@ def test_a_conformal_refit_serves_per_band_intervals(default_bundle, tmp_path, n
         for x in dets:
             lo, hi = x["intervals"]["0.95"]["x"]
             assert lo < x["box"]["x"] < hi
+
+
+def test_judge_takes_the_heading_pair_together_by_its_summed_ece():
+    """The heading calibrator is fitted on both yaw regressors of its set: a refit's sin_yaw beside the
+    current set's cos_yaw (and heading) served yaw widths that neither fit had seen (review)."""
+    cur = {"cls": 0.10, "cos_yaw": 0.198, "sin_yaw": 0.100, "dx": 0.2, "dy": 0.2, "log_w": 0.1, "log_l": 0.1}
+    new = {
+        **cur,
+        "cos_yaw": 0.199,
+        "sin_yaw": 0.085,
+    }  # the shipped default's cross-fit: cos worse, sin better
+    got = judge(cur, new, force=False)
+    assert got["cos_yaw"]["taken"] == got["sin_yaw"]["taken"] == "new"
+    new = {**cur, "cos_yaw": 0.150, "sin_yaw": 0.160}  # summed: 0.310 against 0.298
+    got = judge(cur, new, force=False)
+    assert got["cos_yaw"]["taken"] == got["sin_yaw"]["taken"] == "current"
+    assert got["cos_yaw"]["ece_new"] == 0.15  # each still reports its own figure
+    new = {**cur, "cos_yaw": float("nan"), "sin_yaw": 0.01}
+    assert judge(cur, new, force=False)["sin_yaw"]["taken"] == "current"  # incomparable: kept

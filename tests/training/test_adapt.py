@@ -118,6 +118,12 @@ def test_cross_fit_choice_keeps_a_fit_only_where_it_beat_none_on_held_out_frames
     assert got["score"] is True  # better in both folds
     assert got["dx"] is False  # better in one, much worse in the other: the mean decides
     assert not any(got[p] for p in PARTS if p not in ("score", "dx"))  # ties keep none
+    # the heading pair together, by its summed ECE (the shipped default's folds: cos 0.198 -> 0.199,
+    # sin 0.100 -> 0.085 took sin_yaw alone, beside an uncalibrated heading)
+    yaw = {**uncal, "cos_yaw": 0.101, "sin_yaw": 0.085}
+    fold = {"uncalibrated": {"table": uncal}, "calibrated": {"table": yaw}}
+    got = cross_fit_choice({"cross_fitted_calibration": {"fit_fold0": fold}})
+    assert got["cos_yaw"] is got["sin_yaw"] is True
 
 
 def test_check_resumable_names_what_differs_and_lets_speed_settings_differ(tmp_path):
