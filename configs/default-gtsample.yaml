@@ -31,6 +31,7 @@ calib_weight: 0.0
 augment: {rotation: 0.39, scale: [0.95, 1.05], point_dropout: 0.1, beam_dropout: 4, beam_step_deg: 0.4,
           reflectance_gain: 0.1, reflectance_noise: 0.02, gt_sampling: 8, gt_database_frames: 200,
           gt_min_points: 20}
+val_split: recal  # disjoint from eval, as in configs/default.yaml
 val_frames: 100
 workers: 1
 threads: 2  # the loader worker takes ~7 % of a core: 2 torch threads train 1.45x faster here (1.18 -> 1.72 it/s)

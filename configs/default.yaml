@@ -24,6 +24,9 @@ calib_weight: 0.0
 # standard LiDAR augmentation: mirror, rotation about the sensor, scaling, point and beam dropout
 augment: {rotation: 0.39, scale: [0.95, 1.05], point_dropout: 0.1, beam_dropout: 4, beam_step_deg: 0.4,
           reflectance_gain: 0.1, reflectance_noise: 0.02}
+# per-epoch validation on the recal half of val (disjoint from eval, which the reports score): val[:100]
+# held 50 eval frames, so choices made by validation AP touched the frames the kitti64 figures come from
+val_split: recal
 val_frames: 100
 workers: 1
 threads: 2  # the loader worker takes ~7 % of a core: 2 torch threads train 1.45x faster here (1.18 -> 1.72 it/s)

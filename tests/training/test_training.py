@@ -283,3 +283,16 @@ def test_train_resume_says_when_it_starts_afresh_and_refuses_another_config(
     # the same config with another number of epochs resumes (lengthening a run is what --resume is for)
     assert main([*base, "--config", str(tiny), "--epochs-plain", "1", "--epochs-attenuated", "1"]) == 0
     assert "to resume" not in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["default.yaml", "default-gtsample.yaml", "calib.yaml", "default-noaug.yaml"])
+def test_per_epoch_validation_frames_are_disjoint_from_the_eval_split(name):
+    """The reports score kitti64's eval split; validation read val[:100], half of them eval frames, and
+    recipe choices were made on validation AP (review). The simulated configs validate on recal."""
+    from detector.sim.generate import split_ids
+
+    cfg = TrainConfig.from_yaml(ROOT / "configs" / name)
+    splits = split_ids(3000)  # data/kitti64 as scripts/make_default_model.sh writes it
+    validated = splits[cfg.val_split][: cfg.val_frames]
+    assert len(validated) == cfg.val_frames and not set(validated) & set(splits["eval"])
+    assert not set(validated) & set(splits[cfg.train_split])
