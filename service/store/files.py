@@ -117,6 +117,10 @@ class FileStore:
         self._lineage: dict[int, list[int]] = {}
         self._loaded: dict[int, tuple[tuple, str | None, ActiveCalibration]] = {}  # recently read sets
         self._cache_lock = threading.Lock()
+        # one refresh at a time: a reader that read the old pointer could otherwise install it after a
+        # thread that had installed the new one (review: a worker served the version before an activation
+        # that had answered, and a recalibrate then built on it)
+        self._refresh_lock = threading.Lock()
         self._zero = records.version_zero(bundle_calibrators, self.model_sha256)
         self.read_only_reason: str | None = self._probe()
         if self.read_only_reason is None:
@@ -219,6 +223,29 @@ class FileStore:
             self._point_at(0, self._sha_of(0), "bundle calibrators")
             return
         self._log_unlogged_pointer()
+        self._set_aside_interrupted()
+
+    def _set_aside_interrupted(self) -> None:
+        """A writer killed after a version's file and before its pointer left a version whose record says
+        ``activated_on_creation`` though it never was: an unanswered request, rolled back like a failed
+        write. Only versions newer than the last logged activation qualify (older stores may predate the
+        log); their files are renamed ``*.interrupted`` (kept for inspection, never listed)."""
+        logged = [v for v, _ in self._activation_log()]
+        if not logged:
+            return
+        for v in self.version_numbers():
+            if v <= max(logged):
+                continue
+            try:
+                claims = json.loads(self._path(v).read_bytes()).get("activated_on_creation") is True
+            except (OSError, ValueError, RecursionError, AttributeError):
+                continue  # unreadable: listed as invalid, not guessed at
+            if not claims:
+                continue
+            log.error("calibration version %d was never activated (its writer stopped): set aside", v)
+            for p in (self._path(v), self._sidecar(v)):
+                if p.exists():
+                    os.replace(p, p.with_name(p.name + ".interrupted"))
 
     def _log_unlogged_pointer(self) -> None:
         """A writer killed between the pointer's rename and its log line left an activation the log does
@@ -405,10 +432,20 @@ class FileStore:
         now = time.monotonic()
         if now - self._checked >= self.reload_interval:
             self._checked = now
-            self._refresh()
+            self._refresh(wait=False)  # another thread refreshing now: its answer is as fresh
         return self._active
 
-    def _refresh(self) -> None:
+    def _refresh(self, wait: bool = True) -> None:
+        """Read the pointer and install what it names; ``wait=False`` passes when another thread is at
+        it (a request), ``True`` waits for it and reads again (a transaction, an activation)."""
+        if not self._refresh_lock.acquire(blocking=wait):
+            return
+        try:
+            self._refresh_locked()
+        finally:
+            self._refresh_lock.release()
+
+    def _refresh_locked(self) -> None:
         try:
             raw = (self.root / "active.json").read_bytes()
         except OSError as exc:

@@ -414,3 +414,67 @@ def test_a_disk_that_fills_up_after_the_last_write_shows_as_read_only(tmp_path, 
     assert store.version_numbers() == [0] and store.active().version == 0
     monkeypatch.setattr(files.os, "statvfs", real)
     assert store.read_only_reason is None and _new(store, 1) == 1
+
+
+def test_a_reader_that_read_the_old_pointer_cannot_undo_an_activation(tmp_path, monkeypatch):
+    """A request's refresh that read active.json just before an activation installed what it read after
+    the activation's own refresh: the worker served the superseded version, and a recalibrate starting
+    then built on it (stress review). Refreshes are serialised: the activation's reads after the reader."""
+    import threading
+    import time
+    from pathlib import Path
+
+    cs = CalibratorSet("temperature").fit(miscalibrated_samples(500, 0), model_sha256=SHA)
+    cs.save(tmp_path / "bundle_calibrators.json")
+    store = FileStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json", reload_interval=60.0)
+    v1, v2 = _new(store, 1, activate=False), _new(store, 2, activate=False)
+    store.activate(v1, "v1")
+    read, go = threading.Event(), threading.Event()
+    real = Path.read_bytes
+
+    def paused_read(self):
+        data = real(self)
+        if self.name == "active.json" and threading.current_thread().name == "reader":
+            read.set()
+            go.wait(10)  # descheduled right after reading the old pointer
+        return data
+
+    monkeypatch.setattr(Path, "read_bytes", paused_read)
+    store._checked = 0.0  # the reader's active() is due a refresh
+    reader = threading.Thread(target=store.active, name="reader")
+    reader.start()
+    assert read.wait(10)
+    admin = threading.Thread(target=store.activate, args=(v2, "v2"))
+    admin.start()
+    admin.join(0.5)  # its pointer is written; its refresh waits for the reader's
+    go.set()
+    reader.join(10)
+    admin.join(10)
+    assert json.loads((store.root / "active.json").read_text())["version"] == v2
+    store._checked = time.monotonic()  # a request inside the reload interval: no refresh of its own
+    assert store.active().version == v2  # was v1, the reader's, until the next reload
+
+
+def test_a_version_whose_writer_died_before_activating_it_is_set_aside_at_start(store, tmp_path, monkeypatch):
+    """kill -9 after a version's file and before its pointer: its record said activated_on_creation
+    though it never served, and no request was answered (stress review). Set aside at the next start,
+    its number reused."""
+    v1 = _new(store, 1)
+
+    def killed(*_a, **_k):
+        raise SystemExit("killed")
+
+    monkeypatch.setattr(store, "_point_at", killed)
+    with pytest.raises(SystemExit):
+        _new(store, 2)
+    assert store.version_numbers() == [0, v1, v1 + 1]  # on disk, claiming an activation
+    assert json.loads(store._path(v1 + 1).read_text())["activated_on_creation"] is True
+    monkeypatch.undo()
+    again = _reopen(tmp_path)
+    assert again.version_numbers() == [0, v1] and again.active().version == v1
+    assert all(not e.get("activated_on_creation") or e["version"] != v1 + 1 for e in again.versions())
+    assert (again.versions_dir / f"v{v1 + 1:06d}.json.interrupted").is_file()
+    assert _new(again, 3) == v1 + 1  # the number of the request that was never answered
+    # a version stored without activation is a finished request: kept
+    v3 = _new(again, 4, activate=False)
+    assert v3 in _reopen(tmp_path).version_numbers()

@@ -285,7 +285,9 @@ def test_train_resume_says_when_it_starts_afresh_and_refuses_another_config(
     assert "to resume" not in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name", ["default.yaml", "default-gtsample.yaml", "calib.yaml", "default-noaug.yaml"])
+@pytest.mark.parametrize(
+    "name", ["default.yaml", "default-gtsample.yaml", "calib.yaml", "default-noaug.yaml"]
+)
 def test_per_epoch_validation_frames_are_disjoint_from_the_eval_split(name):
     """The reports score kitti64's eval split; validation read val[:100], half of them eval frames, and
     recipe choices were made on validation AP (review). The simulated configs validate on recal."""
