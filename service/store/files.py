@@ -314,7 +314,9 @@ class FileStore:
         for p in (self._path(version), self._sidecar(version)):
             try:
                 st = p.stat()
-                out.append((st.st_ino, st.st_mtime_ns, st.st_size))
+                # ctime too: an edit in place that keeps the size and puts the mtime back (touch -r)
+                # still moves it, and no call can set it
+                out.append((st.st_ino, st.st_mtime_ns, st.st_ctime_ns, st.st_size))
             except OSError:
                 out.append(None)
         return tuple(out)

@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -421,7 +422,6 @@ def test_a_reader_that_read_the_old_pointer_cannot_undo_an_activation(tmp_path, 
     the activation's own refresh: the worker served the superseded version, and a recalibrate starting
     then built on it (stress review). Refreshes are serialised: the activation's reads after the reader."""
     import threading
-    import time
     from pathlib import Path
 
     cs = CalibratorSet("temperature").fit(miscalibrated_samples(500, 0), model_sha256=SHA)
@@ -478,3 +478,20 @@ def test_a_version_whose_writer_died_before_activating_it_is_set_aside_at_start(
     # a version stored without activation is a finished request: kept
     v3 = _new(again, 4, activate=False)
     assert v3 in _reopen(tmp_path).version_numbers()
+
+
+def test_an_edit_in_place_that_keeps_size_and_mtime_is_still_seen(store):
+    """The listing caches each record by its file's state: inode, size and mtime missed an edit that kept
+    the size and put the mtime back (``touch -r``); the ctime, which no call can set, moves."""
+    v = _new(store, 1)
+    path = store.versions_dir / f"v{v:06d}.json"
+    assert {e["version"]: e["valid"] for e in store.versions()}[v]  # listed, and cached
+    st = path.stat()
+    good = path.read_bytes()
+    time.sleep(0.05)  # file times tick with the kernel's coarse clock (a few ms)
+    with open(path, "r+b") as f:  # same inode, same size
+        f.write(good.replace(b'"test"', b'"tamp"'))
+    os.utime(path, ns=(st.st_atime_ns, st.st_mtime_ns))
+    assert path.stat().st_size == st.st_size and path.stat().st_mtime_ns == st.st_mtime_ns
+    listing = {e["version"]: e for e in store.versions()}
+    assert not listing[v]["valid"] and "sha256" in listing[v]["problem"]
