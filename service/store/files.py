@@ -323,20 +323,25 @@ class FileStore:
 
     def get(self, version: int, expected_sha: str | None = None) -> ActiveCalibration:
         """A stored version, verified; the last few are kept while their files stay unchanged."""
-        key = self._state_key(version)
-        hit = self._loaded.get(version)
-        if hit is not None and hit[0] == key:
-            sha, got = hit[1], hit[2]
-        else:
-            sha, got = self._read(version)
-            with self._cache_lock:
-                self._loaded.pop(version, None)
-                self._loaded[version] = (key, sha, got)
-                while len(self._loaded) > _LOADED:
-                    self._loaded.pop(next(iter(self._loaded)))
+        sha, got = self._verified(version)
         if expected_sha is not None and sha != expected_sha:
             raise CalibratorFormatError(f"calibration version {version}: file fails the pointer's sha256")
         return got
+
+    def _verified(self, version: int) -> tuple[str | None, ActiveCalibration]:
+        """A stored version and its file's sha256 (None: version 0 from memory), read at most once
+        while the file stays unchanged."""
+        key = self._state_key(version)
+        hit = self._loaded.get(version)
+        if hit is not None and hit[0] == key:
+            return hit[1], hit[2]
+        sha, got = self._read(version)
+        with self._cache_lock:
+            self._loaded.pop(version, None)
+            self._loaded[version] = (key, sha, got)
+            while len(self._loaded) > _LOADED:
+                self._loaded.pop(next(iter(self._loaded)))
+        return sha, got
 
     def _version_bytes(self, version: int) -> bytes:
         """A version file's bytes: VersionNotFound when there is none, CalibratorFormatError when it
@@ -532,8 +537,9 @@ class FileStore:
     def activate(self, version: int, reason: str) -> ActiveCalibration:
         """Point at an existing version (rollback); refuses one that fails its checks."""
         with self.transaction():
-            sha = hashlib.sha256(self._version_bytes(version)).hexdigest()
-            got = self.get(version, sha)
+            sha, got = self._verified(version)
+            if sha is None:  # version 0 held in memory only (its file is gone): no file to point at
+                raise VersionNotFound(version)
             try:
                 self._point_at(version, sha, reason)
             except OSError as exc:
