@@ -58,8 +58,14 @@ def make_folds(ids: list[str], folds: int) -> list[Fold]:
 # what may differ when a fine-tune resumes: decoding comes from the checkpoint, threads and loader
 # workers change the speed only
 RESUME_FREE = frozenset({"decode", "threads", "workers"})
-# ``calidet train --resume`` may also lengthen a run: more epochs, a later decay, fewer validation frames
-TRAIN_RESUME_FREE = RESUME_FREE | {"epochs_plain", "epochs_attenuated", "lr_decay_epochs", "val_frames"}
+# ``calidet train --resume`` may also lengthen a run (more epochs, a later decay) or validate otherwise
+TRAIN_RESUME_FREE = RESUME_FREE | {
+    "epochs_plain",
+    "epochs_attenuated",
+    "lr_decay_epochs",
+    "val_split",
+    "val_frames",
+}
 
 
 def check_resumable(

@@ -85,6 +85,8 @@ def _form(form) -> RecalibrateForm:
 async def active(state: State) -> dict:
     cur = state.store.active()
     lineage = await run_in_threadpool(state.store.lineage, cur.version)  # cached after the first call
+    # off the event loop: the file store probes its directory when its last answer is stale
+    read_only = await run_in_threadpool(lambda: state.store.read_only_reason)
     return {
         "version": cur.version,
         **{k: val for k, val in cur.record.items() if k != "version"},
@@ -92,7 +94,7 @@ async def active(state: State) -> dict:
         "n_samples": cur.calibrators.n_samples_,
         "fit_metrics": cur.calibrators.fit_metrics_,
         "lineage": lineage,
-        "read_only": state.store.read_only_reason,
+        "read_only": read_only,
     }
 
 

@@ -28,12 +28,15 @@ async def readyz(request: Request):
     state = getattr(request.app.state, "calidet", None)
     if state is None:
         return JSONResponse({"status": "loading"}, status_code=503, headers={"Retry-After": "1"})
+    # read once (writable and problem agree), off the event loop: the file store probes its directory
+    # when its last answer is older than probe_interval, and a hung shared disk must not stall detection
+    problem = await run_in_threadpool(lambda: state.store.read_only_reason)
     return {
         "status": "ready",
         "model_sha256": state.bundle.onnx_sha256,
         "calibration_version": state.store.active().version,
         # detection serves from memory either way; recalibrate / activate need a writable store
-        "store": {"writable": state.store.read_only_reason is None, "problem": state.store.read_only_reason},
+        "store": {"writable": problem is None, "problem": problem},
         "worker_pid": os.getpid(),
     }
 

@@ -19,6 +19,7 @@ until it is repaired. A directory the worker cannot write is served read-only: w
 
 from __future__ import annotations
 
+import datetime as _dt
 import errno
 import fcntl
 import hashlib
@@ -122,11 +123,12 @@ class FileStore:
         # that had answered, and a recalibrate then built on it)
         self._refresh_lock = threading.Lock()
         self._zero = records.version_zero(bundle_calibrators, self.model_sha256)
+        self._initialised = False  # version 0, the pointer and recovery done; retried by a transaction
         self.read_only_reason: str | None = self._probe()
         if self.read_only_reason is None:
             try:
                 with self.transaction():
-                    self._init_version_zero()
+                    pass  # the transaction initialises the store
             except (OSError, StoreUnwritable) as exc:
                 self.read_only_reason = f"cannot initialise the calibration store: {exc}"
         if self.read_only_reason is not None:
@@ -184,6 +186,14 @@ class FileStore:
             with fh:
                 fcntl.flock(fh, fcntl.LOCK_EX)
                 try:
+                    if not self._initialised:  # at start, or after a start that could not write
+                        try:
+                            self._init_version_zero()
+                        except OSError as exc:
+                            raise StoreUnwritable(
+                                f"cannot initialise the calibration store: {_strerror(exc)}"
+                            ) from None
+                        self._initialised = True
                     if self._ready:  # under the lock: the version another worker just activated
                         self._checked = time.monotonic()
                         self._refresh()
@@ -222,30 +232,40 @@ class FileStore:
                 return
             self._point_at(0, self._sha_of(0), "bundle calibrators")
             return
+        logged = [v for v, _ in self._activation_log()]  # as found, before this start logs anything
         self._log_unlogged_pointer()
-        self._set_aside_interrupted()
+        self._set_aside_interrupted(logged)
 
-    def _set_aside_interrupted(self) -> None:
+    def _set_aside_interrupted(self, logged: list[int]) -> None:
         """A writer killed after a version's file and before its pointer left a version whose record says
         ``activated_on_creation`` though it never was: an unanswered request, rolled back like a failed
-        write. Only versions newer than the last logged activation qualify (older stores may predate the
-        log); their files are renamed ``*.interrupted`` (kept for inspection, never listed)."""
-        logged = [v for v, _ in self._activation_log()]
+        write; its files are renamed ``*.interrupted`` (kept for inspection, never listed). Only a
+        version that cannot have served qualifies: newer than every version the log (as found at this
+        start; none: nothing is set aside) names, newer than the pointer, and created after the pointer's
+        activation (a version a rollback superseded was created before it, even under a lost log)."""
         if not logged:
             return
+        try:
+            pointed, _, ptr = parse_pointer((self.root / "active.json").read_bytes())
+            since = _dt.datetime.fromisoformat(str(ptr["activated_at"]))
+        except (OSError, ValueError, KeyError, TypeError):
+            return  # no usable pointer or time to judge by: nothing is guessed at
         for v in self.version_numbers():
-            if v <= max(logged):
+            if v <= max(max(logged), pointed):
                 continue
             try:
-                claims = json.loads(self._path(v).read_bytes()).get("activated_on_creation") is True
-            except (OSError, ValueError, RecursionError, AttributeError):
+                rec = json.loads(self._path(v).read_bytes())
+                created = _dt.datetime.fromisoformat(str(rec["created_at"]))
+                claims = rec.get("activated_on_creation") is True and created > since
+            except (OSError, ValueError, RecursionError, AttributeError, KeyError, TypeError):
                 continue  # unreadable: listed as invalid, not guessed at
             if not claims:
                 continue
             log.error("calibration version %d was never activated (its writer stopped): set aside", v)
+            stamp = records.now().replace(":", "")
             for p in (self._path(v), self._sidecar(v)):
                 if p.exists():
-                    os.replace(p, p.with_name(p.name + ".interrupted"))
+                    os.replace(p, p.with_name(f"{p.name}.{stamp}.interrupted"))
 
     def _log_unlogged_pointer(self) -> None:
         """A writer killed between the pointer's rename and its log line left an activation the log does
@@ -531,7 +551,7 @@ class FileStore:
                     pass
             raise StoreUnwritable(f"could not store calibration version {version}: {_strerror(exc)}") from exc
         if activate:
-            self._checked = 0.0
+            self._refresh()  # this worker serves it from now on (a signal to active() could be missed)
         return version
 
     def activate(self, version: int, reason: str) -> ActiveCalibration:
@@ -544,6 +564,5 @@ class FileStore:
                 self._point_at(version, sha, reason)
             except OSError as exc:
                 raise StoreUnwritable(f"could not activate version {version}: {_strerror(exc)}") from exc
-        self._checked = 0.0
         self._refresh()
         return got

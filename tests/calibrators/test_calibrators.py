@@ -567,3 +567,15 @@ def test_combine_takes_the_heading_pair_from_one_source():
         CalibratorSet.combine(current, new, split)
     both = CalibratorSet.combine(current, new, {**split, "cos_yaw": True})
     assert both.heading_.to_dict() == new.heading_.to_dict()
+
+
+def test_one_wild_residual_leaves_the_isotonic_map_of_calibrated_data_alone():
+    """The pre-scale comes from a high quantile of |z|, not its largest value: one bad match at 500
+    sigmas among 5000 calibrated residuals doubled the calibrated variance (0.99 -> 1.93; review)."""
+    from calibrators.regression import RegressorCalibrator
+
+    z = np.random.default_rng(5).normal(size=5000)
+    z[0] = 500.0
+    c = RegressorCalibrator("isotonic").fit(np.zeros(5000), np.ones(5000), z)
+    assert c.scale_ == 1.0
+    assert abs(float(c.calibrated_variance(np.ones(1))[0]) - 1.0) < 0.1

@@ -415,6 +415,21 @@ def test_a_disk_that_fills_up_after_the_last_write_shows_as_read_only(tmp_path, 
     assert store.version_numbers() == [0] and store.active().version == 0
     monkeypatch.setattr(files.os, "statvfs", real)
     assert store.read_only_reason is None and _new(store, 1) == 1
+    # a disk whose statvfs still shows room but refuses the first data block (a quota, a reservation):
+    # the probe writes a byte, so an empty file's inode alone does not pass for writable
+    import errno
+
+    write = _os.write
+
+    def refuse_probe(fd, data):
+        if _os.readlink(f"/proc/self/fd/{fd}").rsplit("/", 1)[-1].startswith(".probe."):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return write(fd, data)
+
+    monkeypatch.setattr(files.os, "write", refuse_probe)
+    reason = store.read_only_reason
+    monkeypatch.setattr(files.os, "write", write)
+    assert reason and "No space left" in reason
 
 
 def test_a_reader_that_read_the_old_pointer_cannot_undo_an_activation(tmp_path, monkeypatch):
@@ -473,7 +488,7 @@ def test_a_version_whose_writer_died_before_activating_it_is_set_aside_at_start(
     again = _reopen(tmp_path)
     assert again.version_numbers() == [0, v1] and again.active().version == v1
     assert all(not e.get("activated_on_creation") or e["version"] != v1 + 1 for e in again.versions())
-    assert (again.versions_dir / f"v{v1 + 1:06d}.json.interrupted").is_file()
+    assert len(list(again.versions_dir.glob(f"v{v1 + 1:06d}.json.*.interrupted"))) == 1
     assert _new(again, 3) == v1 + 1  # the number of the request that was never answered
     # a version stored without activation is a finished request: kept
     v3 = _new(again, 4, activate=False)
@@ -495,3 +510,23 @@ def test_an_edit_in_place_that_keeps_size_and_mtime_is_still_seen(store):
     assert path.stat().st_size == st.st_size and path.stat().st_mtime_ns == st.st_mtime_ns
     listing = {e["version"]: e for e in store.versions()}
     assert not listing[v]["valid"] and "sha256" in listing[v]["problem"]
+
+
+@pytest.mark.parametrize("log", ["lost", "restored from a backup"])
+def test_versions_a_rollback_superseded_are_never_set_aside(store, tmp_path, log):
+    """The set-aside must not take a version that served: after a rollback, with the log lost (a store
+    older than the log) or restored from an older backup, v2 and v3 are newer than the pointer and than
+    every logged version, yet they were activated and answered (review)."""
+    v1 = _new(store, 1)
+    backup = (store.root / "activations.jsonl").read_bytes()
+    v2, v3 = _new(store, 2), _new(store, 3)
+    time.sleep(0.01)  # the rollback's time after v3's creation, as any later request's is
+    store.activate(v1, "rollback")
+    if log == "lost":
+        (store.root / "activations.jsonl").unlink()
+    else:
+        (store.root / "activations.jsonl").write_bytes(backup)
+    again = _reopen(tmp_path)
+    assert again.version_numbers() == [0, v1, v2, v3] and again.active().version == v1
+    assert not list(again.versions_dir.glob("*.interrupted"))
+    assert _new(again, 4, activate=False) == v3 + 1  # no number reused
