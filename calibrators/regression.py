@@ -24,13 +24,13 @@ from .methods import METHODS, Method, method
 from .validation import SCALE_RANGE, CalibratorFormatError, count, finite_array, monotone_knots, scale
 
 _U_EPS = 1e-15  # PIT values this close to 0 or 1 are clipped: quantiles reach 7.9 pre-mapped sigmas
-# a PIT map with no fitted scale before it (plain isotonic) sees z / c, c = max(1, q / this), q the 99.9th
-# percentile of |z|: the PIT values of all but the wildest 0.1 % of the fit samples stay within Phi(+-6),
-# where float64 still tells them from 0 and 1 (a model 10x overconfident put a fifth of its residuals at
-# u = 1.0 exactly, and its 95 % intervals at 7.9 raw sigmas). A quantile, not the largest |z|: one bad
-# match at 500 sigmas would stretch the map's top levels and double its calibrated variance (review)
+# a PIT map with no fitted scale before it (plain isotonic) sees z / c, c = max(1, q / this), q the largest
+# |z| once the wildest 2 + n / 1000 are left out: the PIT values of the others stay within Phi(+-6), where
+# float64 still tells them from 0 and 1 (a model 10x overconfident put a fifth of its residuals at u = 1.0
+# exactly, and its 95 % intervals at 7.9 raw sigmas). Not the largest |z| itself, nor a quantile (which
+# interpolates towards it under 1000 samples): one bad match at 500 sigmas would stretch the map's top
+# levels and multiply its calibrated variance (review: 0.99 -> 1.93 at n = 5000, 27 at n = 500)
 _PIT_RANGE = 6.0
-_PIT_QUANTILE = 0.999
 _GRID = (np.arange(4000) + 0.5) / 4000
 _CENTRAL = 0.05  # the shift and scale fit the empirical CDF of z between its 5 % and 95 % points
 _Z_KNOTS = np.linspace(-8.0, 8.0, 321)  # where a smoothed PIT map is tabulated (standardised units)
@@ -142,7 +142,8 @@ def location_scale_map(
     if not spec.scale and not spec.shrink:
         # isotonic regression depends on the order of its inputs alone: at the fit samples the map of
         # z / c is the map of z, and c keeps it out of float64's saturated tails
-        q = float(np.quantile(np.abs(z), _PIT_QUANTILE))
+        a = np.sort(np.abs(z))
+        q = float(a[max(0, len(a) - 1 - (2 + len(a) // 1000))])
         s = float(np.clip(max(1.0, q / _PIT_RANGE), *SCALE_RANGE))
     t = (z - shift) / s
     if spec.smooth:

@@ -275,6 +275,7 @@ def train(
         if main_proc:
             if cfg.val_frames > 0:
                 entry["val"] = validate(model, val_cfg, val_root, start.norm)
+                entry["val"]["split"] = cfg.val_split  # a resumed run may validate on another split
             start.history.append(entry)
             _save(out, cfg, model, opt, epoch, start)
             if progress:

@@ -19,7 +19,6 @@ until it is repaired. A directory the worker cannot write is served read-only: w
 
 from __future__ import annotations
 
-import datetime as _dt
 import errno
 import fcntl
 import hashlib
@@ -44,7 +43,8 @@ from .base import MAX_VERSION, ActiveCalibration, StoreUnwritable, VersionNotFou
 log = logging.getLogger("calidet.store")
 _NAME = re.compile(r"^v(\d{6})\.json$")
 _SHA = re.compile(r"^[0-9a-f]{64}$")
-_TEMP = re.compile(r"^\.(active\.json|v\d{6}\.json|v\d{6}\.sha256)\.\w+$")  # atomic_write's, mid-write
+_TEMP = re.compile(r"^\.(active\.json|v\d{6}\.(json|sha256|pending))\.\w+$")  # atomic_write's, mid-write
+_PENDING = re.compile(r"^v(\d{6})\.pending$")  # an add-and-activate under way (or cut short)
 _LOADED = 4  # calibrator sets kept parsed (the active one is held apart)
 # free space a write needs: a version file (~40 KB), its checksum, the pointer and a log line, with room
 MIN_FREE_BYTES = 1 << 20
@@ -124,13 +124,16 @@ class FileStore:
         self._refresh_lock = threading.Lock()
         self._zero = records.version_zero(bundle_calibrators, self.model_sha256)
         self._initialised = False  # version 0, the pointer and recovery done; retried by a transaction
+        self._init_error: str | None = None  # why the last initialisation failed, while it has
         self.read_only_reason: str | None = self._probe()
         if self.read_only_reason is None:
             try:
                 with self.transaction():
                     pass  # the transaction initialises the store
-            except (OSError, StoreUnwritable) as exc:
-                self.read_only_reason = f"cannot initialise the calibration store: {exc}"
+            except StoreUnwritable as exc:
+                self.read_only_reason = str(exc)
+            except OSError as exc:
+                self.read_only_reason = f"cannot initialise the calibration store: {_strerror(exc)}"
         if self.read_only_reason is not None:
             log.error("calibration store is read-only: %s", self.read_only_reason)
         self._active = self._load_active_or_fallback()
@@ -142,7 +145,8 @@ class FileStore:
         """None while a new version can be written; else why not. Probed again when older than
         ``probe_interval`` (a disk that fills up after the last write shows here, not at the next one)."""
         if time.monotonic() - self._probed >= self.probe_interval:
-            self.read_only_reason = self._probe()
+            # a directory that takes files but whose initialisation failed still refuses every write
+            self.read_only_reason = self._probe() or self._init_error
         return self._reason
 
     @read_only_reason.setter
@@ -175,9 +179,10 @@ class FileStore:
     def transaction(self) -> Iterator[None]:
         """Serialise writers across threads and processes; StoreUnwritable while the directory cannot
         take new files (probed on every attempt: a repaired directory takes writes again)."""
-        self.read_only_reason = self._probe()
-        if self.read_only_reason is not None:
-            raise StoreUnwritable(self.read_only_reason)
+        reason = self._probe()  # the directory's own answer: an initialisation that failed is retried below
+        self.read_only_reason = reason
+        if reason is not None:
+            raise StoreUnwritable(reason)
         with self._mutex:
             try:
                 fh = open(self.root / "lock", "a+")  # noqa: SIM115 (held for the whole block)
@@ -190,10 +195,10 @@ class FileStore:
                         try:
                             self._init_version_zero()
                         except OSError as exc:
-                            raise StoreUnwritable(
-                                f"cannot initialise the calibration store: {_strerror(exc)}"
-                            ) from None
-                        self._initialised = True
+                            self._init_error = f"cannot initialise the calibration store: {_strerror(exc)}"
+                            self.read_only_reason = self._init_error
+                            raise StoreUnwritable(self._init_error) from None
+                        self._initialised, self._init_error = True, None
                     if self._ready:  # under the lock: the version another worker just activated
                         self._checked = time.monotonic()
                         self._refresh()
@@ -232,40 +237,36 @@ class FileStore:
                 return
             self._point_at(0, self._sha_of(0), "bundle calibrators")
             return
-        logged = [v for v, _ in self._activation_log()]  # as found, before this start logs anything
         self._log_unlogged_pointer()
-        self._set_aside_interrupted(logged)
+        self._finish_pending()
 
-    def _set_aside_interrupted(self, logged: list[int]) -> None:
-        """A writer killed after a version's file and before its pointer left a version whose record says
-        ``activated_on_creation`` though it never was: an unanswered request, rolled back like a failed
-        write; its files are renamed ``*.interrupted`` (kept for inspection, never listed). Only a
-        version that cannot have served qualifies: newer than every version the log (as found at this
-        start; none: nothing is set aside) names, newer than the pointer, and created after the pointer's
-        activation (a version a rollback superseded was created before it, even under a lost log)."""
-        if not logged:
-            return
+    def _pending(self, version: int) -> Path:
+        return self.versions_dir / f"v{version:06d}.pending"
+
+    def _finish_pending(self) -> None:
+        """An add that activates leaves ``vNNNNNN.pending`` from before its version file until its pointer
+        and log line are written. One found at start (under the lock: no writer is half-way) belongs to a
+        writer that was killed. If the pointer or the log names its version, the activation happened (a
+        missing log line was just written); otherwise the version never served, though its record says
+        ``activated_on_creation``: an unanswered request, rolled back like a failed write, its files
+        renamed ``*.interrupted`` (kept for inspection, never listed) and its number free again."""
         try:
-            pointed, _, ptr = parse_pointer((self.root / "active.json").read_bytes())
-            since = _dt.datetime.fromisoformat(str(ptr["activated_at"]))
-        except (OSError, ValueError, KeyError, TypeError):
-            return  # no usable pointer or time to judge by: nothing is guessed at
-        for v in self.version_numbers():
-            if v <= max(max(logged), pointed):
+            pointed = parse_pointer((self.root / "active.json").read_bytes())[0]
+        except (OSError, ValueError):
+            return  # no usable pointer to judge by: the markers stay for a start that has one
+        logged = {v for v, _ in self._activation_log()}  # a marker whose removal failed: finished
+        for marker in sorted(self.versions_dir.iterdir()):
+            m = _PENDING.match(marker.name)
+            if m is None:
                 continue
-            try:
-                rec = json.loads(self._path(v).read_bytes())
-                created = _dt.datetime.fromisoformat(str(rec["created_at"]))
-                claims = rec.get("activated_on_creation") is True and created > since
-            except (OSError, ValueError, RecursionError, AttributeError, KeyError, TypeError):
-                continue  # unreadable: listed as invalid, not guessed at
-            if not claims:
-                continue
-            log.error("calibration version %d was never activated (its writer stopped): set aside", v)
-            stamp = records.now().replace(":", "")
-            for p in (self._path(v), self._sidecar(v)):
-                if p.exists():
-                    os.replace(p, p.with_name(f"{p.name}.{stamp}.interrupted"))
+            v = int(m.group(1))
+            if v != pointed and v not in logged:
+                log.error("calibration version %d was never activated (its writer stopped): set aside", v)
+                stamp = records.now().replace(":", "")
+                for p in (self._path(v), self._sidecar(v)):
+                    if p.exists():
+                        os.replace(p, p.with_name(f"{p.name}.{stamp}.interrupted"))
+            marker.unlink()
 
     def _log_unlogged_pointer(self) -> None:
         """A writer killed between the pointer's rename and its log line left an activation the log does
@@ -539,18 +540,24 @@ class FileStore:
         record = records.new_record(version, cs, parent, method, evaluation, activate, reason)
         data, sha = records.encode(record)
         try:
+            if activate:  # until the pointer moves, a record claiming activation is only an intent
+                atomic_write(self._pending(version), b"")
             atomic_write(self._sidecar(version), sha.encode())
             atomic_write(self._path(version), data)
             if activate:
                 self._point_at(version, sha, reason)
         except OSError as exc:
-            for p in (self._path(version), self._sidecar(version)):
+            for p in (self._path(version), self._sidecar(version), self._pending(version)):
                 try:
                     p.unlink(missing_ok=True)
                 except OSError:
                     pass
             raise StoreUnwritable(f"could not store calibration version {version}: {_strerror(exc)}") from exc
         if activate:
+            try:  # done: activated and logged (a marker left here is finished at the next start)
+                self._pending(version).unlink()
+            except OSError as exc:
+                log.error("version %d is active; its marker stays: %s", version, _strerror(exc))
             self._refresh()  # this worker serves it from now on (a signal to active() could be missed)
         return version
 

@@ -569,13 +569,17 @@ def test_combine_takes_the_heading_pair_from_one_source():
     assert both.heading_.to_dict() == new.heading_.to_dict()
 
 
-def test_one_wild_residual_leaves_the_isotonic_map_of_calibrated_data_alone():
-    """The pre-scale comes from a high quantile of |z|, not its largest value: one bad match at 500
-    sigmas among 5000 calibrated residuals doubled the calibrated variance (0.99 -> 1.93; review)."""
+@pytest.mark.parametrize(("n", "wild"), [(200, 1), (500, 2), (1500, 3), (5000, 1)])
+def test_a_few_wild_residuals_leave_the_isotonic_map_of_calibrated_data_alone(n, wild):
+    """The pre-scale leaves the wildest 2 + n / 1000 residuals out: from the largest |z| one bad match at
+    500 sigmas among calibrated residuals multiplied the calibrated variance (0.99 -> 1.93 at n = 5000,
+    27 at n = 500), and from the 99.9th percentile it still did under 1000 samples (review)."""
     from calibrators.regression import RegressorCalibrator
 
-    z = np.random.default_rng(5).normal(size=5000)
-    z[0] = 500.0
-    c = RegressorCalibrator("isotonic").fit(np.zeros(5000), np.ones(5000), z)
+    z = np.random.default_rng(5).normal(size=n)
+    z[:wild] = 500.0
+    clean = RegressorCalibrator("isotonic").fit(np.zeros(n - wild), np.ones(n - wild), z[wild:])
+    c = RegressorCalibrator("isotonic").fit(np.zeros(n), np.ones(n), z)
     assert c.scale_ == 1.0
-    assert abs(float(c.calibrated_variance(np.ones(1))[0]) - 1.0) < 0.1
+    got, want = (float(x.calibrated_variance(np.ones(1))[0]) for x in (c, clean))
+    assert abs(got - want) < 0.25 * want, (got, want)

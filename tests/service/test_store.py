@@ -530,3 +530,77 @@ def test_versions_a_rollback_superseded_are_never_set_aside(store, tmp_path, log
     assert again.version_numbers() == [0, v1, v2, v3] and again.active().version == v1
     assert not list(again.versions_dir.glob("*.interrupted"))
     assert _new(again, 4, activate=False) == v3 + 1  # no number reused
+
+
+def test_a_rollback_by_a_replica_with_a_slow_clock_hides_nothing_under_a_restored_log(
+    store, tmp_path, monkeypatch
+):
+    """Only a marker written before an add-and-activate's files says a version may never have served,
+    so clocks play no part: a rollback stamped 2 s before v2's creation (another host's clock), with the
+    log restored from before v2, once set v2 aside (review)."""
+    from datetime import UTC, datetime, timedelta
+
+    from service.store import records
+
+    v1 = _new(store, 1)
+    backup = (store.root / "activations.jsonl").read_bytes()
+    v2 = _new(store, 2)
+    slow = (datetime.now(UTC) - timedelta(seconds=2)).isoformat(timespec="milliseconds")
+    monkeypatch.setattr(records, "now", lambda: slow)
+    store.activate(v1, "rollback")
+    monkeypatch.undo()
+    (store.root / "activations.jsonl").write_bytes(backup)
+    again = _reopen(tmp_path)
+    assert again.version_numbers() == [0, v1, v2] and not list(again.versions_dir.glob("*.interrupted"))
+
+
+def test_an_add_killed_after_its_pointer_moved_keeps_its_version(store, tmp_path, monkeypatch):
+    v1 = _new(store, 1)
+
+    def killed(entry):  # kill -9 between the pointer's rename and the log line, inside an add
+        raise SystemExit("killed")
+
+    monkeypatch.setattr(store, "_append_log", killed)
+    with pytest.raises(SystemExit):
+        _new(store, 2)
+    monkeypatch.undo()
+    again = _reopen(tmp_path)
+    assert again.version_numbers() == [0, v1, v1 + 1] and again.active().version == v1 + 1
+    assert not list(again.versions_dir.glob("*.pending")) and not list(
+        again.versions_dir.glob("*.interrupted")
+    )
+    last = json.loads((store.root / "activations.jsonl").read_text().splitlines()[-1])
+    assert last["version"] == v1 + 1 and "logged" in last
+
+
+def test_an_add_that_activates_is_served_at_once_whatever_the_reload_interval(tmp_path):
+    cs = CalibratorSet("temperature").fit(miscalibrated_samples(500, 0), model_sha256=SHA)
+    cs.save(tmp_path / "bundle_calibrators.json")
+    store = FileStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json", reload_interval=3600.0)
+    store.active()
+    v = _new(store, 1)
+    with store._refresh_lock:  # another request refreshing at that moment: this one does not wait
+        assert store.active().version == v  # the add refreshed this worker itself (a signal was missed)
+
+
+def test_a_start_that_could_not_initialise_says_so_and_the_next_write_initialises(tmp_path, monkeypatch):
+    import errno
+
+    cs = CalibratorSet("temperature").fit(miscalibrated_samples(500, 0), model_sha256=SHA)
+    cs.save(tmp_path / "bundle_calibrators.json")
+    real = FileStore._init_version_zero
+    calls = []
+
+    def fails_once(self):
+        calls.append(1)
+        if len(calls) == 1:
+            raise OSError(errno.EPERM, "Operation not permitted")
+        return real(self)
+
+    monkeypatch.setattr(FileStore, "_init_version_zero", fails_once)
+    store = FileStore(tmp_path / "state", SHA, tmp_path / "bundle_calibrators.json", 0.0, probe_interval=0.0)
+    reason = store.read_only_reason  # the directory takes files, yet the store is not initialised
+    assert reason == "cannot initialise the calibration store: Operation not permitted"
+    assert store.active().version == 0
+    assert _new(store, 1) == 1  # the write's transaction initialises it first
+    assert store.read_only_reason is None and (store.versions_dir / "v000000.json").is_file()

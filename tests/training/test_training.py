@@ -298,3 +298,17 @@ def test_per_epoch_validation_frames_are_disjoint_from_the_eval_split(name):
     validated = splits[cfg.val_split][: cfg.val_frames]
     assert len(validated) == cfg.val_frames and not set(validated) & set(splits["eval"])
     assert not set(validated) & set(splits[cfg.train_split])
+
+
+def test_train_resume_may_validate_on_another_split_and_the_history_says_which(tiny_run):
+    import dataclasses
+
+    from training.adapt import TRAIN_RESUME_FREE, check_resumable
+
+    out, summary = tiny_run
+    cfg = TrainConfig.from_yaml(ROOT / "configs" / "tiny.yaml")
+    check_resumable(dataclasses.replace(cfg, val_split="recal"), out, None, TRAIN_RESUME_FREE)
+    with pytest.raises(ValueError, match="another lr"):
+        check_resumable(dataclasses.replace(cfg, lr=0.5), out, None, TRAIN_RESUME_FREE)
+    validated = [h["val"]["split"] for h in summary["history"] if "val" in h]
+    assert validated and set(validated) == {cfg.val_split}
