@@ -37,8 +37,11 @@ def test_iou_matches_monte_carlo(dx, dy, ya, yb, length, width):
     rng = np.random.default_rng(0)
     pts = np.column_stack([rng.uniform(-6, 6, 200_000), rng.uniform(-6, 6, 200_000), np.zeros(200_000)])
     ina, inb = points_in_box_mask(pts, a[0]), points_in_box_mask(pts, b[0])
-    mc = (ina & inb).sum() / max((ina | inb).sum(), 1)
-    assert abs(iou - mc) < 0.01
+    union = max(int((ina | inb).sum()), 1)
+    mc = (ina & inb).sum() / union
+    # within 5 standard errors of the Monte Carlo estimate (a fixed 0.01 failed for small unions, where
+    # ~10 k points estimate it: a clean clone's fresh hypothesis database found one at 0.0114)
+    assert abs(iou - mc) < 5 * np.sqrt(mc * (1 - mc) / union) + 2e-3
     assert np.isclose(bev_iou_pairs(b, a)[0], iou)
 
 
