@@ -83,7 +83,7 @@ def _form(form) -> RecalibrateForm:
     response_model=CalibrationResponse,
 )
 async def active(state: State) -> dict:
-    cur = state.store.active()
+    cur = await run_in_threadpool(state.store.active)  # may read the pointer: off the event loop
     lineage = await run_in_threadpool(state.store.lineage, cur.version)  # cached after the first call
     # off the event loop: the file store probes its directory when its last answer is stale
     read_only = await run_in_threadpool(lambda: state.store.read_only_reason)
@@ -102,10 +102,8 @@ async def active(state: State) -> dict:
     "/v1/calibration/versions", summary="every stored calibration version", response_model=VersionsResponse
 )
 async def versions(state: State) -> dict:
-    return {
-        "active": state.store.active().version,
-        "versions": await run_in_threadpool(state.store.versions),
-    }
+    cur = await run_in_threadpool(state.store.active)
+    return {"active": cur.version, "versions": await run_in_threadpool(state.store.versions)}
 
 
 @router.get(
@@ -135,7 +133,7 @@ async def activate(version: Annotated[int, Path(ge=0, le=MAX_VERSION)], state: S
     responses={200: {"content": {"image/png": {}}}},
 )
 async def plot(state: State, version: Annotated[int | None, Query(ge=0, le=MAX_VERSION)] = None) -> Response:
-    cur = state.store.active()
+    cur = await run_in_threadpool(state.store.active)
     got = cur if version is None or version == cur.version else None
     png = await run_in_threadpool(_PLOTS.png, got or version, state.store)
     return Response(png, media_type="image/png")

@@ -31,10 +31,11 @@ async def readyz(request: Request):
     # read once (writable and problem agree), off the event loop: the file store probes its directory
     # when its last answer is older than probe_interval, and a hung shared disk must not stall detection
     problem = await run_in_threadpool(lambda: state.store.read_only_reason)
+    active = await run_in_threadpool(state.store.active)  # may read the pointer (a shared disk)
     return {
         "status": "ready",
         "model_sha256": state.bundle.onnx_sha256,
-        "calibration_version": state.store.active().version,
+        "calibration_version": active.version,
         # detection serves from memory either way; recalibrate / activate need a writable store
         "store": {"writable": problem is None, "problem": problem},
         "worker_pid": os.getpid(),
@@ -48,7 +49,7 @@ async def readyz(request: Request):
     response_class=Response,
 )
 async def metrics(state: State) -> Response:
-    state.metrics.calibration_version.set(state.store.active().version)
+    state.metrics.calibration_version.set((await run_in_threadpool(state.store.active)).version)
     if state.limiter.gauge is None:  # a limiter that does not keep the gauge itself: this worker's now
         state.metrics.inflight.set(state.limiter.inflight)
     body = await run_in_threadpool(state.metrics.exposition)  # reads the workers' files

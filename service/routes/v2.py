@@ -139,10 +139,11 @@ async def _metadata(request: Request, model_name: str, version: str | None) -> R
         _model(model_name, version)
         state = _state(request)
         meta = oip.model_metadata("onnxruntime_onnx")
+        active = await run_in_threadpool(state.store.active)  # may read the pointer: off the loop
         meta["parameters"] = {
             "bundle": state.bundle.name,
             "sha256": state.bundle.onnx_sha256,
-            "calibration_version": state.store.active().version,
+            "calibration_version": active.version,
         }
         return JSONResponse(meta)
 

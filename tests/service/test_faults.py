@@ -271,3 +271,44 @@ def test_a_start_where_no_worker_loads_exits_non_zero(default_bundle, tmp_path, 
     done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 3, done.stderr[-2000:]
     assert "startup failed" in done.stderr.lower() or "no worker started" in done.stderr
+
+
+def test_a_pointer_read_that_hangs_stalls_neither_the_event_loop_nor_detection(
+    default_bundle, tmp_path, kitti_body
+):
+    """A shared state directory that hangs (an NFS server gone): active.json becomes a FIFO, whose read
+    blocks until a writer comes. The routes read the pointer off the event loop, and a refresh stuck
+    holding the refresh lock makes the others pass with the set they hold: /healthz and /v1/detect
+    answer; only what reads the pointer waits. (On the event loop, /readyz froze the whole worker.)"""
+    state = tmp_path / "state"
+    with ServiceProcess(default_bundle, state, workers="1") as svc:
+        pointer = state / "calibration" / "active.json"
+        raw = pointer.read_bytes()
+        fifo = pointer.with_name("hang.fifo")
+        os.mkfifo(fifo)
+        os.replace(fifo, pointer)
+        time.sleep(0.5)  # past the reload interval: the next refresh reads the FIFO and blocks
+        stuck = threading.Thread(target=lambda: httpx.get(svc.url + "/readyz", timeout=30), daemon=True)
+        stuck.start()
+        time.sleep(0.5)
+        try:
+            t = time.perf_counter()
+            assert httpx.get(svc.url + "/healthz", timeout=5).status_code == 200
+            det = httpx.post(
+                svc.url + "/v1/detect",
+                content=kitti_body,
+                headers={"Content-Type": "application/octet-stream"},
+                timeout=30,
+            )
+            assert det.status_code == 200 and det.json()["calibration_version"] == 0
+            assert time.perf_counter() - t < 15
+            assert stuck.is_alive()  # the reader of the pointer is still waiting on the hung disk
+        finally:
+            fd = os.open(pointer, os.O_WRONLY)  # the disk comes back: the blocked read gets the pointer
+            os.write(fd, raw)
+            os.close(fd)
+            stuck.join(30)
+            tmp = pointer.with_name("active.tmp")
+            tmp.write_bytes(raw)
+            os.replace(tmp, pointer)
+        assert httpx.get(svc.url + "/readyz", timeout=10).status_code == 200
