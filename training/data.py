@@ -60,9 +60,13 @@ def stage_splits(root: str | Path, specs: dict[str, str | list[str]], where: str
     stage = Path(where)
     (stage / "ImageSets").mkdir(parents=True, exist_ok=True)
     for sub in ("velodyne", "label_2", "calib"):
-        link = stage / sub
-        if (ds.root / sub).is_dir() and not link.exists():
-            os.symlink((ds.root / sub).resolve(), link, target_is_directory=True)
+        link, target = stage / sub, (ds.root / sub).resolve()
+        if link.is_symlink() and link.resolve() != target:  # staged before from another root: relinked
+            link.unlink()
+        if link.exists() and not link.is_symlink():
+            raise ValueError(f"{link} is not a link {stage_splits.__name__} made: stage elsewhere")
+        if (ds.root / sub).is_dir() and not link.is_symlink():
+            os.symlink(target, link, target_is_directory=True)
     for key, spec in specs.items():
         ids = split_ids(ds, spec) if isinstance(spec, str) else spec
         (stage / "ImageSets" / f"{key}.txt").write_text("".join(f"{i}\n" for i in ids))

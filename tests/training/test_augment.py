@@ -3,6 +3,8 @@ field-of-view ignore region of real KITTI frames; split specs."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -237,6 +239,18 @@ def test_split_specs(real_data, tmp_path):
     staged = KittiDataset(root)
     assert staged.frame_ids(staged_name("dev[16:]")) == ids[16:] and staged_name("dev[16:]") == "dev_16_"
     assert len(staged.read(ids[16]).points) == len(ds.read(ids[16]).points)
+    # the same stage from another root links that root's frames (it kept the first root's: review)
+    other = tmp_path / "other"
+    for sub in ("velodyne", "label_2", "calib"):
+        (other / sub).mkdir(parents=True)
+        for f in (ds.root / sub).glob(f"{ids[0]}.*"):
+            (other / sub / f.name).write_bytes(f.read_bytes())
+    root = stage_splits(other, {"one": [ids[0]]}, tmp_path / "stage")
+    assert (Path(root) / "velodyne").resolve() == (other / "velodyne").resolve()
+    assert KittiDataset(root).frame_ids("one") == [ids[0]]
+    (tmp_path / "plain" / "velodyne").mkdir(parents=True)  # a real folder where a link would go
+    with pytest.raises(ValueError, match="is not a link"):
+        stage_splits(other, {"one": [ids[0]]}, tmp_path / "plain")
 
 
 # --- ground-truth sampling --------------------------------------------------------------------------------
