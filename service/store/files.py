@@ -237,24 +237,25 @@ class FileStore:
                 return
             self._point_at(0, self._sha_of(0), "bundle calibrators")
             return
-        self._log_unlogged_pointer()
-        self._finish_pending()
+        try:
+            _, _, ptr = parse_pointer((self.root / "active.json").read_bytes())
+        except (OSError, ValueError):
+            return  # an unusable pointer is the fallback's business; markers wait for a usable one
+        entries = self._log_entries()
+        self._log_unlogged_pointer(ptr, entries)
+        self._finish_pending(ptr["version"], {e["version"] for e in entries})
 
     def _pending(self, version: int) -> Path:
         return self.versions_dir / f"v{version:06d}.pending"
 
-    def _finish_pending(self) -> None:
+    def _finish_pending(self, pointed: int, logged: set[int]) -> None:
         """An add that activates leaves ``vNNNNNN.pending`` from before its version file until its pointer
         and log line are written. One found at start (under the lock: no writer is half-way) belongs to a
         writer that was killed. If the pointer or the log names its version, the activation happened (a
         missing log line was just written); otherwise the version never served, though its record says
         ``activated_on_creation``: an unanswered request, rolled back like a failed write, its files
-        renamed ``*.interrupted`` (kept for inspection, never listed) and its number free again."""
-        try:
-            pointed = parse_pointer((self.root / "active.json").read_bytes())[0]
-        except (OSError, ValueError):
-            return  # no usable pointer to judge by: the markers stay for a start that has one
-        logged = {v for v, _ in self._activation_log()}  # a marker whose removal failed: finished
+        renamed ``*.interrupted`` (kept for inspection, never listed) and its number free again.
+        ``logged``: the versions the log names (a marker whose removal failed is finished)."""
         for marker in sorted(self.versions_dir.iterdir()):
             m = _PENDING.match(marker.name)
             if m is None:
@@ -268,20 +269,10 @@ class FileStore:
                         os.replace(p, p.with_name(f"{p.name}.{stamp}.interrupted"))
             marker.unlink()
 
-    def _log_unlogged_pointer(self) -> None:
-        """A writer killed between the pointer's rename and its log line left an activation the log does
-        not name: the pointer (the truth) is logged now, saying so."""
-        try:
-            _, _, ptr = parse_pointer((self.root / "active.json").read_bytes())
-        except (OSError, ValueError):
-            return  # an unusable pointer is the fallback's business, not the log's
-        last = None
-        for line in reversed(self._log_lines()):
-            try:
-                last = parse_pointer(line)[2]
-                break
-            except ValueError:
-                continue  # a torn last line
+    def _log_unlogged_pointer(self, ptr: dict[str, Any], entries: list[dict[str, Any]]) -> None:
+        """A writer killed between the pointer's rename and its log line left an activation the log
+        (``entries``) does not name: the pointer ``ptr`` (the truth) is logged now, saying so."""
+        last = entries[-1] if entries else None
         if last is None or {k: v for k, v in last.items() if k != "logged"} != ptr:
             log.error("activation of version %d was not in the log: logged at start", ptr["version"])
             self._append_log({**ptr, "logged": "at start: its writer stopped before logging it"})
@@ -413,21 +404,22 @@ class FileStore:
         return value
 
     # -- the active version -----------------------------------------------------------------------
-    def _log_lines(self) -> list[bytes]:
+    def _log_entries(self) -> list[dict[str, Any]]:
+        """The activation log's entries, oldest first; a torn line is left out."""
         try:
-            return (self.root / "activations.jsonl").read_bytes().splitlines()
+            lines = (self.root / "activations.jsonl").read_bytes().splitlines()
         except OSError:
             return []
-
-    def _activation_log(self) -> list[tuple[int, str | None]]:
         out = []
-        for line in self._log_lines():
+        for line in lines:
             try:
-                version, sha, _ = parse_pointer(line)
+                out.append(parse_pointer(line)[2])
             except ValueError:
                 continue  # a torn last line
-            out.append((version, sha))
         return out
+
+    def _activation_log(self) -> list[tuple[int, str | None]]:
+        return [(e["version"], e.get("sha256")) for e in self._log_entries()]
 
     def _load_active_or_fallback(self) -> ActiveCalibration:
         raw = b""
