@@ -20,7 +20,7 @@ from ..schemas import (
     RecalibrateResponse,
     VersionsResponse,
 )
-from ..store import MAX_VERSION
+from ..store import MAX_VERSION, CalibrationStore
 
 router = APIRouter(tags=["calibration"])
 _PLOTS = PlotCache()
@@ -83,18 +83,21 @@ def _form(form) -> RecalibrateForm:
     response_model=CalibrationResponse,
 )
 async def active(state: State) -> dict:
-    cur = await run_in_threadpool(state.store.active)  # may read the pointer: off the event loop
-    lineage = await run_in_threadpool(state.store.lineage, cur.version)  # cached after the first call
-    # off the event loop: the file store probes its directory when its last answer is stale
-    read_only = await run_in_threadpool(lambda: state.store.read_only_reason)
+    # the store may read its pointer, its ancestors' files (cached after the first call) and probe its
+    # directory: off the event loop, in one hop
+    return await run_in_threadpool(_active_document, state.store)
+
+
+def _active_document(store: CalibrationStore) -> dict:
+    cur = store.active()
     return {
         "version": cur.version,
         **{k: val for k, val in cur.record.items() if k != "version"},
         "chosen": cur.calibrators.chosen_,
         "n_samples": cur.calibrators.n_samples_,
         "fit_metrics": cur.calibrators.fit_metrics_,
-        "lineage": lineage,
-        "read_only": read_only,
+        "lineage": store.lineage(cur.version),
+        "read_only": store.read_only_reason,
     }
 
 
@@ -102,8 +105,8 @@ async def active(state: State) -> dict:
     "/v1/calibration/versions", summary="every stored calibration version", response_model=VersionsResponse
 )
 async def versions(state: State) -> dict:
-    cur = await run_in_threadpool(state.store.active)
-    return {"active": cur.version, "versions": await run_in_threadpool(state.store.versions)}
+    active, listed = await run_in_threadpool(lambda: (state.store.active(), state.store.versions()))
+    return {"active": active.version, "versions": listed}
 
 
 @router.get(

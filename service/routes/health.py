@@ -28,10 +28,10 @@ async def readyz(request: Request):
     state = getattr(request.app.state, "calidet", None)
     if state is None:
         return JSONResponse({"status": "loading"}, status_code=503, headers={"Retry-After": "1"})
-    # read once (writable and problem agree), off the event loop: the file store probes its directory
-    # when its last answer is older than probe_interval, and a hung shared disk must not stall detection
-    problem = await run_in_threadpool(lambda: state.store.read_only_reason)
-    active = await run_in_threadpool(state.store.active)  # may read the pointer (a shared disk)
+    # off the event loop, in one hop: the file store reads its pointer and probes its directory when its
+    # answers are stale, and a hung shared disk must not stall detection; the probe read once, so that
+    # writable and problem agree
+    problem, active = await run_in_threadpool(lambda: (state.store.read_only_reason, state.store.active()))
     return {
         "status": "ready",
         "model_sha256": state.bundle.onnx_sha256,
