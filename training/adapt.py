@@ -24,7 +24,7 @@ from detector.evaluation import kitti_official
 from detector.kitti import KittiDataset
 from evaluation.evaluate import collect
 
-from .config import TrainConfig
+from .config import CHECKPOINT, TrainConfig
 from .export import export_bundle
 from .train import train
 
@@ -76,7 +76,7 @@ def check_resumable(
     ``free``: the config keys that may differ."""
     import torch
 
-    path = out / "last.pt"
+    path = out / CHECKPOINT
     if not path.is_file():
         return
     ckpt = torch.load(path, map_location="cpu", weights_only=True)  # our own checkpoint
@@ -98,7 +98,7 @@ def _fine_tune(
     run = replace(cfg, train_split=train_spec, val_split=val_spec, recal_split=val_spec)
     check_resumable(run, out, init)
     train(run, real_root, out, resume=True, progress=progress, init=init)
-    return out / "last.pt"
+    return out / CHECKPOINT
 
 
 def _predict(

@@ -25,12 +25,13 @@ def _train(args: argparse.Namespace) -> int:
         cfg.mix_data = str(args.mix_data)
     if args.resume:
         from .adapt import TRAIN_RESUME_FREE, check_resumable
+        from .config import CHECKPOINT
 
-        if (args.out / "last.pt").is_file():
+        if (args.out / CHECKPOINT).is_file():
             check_resumable(cfg, args.out, args.init, TRAIN_RESUME_FREE)
         else:  # scripts pass --resume on every run, the first included: said, not refused
             print(
-                f"calidet train: no {args.out / 'last.pt'} to resume, training from the start",
+                f"calidet train: no {args.out / CHECKPOINT} to resume, training from the start",
                 file=sys.stderr,
             )
     summary = train(
