@@ -7,11 +7,13 @@
 # The shipped models/default was made by this recipe on 4b92e8b's simulator with four profile fields set
 # (calidet simulate --set): 1f78af7's layout (no front yards, the traffic of then) with the kerbside
 # headings of 660d7a5 and the car windows of e04dad7, which pass 40 % of the rays. Today's code writes that
-# world bit for bit (frames 0-1 checked against the world the default trained on), so with no data/kitti64
-# yet the script writes the shipped default's world, not today's (front yards since a71cdf9).
+# world bit for bit with three more fields set back (alike car paint, the detection threshold and the
+# parking-lot share of then, changed after the default was trained; frames 0-1 checked against the world the default trained on), so
+# with no data/kitti64 yet the script writes the shipped default's world, not today's (front yards since
+# a71cdf9, paint that differs from car to car).
 # TODAYS_WORLD=1 writes today's instead. The previous default (ONNX 12aace8d) trained on 1f78af7's world:
-# add --set parked_with_traffic=None --set glass_transmit=0 to the four. data/kitti64/SIMULATOR_COMMIT records the commit and the
-# settings for the model card; an existing data/kitti64 is kept as it is (SIM_COMMIT= names its simulator
+# add --set parked_with_traffic=None --set glass_transmit=0 to the seven. data/kitti64/SIMULATOR_COMMIT records
+# the commit and the settings for the model card; an existing data/kitti64 is kept as it is (SIM_COMMIT= names its simulator
 # if the file is missing). CARD_ONLY=1 skips steps 1-4 and 5's rebuild: only the card, from the committed
 # reports (reports/default/adapt.json is the copy step 2 makes of runs/real/adapt.json).
 set -euo pipefail
@@ -19,7 +21,8 @@ CAL=${CAL:-.venv/bin/calidet}
 REAL=${REAL:-../shared/data/real/kitti}
 # shell words, single-quoted where they hold anything but plain characters (for the card and the record)
 words() { for a in "$@"; do case $a in *[!A-Za-z0-9_=.,/:-]*) printf "'%s' " "$a" ;; *) printf '%s ' "$a" ;; esac; done; }
-WORLD=(--set "building_setback=(0.0, 3.0)" --set yard_fence=0 --set "yard_bushes=(0, 0)" --set traffic=0.7)
+WORLD=(--set "building_setback=(0.0, 3.0)" --set yard_fence=0 --set "yard_bushes=(0, 0)" --set traffic=0.7
+  --set vehicle_refl_spread=0 --set detect_power=0.0012 --set parking_lot_share=0.05)
 [ "${TODAYS_WORLD:-0}" = 1 ] && WORLD=()
 W=$(words "${WORLD[@]}")
 W=${W% }

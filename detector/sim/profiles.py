@@ -47,6 +47,9 @@ class SensorProfile:
     # wavelength: their reflectance is scaled by ``vehicle_refl_scale`` (real KITTI cars read 0 for ~60 %
     # of their returns even within 10 m).
     vehicle_refl_scale: float = 1.0
+    # Cars differ in paint: each car's reflectance is scaled by exp(spread * N(0, 1)) on top of
+    # ``vehicle_refl_scale`` (0: every car alike but for its albedo)
+    vehicle_refl_spread: float = 0.0
     # Detection threshold: a return is seen with probability 1 / (1 + (detect_power / P) ** detect_slope),
     # P = noise-free reflectance * (refl_ref_range / r) ** 2, the received power; 0 turns it off. Weak
     # (dark, far) surfaces lose returns first, as dark cars beyond ~30 m do in real scans.
@@ -92,6 +95,8 @@ class SensorProfile:
             raise ValueError(f"parked_with_traffic must be None or in [0, 1], got {self.parked_with_traffic}")
         if not 0.0 <= self.glass_transmit <= 1.0:
             raise ValueError(f"glass_transmit must be in [0, 1], got {self.glass_transmit}")
+        if not 0.0 <= self.vehicle_refl_spread <= 3.0:
+            raise ValueError(f"vehicle_refl_spread must be in [0, 3], got {self.vehicle_refl_spread}")
 
     def elevations_deg(self) -> list[float]:
         """Beam elevation angles, top to bottom (degrees)."""
@@ -141,7 +146,14 @@ PROFILES: dict[str, SensorProfile] = {
         # real KITTI cars: ~60 % of their returns read 0 within 10 m, ~90 % beyond 30 m, and they lose
         # returns beyond ~30 m (median points per car 42 at 30-40 m, 20 at 40-50 m; dev frames)
         vehicle_refl_scale=0.07,
-        detect_power=0.0012,
+        # cars differ in paint (white to black): a log-normal gain per car, sigma 0.8 (p10 / p90 0.36 /
+        # 2.8x). Alike cars (0) left the 50-60 m band at 0.70x the real median points per car (4 real
+        # cars, interval 14-22), the labelled cars there all dim ones just over the 10-return rule; with
+        # bright cars seen farther and the threshold 0.0012 -> 0.0014 the bands of >= 10 real cars hold
+        # 0.80-1.12x and 50-60 m 0.86x (800 simulated frames, reports/realism, column "paint (car to
+        # car), fewer lots"; 0.77-1.15x and 0.92x on a seed-1 world)
+        vehicle_refl_spread=0.8,
+        detect_power=0.0014,
         detect_slope=2.5,
         # KITTI's labelled cars (dev frames): 2D boxes from 18 px up, 95 % with >= 10 returns
         label_min_height_px=18.0,
@@ -149,7 +161,9 @@ PROFILES: dict[str, SensorProfile] = {
         # reports/realism); lots across the street on 30 % of roadside stretches made half the cars beyond
         # 20 m side-on. Rarer lots and cross traffic, denser kerbside rows and lanes keep ~4 labelled cars
         # per camera view (real: 4.3).
-        parking_lot_share=0.05,
+        # lots on 2 % of stretches (5 % until 2026-12-24): of the side-on labelled cars beyond 40 m, 19 of
+        # 26 stood in lots (200 frames; real dev frames: 1 of 28 side-on there); end-on 0.84 -> 0.95 there
+        parking_lot_share=0.02,
         kerb_parking=0.9,
         kerb_gap=(4.8, 7.5),
         lane_traffic=8.0,

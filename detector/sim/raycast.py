@@ -145,9 +145,10 @@ def cast(scene: Scene, prof: SensorProfile, rng: np.random.Generator) -> Scan:
     # sensor effects: range limit, range noise, dropout (worse for far, dark returns)
     t_meas = t_best + prof.range_noise * rng.standard_normal(t_best.shape)
     gain = None
-    if prof.vehicle_refl_scale != 1.0:
-        vehicle = np.array([o.cls in VEHICLES for o in scene.objects] + [False])  # owner -1: the last
-        gain = np.where(vehicle[owner], prof.vehicle_refl_scale, 1.0)
+    own_gain = np.array([o.refl_gain for o in scene.objects] + [1.0])  # owner -1: the last
+    if prof.vehicle_refl_scale != 1.0 or np.any(own_gain != 1.0):
+        vehicle = np.array([o.cls in VEHICLES for o in scene.objects] + [False])
+        gain = (np.where(vehicle, prof.vehicle_refl_scale, 1.0) * own_gain)[owner]
     refl = reflectance(albedo, cos_inc, prof, rng, gain)
     p_drop = prof.dropout + prof.far_dropout * (np.clip(t_best / prof.max_range, 0, 1) ** 2) * (1 - refl)
     keep = np.isfinite(t_best) & (t_best < prof.max_range) & (rng.random(t_best.shape) >= p_drop)

@@ -67,6 +67,7 @@ END_ON_COS = float(np.cos(np.pi / 4))  # |cos(heading - bearing)| above this: se
 END_ON_TOL = 0.15
 SIDE_Y = 2.5  # |y| beyond this (m, LiDAR frame): a car stands left or right of the sensor, not ahead
 NORM_RANGE = 30.0  # metres: fully visible cars' point counts are scaled to this range
+REFL_MIN_RETURNS = 10  # a car's share of nonzero-reflectance returns is measured from this many returns
 BOOTSTRAP = 2000  # resamples for the interval of a band's median
 
 GATES = {
@@ -272,9 +273,17 @@ def blocked_share(
     return float(hit.mean())
 
 
+def nonzero_reflectance_share(points: np.ndarray, in_box: np.ndarray) -> float:
+    """Share of a car's returns that report a nonzero reflectance (NaN under ``REFL_MIN_RETURNS``): how
+    much of a car the sensor reads as more than nothing, which differs from car to car with its paint."""
+    refl = points[in_box, 3]
+    return float((refl > 0).mean()) if len(refl) >= REFL_MIN_RETURNS else float("nan")
+
+
 def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
     """Per-car arrays of one frame (FOV cars only): range, points inside, l, w, h, |cos(heading -
-    bearing)|, near-face inset, height of the returns in the box, occlusion, truncation."""
+    bearing)|, near-face inset, height of the returns in the box, their nonzero-reflectance share,
+    occlusion, truncation."""
     idx = in_camera_fov(frame)
     boxes = frame.boxes[idx] if len(idx) else np.zeros((0, 7))
     masks = [points_in_box_mask(frame.points, b) for b in boxes]  # one pass per box: counts and insets
@@ -298,6 +307,9 @@ def car_records(frame: KittiFrame) -> dict[str, np.ndarray]:
         ),
         "height_in_box": np.array(
             [height_in_box(frame.points, b, m) for b, m in zip(boxes, masks, strict=True)], dtype=np.float64
+        ),
+        "refl_nonzero": np.array(
+            [nonzero_reflectance_share(frame.points, m) for m in masks], dtype=np.float64
         ),
         "blocked": np.array(
             [blocked_share(r, az, el, b, points_in_box_mask(p, b, BLOCK_OWN_MARGIN)) for b in boxes],
@@ -344,13 +356,15 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
     view_n = [int((vband == b).sum()) for b in range(len(VIEW_NAMES))]
     view_share = [_f(end_on[vband == b].mean()) if k else None for b, k in enumerate(view_n)]
 
-    def view_band_medians(key: str) -> tuple[list[float | None], list[int]]:
+    def view_band_medians(key: str, q: float = 50.0) -> tuple[list[float | None], list[int]]:
         values = cars.get(key, np.full(n, np.nan))
         finite = [values[(vband == b) & np.isfinite(values)] for b in range(len(VIEW_NAMES))]
-        return [_f(np.median(v)) if len(v) else None for v in finite], [int(len(v)) for v in finite]
+        return [_f(np.percentile(v, q)) if len(v) else None for v in finite], [int(len(v)) for v in finite]
 
     inset_median, inset_n = view_band_medians("near_inset")
     height_median, height_n = view_band_medians("height_in_box")
+    refl_median, refl_n = view_band_medians("refl_nonzero")
+    refl_p90, _ = view_band_medians("refl_nonzero", 90.0)
     # occlusion per band: the layout's share of the points-per-car gap, apart from the sensor's
     judged = (occ >= 0) & (occ <= 2)  # level 3 is "unknown": neither visible nor occluded
     occ_n = [int((judged & (vband == b)).sum()) for b in range(len(VIEW_NAMES))]
@@ -384,6 +398,9 @@ def car_stats(cars: dict[str, np.ndarray], n_frames: int) -> dict:
         "height_in_box_median_per_band": height_median,
         "n_height_in_box_per_band": height_n,
         "near_inset_median_per_band": inset_median,
+        "refl_nonzero_median_per_band": refl_median,
+        "refl_nonzero_p90_per_band": refl_p90,
+        "n_refl_nonzero_per_band": refl_n,
         "occluded_share_per_band": occ_share,
         "blocked_share_mean_per_band": blocked_mean,
         "blocked_half_share_per_band": blocked_half,
@@ -653,6 +670,18 @@ def _rows(result: dict) -> list[tuple[str, list[str]]]:
             2,
         ),
         (
+            "refl_nonzero_median_per_band",
+            "n_refl_nonzero_per_band",
+            "share of a car's returns with nonzero reflectance {} m (median over cars; n)",
+            2,
+        ),
+        (
+            "refl_nonzero_p90_per_band",
+            "n_refl_nonzero_per_band",
+            "share of a car's returns with nonzero reflectance {} m (p90 over cars; n)",
+            2,
+        ),
+        (
             "occluded_share_per_band",
             "n_occlusion_per_band",
             "cars partly or largely occluded (level 1-2) {} m (share; n)",
@@ -855,9 +884,10 @@ def parse_sim_args(values: list[str]) -> dict[str, str]:
 def keep_columns(result: dict, previous: dict) -> dict:
     """``result`` with the simulated columns of an earlier report put first (their statistics as stored,
     their gates recomputed), so that a simulator change adds its column without re-simulating the worlds
-    before it. The earlier report must have measured the same real frames with the same statistics."""
+    before it. The earlier report must have measured the same real frames with the same statistics; a
+    figure added inside a statistic since (a new row of ``cars``) is left blank in the kept columns."""
     real, old_real = result["real"], previous.get("real", {})
-    if not _same(_strip_root(old_real), _strip_root(real)):
+    if set(old_real) != set(real) or not _same(_strip_root(old_real), _strip_root(real), subset=True):
         raise ValueError("the earlier report measured other real frames, or with other statistics: rerun it")
     keys = set(next(iter(result["sim"].values())))
     old_sims = previous.get("sim", {})
@@ -874,17 +904,20 @@ def keep_columns(result: dict, previous: dict) -> dict:
     return {**result, "sim": sims, "gates": {label: gates(s, real) for label, s in sims.items()}}
 
 
-def _same(a, b) -> bool:
-    """Equal statistics, as stored in JSON and as measured again: numbers to 1e-9 relative (another
-    numpy may round a median's last digit otherwise), lists and tuples alike, None for a missing value."""
+def _same(a, b, subset: bool = False) -> bool:
+    """Equal statistics, as stored in JSON and as measured again: numbers to 1e-6 relative (a statistic of
+    float32 values, such as an elevation percentile, came back one float32 digit off the stored one:
+    -16.131079 stored, -16.131078 measured again), lists and tuples alike, None for a missing value.
+    ``subset``: ``b``'s dicts may hold keys ``a``'s lack (figures measured since ``a`` was stored)."""
     if isinstance(a, dict) and isinstance(b, dict):
-        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+        keys_ok = a.keys() <= b.keys() if subset else a.keys() == b.keys()
+        return keys_ok and all(_same(a[k], b[k], subset) for k in a)
     if isinstance(a, list | tuple) and isinstance(b, list | tuple):
-        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+        return len(a) == len(b) and all(_same(x, y, subset) for x, y in zip(a, b, strict=True))
     if isinstance(a, bool) or isinstance(b, bool):
         return a == b
     if isinstance(a, int | float) and isinstance(b, int | float):
-        return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12) or (math.isnan(a) and math.isnan(b))
+        return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-12) or (math.isnan(a) and math.isnan(b))
     return a == b
 
 

@@ -37,6 +37,7 @@ class SceneObject:
     cls: str
     box: np.ndarray
     primitives: list[int] = field(default_factory=list)
+    refl_gain: float = 1.0  # this object's own reflectance factor (a car's paint), on top of its class's
 
 
 @dataclass
@@ -129,6 +130,8 @@ def _car(scene: Scene, rng: np.random.Generator, x, y, yaw, prof: SensorProfile)
     z0 = float(scene.ground.height(np.array(x), np.array(y)))
     obj = scene.add_object("Car", np.array([x, y, z0 + h / 2, l, w, h, yaw]))
     paint = float(rng.uniform(0.15, 0.8))
+    if prof.vehicle_refl_spread > 0:  # drawn only when asked, so that worlds without it stay bit for bit
+        obj.refl_gain = float(np.exp(prof.vehicle_refl_spread * rng.standard_normal()))
     c, s = np.cos(yaw), np.sin(yaw)
     k = len(scene.objects) - 1
     clear = 0.18

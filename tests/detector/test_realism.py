@@ -358,6 +358,7 @@ def test_an_earlier_reports_columns_are_kept_first_and_must_match(tiny_sim, dim_
         keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), other_real)
     nudged = json.loads(json.dumps(earlier))  # a last-digit difference in a stored median still keeps
     nudged["real"]["reflectance"]["median"] *= 1 + 1e-12
+    nudged["real"]["elevation"]["p10"] *= 1 + 1e-7  # a float32 statistic's last digit
     assert list(keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), nudged)["sim"]) == ["dim", "a"]
     with pytest.raises(ValueError, match="no simulated column"):
         keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), {**earlier, "sim": {}})
@@ -365,3 +366,23 @@ def test_an_earlier_reports_columns_are_kept_first_and_must_match(tiny_sim, dim_
     del old_code["sim"]["dim"]["structure_offset"]
     with pytest.raises(ValueError, match="lacks statistics"):
         keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), old_code)
+    # a figure added inside a statistic since the earlier report: kept columns show it blank
+    before_rows = json.loads(json.dumps(earlier))
+    for col in (before_rows["real"], before_rows["sim"]["dim"]):
+        for key in ("refl_nonzero_median_per_band", "refl_nonzero_p90_per_band", "n_refl_nonzero_per_band"):
+            del col["cars"][key]
+        del col["_car_arrays"]["refl_nonzero"]
+    kept = keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), before_rows)
+    assert kept["sim"]["dim"] == before_rows["sim"]["dim"]
+    report = (write_report(kept, tmp_path / "rows", figures=False) / "README.md").read_text()
+    row = next(
+        line
+        for line in report.splitlines()
+        if line.startswith("| share of a car's returns with nonzero reflectance 0-20 m (median")
+    )
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[2] == "– (0)" and cells[1] != "– (0)" and cells[3] == cells[1]  # real, dim (kept), a
+    changed = json.loads(json.dumps(before_rows))
+    changed["real"]["cars"]["points_median_per_band"][2] += 1  # a figure both hold must still match
+    with pytest.raises(ValueError, match="other real frames"):
+        keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), changed)

@@ -454,3 +454,40 @@ def test_a_world_names_its_simulator_and_refuses_another_version(tmp_path):
     assert f"simulator={UNRECORDED}" in readme.read_text().splitlines()
     generate_dataset("nuscenes32", 3, 0, root, workers=1, progress=False)  # and stays unrecorded
     assert f"simulator={UNRECORDED}" in readme.read_text().splitlines()
+
+
+def test_a_cars_own_paint_gain_scales_its_returns_and_kitti64_cars_differ():
+    """``SceneObject.refl_gain`` scales that object's reflectance alone: of two cars alike but for it, side
+    by side at 45 m, the brighter keeps more returns and reports more reflectance. kitti64 draws a
+    log-normal gain per car (``vehicle_refl_spread``); nuscenes32's cars stay alike (pinned above)."""
+    from detector.sim.generate import frame_rng
+    from detector.sim.raycast import cast
+    from detector.sim.scene import Ground, Road, Scene, make_scene
+
+    prof = dataclasses.replace(get_profile("kitti64"), dropout=0.0, far_dropout=0.0, range_noise=0.0)
+    ground = Ground(-1.73, (0.0, 0.0), np.zeros(0), np.zeros((0, 2)), np.zeros(0))
+    scene = Scene(ground, Road(0.0, 0.0, 6.0, 2.0))
+    for k, (y, gain) in enumerate(((3.0, 1.0), (-3.0, 6.0))):
+        obj = scene.add_object("Car", np.array([45.0, y, -1.0, 4.0, 1.7, 1.5, 0.0]))
+        obj.refl_gain = gain
+        obj.primitives.append(scene.add_box(45.0, y, -1.73, 4.0, 1.7, 1.5, 0.0, 0.5, k))
+    scan = cast(scene, prof, np.random.default_rng(0))
+    dim, bright = (scan.hit_owner == k for k in (0, 1))
+    assert scan.rays_visible[0] == scan.rays_visible[1] > 20  # the same geometry
+    assert bright.sum() > 1.3 * dim.sum()  # the dim one loses more of its returns
+    assert scan.points[bright, 3].mean() > 2 * scan.points[dim, 3].mean() + 1e-6
+
+    kitti = get_profile("kitti64")
+    gains = [
+        o.refl_gain
+        for i in range(8)
+        for o in make_scene(kitti, frame_rng(kitti, 0, i)).objects
+        if o.cls == "Car"
+    ]
+    assert len(gains) > 40 and kitti.vehicle_refl_spread > 0
+    assert np.std(np.log(gains)) == pytest.approx(kitti.vehicle_refl_spread, rel=0.3)
+    nus = get_profile("nuscenes32")
+    assert nus.vehicle_refl_spread == 0.0
+    assert all(o.refl_gain == 1.0 for o in make_scene(nus, frame_rng(nus, 0, 0)).objects)
+    with pytest.raises(ValueError, match="vehicle_refl_spread"):
+        dataclasses.replace(kitti, vehicle_refl_spread=-0.5)
