@@ -8,13 +8,13 @@
 # (calidet simulate --set): 1f78af7's layout (no front yards, the traffic of then) with the kerbside
 # headings of 660d7a5 and the car windows of e04dad7, which pass 40 % of the rays. Today's code writes that
 # world bit for bit with three more fields set back (alike car paint, the detection threshold and the
-# parking-lot share of then, changed after the default was trained; frames 0-1 checked against the world the default trained on), so
-# with no data/kitti64 yet the script writes the shipped default's world, not today's (front yards since
-# a71cdf9, paint that differs from car to car).
+# parking-lot share of then, changed after the default was trained; frames 0-1 of the world the default
+# trained on are pinned by tests/detector/test_sim.py), so with no data/kitti64 yet the script writes the
+# shipped default's world, not today's (front yards since a71cdf9, paint that differs from car to car).
 # TODAYS_WORLD=1 writes today's instead. The previous default (ONNX 12aace8d) trained on 1f78af7's world:
-# add --set parked_with_traffic=None --set glass_transmit=0 to the seven. data/kitti64/SIMULATOR_COMMIT records
-# the commit and the settings for the model card; an existing data/kitti64 is kept as it is (SIM_COMMIT= names its simulator
-# if the file is missing). CARD_ONLY=1 skips steps 1-4 and 5's rebuild: only the card, from the committed
+# add --set parked_with_traffic=None --set glass_transmit=0 to the seven. data/kitti64/SIMULATOR_COMMIT
+# records the commit and the settings for the model card; an existing data/kitti64 is kept as it is
+# (SIM_COMMIT= names its simulator if the file is missing). CARD_ONLY=1 skips steps 1-4 and 5's rebuild: only the card, from the committed
 # reports (reports/default/adapt.json is the copy step 2 makes of runs/real/adapt.json).
 set -euo pipefail
 CAL=${CAL:-.venv/bin/calidet}

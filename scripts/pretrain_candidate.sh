@@ -6,7 +6,8 @@
 #
 #   bash scripts/pretrain_candidate.sh NAME [CONFIG] [-- calidet simulate --set arguments]
 #   bash scripts/pretrain_candidate.sh glass configs/default.yaml -- --set "building_setback=(0.0, 3.0)" \
-#       --set yard_fence=0 --set "yard_bushes=(0, 0)" --set traffic=0.7
+#       --set yard_fence=0 --set "yard_bushes=(0, 0)" --set traffic=0.7 --set vehicle_refl_spread=0 \
+#       --set detect_power=0.0012 --set parking_lot_share=0.05
 #
 # Writes data/kitti64-NAME, runs/candidate-NAME (checkpoint, resumable: rerun after an interruption),
 # runs/candidate-NAME-pretrained (the bundle) and reports/candidate-NAME/ (metrics and reliability diagrams

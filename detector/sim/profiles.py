@@ -162,7 +162,8 @@ PROFILES: dict[str, SensorProfile] = {
         # 20 m side-on. Rarer lots and cross traffic, denser kerbside rows and lanes keep ~4 labelled cars
         # per camera view (real: 4.3).
         # lots on 2 % of stretches (5 % until 2026-12-24): of the side-on labelled cars beyond 40 m, 19 of
-        # 26 stood in lots (200 frames; real dev frames: 1 of 28 side-on there); end-on 0.84 -> 0.95 there
+        # 26 stood in lots (200 frames; real dev frames: 1 of 28 side-on there; none: 0.95 end-on there);
+        # end-on beyond 40 m 0.81 -> 0.89 (800 frames, reports/realism; real 0.96)
         parking_lot_share=0.02,
         kerb_parking=0.9,
         kerb_gap=(4.8, 7.5),

@@ -67,6 +67,7 @@ END_ON_COS = float(np.cos(np.pi / 4))  # |cos(heading - bearing)| above this: se
 END_ON_TOL = 0.15
 SIDE_Y = 2.5  # |y| beyond this (m, LiDAR frame): a car stands left or right of the sensor, not ahead
 NORM_RANGE = 30.0  # metres: fully visible cars' point counts are scaled to this range
+CAR_SECTIONS = ("cars", "_car_arrays")  # a dataset's per-car statistics and arrays
 REFL_MIN_RETURNS = 10  # a car's share of nonzero-reflectance returns is measured from this many returns
 BOOTSTRAP = 2000  # resamples for the interval of a band's median
 
@@ -578,7 +579,8 @@ def compare(
             ),
             "ground": ground_mask.__doc__.split("\n\n")[1].strip().replace("\n    ", " "),
             "real_split": "dev if ImageSets/dev.txt exists, else all frames",
-            "sim_split": f"first {frames} frames of train if ImageSets/train.txt exists, else of all",
+            "sim_split": f"the first frames of train if ImageSets/train.txt exists, else of all: {frames} in "
+            "this run (a kept column's own count is its frames row)",
         },
     }
 
@@ -885,9 +887,10 @@ def keep_columns(result: dict, previous: dict) -> dict:
     """``result`` with the simulated columns of an earlier report put first (their statistics as stored,
     their gates recomputed), so that a simulator change adds its column without re-simulating the worlds
     before it. The earlier report must have measured the same real frames with the same statistics; a
-    figure added inside a statistic since (a new row of ``cars``) is left blank in the kept columns."""
+    per-car figure added since (a key of ``cars`` or ``_car_arrays`` the earlier report lacks) is left
+    blank in the kept columns."""
     real, old_real = result["real"], previous.get("real", {})
-    if set(old_real) != set(real) or not _same(_strip_root(old_real), _strip_root(real), subset=True):
+    if not _same(_strip_root(old_real), _strip_root(_cars_as_in(real, old_real))):
         raise ValueError("the earlier report measured other real frames, or with other statistics: rerun it")
     keys = set(next(iter(result["sim"].values())))
     old_sims = previous.get("sim", {})
@@ -904,17 +907,25 @@ def keep_columns(result: dict, previous: dict) -> dict:
     return {**result, "sim": sims, "gates": {label: gates(s, real) for label, s in sims.items()}}
 
 
-def _same(a, b, subset: bool = False) -> bool:
+def _cars_as_in(stats: dict, earlier: dict) -> dict:
+    """``stats`` with its per-car sections cut to the keys ``earlier`` holds (figures measured since)."""
+    out = dict(stats)
+    for section in CAR_SECTIONS:
+        if isinstance(earlier.get(section), dict) and isinstance(stats.get(section), dict):
+            out[section] = {k: v for k, v in stats[section].items() if k in earlier[section]}
+    return out
+
+
+def _same(a, b) -> bool:
     """Equal statistics, as stored in JSON and as measured again: numbers to 1e-6 relative (a statistic of
     float32 values, such as an elevation percentile, came back one float32 digit off the stored one:
-    -16.131079 stored, -16.131078 measured again), lists and tuples alike, None for a missing value.
-    ``subset``: ``b``'s dicts may hold keys ``a``'s lack (figures measured since ``a`` was stored)."""
+    -16.131079 stored, -16.131078 measured again), counts (integers) exactly, lists and tuples alike,
+    None for a missing value."""
     if isinstance(a, dict) and isinstance(b, dict):
-        keys_ok = a.keys() <= b.keys() if subset else a.keys() == b.keys()
-        return keys_ok and all(_same(a[k], b[k], subset) for k in a)
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
     if isinstance(a, list | tuple) and isinstance(b, list | tuple):
-        return len(a) == len(b) and all(_same(x, y, subset) for x, y in zip(a, b, strict=True))
-    if isinstance(a, bool) or isinstance(b, bool):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, bool) or isinstance(b, bool) or (isinstance(a, int) and isinstance(b, int)):
         return a == b
     if isinstance(a, int | float) and isinstance(b, int | float):
         return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-12) or (math.isnan(a) and math.isnan(b))

@@ -386,3 +386,12 @@ def test_an_earlier_reports_columns_are_kept_first_and_must_match(tiny_sim, dim_
     changed["real"]["cars"]["points_median_per_band"][2] += 1  # a figure both hold must still match
     with pytest.raises(ValueError, match="other real frames"):
         keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), changed)
+    counted = json.loads(json.dumps(earlier))
+    counted["real"]["reflectance"]["n"] += 2  # a count is exact: two points more are other frames
+    with pytest.raises(ValueError, match="other real frames"):
+        keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), counted)
+    for path in (("elevation", "p10"), ("ground_fraction",)):  # missing outside the per-car rows: refused
+        cut = json.loads(json.dumps(earlier))
+        del (cut["real"][path[0]] if len(path) == 2 else cut["real"])[path[-1]]
+        with pytest.raises(ValueError, match="other real frames"):
+            keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), cut)

@@ -471,11 +471,21 @@ def test_a_cars_own_paint_gain_scales_its_returns_and_kitti64_cars_differ():
         obj = scene.add_object("Car", np.array([45.0, y, -1.0, 4.0, 1.7, 1.5, 0.0]))
         obj.refl_gain = gain
         obj.primitives.append(scene.add_box(45.0, y, -1.73, 4.0, 1.7, 1.5, 0.0, 0.5, k))
+    scene.add_object("Pedestrian", np.array([30.0, 6.0, -0.9, 0.8, 0.8, 1.7, 0.0]))
+    scene.objects[-1].primitives.append(scene.add_box(30.0, 6.0, -1.73, 0.8, 0.8, 1.7, 0.0, 0.5, 2))
     scan = cast(scene, prof, np.random.default_rng(0))
     dim, bright = (scan.hit_owner == k for k in (0, 1))
     assert scan.rays_visible[0] == scan.rays_visible[1] > 20  # the same geometry
     assert bright.sum() > 1.3 * dim.sum()  # the dim one loses more of its returns
     assert scan.points[bright, 3].mean() > 2 * scan.points[dim, 3].mean() + 1e-6
+    # the ground and the pedestrian read as with no vehicle scale and no gains at all: neither a car's
+    # gain nor the vehicles' dark scale reaches a ray that no vehicle owns
+    for obj in scene.objects:
+        obj.refl_gain = 1.0
+    plain = cast(scene, dataclasses.replace(prof, vehicle_refl_scale=1.0), np.random.default_rng(0))
+    for owner in (-1, 2):
+        got, ref = scan.points[scan.hit_owner == owner, 3], plain.points[plain.hit_owner == owner, 3]
+        assert len(got) > 20 and got.mean() == pytest.approx(ref.mean(), rel=0.05)
 
     kitti = get_profile("kitti64")
     gains = [
@@ -491,3 +501,32 @@ def test_a_cars_own_paint_gain_scales_its_returns_and_kitti64_cars_differ():
     assert all(o.refl_gain == 1.0 for o in make_scene(nus, frame_rng(nus, 0, 0)).objects)
     with pytest.raises(ValueError, match="vehicle_refl_spread"):
         dataclasses.replace(kitti, vehicle_refl_spread=-0.5)
+
+
+def test_the_shipped_defaults_world_comes_back_from_the_scripts_settings(tmp_path):
+    """scripts/make_default_model.sh writes the world the shipped default trained on with today's code:
+    frames 0-1 of kitti64 (seed 0) with the script's own ``--set`` words, byte for byte as that world's
+    files were written then (points, then label_2)."""
+    import hashlib
+    import re
+    import shlex
+    from pathlib import Path
+
+    from detector.kitti import write_labels
+    from detector.sim.profiles import with_overrides
+
+    script = (Path(__file__).parents[2] / "scripts" / "make_default_model.sh").read_text()
+    words = shlex.split(re.search(r"^WORLD=\((.*?)\)$", script, re.S | re.M).group(1))
+    assert words[::2] == ["--set"] * (len(words) // 2)
+    overrides = dict(w.split("=", 1) for w in words[1::2])
+    assert len(overrides) == 7
+    prof = with_overrides(get_profile("kitti64"), overrides)
+    for index, digest in (
+        (0, "da28344063e9184e41ae6171858fc1630abe076071585183585e335bfd57ee27"),
+        (1, "1832f98c739f1568d633e4b85bc140cee8308caf527be62a155486990ba85f88"),
+    ):
+        f = simulate_frame(prof, 0, index)
+        h = hashlib.sha256(f.scan.points.astype("<f4").tobytes())
+        write_labels(tmp_path / "l.txt", f.labels)
+        h.update((tmp_path / "l.txt").read_bytes())
+        assert h.hexdigest() == digest, index

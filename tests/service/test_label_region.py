@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from detector.evaluation import MIN_REGION_LABELS
 from detector.kitti import KittiDataset
 from detector.sim.generate import simulate_frame
 from evaluation.evaluate import collect
@@ -39,12 +40,14 @@ def test_real_label_2_files_keep_their_calibs_and_simulated_ones_do_not(real_dat
     objs = "".join(o.to_line() + "\n" for o in sim.labels)
     assert not all(o.in_image for o in sim.labels)  # the simulator labels around the car
     assert labels_from_kitti([objs], [sim.calib.to_text()], 1)[0][2] is None
-    # simulated frames whose labels all happen to lie in view (a third of kitti64's): too few labels
-    # for auto to call them camera-only, and region "all" says so outright for any batch
-    frames = [simulate_frame("kitti64", 7, i) for i in range(12)]
+    # simulated frames whose labels all happen to lie in view (12 of kitti64's first 40 here): fewer
+    # labels than auto needs to call them camera-only, and region "all" says so outright for any batch
+    frames = [simulate_frame("kitti64", 7, i) for i in range(20)]
     in_view = [f for f in frames if all(o.in_image for o in f.labels if not o.is_dontcare)]
-    assert len(in_view) >= 3
-    assert all(cal is None for _, _, cal in labels_from_kitti(*_texts_sim(in_view[:3]), 3))
+    n_labelled = [sum(not o.is_dontcare for o in f.labels) for f in in_view]
+    few_in_view = [in_view[i] for i in np.argsort(n_labelled, kind="stable")[:3]]
+    assert len(few_in_view) == 3 and sum(sorted(n_labelled)[:3]) < MIN_REGION_LABELS
+    assert all(cal is None for _, _, cal in labels_from_kitti(*_texts_sim(few_in_view), 3))
     told = labels_from_kitti(*_texts_sim(in_view), len(in_view), region="all")
     assert all(cal is None for _, _, cal in told)
     assert labels_from_json('{"frames": [{"boxes": []}]}', 1)[0][2] is None
