@@ -67,6 +67,7 @@ END_ON_COS = float(np.cos(np.pi / 4))  # |cos(heading - bearing)| above this: se
 END_ON_TOL = 0.15
 SIDE_Y = 2.5  # |y| beyond this (m, LiDAR frame): a car stands left or right of the sensor, not ahead
 NORM_RANGE = 30.0  # metres: fully visible cars' point counts are scaled to this range
+SIM_FRAMES = 800  # simulated frames measured per world by default (its train split's first)
 CAR_SECTIONS = ("cars", "_car_arrays")  # a dataset's per-car statistics and arrays
 REFL_MIN_RETURNS = 10  # a car's share of nonzero-reflectance returns is measured from this many returns
 BOOTSTRAP = 2000  # resamples for the interval of a band's median
@@ -550,7 +551,7 @@ def gates(sim: dict, real: dict) -> dict:
 
 
 def compare(
-    sim_roots: dict[str, str], real_root: str, frames: int = 200, real_frames: int | None = None
+    sim_roots: dict[str, str], real_root: str, frames: int = SIM_FRAMES, real_frames: int | None = None
 ) -> dict:
     """Statistics of the real root and of each labelled sim root, and each sim root's gates.
 
@@ -951,7 +952,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sim", action="append", required=True, metavar="[LABEL=]DIR", help="repeatable")
     p.add_argument("--real", required=True, help="a real KITTI object root (split dev if listed)")
     p.add_argument("--out", type=Path, required=True, help="report directory (README, JSON, figures)")
-    p.add_argument("--frames", type=int, default=200, help="sim frames per dataset (default 200)")
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=SIM_FRAMES,
+        help=f"sim frames per dataset (default {SIM_FRAMES}: a world's cars come in streets, and 200 frames "
+        "left band medians and shares a few points from where 800 put them)",
+    )
     p.add_argument(
         "--keep",
         type=Path,
