@@ -888,8 +888,8 @@ def keep_columns(result: dict, previous: dict) -> dict:
     """``result`` with the simulated columns of an earlier report put first (their statistics as stored,
     their gates recomputed), so that a simulator change adds its column without re-simulating the worlds
     before it. The earlier report must have measured the same real frames with the same statistics; a
-    per-car figure added since (a key of ``cars`` or ``_car_arrays`` the earlier report lacks) is left
-    blank in the kept columns."""
+    per-car figure added since (a key of ``cars`` or ``_car_arrays`` the earlier report lacks, one the
+    report's rows read with a default) is left blank in the kept columns."""
     real, old_real = result["real"], previous.get("real", {})
     if not _same(_strip_root(old_real), _strip_root(_cars_as_in(real, old_real))):
         raise ValueError("the earlier report measured other real frames, or with other statistics: rerun it")

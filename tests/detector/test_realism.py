@@ -336,7 +336,7 @@ def test_car_records_mark_a_car_heading_against_the_sensor_as_facing_it(real_dat
 def test_an_earlier_reports_columns_are_kept_first_and_must_match(tiny_sim, dim_sim, tmp_path):
     """``--keep``: an earlier report's simulated columns come first, as stored, gates recomputed; a report
     of other real frames, or one that measured other statistics, is refused, and so is a label twice."""
-    from detector.sim.realism import keep_columns
+    from detector.sim.realism import _same, keep_columns
 
     earlier = json.loads(json.dumps(compare({"dim": str(dim_sim)}, str(tiny_sim))))  # as read back
     res = keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), earlier)
@@ -386,6 +386,8 @@ def test_an_earlier_reports_columns_are_kept_first_and_must_match(tiny_sim, dim_
     changed["real"]["cars"]["points_median_per_band"][2] += 1  # a figure both hold must still match
     with pytest.raises(ValueError, match="other real frames"):
         keep_columns(compare({"a": str(tiny_sim)}, str(tiny_sim)), changed)
+    assert not _same(2901622, 2901624) and _same(2901622, 2901622)  # counts exactly, at any size ...
+    assert _same(-16.131079483032227, -16.13107795715332)  # ... float32 statistics to their last digit
     counted = json.loads(json.dumps(earlier))
     counted["real"]["reflectance"]["n"] += 2  # a count is exact: two points more are other frames
     with pytest.raises(ValueError, match="other real frames"):

@@ -40,8 +40,8 @@ def test_real_label_2_files_keep_their_calibs_and_simulated_ones_do_not(real_dat
     objs = "".join(o.to_line() + "\n" for o in sim.labels)
     assert not all(o.in_image for o in sim.labels)  # the simulator labels around the car
     assert labels_from_kitti([objs], [sim.calib.to_text()], 1)[0][2] is None
-    # simulated frames whose labels all happen to lie in view (12 of kitti64's first 40 here): fewer
-    # labels than auto needs to call them camera-only, and region "all" says so outright for any batch
+    # simulated frames whose labels all happen to lie in view (5 of these 20): the three with the fewest
+    # hold fewer labels than auto needs to call them camera-only, and region "all" says so for any batch
     frames = [simulate_frame("kitti64", 7, i) for i in range(20)]
     in_view = [f for f in frames if all(o.in_image for o in f.labels if not o.is_dontcare)]
     n_labelled = [sum(not o.is_dontcare for o in f.labels) for f in in_view]

@@ -31,7 +31,7 @@ def service(default_bundle, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def frame():
-    # a street with several cars in the camera's view (7 labelled), so that the checks below have
+    # a street with several cars (7 Car labels, 6 in the camera's view), so that the checks below have
     # detections to look at; frame 0 of this seed holds 4 cars and the shipped model keeps 2 of them at 0.3
     return simulate_frame("kitti64", 123, 3)
 
