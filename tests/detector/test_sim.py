@@ -200,15 +200,19 @@ def test_detection_threshold_loses_dark_far_returns_first():
 def test_nuscenes32_world_is_pinned(tmp_path, index, digest):
     """nuscenes32 is the other domain: kitti64's realism changes must not move it (points and labels of
     two frames, as generated before those changes, byte for byte)."""
+    assert _frame_digest(simulate_frame("nuscenes32", 7, index), tmp_path) == digest
+
+
+def _frame_digest(frame, tmp_path) -> str:
+    """sha256 of a frame as a dataset holds it: its velodyne bytes, then its label_2 file."""
     import hashlib
 
     from detector.kitti import write_labels
 
-    f = simulate_frame("nuscenes32", 7, index)
-    h = hashlib.sha256(f.scan.points.tobytes())
-    write_labels(tmp_path / "l.txt", f.labels)
+    h = hashlib.sha256(frame.scan.points.astype("<f4").tobytes())
+    write_labels(tmp_path / "l.txt", frame.labels)
     h.update((tmp_path / "l.txt").read_bytes())
-    assert h.hexdigest() == digest
+    return h.hexdigest()
 
 
 def test_front_yards_put_a_fence_on_the_property_line_and_draw_nothing_when_off(monkeypatch):
@@ -507,12 +511,10 @@ def test_the_shipped_defaults_world_comes_back_from_the_scripts_settings(tmp_pat
     """scripts/make_default_model.sh writes the world the shipped default trained on with today's code:
     frames 0-1 of kitti64 (seed 0) with the script's own ``--set`` words, byte for byte as that world's
     files were written then (points, then label_2)."""
-    import hashlib
     import re
     import shlex
     from pathlib import Path
 
-    from detector.kitti import write_labels
     from detector.sim.profiles import with_overrides
 
     script = (Path(__file__).parents[2] / "scripts" / "make_default_model.sh").read_text()
@@ -525,8 +527,4 @@ def test_the_shipped_defaults_world_comes_back_from_the_scripts_settings(tmp_pat
         (0, "da28344063e9184e41ae6171858fc1630abe076071585183585e335bfd57ee27"),
         (1, "1832f98c739f1568d633e4b85bc140cee8308caf527be62a155486990ba85f88"),
     ):
-        f = simulate_frame(prof, 0, index)
-        h = hashlib.sha256(f.scan.points.astype("<f4").tobytes())
-        write_labels(tmp_path / "l.txt", f.labels)
-        h.update((tmp_path / "l.txt").read_bytes())
-        assert h.hexdigest() == digest, index
+        assert _frame_digest(simulate_frame(prof, 0, index), tmp_path) == digest, index
