@@ -38,7 +38,17 @@ from detector.sim.generate import simulate_frame  # noqa: E402
 from service.launch import ServiceProcess  # noqa: E402
 from service.loadgen import CLIENTS, Answer, KeepAliveClient, httpx_post  # noqa: E402
 
-STAGES = ("parse", "bev", "inference", "decode_nms", "calibration", "build", "respond", "serialize")
+STAGES = (
+    "parse",
+    "bev",
+    "session_wait",
+    "inference",
+    "decode_nms",
+    "calibration",
+    "build",
+    "respond",
+    "serialize",
+)
 
 
 def untimed(body: bytes) -> str:
@@ -54,6 +64,7 @@ def server_stages(r: Answer) -> dict[str, float]:
     js = r.json()
     fr = js["frames"][0]["timing_ms"]
     out = {k: fr[k] for k in ("bev", "inference", "decode_nms", "calibration")}
+    out["session_wait"] = fr.get("session_wait", 0.0)  # trees before 2026-12-24 count it in inference
     out["parse"] = js["timing_ms"]["parse"]
     out["respond"] = js["timing_ms"].get("respond", 0.0)
     timing = dict(part.split(";dur=") for part in r.headers.get("server-timing", "").split(", ") if part)

@@ -79,7 +79,8 @@ def spinning_mode(value: object) -> str:
 @dataclass
 class Timing:
     bev_ms: float = 0.0
-    inference_ms: float = 0.0
+    session_wait_ms: float = 0.0  # queued for the session while another request's run held it
+    inference_ms: float = 0.0  # the onnxruntime run itself, per cloud of the batch
     decode_ms: float = 0.0
     points_in_range: int = 0  # counted by the BEV pass: x_min <= x < x_max, and so for y and z
 
@@ -146,10 +147,17 @@ class DetectorRuntime:
 
     def infer(self, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Batch ``(B, C, nx, ny)`` -> score probabilities (B, 1, ..), normalised means and log-variances."""
+        return self._run(bev)[0]
+
+    def _run(self, bev: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray], float, float]:
+        """:meth:`infer`'s outputs, the seconds spent waiting for the session and those of the run: under
+        concurrent requests the wait is another request's run, not this one's inference."""
         x = np.ascontiguousarray(bev, np.float32)
+        t0 = time.perf_counter()
         with self._run_lock:  # one run at a time: concurrent requests overlap around it, not inside it
+            t1 = time.perf_counter()
             score, reg, logvar = self.session.run(None, {self.input_name: x})
-        return score, reg, logvar
+        return (score, reg, logvar), t1 - t0, time.perf_counter() - t1
 
     def detect_batch(
         self, clouds: list[np.ndarray], min_score: float = 0.0
@@ -165,14 +173,13 @@ class DetectorRuntime:
                 was, dirty[i] = dirty[i], True  # a row left half-written by an error is cleared whole
                 t.points_in_range, dirty[i] = self.encoder.encode(pts, batch[i], was)
                 t.bev_ms = (time.perf_counter() - t0) * 1e3
-            t0 = time.perf_counter()
-            score, reg, logvar = self.infer(batch)
-            inf_ms = (time.perf_counter() - t0) * 1e3 / max(len(clouds), 1)
+            (score, reg, logvar), wait_s, run_s = self._run(batch)
         finally:
             self._inputs.give(batch, dirty)
         dets = []
         for i, t in enumerate(timings):
-            t.inference_ms = inf_ms
+            t.session_wait_ms = wait_s * 1e3  # every cloud of the batch waited the whole wait
+            t.inference_ms = run_s * 1e3 / max(len(clouds), 1)
             t0 = time.perf_counter()
             dets.append(
                 decode_output(

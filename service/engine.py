@@ -137,6 +137,7 @@ class Engine:
                     "detections": body,
                     "timing_ms": {
                         "bev": _r(tm.bev_ms, 3),
+                        "session_wait": _r(tm.session_wait_ms, 3),
                         "inference": _r(tm.inference_ms, 3),
                         "decode_nms": _r(tm.decode_ms, 3),
                         "calibration": _r(cal_ms, 3),

@@ -97,8 +97,14 @@ class Detection(BaseModel):
 
 
 class FrameTiming(BaseModel):
+    """Milliseconds per stage of the frame's pipeline."""
+
     bev: float | None
-    inference: float | None
+    session_wait: float | None = Field(
+        description="waiting for the onnxruntime session while other requests' runs held it (one run at a "
+        "time per worker): queueing under concurrent load, not inference"
+    )
+    inference: float | None = Field(description="the onnxruntime run (a batch's run shared by its frames)")
     decode_nms: float | None
     calibration: float | None
 

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import json
 import math
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -423,3 +425,21 @@ def test_box_corners_are_the_einsum_rotation_to_the_bit():
     got, want = bev_corners(boxes), corners_reference(boxes)
     assert got.shape == want.shape == (n, 4, 2)
     np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def test_a_run_queued_behind_another_reports_its_wait_apart_from_its_inference(default_bundle):
+    rt = DetectorRuntime(load_bundle(default_bundle), threads=1)
+    cloud = simulate_frame("kitti64", 0, 0).scan.points
+    alone = rt.detect_batch([cloud])[1][0]
+    assert alone.session_wait_ms < 50.0  # nobody else held the session
+    got: list = []
+    with rt._run_lock:  # another request's run holds the session
+        t = threading.Thread(target=lambda: got.append(rt.detect_batch([cloud])[1][0]))
+        t.start()
+        time.sleep(0.4)
+    t.join(30)
+    queued = got[0]
+    assert queued.session_wait_ms >= 300.0  # the 0.4 s the session was held, less its BEV pass
+    # the run itself is timed from when the session was free: as long as the run alone, not the wait
+    assert queued.inference_ms < queued.session_wait_ms
+    assert queued.inference_ms < 4 * alone.inference_ms + 50.0

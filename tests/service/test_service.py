@@ -55,7 +55,7 @@ def test_detect_simulated_frame(service, frame, default_bundle):
     assert body["model"]["sha256"] == manifest["onnx_sha256"]
     fr = body["frames"][0]
     assert fr["points"] == len(frame.scan.points) and 0 < fr["points_in_range"] < fr["points"]
-    assert set(fr["timing_ms"]) == {"bev", "inference", "decode_nms", "calibration"}
+    assert set(fr["timing_ms"]) == {"bev", "session_wait", "inference", "decode_nms", "calibration"}
     timing = dict(part.split(";dur=") for part in r.headers["server-timing"].split(", "))
     assert set(timing) == {"parse", "pipeline", "build", "serialize"} and all(
         float(v) >= 0 for v in timing.values()
