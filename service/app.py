@@ -12,6 +12,7 @@ from fastapi import FastAPI
 from fastapi_offline import FastAPIOffline
 from starlette.concurrency import run_in_threadpool
 
+from .allocator import keep_freed_memory
 from .body_limit import BodyLimitMiddleware
 from .errors import ERROR_RESPONSES, RefuseWebSocket, install_error_handlers
 from .metrics import ServiceMetrics
@@ -29,6 +30,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        keep_freed_memory()  # this worker process's allocator: each request's body reuses freed pages
         app.state.calidet = await run_in_threadpool(AppState.load, settings, metrics)
         if started := os.environ.get(STARTED_DIR_ENV):  # calidet serve: this worker is up
             with contextlib.suppress(OSError):

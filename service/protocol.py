@@ -32,6 +32,10 @@ PROTOCOLS = {
 
 _HEADER_TIMEOUT_S: float | None = None
 
+# Body bytes a connection may hold for the app before reading pauses (uvicorn's own mark is 64 KiB):
+# a 1.9 MB point cloud is read in one go instead of a pause and a resume per 256 kB socket read.
+BODY_HIGH_WATER = 4 << 20
+
 
 def _header_timeout_s() -> float:
     global _HEADER_TIMEOUT_S
@@ -206,6 +210,28 @@ class GuardedH11Protocol(_HeadGuard, H11Protocol):
         self._refuse_malformed(msg)
 
 
+class _HeldBody:
+    """Body bytes read but not yet handed to the app, kept as the parser gave them: uvicorn's ``receive``
+    hands the app ``bytes(held)``, which is the one chunk itself or the chunks joined once (uvicorn's own
+    ``bytearray`` copies every byte in and again out)."""
+
+    __slots__ = ("chunks", "size")
+
+    def __init__(self) -> None:
+        self.chunks: list[bytes] = []
+        self.size = 0
+
+    def append(self, chunk: bytes) -> None:
+        self.chunks.append(chunk)
+        self.size += len(chunk)
+
+    def __len__(self) -> int:
+        return self.size
+
+    def __bytes__(self) -> bytes:
+        return self.chunks[0] if len(self.chunks) == 1 else b"".join(self.chunks)
+
+
 class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
     """httptools keeps no head bytes of its own to measure, and llhttp has no head limit. The parser's
     own callbacks say where it is: from the end of a message (or the connection's start) to the end of
@@ -326,6 +352,23 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
         super().on_headers_complete()
         self.open_cycles = [c for c in self.open_cycles if not c.response_complete]
         self.open_cycles.append(self.cycle)
+
+    def on_body(self, body: bytes) -> None:
+        """uvicorn's, with the body held uncopied (:class:`_HeldBody`) and reading paused only above
+        :data:`BODY_HIGH_WATER` held (BENCHMARKS.md, issue 18: a 1.9 MB body arrived ~0.9 ms sooner)."""
+        cycle = self.cycle
+        if (self.parser.should_upgrade() and self._should_upgrade()) or cycle.response_complete:
+            return
+        held = cycle.body
+        if not isinstance(held, _HeldBody):  # uvicorn's bytearray, new (and empty) after each receive
+            fresh = _HeldBody()
+            if held:
+                fresh.append(bytes(held))
+            held = cycle.body = fresh
+        held.append(body)
+        if len(held) > BODY_HIGH_WATER:
+            self.flow.pause_reading()
+        cycle.message_event.set()
 
     def on_message_complete(self) -> None:
         self.in_head, self.head_buf, self.parsed_head = True, b"", 0

@@ -1,11 +1,13 @@
 """The request-head guard of both HTTP parsers (service/protocol.py) against a bare ASGI app served by
 uvicorn on loopback: heads pipelined in one write, after empty lines, trickled while an earlier request is
 still in the app, exactly at the limit; an answer given before its body was read leaves no stray 408 /
-431 on a kept-alive connection."""
+431 on a kept-alive connection. And bodies arrive whole however they are sent (httptools' held body)."""
 
 from __future__ import annotations
 
 import asyncio
+import hashlib
+import http.client
 import re
 import socket
 import threading
@@ -24,6 +26,20 @@ SEND_ERRORS: list[str] = []  # what the app's sends raised (a send after the cli
 
 async def _app(scope, receive, send) -> None:  # noqa: ANN001
     if scope["type"] != "http":
+        return
+    if scope["path"] == "/echo":  # the body's sha256 and the number of messages it came in
+        digest, messages, more = hashlib.sha256(), 0, True
+        while more:
+            msg = await receive()
+            assert type(msg["body"]) is bytes  # ASGI's type, whatever the protocol holds
+            digest.update(msg["body"])
+            messages += 1
+            more = msg.get("more_body", False)
+        out = f"{digest.hexdigest()} {messages}".encode()
+        await send(
+            {"type": "http.response.start", "status": 200, "headers": [(b"content-length", b"%d" % len(out))]}
+        )
+        await send({"type": "http.response.body", "body": out})
         return
     if scope["path"] == "/slow":
         await asyncio.sleep(1.5)
@@ -170,3 +186,66 @@ def test_a_client_leaving_during_pipelined_requests_is_no_error(server):
     time.sleep(2.0)  # the slow request finishes after the client left
     assert SEND_ERRORS == []
     assert _statuses(server, [SMALL], wait=0.5) == ["200"]  # the server goes on
+
+
+def _echo(port: int, raw: bytes, n: int = 1) -> list[tuple[str, int]]:
+    """Send ``raw`` (``n`` requests to /echo, possibly pipelined) in one write; each answer's digest and
+    message count, in order."""
+    with socket.create_connection(("127.0.0.1", port), timeout=20) as c:
+        c.sendall(raw)
+        f = c.makefile("rb")
+        out = []
+        for _ in range(n):
+            assert f.readline().startswith(b"HTTP/1.1 200 ")
+            length = None
+            while (line := f.readline()) not in (b"\r\n", b""):
+                name, _, value = line.partition(b":")
+                if name.strip().lower() == b"content-length":
+                    length = int(value)
+            digest, messages = f.read(length).decode().split()
+            out.append((digest, int(messages)))
+        return out
+
+
+def _post(body: bytes, path: str = "/echo") -> bytes:
+    return b"POST %s HTTP/1.1\r\nHost: x\r\nContent-Length: %d\r\n\r\n" % (path.encode(), len(body)) + body
+
+
+@pytest.mark.parametrize("size", [10, 300_000, 1_871_184, 3 * protocol.BODY_HIGH_WATER + 7])
+def test_a_body_arrives_whole(server, size):
+    body = bytes(range(256)) * (size // 256) + b"x" * (size % 256)
+    ((digest, _),) = _echo(server, _post(body))
+    assert digest == hashlib.sha256(body).hexdigest()
+
+
+def test_pipelined_bodies_arrive_whole_and_in_order(server):
+    bodies = [b"a" * 700_000, b"b" * 5, b"c" * (protocol.BODY_HIGH_WATER + 1)]
+    got = _echo(server, b"".join(_post(b) for b in bodies), n=3)
+    assert [d for d, _ in got] == [hashlib.sha256(b).hexdigest() for b in bodies]
+
+
+def test_a_trickled_and_a_chunked_body_arrive_whole(server):
+    body = bytes(range(256)) * 4000  # 1 MB
+    with socket.create_connection(("127.0.0.1", server), timeout=20) as c:
+        c.sendall(b"POST /echo HTTP/1.1\r\nHost: x\r\nContent-Length: %d\r\n\r\n" % len(body))
+        for i in range(0, len(body), 50_000):  # in 21 writes, a little apart
+            c.sendall(body[i : i + 50_000])
+            time.sleep(0.005)
+        resp = http.client.HTTPResponse(c)
+        resp.begin()
+        assert resp.read().decode().split()[0] == hashlib.sha256(body).hexdigest()
+    chunked = b"".join(b"%x\r\n%s\r\n" % (len(p), p) for p in (body[:123_457], body[123_457:], b""))
+    head = b"POST /echo HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n"
+    ((digest, _),) = _echo(server, head + chunked)
+    assert digest == hashlib.sha256(body).hexdigest()
+
+
+def test_httptools_hands_a_point_cloud_to_the_app_in_a_few_messages(server, request):
+    """uvicorn alone pauses reading at 64 KiB held: a 1.9 MB body came in 8 messages, one per 256 kB read,
+    with a pause and a resume each; held up to BODY_HIGH_WATER it comes in as many as the bursts it
+    reached the socket in (one to three here)."""
+    if request.node.callspec.params["server"] != "httptools":
+        pytest.skip("the held body is the httptools protocol's")
+    body = b"\x00" * 1_871_184
+    counts = [_echo(server, _post(body))[0][1] for _ in range(5)]
+    assert max(counts) <= 4, counts

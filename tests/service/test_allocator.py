@@ -1,0 +1,49 @@
+"""service/allocator.py: with glibc's thresholds fixed, a request's worth of fresh body buffers reuses
+freed pages instead of faulting them in again on every request."""
+
+from __future__ import annotations
+
+import platform
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+# What a request's body does: eight socket reads kept until they are joined, all of it freed after.
+PROBE = """
+import resource, sys
+from service.allocator import keep_freed_memory
+if sys.argv[1] == "tuned":
+    assert keep_freed_memory()
+reads = [bytes([i]) * 256_000 for i in range(7)] + [b"z" * 79_278]
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+for _ in range(5):
+    b"".join([r[:-1] + b"!" for r in reads])
+f0 = faults()
+for _ in range(40):
+    held = [r[:-1] + b"!" for r in reads]
+    body = b"".join(held)
+    del held, body
+print((faults() - f0) / 40)
+"""
+
+
+def _faults_per_request(mode: str) -> float:
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE, mode], cwd=ROOT, capture_output=True, text=True, check=True, timeout=60
+    )
+    return float(out.stdout.strip())
+
+
+@pytest.mark.skipif(
+    platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc's allocator only"
+)
+def test_fresh_body_buffers_stop_faulting_once_the_allocator_keeps_freed_memory():
+    default, tuned = _faults_per_request("default"), _faults_per_request("tuned")
+    assert tuned < 20, (default, tuned)  # ~1.9 MB a request would be ~460 pages at the least
+    if default > 200:  # glibc's sliding thresholds hand the pages back (this machine: ~900 a request)
+        assert tuned < default / 10, (default, tuned)
