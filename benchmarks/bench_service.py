@@ -65,7 +65,7 @@ def main() -> None:
     )
     print(f"  latency p50 {pct(lat, 50):.1f} ms, p99 {pct(lat, 99):.1f} ms")
     inf = statistics.median(stages["inference"])
-    for k in ("parse", "bev", "inference", "decode_nms", "calibration", "serialize"):
+    for k in ("parse", "bev", "session_wait", "inference", "decode_nms", "calibration", "serialize"):
         med = statistics.median(stages[k])
         print(f"  {k:<12} median {med:7.2f} ms  ({100 * med / inf:5.1f} % of inference)")
     from fastapi.encoders import jsonable_encoder

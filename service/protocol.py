@@ -23,7 +23,7 @@ import h11
 import httptools
 from h11._connection import DEFAULT_MAX_INCOMPLETE_EVENT_SIZE
 from uvicorn.protocols.http.h11_impl import H11Protocol
-from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+from uvicorn.protocols.http.httptools_impl import HIGH_WATER_LIMIT, HttpToolsProtocol
 
 PROTOCOLS = {
     "httptools": "service.protocol:GuardedHttpToolsProtocol",
@@ -31,10 +31,15 @@ PROTOCOLS = {
 }
 
 _HEADER_TIMEOUT_S: float | None = None
+_BODY_MARK: int | None = None
 
-# Body bytes a connection may hold for the app before reading pauses (uvicorn's own mark is 64 KiB):
-# a 1.9 MB point cloud is read in one go instead of a pause and a resume per 256 kB socket read.
+# Body bytes a connection may hold for the request in the app before reading pauses (uvicorn's own mark
+# is 64 KiB, a pause and a resume per 256 kB socket read of a 1.9 MB point cloud); never more than the
+# body limit, and a pipelined request waiting behind another keeps uvicorn's mark.
 BODY_HIGH_WATER = 4 << 20
+# Reads shorter than this are gathered into one buffer: a body of tiny chunks is not held as millions
+# of objects (2-byte chunks held ~50 bytes of objects per body byte).
+_GATHER_BELOW = 64 << 10
 
 
 def _header_timeout_s() -> float:
@@ -44,6 +49,15 @@ def _header_timeout_s() -> float:
 
         _HEADER_TIMEOUT_S = Settings().header_timeout_s
     return _HEADER_TIMEOUT_S
+
+
+def _body_mark() -> int:
+    global _BODY_MARK
+    if _BODY_MARK is None:
+        from .settings import Settings
+
+        _BODY_MARK = max(HIGH_WATER_LIMIT, min(BODY_HIGH_WATER, Settings().max_body_bytes))
+    return _BODY_MARK
 
 
 def _error_response(status: int, reason: bytes, error: str, detail: str) -> bytes:
@@ -212,24 +226,33 @@ class GuardedH11Protocol(_HeadGuard, H11Protocol):
 
 class _HeldBody:
     """Body bytes read but not yet handed to the app, kept as the parser gave them: uvicorn's ``receive``
-    hands the app ``bytes(held)``, which is the one chunk itself or the chunks joined once (uvicorn's own
-    ``bytearray`` copies every byte in and again out)."""
+    hands the app ``bytes(held)``, which is the one read itself or the reads joined once (uvicorn's own
+    ``bytearray`` copies every byte in and again out). Short reads are gathered into one buffer."""
 
-    __slots__ = ("chunks", "size")
+    __slots__ = ("chunks", "tail", "size")
 
     def __init__(self) -> None:
         self.chunks: list[bytes] = []
+        self.tail = bytearray()  # short reads since the last long one
         self.size = 0
 
     def append(self, chunk: bytes) -> None:
-        self.chunks.append(chunk)
         self.size += len(chunk)
+        if len(chunk) < _GATHER_BELOW:
+            self.tail += chunk
+            return
+        if self.tail:
+            self.chunks.append(bytes(self.tail))
+            self.tail = bytearray()
+        self.chunks.append(chunk)
 
     def __len__(self) -> int:
         return self.size
 
     def __bytes__(self) -> bytes:
-        return self.chunks[0] if len(self.chunks) == 1 else b"".join(self.chunks)
+        if not self.tail and len(self.chunks) == 1:
+            return self.chunks[0]
+        return b"".join([*self.chunks, self.tail])
 
 
 class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
@@ -245,6 +268,7 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
         self.head_buf = b""  # the bytes of the current, incomplete head read so far
         self.parsed_head = 0  # request line + header bytes of the head being parsed, from callbacks
         self.open_cycles: list = []  # the requests read and not answered yet, oldest first
+        self.body_bytes = 0  # of the message being read
 
     def connection_lost(self, exc: Exception | None) -> None:
         # uvicorn marks only the newest request disconnected (``self.cycle``); with pipelining the one in
@@ -326,6 +350,7 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
 
     def on_message_begin(self) -> None:
         self.parsed_head = 0
+        self.body_bytes = 0
         super().on_message_begin()
 
     def on_url(self, url: bytes) -> None:
@@ -355,7 +380,9 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
 
     def on_body(self, body: bytes) -> None:
         """uvicorn's, with the body held uncopied (:class:`_HeldBody`) and reading paused only above
-        :data:`BODY_HIGH_WATER` held (BENCHMARKS.md, issue 18: a 1.9 MB body arrived ~0.9 ms sooner)."""
+        :func:`_body_mark` held for the request in the app (BENCHMARKS.md, issue 18: a 1.9 MB body
+        reaches the app in 1-3 messages instead of 8-10, ~0.3 ms sooner end to end); a pipelined request
+        queued behind it (uvicorn's ``pipeline``) keeps uvicorn's 64 KiB."""
         cycle = self.cycle
         if (self.parser.should_upgrade() and self._should_upgrade()) or cycle.response_complete:
             return
@@ -366,7 +393,8 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
                 fresh.append(bytes(held))
             held = cycle.body = fresh
         held.append(body)
-        if len(held) > BODY_HIGH_WATER:
+        self.body_bytes += len(body)
+        if len(held) > (HIGH_WATER_LIMIT if self.pipeline else _body_mark()):
             self.flow.pause_reading()
         cycle.message_event.set()
 
@@ -375,6 +403,11 @@ class GuardedHttpToolsProtocol(_HeadGuard, HttpToolsProtocol):
         if self._ignored_upgrade():
             return  # llhttp's end of a message it cut at the head
         super().on_message_complete()
+        if self.body_bytes > HIGH_WATER_LIMIT:
+            # nothing more to read for this request: where uvicorn's reading would have paused on such a
+            # body, pause until the app reads again or has answered, so that a client that half-closes
+            # after its request is not taken for gone before its answer
+            self.flow.pause_reading()
 
     def send_400_response(self, msg: str) -> None:
         self._refuse_malformed(msg)

@@ -47,3 +47,31 @@ def test_fresh_body_buffers_stop_faulting_once_the_allocator_keeps_freed_memory(
     assert tuned < 20, (default, tuned)  # ~1.9 MB a request would be ~460 pages at the least
     if default > 200:  # glibc's sliding thresholds hand the pages back (this machine: ~900 a request)
         assert tuned < default / 10, (default, tuned)
+
+
+def _minor_faults(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[7])
+
+
+@pytest.mark.skipif(
+    platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc's allocator only"
+)
+def test_the_served_worker_keeps_its_freed_memory(default_bundle, tmp_path):
+    """End to end: the worker's lifespan fixes the thresholds, so a 1.9 MB point cloud a request (held as
+    read, then joined) faults no pages in after the first few requests; with glibc's defaults this body
+    handling faulted ~925 pages a request."""
+    from detector.sim.generate import simulate_frame
+    from service.launch import ServiceProcess
+    from service.loadgen import KeepAliveClient
+
+    body = simulate_frame("kitti64", 0, 0).scan.points.tobytes()
+    with ServiceProcess(default_bundle, tmp_path / "state", threads="2") as svc:
+        client = KeepAliveClient(svc.url)
+        for _ in range(5):
+            assert client.post("/v1/detect", body, "application/octet-stream").status == 200
+        before = _minor_faults(svc.proc.pid)
+        for _ in range(20):
+            assert client.post("/v1/detect", body, "application/octet-stream").status == 200
+        per_request = (_minor_faults(svc.proc.pid) - before) / 20
+        client.close()
+    assert per_request < 50, per_request

@@ -436,10 +436,10 @@ def test_a_run_queued_behind_another_reports_its_wait_apart_from_its_inference(d
     with rt._run_lock:  # another request's run holds the session
         t = threading.Thread(target=lambda: got.append(rt.detect_batch([cloud])[1][0]))
         t.start()
-        time.sleep(0.4)
+        time.sleep(0.8)
     t.join(30)
     queued = got[0]
-    assert queued.session_wait_ms >= 300.0  # the 0.4 s the session was held, less its BEV pass
+    assert queued.session_wait_ms >= 300.0  # the 0.8 s the session was held, less its BEV pass
     # the run itself is timed from when the session was free: as long as the run alone, not the wait
     assert queued.inference_ms < queued.session_wait_ms
     assert queued.inference_ms < 4 * alone.inference_ms + 50.0

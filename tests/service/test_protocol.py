@@ -36,6 +36,8 @@ async def _app(scope, receive, send) -> None:  # noqa: ANN001
             messages += 1
             more = msg.get("more_body", False)
         out = f"{digest.hexdigest()} {messages}".encode()
+        if scope["query_string"] == b"late":  # the app awaits something before it answers
+            await asyncio.sleep(0.3)
         await send(
             {"type": "http.response.start", "status": 200, "headers": [(b"content-length", b"%d" % len(out))]}
         )
@@ -188,11 +190,13 @@ def test_a_client_leaving_during_pipelined_requests_is_no_error(server):
     assert _statuses(server, [SMALL], wait=0.5) == ["200"]  # the server goes on
 
 
-def _echo(port: int, raw: bytes, n: int = 1) -> list[tuple[str, int]]:
-    """Send ``raw`` (``n`` requests to /echo, possibly pipelined) in one write; each answer's digest and
-    message count, in order."""
+def _echo(port: int, raw: bytes, n: int = 1, half_close: bool = False) -> list[tuple[str, int]]:
+    """Send ``raw`` (``n`` requests to /echo, possibly pipelined) in one write (then shut the sending
+    side, ``half_close``); each answer's digest and message count, in order."""
     with socket.create_connection(("127.0.0.1", port), timeout=20) as c:
         c.sendall(raw)
+        if half_close:
+            c.shutdown(socket.SHUT_WR)
         f = c.makefile("rb")
         out = []
         for _ in range(n):
@@ -241,11 +245,51 @@ def test_a_trickled_and_a_chunked_body_arrive_whole(server):
 
 
 def test_httptools_hands_a_point_cloud_to_the_app_in_a_few_messages(server, request):
-    """uvicorn alone pauses reading at 64 KiB held: a 1.9 MB body came in 8 messages, one per 256 kB read,
+    """uvicorn alone pauses reading at 64 KiB held: a 1.9 MB body came in a message per 256 kB read,
     with a pause and a resume each; held up to BODY_HIGH_WATER it comes in as many as the bursts it
-    reached the socket in (one to three here)."""
+    reached the socket in (one to three here; uvicorn's reading gave 8-10)."""
     if request.node.callspec.params["server"] != "httptools":
         pytest.skip("the held body is the httptools protocol's")
     body = b"\x00" * 1_871_184
     counts = [_echo(server, _post(body))[0][1] for _ in range(5)]
     assert max(counts) <= 4, counts
+
+
+def test_a_held_body_passes_a_long_read_on_uncopied_and_gathers_short_ones():
+    long_read = b"L" * (1 << 20)
+    held = protocol._HeldBody()
+    held.append(long_read)
+    assert bytes(held) is long_read and len(held) == len(long_read)
+    held = protocol._HeldBody()
+    pieces = [b"ab"] * 50_000 + [b"M" * 300_000] + [b"c"] * 10 + [b"N" * 70_000]
+    for p in pieces:
+        held.append(p)
+    assert bytes(held) == b"".join(pieces) and len(held) == sum(map(len, pieces))
+    # the 50 000 short reads as one chunk, the long read, the 10 short ones as one, the last long read
+    assert [len(c) for c in held.chunks] == [100_000, 300_000, 10, 70_000] and not held.tail
+
+
+def test_a_body_of_tiny_chunks_arrives_whole(server):
+    body = bytes(range(256)) * 800  # 200 kB in 100 000 two-byte chunks
+    chunked = b"".join(b"2\r\n%s\r\n" % body[i : i + 2] for i in range(0, len(body), 2)) + b"0\r\n\r\n"
+    head = b"POST /echo HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\n\r\n"
+    ((digest, _),) = _echo(server, head + chunked)
+    assert digest == hashlib.sha256(body).hexdigest()
+
+
+def test_the_body_mark_never_exceeds_the_body_limit(monkeypatch):
+    monkeypatch.setattr(protocol, "_BODY_MARK", None)
+    monkeypatch.setenv("CALIDET_MAX_BODY_MB", "1")
+    assert protocol._body_mark() == 1 << 20
+    monkeypatch.setattr(protocol, "_BODY_MARK", None)
+    monkeypatch.setenv("CALIDET_MAX_BODY_MB", "0.01")  # below uvicorn's own mark: uvicorn's mark
+    assert protocol._body_mark() == protocol.HIGH_WATER_LIMIT
+    monkeypatch.setattr(protocol, "_BODY_MARK", None)
+    monkeypatch.setenv("CALIDET_MAX_BODY_MB", "64")
+    assert protocol._body_mark() == protocol.BODY_HIGH_WATER
+
+
+def test_a_client_that_half_closes_after_a_large_request_still_gets_its_answer(server):
+    body = bytes(range(256)) * 7310  # 1.9 MB: read whole with the end of the stream right behind it
+    ((digest, _),) = _echo(server, _post(body, "/echo?late"), half_close=True)
+    assert digest == hashlib.sha256(body).hexdigest()
