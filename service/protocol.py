@@ -11,7 +11,9 @@ after leading empty lines, pipelined behind other requests, or while an earlier 
 Bad heads get the service's JSON error body.
 
 Two parsers carry the same guard: httptools (llhttp, C; the default: it receives a 1.9 MB point cloud in
-about half the time h11 takes, BENCHMARKS.md) and h11 (pure Python; ``CALIDET_HTTP_PARSER=h11``)."""
+about half the time h11 takes, BENCHMARKS.md) and h11 (pure Python; ``CALIDET_HTTP_PARSER=h11``). With
+httptools a body is also read in one go and handed on uncopied (``on_body``), where uvicorn pauses and
+resumes reading at every 64 KiB."""
 
 from __future__ import annotations
 
