@@ -3,12 +3,13 @@ freed pages instead of faulting them in again on every request."""
 
 from __future__ import annotations
 
-import platform
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from service.allocator import ON_GLIBC
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -39,9 +40,7 @@ def _faults_per_request(mode: str) -> float:
     return float(out.stdout.strip())
 
 
-@pytest.mark.skipif(
-    platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc's allocator only"
-)
+@pytest.mark.skipif(not ON_GLIBC, reason="glibc's allocator only")
 def test_fresh_body_buffers_stop_faulting_once_the_allocator_keeps_freed_memory():
     default, tuned = _faults_per_request("default"), _faults_per_request("tuned")
     assert tuned < 20, (default, tuned)  # ~1.9 MB a request would be ~460 pages at the least
@@ -53,9 +52,7 @@ def _minor_faults(pid: int) -> int:
     return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[7])
 
 
-@pytest.mark.skipif(
-    platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="glibc's allocator only"
-)
+@pytest.mark.skipif(not ON_GLIBC, reason="glibc's allocator only")
 def test_the_served_worker_keeps_its_freed_memory(default_bundle, tmp_path):
     """End to end: the worker's lifespan fixes the thresholds, so a 1.9 MB point cloud a request (held as
     read, then joined) faults no pages in after the first few requests; with glibc's defaults this body
